@@ -1,0 +1,392 @@
+//! The configuration: one TOML file holding every environment and training
+//! hyperparameter of SPEC sections 1-5, with SPEC's values as defaults.
+//!
+//! Unknown keys and wrong types are rejected by the parser (the message names
+//! the key); [`Config::validate`] rejects out-of-range values, naming the key
+//! and the allowed range.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use thiserror::Error;
+
+use crate::env::cacc::Scenario;
+
+/// A configuration error: which key, what was wrong, what is allowed.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("invalid config {origin}: {message}")]
+    Parse { origin: String, message: String },
+    #[error("config key `{key}` = {value} is out of range: allowed {allowed}")]
+    Range {
+        key: &'static str,
+        value: String,
+        allowed: &'static str,
+    },
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub env: EnvConfig,
+    pub train: TrainConfig,
+}
+
+/// Environment constants of SPEC section 1 (defaults are SPEC's table).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    /// `catchup` or `slowdown`.
+    pub scenario: Scenario,
+    /// Number of vehicles N (agents); vehicle 1 is the platoon leader.
+    pub vehicles: usize,
+    /// Control interval dt [s].
+    pub dt: f64,
+    /// Episode length T [steps].
+    pub episode_steps: usize,
+    /// Batch length n_step; a collision ends the episode at the next multiple.
+    pub n_step: usize,
+    /// Collision headway h_min [m].
+    pub h_min: f64,
+    /// OVM stop headway h_st [m].
+    pub h_st: f64,
+    /// OVM full-speed headway h_go [m].
+    pub h_go: f64,
+    /// Maximum speed v_max [m/s].
+    pub v_max: f64,
+    /// Acceleration limits [m/s^2].
+    pub u_min: f64,
+    pub u_max: f64,
+    /// Target headway h* [m] and speed v* [m/s].
+    pub h_star: f64,
+    pub v_star: f64,
+    /// Reward weights of the speed error, the acceleration and the safety term.
+    pub w_v: f64,
+    pub w_u: f64,
+    pub w_c: f64,
+    /// Headway below which the safety term is active, h_c [m].
+    pub h_c: f64,
+    /// Collision penalty G per agent per step.
+    pub collision_penalty: f64,
+    /// Range [lo, hi) of the initial-condition factor (catchup a, slowdown b).
+    pub init_range: [f64; 2],
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self {
+            scenario: Scenario::Catchup,
+            vehicles: 8,
+            dt: 0.1,
+            episode_steps: 600,
+            n_step: 60,
+            h_min: 1.0,
+            h_st: 5.0,
+            h_go: 35.0,
+            v_max: 30.0,
+            u_min: -2.5,
+            u_max: 2.5,
+            h_star: 20.0,
+            v_star: 15.0,
+            w_v: 1.0,
+            w_u: 0.1,
+            w_c: 5.0,
+            h_c: 10.0,
+            collision_penalty: 1000.0,
+            init_range: [1.5, 2.5],
+        }
+    }
+}
+
+/// Training hyperparameters of SPEC sections 3-5.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Total training steps.
+    pub steps: u64,
+    /// Seed of the run (environment seeds, network init, sampling).
+    pub seed: u64,
+    /// Discount factor gamma.
+    pub gamma: f64,
+    /// RMSprop learning rate (constant), smoothing alpha and epsilon.
+    pub lr: f64,
+    pub rmsprop_alpha: f64,
+    pub rmsprop_eps: f64,
+    /// Entropy and value loss coefficients.
+    pub entropy_coef: f64,
+    pub value_coef: f64,
+    /// Gradient-norm clip.
+    pub max_grad_norm: f64,
+    /// Hidden sizes of the fully connected and recurrent layers.
+    pub n_fc: usize,
+    pub n_lstm: usize,
+    /// Spatial reward discount gamma_c; absent = the algorithm's reference
+    /// value for the scenario (SPEC section 3).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub coop_gamma: Option<f64>,
+    /// Reward normalisation; absent = the algorithm's reference value.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reward_norm: Option<f64>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 1_000_000,
+            seed: 12,
+            gamma: 0.99,
+            lr: 5e-4,
+            rmsprop_alpha: 0.99,
+            rmsprop_eps: 1e-5,
+            entropy_coef: 0.05,
+            value_coef: 0.5,
+            max_grad_norm: 40.0,
+            n_fc: 64,
+            n_lstm: 64,
+            coop_gamma: None,
+            reward_norm: None,
+        }
+    }
+}
+
+fn range_err(
+    key: &'static str,
+    value: impl std::fmt::Display,
+    allowed: &'static str,
+) -> ConfigError {
+    ConfigError::Range {
+        key,
+        value: value.to_string(),
+        allowed,
+    }
+}
+
+fn positive(key: &'static str, x: f64) -> Result<(), ConfigError> {
+    if x.is_finite() && x > 0.0 {
+        Ok(())
+    } else {
+        Err(range_err(key, x, "a finite number > 0"))
+    }
+}
+
+fn finite(key: &'static str, x: f64) -> Result<(), ConfigError> {
+    if x.is_finite() {
+        Ok(())
+    } else {
+        Err(range_err(key, x, "a finite number"))
+    }
+}
+
+fn non_negative(key: &'static str, x: f64) -> Result<(), ConfigError> {
+    if x.is_finite() && x >= 0.0 {
+        Ok(())
+    } else {
+        Err(range_err(key, x, "a finite number >= 0"))
+    }
+}
+
+fn unit_interval(key: &'static str, x: f64) -> Result<(), ConfigError> {
+    if (0.0..=1.0).contains(&x) {
+        Ok(())
+    } else {
+        Err(range_err(key, x, "a number in [0, 1]"))
+    }
+}
+
+/// Check an initial-condition range: finite, 0 < lo <= hi.
+pub fn validate_init_range(key: &'static str, r: [f64; 2]) -> Result<(), ConfigError> {
+    let [lo, hi] = r;
+    if lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi {
+        Ok(())
+    } else {
+        Err(range_err(
+            key,
+            format!("[{lo}, {hi}]"),
+            "[lo, hi] with 0 < lo <= hi < inf",
+        ))
+    }
+}
+
+impl EnvConfig {
+    /// Reject out-of-range values, naming the key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.vehicles == 0 {
+            return Err(range_err("env.vehicles", 0, "an integer >= 1"));
+        }
+        positive("env.dt", self.dt)?;
+        if self.episode_steps == 0 {
+            return Err(range_err("env.episode_steps", 0, "an integer >= 1"));
+        }
+        if self.n_step == 0 {
+            return Err(range_err("env.n_step", 0, "an integer >= 1"));
+        }
+        non_negative("env.h_min", self.h_min)?;
+        non_negative("env.h_st", self.h_st)?;
+        finite("env.h_go", self.h_go)?;
+        if self.h_go <= self.h_st {
+            return Err(range_err("env.h_go", self.h_go, "a number > env.h_st"));
+        }
+        positive("env.v_max", self.v_max)?;
+        finite("env.u_min", self.u_min)?;
+        finite("env.u_max", self.u_max)?;
+        if self.u_min >= self.u_max {
+            return Err(range_err("env.u_min", self.u_min, "a number < env.u_max"));
+        }
+        if self.u_max <= 0.0 {
+            // u_max normalises the acceleration observation.
+            return Err(range_err("env.u_max", self.u_max, "a number > 0"));
+        }
+        positive("env.h_star", self.h_star)?;
+        positive("env.v_star", self.v_star)?;
+        non_negative("env.w_v", self.w_v)?;
+        non_negative("env.w_u", self.w_u)?;
+        non_negative("env.w_c", self.w_c)?;
+        finite("env.h_c", self.h_c)?;
+        non_negative("env.collision_penalty", self.collision_penalty)?;
+        validate_init_range("env.init_range", self.init_range)
+    }
+}
+
+impl TrainConfig {
+    /// Reject out-of-range values, naming the key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.steps == 0 {
+            return Err(range_err("train.steps", 0, "an integer >= 1"));
+        }
+        unit_interval("train.gamma", self.gamma)?;
+        positive("train.lr", self.lr)?;
+        if !(0.0..1.0).contains(&self.rmsprop_alpha) {
+            return Err(range_err(
+                "train.rmsprop_alpha",
+                self.rmsprop_alpha,
+                "a number in [0, 1)",
+            ));
+        }
+        positive("train.rmsprop_eps", self.rmsprop_eps)?;
+        non_negative("train.entropy_coef", self.entropy_coef)?;
+        non_negative("train.value_coef", self.value_coef)?;
+        positive("train.max_grad_norm", self.max_grad_norm)?;
+        if self.n_fc == 0 {
+            return Err(range_err("train.n_fc", 0, "an integer >= 1"));
+        }
+        if self.n_lstm == 0 {
+            return Err(range_err("train.n_lstm", 0, "an integer >= 1"));
+        }
+        if let Some(g) = self.coop_gamma {
+            unit_interval("train.coop_gamma", g)?;
+        }
+        if let Some(n) = self.reward_norm {
+            positive("train.reward_norm", n)?;
+        }
+        Ok(())
+    }
+}
+
+impl Config {
+    /// Parse TOML text; `origin` names the source in error messages.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string().trim_end().replace('\n', " "),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Read and validate a TOML file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// Reject out-of-range values anywhere in the configuration.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.env.validate()?;
+        self.train.validate()
+    }
+
+    /// The configuration as TOML text.
+    pub fn to_toml(&self) -> String {
+        // Serialising plain structs of numbers and strings cannot fail.
+        toml::to_string(self).unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_spec_values() {
+        let c = Config::default();
+        assert_eq!(c.env.dt, 0.1);
+        assert_eq!(c.env.episode_steps, 600);
+        assert_eq!(c.env.n_step, 60);
+        assert_eq!((c.env.h_st, c.env.h_go, c.env.v_max), (5.0, 35.0, 30.0));
+        assert_eq!((c.env.u_min, c.env.u_max), (-2.5, 2.5));
+        assert_eq!((c.env.h_star, c.env.v_star), (20.0, 15.0));
+        assert_eq!(
+            (c.env.w_v, c.env.w_u, c.env.w_c, c.env.h_c),
+            (1.0, 0.1, 5.0, 10.0)
+        );
+        assert_eq!(c.env.collision_penalty, 1000.0);
+        assert_eq!(c.env.init_range, [1.5, 2.5]);
+        assert_eq!((c.train.gamma, c.train.lr), (0.99, 5e-4));
+        assert_eq!((c.train.rmsprop_alpha, c.train.rmsprop_eps), (0.99, 1e-5));
+        assert_eq!((c.train.entropy_coef, c.train.value_coef), (0.05, 0.5));
+        assert_eq!(c.train.max_grad_norm, 40.0);
+        assert_eq!(c.train.steps, 1_000_000);
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn toml_round_trip_and_partial_files() {
+        let c = Config::default();
+        let back = Config::from_toml(&c.to_toml(), "test").unwrap();
+        assert_eq!(back, c);
+        let partial = Config::from_toml("[env]\nvehicles = 3\n", "test").unwrap();
+        assert_eq!(partial.env.vehicles, 3);
+        assert_eq!(partial.env.dt, 0.1);
+    }
+
+    fn err(text: &str) -> String {
+        Config::from_toml(text, "test").unwrap_err().to_string()
+    }
+
+    #[test]
+    fn rejects_unknown_keys_and_wrong_types() {
+        assert!(err("[env]\nvehicle = 3\n").contains("vehicle"));
+        assert!(err("[bogus]\nx = 1\n").contains("bogus"));
+        let e = err("[env]\ndt = \"fast\"\n");
+        assert!(e.contains("dt") || e.contains("invalid type"), "{e}");
+        assert!(err("[env]\nscenario = \"highway\"\n").contains("highway"));
+    }
+
+    #[test]
+    fn rejects_out_of_range_values_naming_the_key() {
+        for (text, key) in [
+            ("[env]\nvehicles = 0\n", "env.vehicles"),
+            ("[env]\ndt = -0.1\n", "env.dt"),
+            ("[env]\nu_min = 3.0\n", "env.u_min"),
+            ("[env]\ninit_range = [0.0, 1.0]\n", "env.init_range"),
+            ("[env]\ninit_range = [2.0, 1.0]\n", "env.init_range"),
+            ("[env]\nh_go = 4.0\n", "env.h_go"),
+            ("[env]\nn_step = 0\n", "env.n_step"),
+            ("[train]\ngamma = 1.5\n", "train.gamma"),
+            ("[train]\nlr = 0.0\n", "train.lr"),
+            ("[train]\ncoop_gamma = -1.0\n", "train.coop_gamma"),
+        ] {
+            let e = err(text);
+            assert!(e.contains(key), "{text:?} -> {e}");
+            assert!(e.contains("allowed"), "{e}");
+        }
+    }
+}

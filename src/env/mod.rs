@@ -1,0 +1,73 @@
+//! Multi-agent environments.
+//!
+//! [`MultiAgentEnv`] is the only thing the trainer knows about an
+//! environment, so a second one (SUMO traffic signals, SPEC section 9) plugs
+//! in without touching the algorithms. [`cacc`] is the platoon of SPEC
+//! section 1; [`obs`] builds each algorithm's agent input (SPEC section 2);
+//! [`reward`] the spatially discounted training reward (SPEC section 3).
+
+pub mod cacc;
+pub mod obs;
+pub mod reward;
+
+use thiserror::Error;
+
+/// Errors an environment reports to its caller.
+#[derive(Debug, Error, PartialEq)]
+pub enum EnvError {
+    #[error("expected {expected} actions (one per agent), got {got}")]
+    ActionCount { expected: usize, got: usize },
+    #[error("action {action} of agent {agent} is out of range: allowed 0..={max}")]
+    ActionRange {
+        agent: usize,
+        action: usize,
+        max: usize,
+    },
+    #[error("the episode has ended; reset the environment before stepping")]
+    EpisodeOver,
+}
+
+/// A cooperative multi-agent environment with one discrete action per agent
+/// and a reward vector (one entry per agent).
+pub trait MultiAgentEnv {
+    /// Number of agents.
+    fn n_agents(&self) -> usize;
+    /// Number of discrete actions of every agent.
+    fn n_actions(&self) -> usize;
+    /// Length of one agent's own observation.
+    fn obs_dim(&self) -> usize;
+    /// Agent `i`'s neighbours, in increasing index order.
+    fn neighbors(&self, i: usize) -> &[usize];
+    /// Graph distance between agents `i` and `j` (0 for `i == j`).
+    fn distance(&self, i: usize, j: usize) -> usize;
+    /// Maximum episode length in steps.
+    fn episode_steps(&self) -> usize;
+    /// Steps taken in the current episode.
+    fn t(&self) -> usize;
+    /// Start a new episode whose initial condition is drawn from an RNG
+    /// seeded with `seed` (the same seed gives the same episode).
+    fn reset(&mut self, seed: u64);
+    /// Training mode (with shaping terms) or test mode (the reported reward).
+    fn set_train_mode(&mut self, train: bool);
+    /// Apply one joint action; writes one reward per agent into `rewards`
+    /// and returns whether the episode has ended.
+    fn step(&mut self, actions: &[usize], rewards: &mut [f64]) -> Result<bool, EnvError>;
+    /// Agent `i`'s own observation at the current step, into `out`
+    /// (`out.len() == obs_dim()`).
+    fn observe(&self, i: usize, out: &mut [f64]);
+}
+
+/// Check a joint action against the environment's action space.
+pub fn check_actions(env: &impl MultiAgentEnv, actions: &[usize]) -> Result<(), EnvError> {
+    if actions.len() != env.n_agents() {
+        return Err(EnvError::ActionCount {
+            expected: env.n_agents(),
+            got: actions.len(),
+        });
+    }
+    let max = env.n_actions() - 1;
+    match actions.iter().enumerate().find(|&(_, &a)| a > max) {
+        Some((agent, &action)) => Err(EnvError::ActionRange { agent, action, max }),
+        None => Ok(()),
+    }
+}

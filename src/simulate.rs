@@ -1,0 +1,290 @@
+//! `macacc simulate`: run the platoon on a given action sequence (or, later,
+//! a policy) and record its trajectory in the CSV layout of issue 2:
+//! `step, h_1..h_N, v_1..v_N, u_1..u_N, r_1..r_N, o_1_1..o_N_5[, a_1..a_N]`.
+
+use anyhow::{Result, bail};
+
+use crate::env::MultiAgentEnv;
+use crate::env::cacc::{CaccEnv, N_ACTIONS, OBS_DIM};
+
+/// Parse an actions file: one line per step, `n` comma-separated integers in
+/// `0..N_ACTIONS`. Errors name the (1-based) line. Trailing blank lines are
+/// ignored; a blank line before the last action line is an error.
+pub fn parse_actions(text: &str, n: usize) -> Result<Vec<Vec<usize>>> {
+    let lines: Vec<&str> = text.lines().collect();
+    let last = lines.iter().rposition(|l| !l.trim().is_empty());
+    let Some(last) = last else {
+        bail!(
+            "the actions file has no action lines (expected {n} comma-separated actions per line)"
+        );
+    };
+    let mut out = Vec::with_capacity(last + 1);
+    for (k, line) in lines[..=last].iter().enumerate() {
+        let lineno = k + 1;
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        if fields.len() != n || fields.iter().any(|f| f.is_empty()) {
+            let got = if line.trim().is_empty() {
+                0
+            } else {
+                fields.len()
+            };
+            bail!(
+                "actions line {lineno}: expected {n} comma-separated actions (one per vehicle), got {got}"
+            );
+        }
+        let mut row = Vec::with_capacity(n);
+        for f in fields {
+            match f.parse::<usize>() {
+                Ok(a) if a < N_ACTIONS => row.push(a),
+                _ => bail!(
+                    "actions line {lineno}: `{f}` is not an action: allowed integers 0..={}",
+                    N_ACTIONS - 1
+                ),
+            }
+        }
+        out.push(row);
+    }
+    Ok(out)
+}
+
+/// Append `x` in shortest round-trip form: Rust's `Display`/`LowerExp`
+/// print the fewest digits that parse back to the same f64; exponent form
+/// for very small or large magnitudes keeps rows readable.
+pub fn push_f64(s: &mut String, x: f64) {
+    use std::fmt::Write;
+    let a = x.abs();
+    let _ = if a == 0.0 || (1e-5..1e16).contains(&a) || !a.is_finite() {
+        write!(s, "{x}")
+    } else {
+        write!(s, "{x:e}")
+    };
+}
+
+/// One recorded time index.
+#[derive(Debug, Clone)]
+struct Row {
+    h: Vec<f64>,
+    v: Vec<f64>,
+    u: Vec<f64>,
+    r: Vec<f64>,
+    o: Vec<f64>,
+    a: Option<Vec<usize>>,
+}
+
+/// A recorded episode, row t = 0 being the initial state.
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    n: usize,
+    rows: Vec<Row>,
+    with_actions: bool,
+}
+
+impl Trajectory {
+    fn record(env: &CaccEnv, r: &[f64], a: Option<&[usize]>) -> Row {
+        let n = env.n_agents();
+        let mut o = vec![0.0; n * OBS_DIM];
+        for (i, chunk) in o.chunks_exact_mut(OBS_DIM).enumerate() {
+            env.observe(i, chunk);
+        }
+        Row {
+            h: env.headways().to_vec(),
+            v: env.speeds().to_vec(),
+            u: env.accelerations().to_vec(),
+            r: r.to_vec(),
+            o,
+            a: a.map(<[usize]>::to_vec),
+        }
+    }
+
+    /// Number of rows (initial state included).
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    /// Whether there are no rows (never, once recorded).
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    /// Training-mode reward vector of row `t` (zeros at t = 0).
+    pub fn rewards(&self, t: usize) -> &[f64] {
+        &self.rows[t].r
+    }
+
+    /// The trajectory as CSV text, numbers in shortest round-trip form.
+    pub fn to_csv(&self) -> String {
+        use std::fmt::Write;
+        let n = self.n;
+        let mut s = String::from("step");
+        for p in ["h", "v", "u", "r"] {
+            for i in 1..=n {
+                let _ = write!(s, ",{p}_{i}");
+            }
+        }
+        for i in 1..=n {
+            for k in 1..=OBS_DIM {
+                let _ = write!(s, ",o_{i}_{k}");
+            }
+        }
+        if self.with_actions {
+            for i in 1..=n {
+                let _ = write!(s, ",a_{i}");
+            }
+        }
+        s.push('\n');
+        for (t, row) in self.rows.iter().enumerate() {
+            let _ = write!(s, "{t}");
+            for x in row
+                .h
+                .iter()
+                .chain(&row.v)
+                .chain(&row.u)
+                .chain(&row.r)
+                .chain(&row.o)
+            {
+                s.push(',');
+                push_f64(&mut s, *x);
+            }
+            if self.with_actions {
+                match &row.a {
+                    Some(a) => a.iter().for_each(|a| {
+                        let _ = write!(s, ",{a}");
+                    }),
+                    None => s.push_str(&",".repeat(n)),
+                }
+            }
+            s.push('\n');
+        }
+        s
+    }
+}
+
+/// Run `env` (already reset to its initial state, training mode) choosing
+/// each step's actions with `choose`, until the episode ends or `choose`
+/// returns `false` (no more actions). `with_actions` adds the `a_i` columns.
+pub fn run(
+    env: &mut CaccEnv,
+    with_actions: bool,
+    mut choose: impl FnMut(&CaccEnv, &mut [usize]) -> Result<bool>,
+) -> Result<Trajectory> {
+    let n = env.n_agents();
+    let mut r = vec![0.0; n];
+    let mut a = vec![0; n];
+    let mut rows = vec![Trajectory::record(env, &r, None)];
+    while choose(env, &mut a)? {
+        let done = env.step(&a, &mut r)?;
+        rows.push(Trajectory::record(env, &r, Some(&a)));
+        if done {
+            break;
+        }
+    }
+    Ok(Trajectory {
+        n,
+        rows,
+        with_actions,
+    })
+}
+
+/// Run a fixed action sequence (see [`parse_actions`]) from the current state.
+pub fn run_actions(env: &mut CaccEnv, actions: &[Vec<usize>]) -> Result<Trajectory> {
+    let mut next = actions.iter();
+    run(env, false, |_, a| match next.next() {
+        Some(row) => {
+            a.copy_from_slice(row);
+            Ok(true)
+        }
+        None => Ok(false),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::EnvConfig;
+    use crate::env::cacc::Scenario;
+
+    #[test]
+    fn parses_actions_and_names_bad_lines() {
+        assert_eq!(
+            parse_actions("0,1\n 3 , 2 \n\n", 2).unwrap(),
+            vec![vec![0, 1], vec![3, 2]]
+        );
+        let e = |t: &str| parse_actions(t, 2).unwrap_err().to_string();
+        assert!(e("0,1\n0,1,2\n").contains("line 2"));
+        assert!(e("0,1\n0,4\n").contains("line 2"));
+        assert!(e("0,-1\n").contains("line 1"));
+        assert!(e("0,x\n").contains("allowed"));
+        assert!(e("0,1\n\n0,1\n").contains("line 2"));
+        assert!(e("0,\n").contains("line 1"));
+        assert!(e("").contains("no action lines"));
+    }
+
+    #[test]
+    fn trajectory_rows_and_columns() {
+        let cfg = EnvConfig {
+            vehicles: 2,
+            ..EnvConfig::default()
+        };
+        let mut env = CaccEnv::new(&cfg);
+        env.reset_with_factor(2.0);
+        let traj = run_actions(&mut env, &[vec![3, 0], vec![0, 0]]).unwrap();
+        assert_eq!(traj.len(), 3);
+        let csv = traj.to_csv();
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(
+            lines[0],
+            "step,h_1,h_2,v_1,v_2,u_1,u_2,r_1,r_2,o_1_1,o_1_2,o_1_3,o_1_4,o_1_5,o_2_1,o_2_2,o_2_3,o_2_4,o_2_5"
+        );
+        // t = 0: initial state, zero acceleration and reward; leader obs by
+        // hand. The follower's vh term is (vh(20) - 15)/5 with
+        // vh(20) = 15 (1 - cos(pi/2)), a rounding error away from 0.
+        let vh_term = (15.0 * (1.0 - (std::f64::consts::PI * 15.0 / 30.0).cos()) - 15.0) / 5.0;
+        assert!(vh_term != 0.0 && vh_term.abs() < 1e-14);
+        assert_eq!(
+            lines[1],
+            format!("0,40,20,15,15,0,0,0,0,0,0,2,1,0,0,0,{vh_term:e},0,0")
+        );
+        let row1: Vec<f64> = lines[2].split(',').map(|x| x.parse().unwrap()).collect();
+        assert_eq!(row1.len(), 19);
+        assert_eq!(row1[0], 1.0);
+        assert!((row1[1] - 39.9875).abs() < 1e-12);
+        assert!((row1[3] - 15.25).abs() < 1e-12);
+        assert_eq!(lines.len(), 4);
+    }
+
+    #[test]
+    fn numbers_round_trip() {
+        for x in [
+            0.0,
+            -0.0,
+            1.0,
+            0.1,
+            39.9875,
+            -1.0658141036401502e-15,
+            1e20,
+            123456.789,
+            3e-300,
+        ] {
+            let mut s = String::new();
+            push_f64(&mut s, x);
+            assert_eq!(s.parse::<f64>().unwrap().to_bits(), x.to_bits(), "{s}");
+        }
+        let mut s = String::new();
+        push_f64(&mut s, 1e-7);
+        assert_eq!(s, "1e-7");
+    }
+
+    #[test]
+    fn stops_at_episode_end() {
+        let cfg = EnvConfig {
+            vehicles: 1,
+            episode_steps: 3,
+            scenario: Scenario::Slowdown,
+            ..EnvConfig::default()
+        };
+        let mut env = CaccEnv::new(&cfg);
+        env.reset_with_factor(1.5);
+        let traj = run_actions(&mut env, &vec![vec![1]; 10]).unwrap();
+        assert_eq!(traj.len(), 4);
+    }
+}

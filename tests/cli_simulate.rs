@@ -1,0 +1,105 @@
+//! The `macacc simulate` / `macacc config` command line, bad input included.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn macacc(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_macacc"))
+        .args(args)
+        .output()
+        .expect("the macacc binary runs")
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p.display().to_string()
+}
+
+fn sim(dir: &Path, actions: &str, n: &str, factor: &str) -> (Output, std::path::PathBuf) {
+    let act = write(dir, "act.txt", actions);
+    let out = dir.join("out.csv");
+    let o = macacc(&[
+        "simulate",
+        "--scenario",
+        "catchup",
+        "--vehicles",
+        n,
+        "--init-factor",
+        factor,
+        "--actions",
+        &act,
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    (o, out)
+}
+
+/// A failed run: non-zero exit, a one-line message containing `needle`, no
+/// output file, no panic.
+fn assert_clean_failure(o: &Output, out: &Path, needle: &str) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "expected failure, stderr: {err}");
+    assert!(err.contains(needle), "{needle:?} not in {err:?}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn simulate_writes_the_trajectory() {
+    let dir = tempfile::tempdir().unwrap();
+    let (o, out) = sim(dir.path(), "3,0\n0,0\n1,1\n", "2", "2");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let csv = std::fs::read_to_string(out).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 5);
+    assert!(lines[0].starts_with("step,h_1,h_2,v_1,v_2,u_1,u_2,r_1,r_2,o_1_1"));
+    // First step by hand: h_1 = 40 + 0.05*(30 - 30.25), v_1 = 15.25.
+    let row: Vec<f64> = lines[2].split(',').map(|x| x.parse().unwrap()).collect();
+    assert!((row[1] - 39.9875).abs() < 1e-12 && (row[3] - 15.25).abs() < 1e-12);
+}
+
+#[test]
+fn simulate_rejects_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (o, out) = sim(d, "0,1\n0,4\n", "2", "2");
+    assert_clean_failure(&o, &out, "line 2");
+    let (o, out) = sim(d, "0,1\n0,1\n0\n", "2", "2");
+    assert_clean_failure(&o, &out, "line 3");
+    for f in ["nan", "0", "-1", "inf"] {
+        let (o, out) = sim(d, "0,1\n", "2", f);
+        assert_clean_failure(&o, &out, "init-factor");
+    }
+    let (o, out) = sim(d, "0\n", "0", "2");
+    assert_clean_failure(&o, &out, "vehicles");
+    let out = d.join("x.csv");
+    let o = macacc(&[
+        "simulate",
+        "--vehicles",
+        "2",
+        "--init-factor",
+        "2",
+        "--actions",
+        d.join("missing.txt").to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &out, "missing.txt");
+}
+
+#[test]
+fn config_prints_a_loadable_default_and_rejects_bad_files() {
+    let o = macacc(&["config"]);
+    assert!(o.status.success());
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.contains("[env]") && text.contains("dt = 0.1"));
+    let dir = tempfile::tempdir().unwrap();
+    let good = write(dir.path(), "good.toml", &text);
+    assert!(macacc(&["config", "--config", &good]).status.success());
+    let bad = write(dir.path(), "bad.toml", "[env]\nu_min = 5.0\n");
+    let o = macacc(&["config", "--config", &bad]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("env.u_min"), "{err}");
+}
