@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 use thiserror::Error;
 
+use crate::algo::Algorithm;
 use crate::env::cacc::Scenario;
 
 /// A configuration error: which key, what was wrong, what is allowed.
@@ -107,6 +108,8 @@ impl Default for EnvConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
+    /// The learning algorithm.
+    pub algorithm: Algorithm,
     /// Total training steps.
     pub steps: u64,
     /// Seed of the run (environment seeds, network init, sampling).
@@ -132,11 +135,15 @@ pub struct TrainConfig {
     /// Reward normalisation; absent = the algorithm's reference value.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_norm: Option<f64>,
+    /// Write a resumable checkpoint every this many steps (at the end of
+    /// the episode that crosses it).
+    pub checkpoint_every: u64,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
+            algorithm: Algorithm::Ia2c,
             steps: 1_000_000,
             seed: 12,
             gamma: 0.99,
@@ -150,6 +157,7 @@ impl Default for TrainConfig {
             n_lstm: 64,
             coop_gamma: None,
             reward_norm: None,
+            checkpoint_every: 100_000,
         }
     }
 }
@@ -283,6 +291,9 @@ impl TrainConfig {
         if let Some(n) = self.reward_norm {
             positive("train.reward_norm", n)?;
         }
+        if self.checkpoint_every == 0 {
+            return Err(range_err("train.checkpoint_every", 0, "an integer >= 1"));
+        }
         Ok(())
     }
 }
@@ -311,6 +322,20 @@ impl Config {
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.env.validate()?;
         self.train.validate()
+    }
+
+    /// The algorithm's reference gamma_c and reward_norm (SPEC section 3)
+    /// where the file left them out, so the run records what it used.
+    pub fn resolved(mut self) -> Self {
+        let a = self.train.algorithm;
+        let scenario = self.env.scenario;
+        self.train
+            .coop_gamma
+            .get_or_insert(a.reference_coop_gamma(scenario));
+        self.train
+            .reward_norm
+            .get_or_insert(a.reference_reward_norm());
+        self
     }
 
     /// The configuration as TOML text.

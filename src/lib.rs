@@ -5,7 +5,14 @@
 //! [`config`] the TOML configuration, [`simulate`] trajectories from given
 //! actions, [`io`] atomic file writes.
 
+pub mod algo;
 pub mod config;
 pub mod env;
+pub mod eval;
 pub mod io;
+pub mod model;
+pub mod nn;
+pub mod run;
 pub mod simulate;
+pub mod tensorfile;
+pub mod train;

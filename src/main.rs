@@ -2,12 +2,18 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
-use macacc::config::Config;
+use macacc::algo::Algorithm;
+use macacc::config::{Config, validate_init_range};
 use macacc::env::cacc::{CaccEnv, Scenario};
+use macacc::eval;
 use macacc::io::write_atomic;
+use macacc::run::{RunDir, load_team};
 use macacc::simulate;
+use macacc::train::{self, EpisodeRow, Observer, RunOptions};
 
 #[derive(Parser)]
 #[command(
@@ -22,13 +28,19 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the platoon on a given action sequence and write its trajectory as CSV.
+    /// Train a team of agents; writes a run directory.
+    Train(TrainArgs),
+    /// Evaluate a trained run (greedy, test-mode reward, unseen seeds).
+    Evaluate(EvaluateArgs),
+    /// Run the platoon on an action sequence or a trained policy; write its trajectory as CSV.
     Simulate(SimulateArgs),
-    /// Print the full default configuration as TOML.
+    /// Measure training speed (steps/s) without writing files.
+    Bench(BenchArgs),
+    /// Print the full configuration (defaults, or a file with flags applied) as TOML.
     Config(ConfigArgs),
 }
 
-/// Environment settings shared by the commands; flags override `--config`.
+/// Settings shared by the commands; flags override `--config`.
 #[derive(Args)]
 struct EnvArgs {
     /// TOML configuration file (see `macacc config`).
@@ -42,6 +54,59 @@ struct EnvArgs {
     vehicles: Option<usize>,
 }
 
+/// Training settings shared by `train` and `bench`.
+#[derive(Args)]
+struct AlgoArgs {
+    /// Learning algorithm.
+    #[arg(long, value_parser = parse_algorithm)]
+    algorithm: Option<Algorithm>,
+    /// Total training steps.
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Seed of the run.
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    #[command(flatten)]
+    env: EnvArgs,
+    #[command(flatten)]
+    algo: AlgoArgs,
+    /// Run directory to create.
+    #[arg(long, value_name = "DIR", default_value = "runs/latest")]
+    output: PathBuf,
+    /// Continue the run in DIR from its last checkpoint (with its own
+    /// configuration; only --steps may change).
+    #[arg(long, value_name = "DIR", conflicts_with = "output")]
+    resume: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct EvaluateArgs {
+    /// Run directory (written by `macacc train`).
+    #[arg(long, value_name = "DIR")]
+    run: PathBuf,
+    /// Number of episodes (seeds 2000, 2010, ...).
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Explicit comma-separated seeds (overrides --episodes).
+    #[arg(long, value_delimiter = ',', value_name = "S1,S2,...")]
+    seeds: Option<Vec<u64>>,
+    /// Initial-condition factor range, e.g. 2.5,3.5 (unseen catchup).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_name = "LO,HI",
+        allow_negative_numbers = true
+    )]
+    init_range: Option<Vec<f64>>,
+    /// Write per-episode results and the summary as JSON.
+    #[arg(long, value_name = "FILE")]
+    output: Option<PathBuf>,
+}
+
 #[derive(Args)]
 struct SimulateArgs {
     #[command(flatten)]
@@ -51,26 +116,46 @@ struct SimulateArgs {
     #[arg(long, value_name = "F", allow_negative_numbers = true)]
     init_factor: f64,
     /// Actions file: one line per step, N comma-separated integers in 0..=3.
-    #[arg(long, value_name = "FILE")]
-    actions: PathBuf,
+    #[arg(long, value_name = "FILE", required_unless_present = "policy")]
+    actions: Option<PathBuf>,
+    /// A trained run directory whose greedy policy chooses the actions.
+    #[arg(long, value_name = "DIR", conflicts_with = "actions")]
+    policy: Option<PathBuf>,
     /// Output CSV (written atomically).
     #[arg(long, value_name = "OUT.csv")]
     output: PathBuf,
 }
 
 #[derive(Args)]
+struct BenchArgs {
+    #[command(flatten)]
+    env: EnvArgs,
+    #[command(flatten)]
+    algo: AlgoArgs,
+    /// Timed repetitions (a fresh run each).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+}
+
+#[derive(Args)]
 struct ConfigArgs {
     #[command(flatten)]
     env: EnvArgs,
+    #[command(flatten)]
+    algo: AlgoArgs,
 }
 
 fn parse_scenario(s: &str) -> Result<Scenario, String> {
     s.parse()
 }
 
+fn parse_algorithm(s: &str) -> Result<Algorithm, String> {
+    s.parse()
+}
+
 impl EnvArgs {
-    /// The configuration file (or defaults) with the flags applied, validated.
-    fn resolve(&self) -> Result<Config> {
+    /// The configuration file (or defaults) with the flags applied.
+    fn load(&self) -> Result<Config> {
         let mut cfg = match &self.config {
             Some(p) => Config::load(p)?,
             None => Config::default(),
@@ -81,38 +166,293 @@ impl EnvArgs {
         if let Some(n) = self.vehicles {
             cfg.env.vehicles = n;
         }
+        Ok(cfg)
+    }
+
+    fn resolve(&self) -> Result<Config> {
+        let cfg = self.load()?;
         cfg.validate()?;
         Ok(cfg)
     }
+}
+
+impl AlgoArgs {
+    fn apply(&self, cfg: &mut Config) {
+        if let Some(a) = self.algorithm {
+            cfg.train.algorithm = a;
+        }
+        if let Some(s) = self.steps {
+            cfg.train.steps = s;
+        }
+        if let Some(s) = self.seed {
+            cfg.train.seed = s;
+        }
+    }
+}
+
+fn full_config(env: &EnvArgs, algo: &AlgoArgs) -> Result<Config> {
+    let mut cfg = env.load()?;
+    algo.apply(&mut cfg);
+    cfg.validate()?;
+    Ok(cfg)
 }
 
 fn read_text(path: &Path, what: &str) -> Result<String> {
     std::fs::read_to_string(path).with_context(|| format!("cannot read {what} {}", path.display()))
 }
 
+/// Progress of a training run: a bar on a terminal, log lines otherwise.
+struct Progress {
+    bar: Option<indicatif::ProgressBar>,
+    start: Instant,
+    next_log: u64,
+    log_every: u64,
+}
+
+impl Progress {
+    fn new(total: u64, done: u64) -> Self {
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let b = indicatif::ProgressBar::new(total);
+            b.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{bar:40} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            b.set_position(done);
+            b
+        });
+        let log_every = (total / 20).max(1);
+        Progress {
+            bar,
+            start: Instant::now(),
+            next_log: done + log_every,
+            log_every,
+        }
+    }
+}
+
+impl Observer for Progress {
+    fn episode(&mut self, row: &EpisodeRow, total: u64) {
+        if let Some(b) = &self.bar {
+            b.set_position(row.step.min(total));
+            b.set_message(format!("test reward {:.2}", row.reward));
+        } else if row.step >= self.next_log || row.step >= total {
+            let secs = self.start.elapsed().as_secs_f64();
+            eprintln!(
+                "step {}/{} episode {} test reward {:.2} ({:.0} s)",
+                row.step, total, row.episode, row.reward, secs
+            );
+            self.next_log = row.step + self.log_every;
+        }
+    }
+}
+
+fn cmd_train(a: &TrainArgs) -> Result<()> {
+    let start = Instant::now();
+    let (cfg, opts) = match &a.resume {
+        Some(dir) => {
+            if a.env.config.is_some()
+                || a.env.scenario.is_some()
+                || a.env.vehicles.is_some()
+                || a.algo.algorithm.is_some()
+                || a.algo.seed.is_some()
+            {
+                bail!(
+                    "--resume continues a run with its own configuration: only --steps may be given with it"
+                );
+            }
+            let opts = RunOptions {
+                dir: dir.clone(),
+                resume: true,
+                steps: a.algo.steps,
+            };
+            (None, opts)
+        }
+        None => {
+            let cfg = full_config(&a.env, &a.algo)?;
+            let opts = RunOptions {
+                dir: a.output.clone(),
+                resume: false,
+                steps: None,
+            };
+            (Some(cfg), opts)
+        }
+    };
+    let total = cfg
+        .as_ref()
+        .map_or(a.algo.steps.unwrap_or(0), |c| c.train.steps);
+    let mut progress = Progress::new(total, 0);
+    let t = train::train_cacc(cfg, &opts, &mut progress)?;
+    if let Some(b) = &progress.bar {
+        b.finish_and_clear();
+    }
+    let secs = start.elapsed().as_secs_f64();
+    let last = t.rows().last().map_or(f64::NAN, |r| r.reward);
+    eprintln!(
+        "trained {} for {} steps ({} episodes) in {:.1} s; last test reward {:.2}; run in {}",
+        t.config().train.algorithm,
+        t.step(),
+        t.episode(),
+        secs,
+        last,
+        opts.dir.display()
+    );
+    Ok(())
+}
+
+fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
+    let run = RunDir::open(&a.run)?;
+    let mut cfg = run.config.clone();
+    if let Some(r) = &a.init_range {
+        let [lo, hi] = r[..] else {
+            bail!("--init-range takes two numbers LO,HI, got {}", r.len());
+        };
+        validate_init_range("--init-range", [lo, hi])?;
+        cfg.env.init_range = [lo, hi];
+    }
+    if a.episodes == 0 && a.seeds.is_none() {
+        bail!("--episodes must be >= 1");
+    }
+    let seeds = a
+        .seeds
+        .clone()
+        .unwrap_or_else(|| eval::default_seeds(a.episodes));
+    if seeds.is_empty() {
+        bail!("--seeds needs at least one seed");
+    }
+    if let Some(s) = run.overlapping_training_seed(&seeds) {
+        eprintln!("warning: evaluation seed {s} was also a training seed of this run");
+    }
+    let mut env = CaccEnv::new(&cfg.env);
+    let mut team = load_team(&run, &env)?;
+    let report = eval::evaluate(&mut env, &mut team, &seeds);
+    let s = &report.summary;
+    let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
+    println!("algorithm  scenario  reward    avg_headway  avg_velocity  collisions");
+    println!(
+        "{:<10} {:<9} {:<9.2} {:<12} {:<13} {}/{}",
+        cfg.train.algorithm,
+        cfg.env.scenario,
+        s.reward,
+        fmt(s.avg_headway),
+        fmt(s.avg_velocity),
+        s.collisions,
+        s.episodes
+    );
+    if let Some(out) = &a.output {
+        let json = serde_json::to_string_pretty(&report)?;
+        write_atomic(out, json.as_bytes())?;
+    }
+    Ok(())
+}
+
 fn cmd_simulate(a: &SimulateArgs) -> Result<()> {
-    let cfg = a.env.resolve()?;
     if !(a.init_factor.is_finite() && a.init_factor > 0.0) {
         bail!(
             "--init-factor {} is out of range: allowed a finite number > 0",
             a.init_factor
         );
     }
-    let text = read_text(&a.actions, "actions file")?;
-    let actions = simulate::parse_actions(&text, cfg.env.vehicles)
-        .with_context(|| format!("in {}", a.actions.display()))?;
-    let mut env = CaccEnv::new(&cfg.env);
-    env.reset_with_factor(a.init_factor);
-    let traj = simulate::run_actions(&mut env, &actions)?;
+    let traj = match (&a.actions, &a.policy) {
+        (Some(path), _) => {
+            let cfg = a.env.resolve()?;
+            let text = read_text(path, "actions file")?;
+            let actions = simulate::parse_actions(&text, cfg.env.vehicles)
+                .with_context(|| format!("in {}", path.display()))?;
+            let mut env = CaccEnv::new(&cfg.env);
+            env.reset_with_factor(a.init_factor);
+            simulate::run_actions(&mut env, &actions)?
+        }
+        (None, Some(dir)) => {
+            let run = RunDir::open(dir)?;
+            let mut cfg = run.config.clone();
+            if let Some(s) = a.env.scenario {
+                cfg.env.scenario = s;
+            }
+            if a.env.vehicles.is_some_and(|n| n != cfg.env.vehicles) {
+                bail!(
+                    "--vehicles differs from the run's platoon ({} vehicles); the policy has one agent per vehicle",
+                    cfg.env.vehicles
+                );
+            }
+            let mut env = CaccEnv::new(&cfg.env);
+            let mut team = load_team(&run, &env)?;
+            env.reset_with_factor(a.init_factor);
+            team.reset();
+            simulate::run(&mut env, true, |e, acts| {
+                team.choose(e, acts);
+                Ok(true)
+            })?
+        }
+        (None, None) => bail!("give --actions FILE or --policy DIR"),
+    };
     write_atomic(&a.output, traj.to_csv().as_bytes())?;
+    Ok(())
+}
+
+fn cmd_bench(a: &BenchArgs) -> Result<()> {
+    let mut cfg = full_config(&a.env, &a.algo)?;
+    if a.algo.steps.is_none() {
+        cfg.train.steps = 100_000;
+    }
+    if a.repeats == 0 {
+        bail!("--repeats must be >= 1");
+    }
+    let cfg = cfg.resolved();
+    let mut rates = Vec::with_capacity(a.repeats);
+    for r in 0..a.repeats {
+        let env = CaccEnv::new(&cfg.env);
+        let mut t = train::Trainer::new(cfg.clone(), env);
+        let start = Instant::now();
+        while !t.finished() {
+            t.advance()?;
+        }
+        t.flush();
+        let secs = start.elapsed().as_secs_f64();
+        let rate = t.step() as f64 / secs;
+        eprintln!(
+            "run {}: {} steps in {:.2} s = {:.0} steps/s",
+            r + 1,
+            t.step(),
+            secs,
+            rate
+        );
+        rates.push(rate);
+    }
+    rates.sort_by(f64::total_cmp);
+    let med = rates[rates.len() / 2];
+    println!(
+        "{} {} vehicles={} steps={} threads={}: steps/s min {:.0} median {:.0} max {:.0}; 1M steps ~ {:.1} s",
+        cfg.train.algorithm,
+        cfg.env.scenario,
+        cfg.env.vehicles,
+        cfg.train.steps,
+        rayon::current_num_threads(),
+        rates[0],
+        med,
+        rates[rates.len() - 1],
+        1e6 / med
+    );
     Ok(())
 }
 
 fn main() {
     let cli = Cli::parse();
     let result = match &cli.command {
+        Command::Train(a) => cmd_train(a),
+        Command::Evaluate(a) => cmd_evaluate(a),
         Command::Simulate(a) => cmd_simulate(a),
-        Command::Config(a) => a.env.resolve().map(|c| print!("{}", c.to_toml())),
+        Command::Bench(a) => cmd_bench(a),
+        Command::Config(a) => full_config(&a.env, &a.algo).map(|c| {
+            print!("{}", c.to_toml());
+            if c.train.coop_gamma.is_none() && c.train.reward_norm.is_none() {
+                println!(
+                    "# coop_gamma = ...   (omitted: the algorithm's reference value, SPEC section 3)\n\
+                     # reward_norm = ...  (omitted: the algorithm's reference value, SPEC section 3)"
+                );
+            }
+        }),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

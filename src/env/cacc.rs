@@ -188,10 +188,6 @@ impl CaccEnv {
     pub fn accelerations(&self) -> &[f64] {
         &self.u
     }
-    /// Whether a collision has happened in this episode.
-    pub fn collided(&self) -> bool {
-        self.collided
-    }
     /// The virtual lead vehicle's speed profile v0[0..=T].
     pub fn lead_profile(&self) -> &[f64] {
         &self.v0
@@ -258,6 +254,10 @@ impl MultiAgentEnv for CaccEnv {
 
     fn set_train_mode(&mut self, train: bool) {
         self.train_mode = train;
+    }
+
+    fn collided(&self) -> bool {
+        self.collided
     }
 
     /// Step t -> t+1, all vehicles simultaneously from the state at t.

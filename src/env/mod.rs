@@ -55,6 +55,11 @@ pub trait MultiAgentEnv {
     /// Agent `i`'s own observation at the current step, into `out`
     /// (`out.len() == obs_dim()`).
     fn observe(&self, i: usize, out: &mut [f64]);
+    /// Whether the episode has failed (a collision); false where the
+    /// environment has no such notion.
+    fn collided(&self) -> bool {
+        false
+    }
 }
 
 /// Check a joint action against the environment's action space.

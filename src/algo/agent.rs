@@ -1,0 +1,354 @@
+//! One decentralised A2C agent (SPEC section 5): it owns its network
+//! parameters, optimizer state, random number generator, recurrent state and
+//! rollout buffer. Nothing here reads another agent's parameters; what it
+//! learns from its neighbours arrives as observations, actions and (for the
+//! consensus methods) messages.
+
+use rand::{RngExt, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use super::net::{AgentNet, Batch, RecState, Workspace};
+use super::returns::discounted_returns;
+use crate::nn::categorical::{argmax, sample};
+use crate::nn::{A2cCoefs, LossStats, RmsProp, RmsPropConfig, clip_grad_norm};
+
+/// Hyperparameters of one agent's update.
+#[derive(Debug, Clone, Copy)]
+pub struct UpdateConfig {
+    pub gamma: f32,
+    pub coefs: A2cCoefs,
+    pub max_grad_norm: f32,
+}
+
+/// A batch produced a non-finite loss or gradient.
+#[derive(Debug, Error)]
+#[error("agent {agent}: non-finite {what} in the update")]
+pub struct NonFinite {
+    pub agent: usize,
+    pub what: &'static str,
+}
+
+/// What a checkpoint keeps of an agent besides its parameters.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct AgentCheckpoint {
+    pub rng: Xoshiro256PlusPlus,
+    pub optimizer_steps: u64,
+}
+
+/// One learning agent.
+#[derive(Debug, Clone)]
+pub struct Agent {
+    id: usize,
+    net: AgentNet,
+    params: Vec<f32>,
+    grads: Vec<f32>,
+    opt: RmsProp<f32>,
+    rng: Xoshiro256PlusPlus,
+    state: RecState<f32>,
+    start: RecState<f32>,
+    peek: RecState<f32>,
+    ws: Workspace<f32>,
+    /// Current input (f32) and action probabilities.
+    x: Vec<f32>,
+    probs: Vec<f32>,
+    // Rollout buffer of the current batch.
+    obs: Vec<f32>,
+    actions: Vec<usize>,
+    nbr_actions: Vec<usize>,
+    rewards: Vec<f32>,
+    values: Vec<f32>,
+    dones: Vec<bool>,
+    len: usize,
+    returns: Vec<f32>,
+    advantages: Vec<f32>,
+}
+
+impl Agent {
+    /// A freshly initialised agent (orthogonal weights from its own RNG,
+    /// seeded with `seed`), for batches of up to `n_step` steps.
+    pub fn new(id: usize, net: AgentNet, seed: u64, n_step: usize, opt: RmsPropConfig) -> Self {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+        let mut params = net.layout().zeros::<f32>();
+        net.init(&mut params, &mut rng);
+        let s = *net.shape();
+        let n = params.len();
+        Agent {
+            id,
+            grads: vec![0.0; n],
+            opt: RmsProp::new(n, opt),
+            rng,
+            state: net.new_state(),
+            start: net.new_state(),
+            peek: net.new_state(),
+            ws: net.workspace(n_step),
+            x: vec![0.0; s.n_in],
+            probs: vec![0.0; s.n_a],
+            obs: vec![0.0; n_step * s.n_in],
+            actions: vec![0; n_step],
+            nbr_actions: vec![0; n_step * s.n_nbr],
+            rewards: vec![0.0; n_step],
+            values: vec![0.0; n_step],
+            dones: vec![false; n_step],
+            len: 0,
+            returns: vec![0.0; n_step],
+            advantages: vec![0.0; n_step],
+            params,
+            net,
+        }
+    }
+
+    /// The agent's index.
+    pub fn id(&self) -> usize {
+        self.id
+    }
+    /// Its network.
+    pub fn net(&self) -> &AgentNet {
+        &self.net
+    }
+    /// Its parameters (flat, in the network's layout).
+    pub fn params(&self) -> &[f32] {
+        &self.params
+    }
+    /// Mutable parameters (loading a model, consensus).
+    pub fn params_mut(&mut self) -> &mut [f32] {
+        &mut self.params
+    }
+    /// RMSprop state.
+    pub fn optimizer(&self) -> &RmsProp<f32> {
+        &self.opt
+    }
+    /// Mutable RMSprop state (restoring a checkpoint).
+    pub fn optimizer_mut(&mut self) -> &mut RmsProp<f32> {
+        &mut self.opt
+    }
+    /// The action probabilities of the last [`Agent::act`].
+    pub fn probs(&self) -> &[f32] {
+        &self.probs
+    }
+
+    /// What a checkpoint needs besides parameters and optimizer moments.
+    pub fn checkpoint(&self) -> AgentCheckpoint {
+        AgentCheckpoint {
+            rng: self.rng.clone(),
+            optimizer_steps: self.opt.steps(),
+        }
+    }
+
+    /// Restore [`Agent::checkpoint`] (parameters and moments separately).
+    pub fn restore(&mut self, c: AgentCheckpoint, square_avg: &[f32]) {
+        self.rng = c.rng;
+        self.opt = RmsProp::from_state(*self.opt.config(), square_avg.to_vec(), c.optimizer_steps);
+    }
+
+    /// Episode start: zero recurrent state (SPEC section 5).
+    pub fn begin_episode(&mut self) {
+        self.state.zero();
+        self.len = 0;
+    }
+
+    /// Batch start: remember the recurrent state the backward pass starts from.
+    pub fn begin_batch(&mut self) {
+        self.start.copy_from(&self.state);
+        self.len = 0;
+    }
+
+    fn load_input(&mut self, input: &[f64]) {
+        for (x, &v) in self.x.iter_mut().zip(input) {
+            *x = v as f32;
+        }
+    }
+
+    /// Actor step on `input`: advances the recurrent state, and samples an
+    /// action from the categorical (or takes the argmax when `greedy`).
+    pub fn act(&mut self, input: &[f64], greedy: bool) -> usize {
+        self.load_input(input);
+        self.net.act(
+            &self.params,
+            &self.x,
+            &mut self.state,
+            &mut self.ws,
+            &mut self.probs,
+        );
+        self.choose(greedy)
+    }
+
+    fn choose(&mut self, greedy: bool) -> usize {
+        if greedy {
+            argmax(&self.probs)
+        } else {
+            let u: f64 = self.rng.random();
+            sample(&self.probs, u)
+        }
+    }
+
+    /// Critic value of the input of the last [`Agent::act`] given the
+    /// neighbours' sampled actions.
+    pub fn value(&mut self, nbr_actions: &[usize]) -> f32 {
+        self.net.value(
+            &self.params,
+            &self.x,
+            nbr_actions,
+            &mut self.state,
+            &mut self.ws,
+        )
+    }
+
+    /// Store one transition of the current batch.
+    pub fn record(
+        &mut self,
+        action: usize,
+        nbr_actions: &[usize],
+        reward: f32,
+        value: f32,
+        done: bool,
+    ) {
+        let (t, s) = (self.len, *self.net.shape());
+        self.obs[t * s.n_in..(t + 1) * s.n_in].copy_from_slice(&self.x);
+        self.actions[t] = action;
+        self.nbr_actions[t * s.n_nbr..(t + 1) * s.n_nbr].copy_from_slice(nbr_actions);
+        self.rewards[t] = reward;
+        self.values[t] = value;
+        self.dones[t] = done;
+        self.len += 1;
+    }
+
+    /// Bootstrap, first half: sample an action for the observation after the
+    /// batch without advancing the recurrent state (each state steps once
+    /// per observation: SPEC section 10, item 2).
+    pub fn peek_act(&mut self, input: &[f64]) -> usize {
+        self.load_input(input);
+        self.peek.copy_from(&self.state);
+        self.net.act(
+            &self.params,
+            &self.x,
+            &mut self.peek,
+            &mut self.ws,
+            &mut self.probs,
+        );
+        self.choose(false)
+    }
+
+    /// Bootstrap, second half: the critic value of that observation with the
+    /// neighbours' freshly sampled actions.
+    pub fn peek_value(&mut self, nbr_actions: &[usize]) -> f32 {
+        self.net.value(
+            &self.params,
+            &self.x,
+            nbr_actions,
+            &mut self.peek,
+            &mut self.ws,
+        )
+    }
+
+    /// The A2C update of the recorded batch (SPEC section 5): returns and
+    /// advantages from `bootstrap`, loss backward from the batch-start state,
+    /// this agent's own gradient-norm clip, one RMSprop step.
+    pub fn update(
+        &mut self,
+        bootstrap: f32,
+        cfg: &UpdateConfig,
+    ) -> Result<LossStats<f32>, NonFinite> {
+        let b = self.len;
+        let s = *self.net.shape();
+        discounted_returns(
+            &self.rewards[..b],
+            &self.values[..b],
+            &self.dones[..b],
+            bootstrap,
+            cfg.gamma,
+            &mut self.returns[..b],
+            &mut self.advantages[..b],
+        );
+        self.grads.fill(0.0);
+        let batch = Batch {
+            obs: &self.obs[..b * s.n_in],
+            actions: &self.actions[..b],
+            nbr_actions: &self.nbr_actions[..b * s.n_nbr],
+            returns: &self.returns[..b],
+            advantages: &self.advantages[..b],
+            start: &self.start,
+        };
+        let stats = self.net.loss_backward(
+            &self.params,
+            &mut self.grads,
+            &batch,
+            cfg.coefs,
+            &mut self.ws,
+        );
+        if !stats.loss.is_finite() {
+            return Err(NonFinite {
+                agent: self.id,
+                what: "loss",
+            });
+        }
+        let norm = clip_grad_norm(&mut self.grads, cfg.max_grad_norm);
+        if !norm.is_finite() {
+            return Err(NonFinite {
+                agent: self.id,
+                what: "gradient",
+            });
+        }
+        self.opt.step(&mut self.params, &self.grads);
+        self.len = 0;
+        Ok(stats)
+    }
+}
+
+/// An inference-only copy of an agent's policy (greedy test episodes,
+/// evaluation, `simulate --policy`): parameters, recurrent state, buffers.
+#[derive(Debug, Clone)]
+pub struct GreedyAgent {
+    net: AgentNet,
+    params: Vec<f32>,
+    state: RecState<f32>,
+    ws: Workspace<f32>,
+    x: Vec<f32>,
+    probs: Vec<f32>,
+}
+
+impl GreedyAgent {
+    /// A policy from a network and its parameters.
+    pub fn new(net: AgentNet, params: Vec<f32>) -> Self {
+        let s = *net.shape();
+        GreedyAgent {
+            state: net.new_state(),
+            ws: net.workspace(1),
+            x: vec![0.0; s.n_in],
+            probs: vec![0.0; s.n_a],
+            params,
+            net,
+        }
+    }
+
+    /// Copy the current parameters of a learning agent (reusing buffers).
+    pub fn sync_from(&mut self, agent: &Agent) {
+        self.params.copy_from_slice(agent.params());
+    }
+
+    /// Episode start.
+    pub fn reset(&mut self) {
+        self.state.zero();
+    }
+
+    /// Greedy action for `input`; the probabilities are in [`GreedyAgent::probs`].
+    pub fn act(&mut self, input: &[f64]) -> usize {
+        for (x, &v) in self.x.iter_mut().zip(input) {
+            *x = v as f32;
+        }
+        self.net.act(
+            &self.params,
+            &self.x,
+            &mut self.state,
+            &mut self.ws,
+            &mut self.probs,
+        );
+        argmax(&self.probs)
+    }
+
+    /// Action probabilities of the last [`GreedyAgent::act`].
+    pub fn probs(&self) -> &[f32] {
+        &self.probs
+    }
+}

@@ -1,0 +1,128 @@
+//! The A2C core (SPEC section 5) and the algorithms built on it.
+//!
+//! [`net`] is one agent's actor-critic network, [`agent`] the decentralised
+//! learner that owns it (rollout buffer, update, optimizer, RNG), [`returns`]
+//! the discounted returns, [`team`] the greedy joint policy. Every algorithm
+//! is that base A2C agent plus its own difference: [`ia2c`] (neighbour
+//! observations, shared trunk), [`fprint`] (neighbours' fingerprints through a
+//! second encoder).
+
+pub mod agent;
+pub mod fprint;
+pub mod ia2c;
+pub mod net;
+pub mod returns;
+pub mod team;
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+
+use crate::env::MultiAgentEnv;
+use crate::env::cacc::Scenario;
+use crate::env::obs::{InputKind, input_dim};
+use net::{AgentNet, NetShape};
+
+/// The algorithms of the paper.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// Independent A2C with neighbour observations (shared actor-critic trunk).
+    Ia2c,
+    /// IA2C plus the neighbours' fingerprints (previous action probabilities).
+    Fprint,
+}
+
+impl Algorithm {
+    /// Every algorithm, in CLI order.
+    pub const ALL: [Algorithm; 2] = [Algorithm::Ia2c, Algorithm::Fprint];
+
+    /// The CLI / file name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algorithm::Ia2c => "ia2c",
+            Algorithm::Fprint => "fprint",
+        }
+    }
+
+    /// What each agent observes (SPEC section 2).
+    pub fn input_kind(self) -> InputKind {
+        match self {
+            Algorithm::Ia2c => InputKind::WithNeighbours,
+            Algorithm::Fprint => InputKind::WithFingerprints,
+        }
+    }
+
+    /// The reference's spatial reward discount gamma_c (SPEC section 3).
+    pub fn reference_coop_gamma(self, scenario: Scenario) -> f64 {
+        match (self, scenario) {
+            (Algorithm::Ia2c, Scenario::Catchup) => 1.0,
+            (Algorithm::Ia2c, Scenario::Slowdown) => 0.0,
+            (Algorithm::Fprint, Scenario::Catchup) => 1.0,
+            (Algorithm::Fprint, Scenario::Slowdown) => 0.9,
+        }
+    }
+
+    /// The reference's reward normalisation (SPEC section 3).
+    pub fn reference_reward_norm(self) -> f64 {
+        800.0
+    }
+}
+
+impl fmt::Display for Algorithm {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Algorithm {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Algorithm::ALL
+            .into_iter()
+            .find(|a| a.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Algorithm::ALL.iter().map(|a| a.name()).collect();
+                format!("unknown algorithm `{s}`: allowed {}", names.join(", "))
+            })
+    }
+}
+
+/// Agent `i`'s network for `algorithm` in `env`, with hidden sizes
+/// `n_fc`, `n_lstm` (SPEC section 4).
+pub fn agent_net(
+    algorithm: Algorithm,
+    env: &impl MultiAgentEnv,
+    i: usize,
+    n_fc: usize,
+    n_lstm: usize,
+) -> AgentNet {
+    let n_nbr = env.neighbors(i).len();
+    let n_a = env.n_actions();
+    let kind = algorithm.input_kind();
+    let (names, n_fp) = match algorithm {
+        Algorithm::Ia2c => (ia2c::layer_names(i), 0),
+        Algorithm::Fprint => (fprint::layer_names(i, n_nbr > 0), n_nbr * n_a),
+    };
+    let shape = NetShape {
+        n_in: input_dim(env, i, kind),
+        n_fp,
+        n_a,
+        n_nbr,
+        n_fc,
+        n_lstm,
+    };
+    AgentNet::new(shape, &names)
+}
+
+/// Every agent's network.
+pub fn agent_nets(
+    algorithm: Algorithm,
+    env: &impl MultiAgentEnv,
+    n_fc: usize,
+    n_lstm: usize,
+) -> Vec<AgentNet> {
+    (0..env.n_agents())
+        .map(|i| agent_net(algorithm, env, i, n_fc, n_lstm))
+        .collect()
+}

@@ -1,0 +1,580 @@
+//! One decentralised agent's actor-critic network (SPEC section 4), in the
+//! variants the paper's independent learners need:
+//!
+//! - an *encoder* `relu(fc_x(x))`, or for FPrint `[relu(fc_x(x_state)),
+//!   relu(fc_p(x_fingerprints))]`;
+//! - a recurrent *trunk* `LSTMCell(encoder)`, shared by the actor and critic
+//!   heads (IA2C, FPrint, ConseNet) or separate for each (MACACC);
+//! - `actor_head` (trunk -> action logits) and `critic_head`
+//!   (`[trunk, one-hot of each neighbour's current action]` -> value).
+//!
+//! The forward and hand-derived backward passes of SPEC section 5's loss
+//! `-mean(log pi(a) A) - c_e mean(H(pi)) + c_v mean((R - V)^2)` are checked
+//! against finite differences in the tests.
+
+use rand::Rng;
+use std::ops::Range;
+
+use crate::nn::categorical::{pg_entropy_grad, softmax};
+use crate::nn::linear::{Linear, relu_backward};
+use crate::nn::lstm::{LstmCell, LstmWorkspace};
+use crate::nn::params::ParamLayout;
+use crate::nn::{A2cCoefs, LossStats, Scalar};
+
+/// State-dict names of one agent's layers (SPEC section 4).
+#[derive(Debug, Clone)]
+pub struct LayerNames {
+    /// Encoder of the (state part of the) input, e.g. `0.fc_layer`.
+    pub fc_x: String,
+    /// Encoder of the fingerprint part (FPrint), e.g. `0.fc_p_layer`.
+    pub fc_p: Option<String>,
+    /// Actor (or shared) recurrent layer, e.g. `0.lstm_layer`.
+    pub lstm: String,
+    /// `(encoder, recurrent layer)` of a separate critic trunk (MACACC).
+    pub critic_trunk: Option<(String, String)>,
+    pub actor_head: String,
+    pub critic_head: String,
+}
+
+/// Sizes of one agent's network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NetShape {
+    /// Input length.
+    pub n_in: usize,
+    /// Length of the fingerprint part at the end of the input (0: none).
+    pub n_fp: usize,
+    /// Number of actions (own and each neighbour's).
+    pub n_a: usize,
+    /// Number of neighbours whose actions the critic reads.
+    pub n_nbr: usize,
+    pub n_fc: usize,
+    pub n_lstm: usize,
+}
+
+#[derive(Debug, Clone)]
+struct Encoder {
+    fc_x: Linear,
+    fc_p: Option<Linear>,
+}
+
+impl Encoder {
+    fn new(layout: &mut ParamLayout, s: &NetShape, fc_x: &str, fc_p: Option<&str>) -> Self {
+        let n_x = s.n_in - s.n_fp;
+        Encoder {
+            fc_x: Linear::new(layout, fc_x, n_x, s.n_fc),
+            fc_p: fc_p.map(|name| Linear::new(layout, name, s.n_fp, s.n_fc)),
+        }
+    }
+
+    fn n_x(&self) -> usize {
+        self.fc_x.n_in
+    }
+
+    fn n_out(&self) -> usize {
+        self.fc_x.n_out + self.fc_p.map_or(0, |p| p.n_out)
+    }
+
+    fn init<T: Scalar, R: Rng + ?Sized>(&self, params: &mut [T], rng: &mut R) {
+        self.fc_x.init(params, rng);
+        if let Some(p) = &self.fc_p {
+            p.init(params, rng);
+        }
+    }
+
+    /// One input row -> `out [n_out]`.
+    fn forward_row<T: Scalar>(&self, params: &[T], x: &[T], out: &mut [T]) {
+        let nx = self.n_x();
+        let nf = self.fc_x.n_out;
+        self.fc_x.forward_row_relu(params, &x[..nx], &mut out[..nf]);
+        if let Some(p) = &self.fc_p {
+            p.forward_row_relu(params, &x[nx..], &mut out[nf..]);
+        }
+    }
+}
+
+/// Recurrent states of one agent: actor (or shared) trunk, and the critic
+/// trunk when it is separate (empty otherwise).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecState<T> {
+    pub h: Vec<T>,
+    pub c: Vec<T>,
+    pub h_c: Vec<T>,
+    pub c_c: Vec<T>,
+}
+
+impl<T: Scalar> RecState<T> {
+    /// Zero state (episode start).
+    pub fn zero(&mut self) {
+        for v in [&mut self.h, &mut self.c, &mut self.h_c, &mut self.c_c] {
+            v.fill(T::zero());
+        }
+    }
+
+    /// Copy `other` into `self` without allocating.
+    pub fn copy_from(&mut self, other: &Self) {
+        self.h.copy_from_slice(&other.h);
+        self.c.copy_from_slice(&other.c);
+        self.h_c.copy_from_slice(&other.h_c);
+        self.c_c.copy_from_slice(&other.c_c);
+    }
+}
+
+/// One agent's training batch (B steps of one episode).
+#[derive(Debug, Clone, Copy)]
+pub struct Batch<'a, T> {
+    /// Inputs `[B, n_in]`.
+    pub obs: &'a [T],
+    /// Own actions `[B]`.
+    pub actions: &'a [usize],
+    /// Neighbours' actions `[B, n_nbr]`.
+    pub nbr_actions: &'a [usize],
+    /// Returns `R_t` `[B]`.
+    pub returns: &'a [T],
+    /// Advantages `A_t = R_t - v_t` with the rollout values `[B]`.
+    pub advantages: &'a [T],
+    /// Recurrent state at the batch start.
+    pub start: &'a RecState<T>,
+}
+
+/// Per-trunk batch buffers.
+#[derive(Debug, Clone)]
+struct TrunkWs<T> {
+    lstm: LstmWorkspace<T>,
+    /// Encoder output `[B, n_enc]` (ReLU applied).
+    enc: Vec<T>,
+    /// Split-encoder scratch: state part `[B, n_x]`, fingerprint part
+    /// `[B, n_fp]`, their encodings `[B, n_fc]` each.
+    xs: Vec<T>,
+    ps: Vec<T>,
+    ex: Vec<T>,
+    ep: Vec<T>,
+    /// Gradient wrt the trunk output `[B, H]` and the encoder `[B, n_enc]`.
+    dh: Vec<T>,
+    denc: Vec<T>,
+}
+
+/// Caller-owned buffers of one agent's rollout and training passes, sized
+/// once (nothing allocates per step or batch).
+#[derive(Debug, Clone)]
+pub struct Workspace<T> {
+    cap: usize,
+    actor: TrunkWs<T>,
+    critic: Option<TrunkWs<T>>,
+    logits: Vec<T>,
+    dlogits: Vec<T>,
+    critic_x: Vec<T>,
+    values: Vec<T>,
+    dvalues: Vec<T>,
+    row_enc: Vec<T>,
+    row_gates: Vec<T>,
+    row_logits: Vec<T>,
+    row_critic: Vec<T>,
+}
+
+/// The network of one agent.
+#[derive(Debug, Clone)]
+pub struct AgentNet {
+    layout: ParamLayout,
+    shape: NetShape,
+    enc: Encoder,
+    lstm: LstmCell,
+    critic_trunk: Option<(Encoder, LstmCell)>,
+    actor_head: Linear,
+    critic_head: Linear,
+}
+
+impl AgentNet {
+    /// Register every tensor under its state-dict name.
+    pub fn new(shape: NetShape, names: &LayerNames) -> Self {
+        let mut layout = ParamLayout::new();
+        let enc = Encoder::new(&mut layout, &shape, &names.fc_x, names.fc_p.as_deref());
+        let lstm = LstmCell::new(&mut layout, &names.lstm, enc.n_out(), shape.n_lstm);
+        let actor_head = Linear::new(&mut layout, &names.actor_head, shape.n_lstm, shape.n_a);
+        let critic_trunk = names.critic_trunk.as_ref().map(|(fc, rnn)| {
+            let e = Encoder::new(&mut layout, &shape, fc, None);
+            let l = LstmCell::new(&mut layout, rnn, e.n_out(), shape.n_lstm);
+            (e, l)
+        });
+        let n_ci = shape.n_lstm + shape.n_a * shape.n_nbr;
+        let critic_head = Linear::new(&mut layout, &names.critic_head, n_ci, 1);
+        AgentNet {
+            layout,
+            shape,
+            enc,
+            lstm,
+            critic_trunk,
+            actor_head,
+            critic_head,
+        }
+    }
+
+    /// Parameter layout (names, shapes, offsets).
+    pub fn layout(&self) -> &ParamLayout {
+        &self.layout
+    }
+
+    /// Sizes.
+    pub fn shape(&self) -> &NetShape {
+        &self.shape
+    }
+
+    /// The critic's recurrent-layer parameters (weight_ih, weight_hh,
+    /// bias_ih, bias_hh): the separate critic's when there is one, else the
+    /// shared trunk's. The consensus sub-range of SPEC section 6.
+    pub fn critic_lstm_range(&self) -> Range<usize> {
+        match &self.critic_trunk {
+            Some((_, l)) => l.param_range(),
+            None => self.lstm.param_range(),
+        }
+    }
+
+    /// Orthogonal weights, zero biases (SPEC section 4), in layout order.
+    pub fn init<T: Scalar, R: Rng + ?Sized>(&self, params: &mut [T], rng: &mut R) {
+        self.enc.init(params, rng);
+        self.lstm.init(params, rng);
+        self.actor_head.init(params, rng);
+        if let Some((e, l)) = &self.critic_trunk {
+            e.init(params, rng);
+            l.init(params, rng);
+        }
+        self.critic_head.init(params, rng);
+    }
+
+    /// A zero recurrent state.
+    pub fn new_state<T: Scalar>(&self) -> RecState<T> {
+        let h = self.shape.n_lstm;
+        let hc = if self.critic_trunk.is_some() { h } else { 0 };
+        RecState {
+            h: vec![T::zero(); h],
+            c: vec![T::zero(); h],
+            h_c: vec![T::zero(); hc],
+            c_c: vec![T::zero(); hc],
+        }
+    }
+
+    /// Buffers for batches of up to `cap` steps.
+    pub fn workspace<T: Scalar>(&self, cap: usize) -> Workspace<T> {
+        let s = &self.shape;
+        let z = |n: usize| vec![T::zero(); n];
+        let trunk = |e: &Encoder, l: &LstmCell| TrunkWs {
+            lstm: LstmWorkspace::new(l, cap),
+            enc: z(cap * e.n_out()),
+            xs: if e.fc_p.is_some() {
+                z(cap * e.n_x())
+            } else {
+                Vec::new()
+            },
+            ps: if e.fc_p.is_some() {
+                z(cap * s.n_fp)
+            } else {
+                Vec::new()
+            },
+            ex: if e.fc_p.is_some() {
+                z(cap * s.n_fc)
+            } else {
+                Vec::new()
+            },
+            ep: if e.fc_p.is_some() {
+                z(cap * s.n_fc)
+            } else {
+                Vec::new()
+            },
+            dh: z(cap * s.n_lstm),
+            denc: z(cap * e.n_out()),
+        };
+        let n_ci = self.critic_head.n_in;
+        let max_enc = self.enc.n_out().max(s.n_fc);
+        Workspace {
+            cap,
+            actor: trunk(&self.enc, &self.lstm),
+            critic: self.critic_trunk.as_ref().map(|(e, l)| trunk(e, l)),
+            logits: z(cap * s.n_a),
+            dlogits: z(cap * s.n_a),
+            critic_x: z(cap * n_ci),
+            values: z(cap),
+            dvalues: z(cap),
+            row_enc: z(max_enc),
+            row_gates: z(4 * s.n_lstm),
+            row_logits: z(s.n_a),
+            row_critic: z(n_ci),
+        }
+    }
+
+    /// Rollout actor step: advance the actor (or shared) trunk on input `x`
+    /// and write the action probabilities into `probs`.
+    pub fn act<T: Scalar>(
+        &self,
+        params: &[T],
+        x: &[T],
+        st: &mut RecState<T>,
+        ws: &mut Workspace<T>,
+        probs: &mut [T],
+    ) {
+        let ne = self.enc.n_out();
+        self.enc.forward_row(params, x, &mut ws.row_enc[..ne]);
+        self.lstm.step(
+            params,
+            &ws.row_enc[..ne],
+            &mut st.h,
+            &mut st.c,
+            &mut ws.row_gates,
+        );
+        self.actor_head
+            .forward_row(params, &st.h, &mut ws.row_logits);
+        softmax(&ws.row_logits, probs);
+    }
+
+    /// Rollout value of input `x` given the neighbours' current actions.
+    /// With a shared trunk it reads the state [`AgentNet::act`] just
+    /// produced; a separate critic trunk is advanced here.
+    pub fn value<T: Scalar>(
+        &self,
+        params: &[T],
+        x: &[T],
+        nbr_actions: &[usize],
+        st: &mut RecState<T>,
+        ws: &mut Workspace<T>,
+    ) -> T {
+        let h: &[T] = match &self.critic_trunk {
+            Some((e, l)) => {
+                let ne = e.n_out();
+                e.forward_row(params, x, &mut ws.row_enc[..ne]);
+                l.step(
+                    params,
+                    &ws.row_enc[..ne],
+                    &mut st.h_c,
+                    &mut st.c_c,
+                    &mut ws.row_gates,
+                );
+                &st.h_c
+            }
+            None => &st.h,
+        };
+        self.critic_input(h, nbr_actions, &mut ws.row_critic);
+        let mut v = [T::zero()];
+        self.critic_head.forward_row(params, &ws.row_critic, &mut v);
+        v[0]
+    }
+
+    /// `[h, one-hot(a_0), ..., one-hot(a_{n_nbr-1})]` into `out`.
+    fn critic_input<T: Scalar>(&self, h: &[T], nbr_actions: &[usize], out: &mut [T]) {
+        let (hs, na) = (self.shape.n_lstm, self.shape.n_a);
+        debug_assert_eq!(nbr_actions.len(), self.shape.n_nbr);
+        out[..hs].copy_from_slice(h);
+        let oh = &mut out[hs..];
+        oh.fill(T::zero());
+        for (k, &a) in nbr_actions.iter().enumerate() {
+            oh[k * na + a] = T::one();
+        }
+    }
+
+    /// Batch forward of one trunk from `(h0, c0)`: encoder into `tw.enc`,
+    /// LSTM cached in `tw.lstm`.
+    #[allow(clippy::too_many_arguments)]
+    fn trunk_forward<T: Scalar>(
+        e: &Encoder,
+        l: &LstmCell,
+        n_fp: usize,
+        params: &[T],
+        obs: &[T],
+        b: usize,
+        h0: &[T],
+        c0: &[T],
+        tw: &mut TrunkWs<T>,
+    ) {
+        let ne = e.n_out();
+        match &e.fc_p {
+            None => e.fc_x.forward_relu(params, obs, b, &mut tw.enc[..b * ne]),
+            Some(p) => {
+                // Split the rows, encode both parts, concatenate.
+                let (nx, nf, n_in) = (e.n_x(), e.fc_x.n_out, e.n_x() + n_fp);
+                for t in 0..b {
+                    let row = &obs[t * n_in..(t + 1) * n_in];
+                    tw.xs[t * nx..(t + 1) * nx].copy_from_slice(&row[..nx]);
+                    tw.ps[t * n_fp..(t + 1) * n_fp].copy_from_slice(&row[nx..]);
+                }
+                e.fc_x
+                    .forward_relu(params, &tw.xs[..b * nx], b, &mut tw.ex[..b * nf]);
+                p.forward_relu(params, &tw.ps[..b * n_fp], b, &mut tw.ep[..b * nf]);
+                for t in 0..b {
+                    let out = &mut tw.enc[t * ne..(t + 1) * ne];
+                    out[..nf].copy_from_slice(&tw.ex[t * nf..(t + 1) * nf]);
+                    out[nf..].copy_from_slice(&tw.ep[t * nf..(t + 1) * nf]);
+                }
+            }
+        }
+        l.forward_seq(params, &tw.enc[..b * ne], b, h0, c0, &mut tw.lstm);
+    }
+
+    /// Backward of one trunk given `tw.dh`: LSTM BPTT, ReLU, encoder
+    /// parameter gradients (the raw input needs no gradient).
+    #[allow(clippy::too_many_arguments)]
+    fn trunk_backward<T: Scalar>(
+        e: &Encoder,
+        l: &LstmCell,
+        n_fp: usize,
+        params: &[T],
+        grads: &mut [T],
+        obs: &[T],
+        b: usize,
+        tw: &mut TrunkWs<T>,
+    ) {
+        let ne = e.n_out();
+        let denc = &mut tw.denc[..b * ne];
+        denc.fill(T::zero());
+        l.backward_seq(
+            params,
+            grads,
+            &mut tw.lstm,
+            &tw.dh[..b * l.hidden],
+            None,
+            None,
+            Some(denc),
+        );
+        relu_backward(&tw.enc[..b * ne], denc);
+        match &e.fc_p {
+            None => e.fc_x.backward_params(grads, obs, denc, b),
+            Some(p) => {
+                let (nx, nf) = (e.n_x(), e.fc_x.n_out);
+                // Reuse ex/ep as the split encoder gradients.
+                for t in 0..b {
+                    let d = &denc[t * ne..(t + 1) * ne];
+                    tw.ex[t * nf..(t + 1) * nf].copy_from_slice(&d[..nf]);
+                    tw.ep[t * nf..(t + 1) * nf].copy_from_slice(&d[nf..]);
+                }
+                e.fc_x
+                    .backward_params(grads, &tw.xs[..b * nx], &tw.ex[..b * nf], b);
+                p.backward_params(grads, &tw.ps[..b * n_fp], &tw.ep[..b * nf], b);
+            }
+        }
+    }
+
+    /// Batch forward and the loss of SPEC section 5, leaving in `ws`
+    /// everything the backward pass needs.
+    ///
+    /// # Panics
+    /// If the batch is longer than the workspace capacity.
+    pub fn forward_loss<T: Scalar>(
+        &self,
+        params: &[T],
+        batch: &Batch<'_, T>,
+        coefs: A2cCoefs,
+        ws: &mut Workspace<T>,
+    ) -> LossStats<T> {
+        let s = &self.shape;
+        let b = batch.actions.len();
+        assert!(
+            b <= ws.cap,
+            "batch of {b} steps exceeds workspace capacity {}",
+            ws.cap
+        );
+        let (hs, na, ci) = (s.n_lstm, s.n_a, self.critic_head.n_in);
+        let st = batch.start;
+        Self::trunk_forward(
+            &self.enc,
+            &self.lstm,
+            s.n_fp,
+            params,
+            batch.obs,
+            b,
+            &st.h,
+            &st.c,
+            &mut ws.actor,
+        );
+        self.actor_head
+            .forward(params, ws.actor.lstm.outputs(), b, &mut ws.logits[..b * na]);
+        if let (Some((e, l)), Some(cw)) = (&self.critic_trunk, &mut ws.critic) {
+            Self::trunk_forward(e, l, 0, params, batch.obs, b, &st.h_c, &st.c_c, cw);
+        }
+        let hseq = match &ws.critic {
+            Some(cw) => cw.lstm.outputs(),
+            None => ws.actor.lstm.outputs(),
+        };
+        for t in 0..b {
+            let nb = &batch.nbr_actions[t * s.n_nbr..(t + 1) * s.n_nbr];
+            self.critic_input(
+                &hseq[t * hs..(t + 1) * hs],
+                nb,
+                &mut ws.critic_x[t * ci..(t + 1) * ci],
+            );
+        }
+        self.critic_head
+            .forward(params, &ws.critic_x[..b * ci], b, &mut ws.values[..b]);
+
+        let inv_b = T::one() / T::from_f64(b as f64);
+        let coef_ent = T::from_f64(coefs.entropy) * inv_b;
+        let two_vc = T::from_f64(2.0 * coefs.value) * inv_b;
+        let mut out = LossStats::<T>::default();
+        for t in 0..b {
+            let (lp, h) = pg_entropy_grad(
+                &ws.logits[t * na..(t + 1) * na],
+                batch.actions[t],
+                batch.advantages[t],
+                inv_b,
+                coef_ent,
+                &mut ws.dlogits[t * na..(t + 1) * na],
+            );
+            out.policy_loss = out.policy_loss - lp * batch.advantages[t];
+            out.entropy = out.entropy + h;
+            let err = ws.values[t] - batch.returns[t];
+            out.value_loss = out.value_loss + err * err;
+            ws.dvalues[t] = two_vc * err;
+        }
+        out.policy_loss = out.policy_loss * inv_b;
+        out.entropy = out.entropy * inv_b;
+        out.value_loss = out.value_loss * inv_b;
+        out.loss = out.policy_loss - T::from_f64(coefs.entropy) * out.entropy
+            + T::from_f64(coefs.value) * out.value_loss;
+        out
+    }
+
+    /// Forward, loss and backward of one batch: accumulates dLoss/dparams
+    /// into `grads` (zero it first) and returns the loss components.
+    pub fn loss_backward<T: Scalar>(
+        &self,
+        params: &[T],
+        grads: &mut [T],
+        batch: &Batch<'_, T>,
+        coefs: A2cCoefs,
+        ws: &mut Workspace<T>,
+    ) -> LossStats<T> {
+        let out = self.forward_loss(params, batch, coefs, ws);
+        let s = &self.shape;
+        let b = batch.actions.len();
+        let (hs, na, ci) = (s.n_lstm, s.n_a, self.critic_head.n_in);
+        ws.actor.dh[..b * hs].fill(T::zero());
+        let dlogits = &ws.dlogits[..b * na];
+        self.actor_head
+            .backward_params(grads, ws.actor.lstm.outputs(), dlogits, b);
+        self.actor_head
+            .backward_input(params, dlogits, b, hs, &mut ws.actor.dh[..b * hs]);
+        let dv = &ws.dvalues[..b];
+        self.critic_head
+            .backward_params(grads, &ws.critic_x[..b * ci], dv, b);
+        match (&self.critic_trunk, &mut ws.critic) {
+            (Some((e, l)), Some(cw)) => {
+                cw.dh[..b * hs].fill(T::zero());
+                self.critic_head
+                    .backward_input(params, dv, b, hs, &mut cw.dh[..b * hs]);
+                Self::trunk_backward(e, l, 0, params, grads, batch.obs, b, cw);
+            }
+            _ => self
+                .critic_head
+                .backward_input(params, dv, b, hs, &mut ws.actor.dh[..b * hs]),
+        }
+        Self::trunk_backward(
+            &self.enc,
+            &self.lstm,
+            s.n_fp,
+            params,
+            grads,
+            batch.obs,
+            b,
+            &mut ws.actor,
+        );
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,197 @@
+//! Finite-difference proofs of the agent network's gradients (f64), and the
+//! agreement of the rollout (one step at a time) and training (batched)
+//! passes.
+
+use super::*;
+use rand::{RngExt, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+fn names(fp: bool, separate: bool) -> LayerNames {
+    LayerNames {
+        fc_x: if fp {
+            "0.fc_x_layer".into()
+        } else {
+            "0.fc_layer".into()
+        },
+        fc_p: fp.then(|| "0.fc_p_layer".into()),
+        lstm: "0.lstm_layer".into(),
+        critic_trunk: separate.then(|| ("0.fc_layer_c".into(), "0.lstm_layer_c".into())),
+        actor_head: "0.actor_head".into(),
+        critic_head: "0.critic_head".into(),
+    }
+}
+
+struct Case {
+    net: AgentNet,
+    params: Vec<f64>,
+    obs: Vec<f64>,
+    actions: Vec<usize>,
+    nbr: Vec<usize>,
+    returns: Vec<f64>,
+    adv: Vec<f64>,
+    start: RecState<f64>,
+}
+
+fn case(fp: bool, separate: bool, seed: u64) -> Case {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+    let n_nbr = 2;
+    let n_fp = if fp { 4 * n_nbr } else { 0 };
+    let shape = NetShape {
+        n_in: 15 + n_fp,
+        n_fp,
+        n_a: 4,
+        n_nbr,
+        n_fc: 8,
+        n_lstm: 6,
+    };
+    let net = AgentNet::new(shape, &names(fp, separate));
+    let mut params = net.layout().zeros::<f64>();
+    net.init(&mut params, &mut rng);
+    // Non-zero biases so that every term is exercised.
+    for p in params.iter_mut() {
+        *p += 0.1 * (rng.random::<f64>() - 0.5);
+    }
+    let b = 7;
+    let mut u = |s: f64| s * (2.0 * rng.random::<f64>() - 1.0);
+    let obs = (0..b * shape.n_in).map(|_| u(1.5)).collect();
+    let returns = (0..b).map(|_| u(2.0)).collect();
+    let adv = (0..b).map(|_| u(1.0)).collect();
+    let mut start = net.new_state::<f64>();
+    for v in [&mut start.h, &mut start.c, &mut start.h_c, &mut start.c_c] {
+        v.iter_mut().for_each(|x| *x = u(0.5));
+    }
+    let actions = (0..b).map(|t| (t * 3 + 1) % 4).collect();
+    let nbr = (0..b * n_nbr).map(|k| (k * 5 + 2) % 4).collect();
+    Case {
+        net,
+        params,
+        obs,
+        actions,
+        nbr,
+        returns,
+        adv,
+        start,
+    }
+}
+
+fn batch(c: &Case) -> Batch<'_, f64> {
+    Batch {
+        obs: &c.obs,
+        actions: &c.actions,
+        nbr_actions: &c.nbr,
+        returns: &c.returns,
+        advantages: &c.adv,
+        start: &c.start,
+    }
+}
+
+fn check_gradients(fp: bool, separate: bool) {
+    let c = case(fp, separate, 11 + fp as u64 + 2 * separate as u64);
+    let coefs = A2cCoefs::default();
+    let mut ws = c.net.workspace::<f64>(16);
+    let mut grads = vec![0.0; c.params.len()];
+    c.net
+        .loss_backward(&c.params, &mut grads, &batch(&c), coefs, &mut ws);
+    let mut p = c.params.clone();
+    let mut loss_at = |p: &[f64]| c.net.forward_loss(p, &batch(&c), coefs, &mut ws).loss;
+    let eps = 1e-6;
+    let mut checked = 0;
+    for spec in c.net.layout().tensors() {
+        let r = spec.range();
+        // Every coordinate of small tensors, a spread of the large ones.
+        let stride = (r.len() / 40).max(1);
+        for k in r.clone().step_by(stride) {
+            let orig = p[k];
+            p[k] = orig + eps;
+            let lp = loss_at(&p);
+            p[k] = orig - eps;
+            let lm = loss_at(&p);
+            p[k] = orig;
+            let fd = (lp - lm) / (2.0 * eps);
+            let an = grads[k];
+            assert!(
+                (fd - an).abs() <= 1e-7 + 1e-5 * an.abs().max(fd.abs()),
+                "{}[{}]: finite difference {fd}, analytic {an}",
+                spec.name,
+                k - r.start
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked > 200);
+}
+
+#[test]
+fn gradients_shared_trunk_ia2c() {
+    check_gradients(false, false);
+}
+
+#[test]
+fn gradients_split_encoder_fprint() {
+    check_gradients(true, false);
+}
+
+#[test]
+fn gradients_separate_critic_macacc() {
+    check_gradients(false, true);
+}
+
+#[test]
+fn rollout_steps_agree_with_the_batch_pass() {
+    for (fp, sep) in [(false, false), (true, false), (false, true)] {
+        let c = case(fp, sep, 5);
+        let mut ws = c.net.workspace::<f64>(16);
+        c.net
+            .forward_loss(&c.params, &batch(&c), A2cCoefs::default(), &mut ws);
+        let mut st = c.start.clone();
+        let s = *c.net.shape();
+        let mut probs = vec![0.0; s.n_a];
+        let mut logits_probs = vec![0.0; s.n_a];
+        for t in 0..c.actions.len() {
+            let x = &c.obs[t * s.n_in..(t + 1) * s.n_in];
+            c.net.act(&c.params, x, &mut st, &mut ws, &mut probs);
+            let v = c
+                .net
+                .value(&c.params, x, &c.nbr[t * 2..t * 2 + 2], &mut st, &mut ws);
+            softmax(&ws.logits[t * s.n_a..(t + 1) * s.n_a], &mut logits_probs);
+            for (a, b) in probs.iter().zip(&logits_probs) {
+                assert!((a - b).abs() < 1e-12);
+            }
+            assert!(
+                (v - ws.values[t]).abs() < 1e-12,
+                "t = {t}: {v} vs {}",
+                ws.values[t]
+            );
+        }
+    }
+}
+
+#[test]
+fn names_and_shapes_are_the_reference_state_dict() {
+    let c = case(true, false, 1);
+    let got: Vec<(String, Vec<usize>)> = c
+        .net
+        .layout()
+        .tensors()
+        .iter()
+        .map(|t| (t.name.clone(), t.shape.clone()))
+        .collect();
+    let want: Vec<(&str, Vec<usize>)> = vec![
+        ("0.fc_x_layer.weight", vec![8, 15]),
+        ("0.fc_x_layer.bias", vec![8]),
+        ("0.fc_p_layer.weight", vec![8, 8]),
+        ("0.fc_p_layer.bias", vec![8]),
+        ("0.lstm_layer.weight_ih", vec![24, 16]),
+        ("0.lstm_layer.weight_hh", vec![24, 6]),
+        ("0.lstm_layer.bias_ih", vec![24]),
+        ("0.lstm_layer.bias_hh", vec![24]),
+        ("0.actor_head.weight", vec![4, 6]),
+        ("0.actor_head.bias", vec![4]),
+        ("0.critic_head.weight", vec![1, 14]),
+        ("0.critic_head.bias", vec![1]),
+    ];
+    assert_eq!(got.len(), want.len());
+    for ((gn, gs), (wn, ws)) in got.iter().zip(&want) {
+        assert_eq!((gn.as_str(), gs), (*wn, ws));
+    }
+}

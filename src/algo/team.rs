@@ -1,0 +1,160 @@
+//! What a team of agents shares each step: the per-agent inputs built from
+//! the environment (with the fingerprints of SPEC section 2), and the greedy
+//! joint policy used by test episodes, evaluation and `simulate --policy`.
+
+use super::agent::GreedyAgent;
+use super::net::AgentNet;
+use crate::env::MultiAgentEnv;
+use crate::env::obs::{InputKind, input_dim, write_input};
+
+/// Every agent's input row at the current step.
+#[derive(Debug, Clone)]
+pub struct JointInputs {
+    kind: InputKind,
+    n_a: usize,
+    rows: Vec<Vec<f64>>,
+    /// Each agent's action probabilities of the previous step, `n_a` each.
+    fingerprints: Vec<f64>,
+}
+
+impl JointInputs {
+    /// Buffers for `env`'s agents.
+    pub fn new(env: &impl MultiAgentEnv, kind: InputKind) -> Self {
+        let n = env.n_agents();
+        let n_a = env.n_actions();
+        let mut s = JointInputs {
+            kind,
+            n_a,
+            rows: (0..n).map(|i| vec![0.0; input_dim(env, i, kind)]).collect(),
+            fingerprints: vec![0.0; n * n_a],
+        };
+        s.reset_fingerprints();
+        s
+    }
+
+    /// Episode start: fingerprints are uniform (SPEC section 2).
+    pub fn reset_fingerprints(&mut self) {
+        self.fingerprints.fill(1.0 / self.n_a as f64);
+    }
+
+    /// Build every agent's input from the environment's current step.
+    pub fn observe(&mut self, env: &impl MultiAgentEnv) {
+        for (i, row) in self.rows.iter_mut().enumerate() {
+            write_input(env, i, self.kind, &self.fingerprints, row);
+        }
+    }
+
+    /// Agent `i`'s input.
+    pub fn row(&self, i: usize) -> &[f64] {
+        &self.rows[i]
+    }
+
+    /// Agent `i`'s fingerprint for the next step.
+    pub fn set_fingerprint(&mut self, i: usize, probs: &[f32]) {
+        for (f, &p) in self.fingerprints[i * self.n_a..(i + 1) * self.n_a]
+            .iter_mut()
+            .zip(probs)
+        {
+            *f = p as f64;
+        }
+    }
+}
+
+/// Write the actions of `nbrs` (in neighbour order) into `out`.
+pub fn neighbour_actions(nbrs: &[usize], actions: &[usize], out: &mut [usize]) {
+    for (o, &j) in out.iter_mut().zip(nbrs) {
+        *o = actions[j];
+    }
+}
+
+/// The greedy joint policy: every agent takes its argmax action.
+#[derive(Debug, Clone)]
+pub struct GreedyTeam {
+    agents: Vec<GreedyAgent>,
+    inputs: JointInputs,
+}
+
+impl GreedyTeam {
+    /// A team from networks and their parameters (one per agent).
+    pub fn new(
+        env: &impl MultiAgentEnv,
+        kind: InputKind,
+        nets: Vec<AgentNet>,
+        params: Vec<Vec<f32>>,
+    ) -> Self {
+        let agents = nets
+            .into_iter()
+            .zip(params)
+            .map(|(n, p)| GreedyAgent::new(n, p))
+            .collect();
+        GreedyTeam {
+            agents,
+            inputs: JointInputs::new(env, kind),
+        }
+    }
+
+    /// The agents (to refresh their parameters).
+    pub fn agents_mut(&mut self) -> &mut [GreedyAgent] {
+        &mut self.agents
+    }
+
+    /// Episode start.
+    pub fn reset(&mut self) {
+        self.agents.iter_mut().for_each(GreedyAgent::reset);
+        self.inputs.reset_fingerprints();
+    }
+
+    /// Choose every agent's action for the environment's current step.
+    pub fn choose(&mut self, env: &impl MultiAgentEnv, actions: &mut [usize]) {
+        self.inputs.observe(env);
+        for (i, (agent, a)) in self.agents.iter_mut().zip(actions.iter_mut()).enumerate() {
+            *a = agent.act(self.inputs.row(i));
+        }
+        for (i, agent) in self.agents.iter().enumerate() {
+            self.inputs.set_fingerprint(i, agent.probs());
+        }
+    }
+}
+
+/// Result of one greedy episode in test mode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeOutcome {
+    /// Mean over steps of the global (summed over agents) reward.
+    pub reward: f64,
+    pub steps: usize,
+    pub collided: bool,
+}
+
+/// Run one greedy test-mode episode from the environment's seeded initial
+/// condition `seed`, calling `on_step` after every step (for metrics).
+pub fn greedy_episode<E: MultiAgentEnv>(
+    env: &mut E,
+    team: &mut GreedyTeam,
+    seed: u64,
+    mut on_step: impl FnMut(&E),
+) -> EpisodeOutcome {
+    env.set_train_mode(false);
+    env.reset(seed);
+    team.reset();
+    on_step(env);
+    let n = env.n_agents();
+    let mut actions = vec![0; n];
+    let mut rewards = vec![0.0; n];
+    let (mut total, mut steps) = (0.0, 0);
+    loop {
+        team.choose(env, &mut actions);
+        // The team's actions are in range by construction.
+        let done = env.step(&actions, &mut rewards).unwrap_or(true);
+        total += rewards.iter().sum::<f64>();
+        steps += 1;
+        on_step(env);
+        if done {
+            break;
+        }
+    }
+    EpisodeOutcome {
+        reward: total / steps as f64,
+        steps,
+        collided: env.collided(),
+    }
+}

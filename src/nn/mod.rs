@@ -1,0 +1,315 @@
+//! Small hand-derived neural-network core (SPEC sections 4 and 5).
+//!
+//! Why hand-derived: the networks of SPEC section 4 are tiny (a 64-unit
+//! Linear, one 64-unit LSTMCell and two heads per agent), so an autodiff
+//! framework would cost more in bookkeeping than the arithmetic itself. Every
+//! layer here is a `Copy` descriptor holding offsets into one flat parameter
+//! vector ([`ParamLayout`]); forward and backward passes read `&[T]` params
+//! and accumulate into a `&mut [T]` gradient vector of the same layout, so the
+//! optimizer ([`optim`]), gradient clipping, consensus on a sub-range
+//! (SPEC section 6) and checkpoint export all work on flat slices.
+//!
+//! Everything is generic over [`Scalar`] (f32 for training, f64 for the
+//! finite-difference gradient checks in the tests).
+//!
+//! Conventions shared by every backward pass: gradients with respect to
+//! parameters *and* inputs are accumulated (`+=`), so the caller zeroes them
+//! once and several consumers of one tensor (e.g. actor and critic heads
+//! reading the same LSTM output) simply add into the same buffer. Shape
+//! mismatches are programming errors of this internal core: they are checked
+//! with `debug_assert!` (and by slice indexing), not reported as `Result`s.
+
+pub mod categorical;
+pub mod ia2c;
+pub mod init;
+mod kernels;
+pub mod linear;
+pub mod lstm;
+pub mod optim;
+pub mod params;
+mod simd;
+
+#[cfg(test)]
+mod bench;
+#[cfg(test)]
+mod tests;
+
+use std::fmt::Debug;
+use std::iter::Sum;
+
+use num_traits::Float;
+
+pub use ia2c::{A2cCoefs, Ia2cBatch, Ia2cNet, Ia2cWorkspace, LossStats};
+pub use init::orthogonal;
+pub use linear::Linear;
+pub use lstm::{LstmCell, LstmWorkspace};
+pub use optim::{RmsProp, RmsPropConfig, clip_grad_norm};
+pub use params::{ParamLayout, TensorSpec};
+
+/// Floating-point element type of the networks: f32 for training, f64 for
+/// gradient checks.
+///
+/// Besides [`Float`], it provides a strided general matrix multiply (backed by
+/// `matrixmultiply`) and the two activations of the LSTM. The activations have
+/// exact default implementations; f32 overrides them with branch-free
+/// approximations (about 1e-7 absolute error) that LLVM can vectorise, since
+/// libm's scalar `expf`/`tanhf` calls would otherwise cost as much as the
+/// LSTM's matrix-vector products.
+pub trait Scalar: Float + Copy + Default + Send + Sync + Debug + 'static + Sum {
+    /// Raw `C <- alpha * A B + beta * C` with A `[m, k]`, B `[k, n]`,
+    /// C `[m, n]`, each given by a pointer and (row, column) strides in
+    /// elements.
+    ///
+    /// # Safety
+    /// Every element addressed by the dimensions and strides must lie inside
+    /// the allocation behind its pointer, and C must not overlap A or B. If
+    /// `beta` is zero C is not read.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn gemm_unchecked(
+        m: usize,
+        k: usize,
+        n: usize,
+        alpha: Self,
+        a: *const Self,
+        rsa: isize,
+        csa: isize,
+        b: *const Self,
+        rsb: isize,
+        csb: isize,
+        beta: Self,
+        c: *mut Self,
+        rsc: isize,
+        csc: isize,
+    );
+
+    /// Bounds-checked `C <- alpha * A B + beta * C` on slices with
+    /// non-negative (row, column) strides.
+    ///
+    /// # Panics
+    /// If any addressed element lies outside its slice (a caller bug).
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn gemm(
+        m: usize,
+        k: usize,
+        n: usize,
+        alpha: Self,
+        a: &[Self],
+        rsa: usize,
+        csa: usize,
+        b: &[Self],
+        rsb: usize,
+        csb: usize,
+        beta: Self,
+        c: &mut [Self],
+        rsc: usize,
+        csc: usize,
+    ) {
+        if m == 0 || n == 0 {
+            return;
+        }
+        assert!(c.len() >= extent(m, n, rsc, csc), "gemm: C too small");
+        if k > 0 {
+            assert!(a.len() >= extent(m, k, rsa, csa), "gemm: A too small");
+            assert!(b.len() >= extent(k, n, rsb, csb), "gemm: B too small");
+        }
+        let s = |x: usize| isize::try_from(x).unwrap_or(isize::MAX);
+        // SAFETY: the asserts above keep every addressed element of A, B and
+        // C inside its slice; `c` is a unique borrow so it cannot overlap the
+        // shared borrows `a` and `b`.
+        unsafe {
+            Self::gemm_unchecked(
+                m,
+                k,
+                n,
+                alpha,
+                a.as_ptr(),
+                s(rsa),
+                s(csa),
+                b.as_ptr(),
+                s(rsb),
+                s(csb),
+                beta,
+                c.as_mut_ptr(),
+                s(rsc),
+                s(csc),
+            );
+        }
+    }
+
+    /// Conversion from f64 (rounding for f32).
+    fn from_f64(x: f64) -> Self;
+
+    /// Conversion to f64 (exact).
+    fn to_f64(self) -> f64;
+
+    /// Logistic sigmoid `1 / (1 + exp(-x))`, used for the LSTM's i, f, o gates.
+    #[inline(always)]
+    fn sigmoid(self) -> Self {
+        Self::one() / (Self::one() + (-self).exp())
+    }
+
+    /// Hyperbolic tangent, used for the LSTM's g gate and cell output.
+    #[inline(always)]
+    fn tanh_act(self) -> Self {
+        self.tanh()
+    }
+
+    /// Kernel hook: `y += W x` (W row-major `[y.len(), x.len()]`).
+    #[doc(hidden)]
+    #[inline(always)]
+    fn matvec_acc(w: &[Self], x: &[Self], y: &mut [Self]) {
+        kernels::matvec_acc_portable(w, x, y);
+    }
+
+    /// Kernel hook: `y += W^T v` (W row-major `[v.len(), y.len()]`).
+    #[doc(hidden)]
+    #[inline(always)]
+    fn matvec_t_acc(w: &[Self], v: &[Self], y: &mut [Self]) {
+        kernels::matvec_t_acc_portable(w, v, y);
+    }
+
+    /// Kernel hook: in-place [`Scalar::sigmoid`] over a slice.
+    #[doc(hidden)]
+    #[inline(always)]
+    fn sigmoid_slice(x: &mut [Self]) {
+        kernels::sigmoid_slice_portable(x);
+    }
+
+    /// Kernel hook: in-place [`Scalar::tanh_act`] over a slice.
+    #[doc(hidden)]
+    #[inline(always)]
+    fn tanh_slice(x: &mut [Self]) {
+        kernels::tanh_slice_portable(x);
+    }
+}
+
+/// Number of elements a `[rows, cols]` strided view spans (0 if empty).
+#[inline]
+fn extent(rows: usize, cols: usize, rs: usize, cs: usize) -> usize {
+    if rows == 0 || cols == 0 {
+        0
+    } else {
+        (rows - 1) * rs + (cols - 1) * cs + 1
+    }
+}
+
+impl Scalar for f64 {
+    #[inline]
+    unsafe fn gemm_unchecked(
+        m: usize,
+        k: usize,
+        n: usize,
+        alpha: f64,
+        a: *const f64,
+        rsa: isize,
+        csa: isize,
+        b: *const f64,
+        rsb: isize,
+        csb: isize,
+        beta: f64,
+        c: *mut f64,
+        rsc: isize,
+        csc: isize,
+    ) {
+        // SAFETY: forwarded contract of `gemm_unchecked`.
+        unsafe {
+            matrixmultiply::dgemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc);
+        }
+    }
+
+    #[inline(always)]
+    fn from_f64(x: f64) -> f64 {
+        x
+    }
+
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        self
+    }
+}
+
+impl Scalar for f32 {
+    #[inline]
+    unsafe fn gemm_unchecked(
+        m: usize,
+        k: usize,
+        n: usize,
+        alpha: f32,
+        a: *const f32,
+        rsa: isize,
+        csa: isize,
+        b: *const f32,
+        rsb: isize,
+        csb: isize,
+        beta: f32,
+        c: *mut f32,
+        rsc: isize,
+        csc: isize,
+    ) {
+        // SAFETY: forwarded contract of `gemm_unchecked`.
+        unsafe {
+            matrixmultiply::sgemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc);
+        }
+    }
+
+    #[inline(always)]
+    fn from_f64(x: f64) -> f32 {
+        x as f32
+    }
+
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        f64::from(self)
+    }
+
+    #[inline(always)]
+    fn sigmoid(self) -> f32 {
+        kernels::sigmoid_f32(self)
+    }
+
+    #[inline(always)]
+    fn tanh_act(self) -> f32 {
+        kernels::tanh_f32(self)
+    }
+
+    #[inline(always)]
+    fn matvec_acc(w: &[f32], x: &[f32], y: &mut [f32]) {
+        if simd::available() {
+            // SAFETY: the CPU supports AVX2 and FMA.
+            unsafe { simd::matvec_acc(w, x, y) }
+        } else {
+            kernels::matvec_acc_portable(w, x, y);
+        }
+    }
+
+    #[inline(always)]
+    fn matvec_t_acc(w: &[f32], v: &[f32], y: &mut [f32]) {
+        if simd::available() {
+            // SAFETY: the CPU supports AVX2 and FMA.
+            unsafe { simd::matvec_t_acc(w, v, y) }
+        } else {
+            kernels::matvec_t_acc_portable(w, v, y);
+        }
+    }
+
+    #[inline(always)]
+    fn sigmoid_slice(x: &mut [f32]) {
+        if simd::available() {
+            // SAFETY: the CPU supports AVX2 and FMA.
+            unsafe { simd::sigmoid_slice(x) }
+        } else {
+            kernels::sigmoid_slice_portable(x);
+        }
+    }
+
+    #[inline(always)]
+    fn tanh_slice(x: &mut [f32]) {
+        if simd::available() {
+            // SAFETY: the CPU supports AVX2 and FMA.
+            unsafe { simd::tanh_slice(x) }
+        } else {
+            kernels::tanh_slice_portable(x);
+        }
+    }
+}

@@ -1,0 +1,69 @@
+//! A finished (or checkpointed) run directory, opened for evaluation and
+//! `simulate --policy`.
+
+use anyhow::{Context, Result, bail};
+use std::path::{Path, PathBuf};
+
+use crate::algo::agent_nets;
+use crate::algo::team::GreedyTeam;
+use crate::config::Config;
+use crate::env::MultiAgentEnv;
+use crate::model::load_model;
+use crate::train::{CONFIG_FILE, CURVE_FILE, MODEL_FILE};
+
+/// A run directory: its configuration and where its model is.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    pub dir: PathBuf,
+    pub config: Config,
+}
+
+impl RunDir {
+    /// Open `dir`, reading and validating its `config.toml`.
+    pub fn open(dir: &Path) -> Result<Self> {
+        if !dir.is_dir() {
+            bail!("run directory {} does not exist", dir.display());
+        }
+        let config = Config::load(&dir.join(CONFIG_FILE))
+            .with_context(|| format!("{} is not a macacc run directory", dir.display()))?
+            .resolved();
+        Ok(RunDir {
+            dir: dir.to_path_buf(),
+            config,
+        })
+    }
+
+    /// The trained model's path.
+    pub fn model_path(&self) -> PathBuf {
+        self.dir.join(MODEL_FILE)
+    }
+
+    /// The first of `seeds` that the run also trained on, if any (training
+    /// episode k used seed `train.seed + k`).
+    pub fn overlapping_training_seed(&self, seeds: &[u64]) -> Option<u64> {
+        let text = std::fs::read_to_string(self.dir.join(CURVE_FILE)).ok()?;
+        let episodes = text.lines().count().saturating_sub(1) as u64;
+        let lo = self.config.train.seed;
+        seeds
+            .iter()
+            .copied()
+            .find(|&s| s >= lo && s - lo < episodes)
+    }
+}
+
+/// The greedy team of a run, for `env` (whose platoon must match the run's).
+pub fn load_team(run: &RunDir, env: &impl MultiAgentEnv) -> Result<GreedyTeam> {
+    let cfg = &run.config;
+    let path = run.model_path();
+    if !path.exists() {
+        bail!(
+            "{} has no trained model ({} is missing; is the run still training?)",
+            run.dir.display(),
+            path.display()
+        );
+    }
+    let alg = cfg.train.algorithm;
+    let nets = agent_nets(alg, env, cfg.train.n_fc, cfg.train.n_lstm);
+    let params = load_model(&path, alg, &nets)?;
+    Ok(GreedyTeam::new(env, alg.input_kind(), nets, params))
+}

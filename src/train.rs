@@ -1,0 +1,560 @@
+//! Training (SPEC sections 5 and 7): rollouts of `n_step` steps, one A2C
+//! update per agent per batch, and after every training episode one greedy
+//! test episode on the same initial condition (the paper's training curve).
+//!
+//! A run directory holds `config.toml` (the resolved configuration),
+//! `train.csv` (one row per training episode), `checkpoint.safetensors`
+//! (everything needed to continue: parameters, optimizer moments, every
+//! RNG, counters, the curve so far) and, at the end, `model.safetensors`.
+//! Checkpoints are taken at episode boundaries, where no rollout is in
+//! flight, so a resumed run continues bit for bit.
+
+use anyhow::{Context, Result, bail};
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+use crate::algo::agent::{Agent, AgentCheckpoint, UpdateConfig};
+use crate::algo::team::{GreedyTeam, JointInputs, greedy_episode, neighbour_actions};
+use crate::algo::{Algorithm, agent_nets};
+use crate::config::Config;
+use crate::env::MultiAgentEnv;
+use crate::env::cacc::CaccEnv;
+use crate::env::reward::SpatialReward;
+use crate::io::write_atomic;
+use crate::model::{extract_tensors, insert_tensors, save_model};
+use crate::nn::{A2cCoefs, RmsPropConfig};
+use crate::simulate::push_f64;
+use crate::tensorfile::TensorFile;
+
+/// File names inside a run directory.
+pub const CONFIG_FILE: &str = "config.toml";
+pub const CURVE_FILE: &str = "train.csv";
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+pub const MODEL_FILE: &str = "model.safetensors";
+const CHECKPOINT_FORMAT: &str = "macacc-checkpoint";
+const CHECKPOINT_VERSION: &str = "1";
+const CURVE_HEADER: &str = "step,episode,seed,reward,test_collided,train_reward,train_collided";
+
+/// One row of `train.csv`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeRow {
+    /// Training steps after this episode.
+    pub step: u64,
+    /// 1-based episode number.
+    pub episode: u64,
+    /// Environment seed of the episode's initial condition.
+    pub seed: u64,
+    /// Greedy test episode: mean per-step global test-mode reward.
+    pub reward: f64,
+    pub test_collided: bool,
+    /// The training episode's own mean per-step global (training-mode) reward.
+    pub train_reward: f64,
+    pub train_collided: bool,
+}
+
+impl EpisodeRow {
+    fn push_csv(&self, s: &mut String) {
+        use std::fmt::Write;
+        let _ = write!(s, "{},{},{},", self.step, self.episode, self.seed);
+        push_f64(s, self.reward);
+        let _ = write!(s, ",{},", self.test_collided as u8);
+        push_f64(s, self.train_reward);
+        let _ = writeln!(s, ",{}", self.train_collided as u8);
+    }
+}
+
+/// `train.csv` text of `rows`.
+pub fn curve_csv(rows: &[EpisodeRow]) -> String {
+    let mut s = String::with_capacity(64 * (rows.len() + 1));
+    s.push_str(CURVE_HEADER);
+    s.push('\n');
+    rows.iter().for_each(|r| r.push_csv(&mut s));
+    s
+}
+
+fn parse_curve(text: &str) -> Result<Vec<EpisodeRow>> {
+    let mut lines = text.lines();
+    if lines.next() != Some(CURVE_HEADER) {
+        bail!("the stored training curve has an unexpected header");
+    }
+    lines
+        .enumerate()
+        .map(|(k, l)| {
+            let f: Vec<&str> = l.split(',').collect();
+            let bad = || anyhow::anyhow!("the stored training curve is corrupt at row {}", k + 1);
+            if f.len() != 7 {
+                return Err(bad());
+            }
+            Ok(EpisodeRow {
+                step: f[0].parse().map_err(|_| bad())?,
+                episode: f[1].parse().map_err(|_| bad())?,
+                seed: f[2].parse().map_err(|_| bad())?,
+                reward: f[3].parse().map_err(|_| bad())?,
+                test_collided: f[4] == "1",
+                train_reward: f[5].parse().map_err(|_| bad())?,
+                train_collided: f[6] == "1",
+            })
+        })
+        .collect()
+}
+
+/// Seed of agent `i`'s own RNG (network init, then action sampling).
+fn agent_seed(run_seed: u64, i: usize) -> u64 {
+    run_seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(0xD1B5_4A32_D192_ED03u64.wrapping_mul(i as u64 + 1))
+}
+
+/// The learning side: the training environment, the agents and what one
+/// rollout step needs.
+struct Learners<E> {
+    env: E,
+    agents: Vec<Agent>,
+    inputs: JointInputs,
+    mixer: SpatialReward,
+    update: UpdateConfig,
+    n_step: usize,
+    neighbors: Vec<Vec<usize>>,
+    nbr_actions: Vec<Vec<usize>>,
+    actions: Vec<usize>,
+    rewards: Vec<f64>,
+    mixed: Vec<f64>,
+    values: Vec<f32>,
+}
+
+/// What one training episode produced.
+#[derive(Debug, Clone, Copy)]
+struct TrainedEpisode {
+    seed: u64,
+    steps: u64,
+    mean_reward: f64,
+    collided: bool,
+}
+
+impl<E: MultiAgentEnv> Learners<E> {
+    /// One training episode from the environment's initial condition `seed`;
+    /// `step0` is the global step count before it (for error messages).
+    fn train_episode(&mut self, seed: u64, step0: u64) -> Result<TrainedEpisode> {
+        self.env.set_train_mode(true);
+        self.env.reset(seed);
+        self.agents.iter_mut().for_each(Agent::begin_episode);
+        self.inputs.reset_fingerprints();
+        let (mut total, mut steps) = (0.0, 0u64);
+        loop {
+            self.agents.iter_mut().for_each(Agent::begin_batch);
+            let mut done = false;
+            for _ in 0..self.n_step {
+                self.inputs.observe(&self.env);
+                for (i, agent) in self.agents.iter_mut().enumerate() {
+                    self.actions[i] = agent.act(self.inputs.row(i), false);
+                }
+                for (i, agent) in self.agents.iter_mut().enumerate() {
+                    neighbour_actions(&self.neighbors[i], &self.actions, &mut self.nbr_actions[i]);
+                    self.values[i] = agent.value(&self.nbr_actions[i]);
+                    self.inputs.set_fingerprint(i, agent.probs());
+                }
+                done = self.env.step(&self.actions, &mut self.rewards)?;
+                total += self.rewards.iter().sum::<f64>();
+                steps += 1;
+                self.mixer.apply(&self.rewards, &mut self.mixed);
+                for (i, agent) in self.agents.iter_mut().enumerate() {
+                    agent.record(
+                        self.actions[i],
+                        &self.nbr_actions[i],
+                        self.mixed[i] as f32,
+                        self.values[i],
+                        done,
+                    );
+                }
+                if done {
+                    break;
+                }
+            }
+            // Bootstrap from the next observation unless the episode ended.
+            if done {
+                self.values.fill(0.0);
+            } else {
+                self.inputs.observe(&self.env);
+                for (i, agent) in self.agents.iter_mut().enumerate() {
+                    self.actions[i] = agent.peek_act(self.inputs.row(i));
+                }
+                for (i, agent) in self.agents.iter_mut().enumerate() {
+                    neighbour_actions(&self.neighbors[i], &self.actions, &mut self.nbr_actions[i]);
+                    self.values[i] = agent.peek_value(&self.nbr_actions[i]);
+                }
+            }
+            let update = self.update;
+            let values = &self.values;
+            // Each agent updates only itself, so the order (and the thread
+            // count) cannot change the result.
+            self.agents
+                .par_iter_mut()
+                .map(|agent| agent.update(values[agent.id()], &update).map(|_| ()))
+                .collect::<Result<Vec<()>, _>>()
+                .with_context(|| format!("training stopped at step {}", step0 + steps))?;
+            if done {
+                break;
+            }
+        }
+        Ok(TrainedEpisode {
+            seed,
+            steps,
+            mean_reward: total / steps as f64,
+            collided: self.env.collided(),
+        })
+    }
+}
+
+/// The test side: its own environment and a snapshot of the policies, so
+/// the greedy test of episode k can run while episode k+1 trains.
+struct Tester<E> {
+    env: E,
+    team: GreedyTeam,
+}
+
+impl<E: MultiAgentEnv> Tester<E> {
+    fn sync(&mut self, agents: &[Agent]) {
+        for (g, a) in self.team.agents_mut().iter_mut().zip(agents) {
+            g.sync_from(a);
+        }
+    }
+
+    fn test(&mut self, ep: &TrainedEpisode, step: u64, episode: u64) -> EpisodeRow {
+        let test = greedy_episode(&mut self.env, &mut self.team, ep.seed, |_| {});
+        EpisodeRow {
+            step,
+            episode,
+            seed: ep.seed,
+            reward: test.reward,
+            test_collided: test.collided,
+            train_reward: ep.mean_reward,
+            train_collided: ep.collided,
+        }
+    }
+}
+
+/// The decentralised trainer of the independent learners (IA2C, FPrint).
+pub struct Trainer<E: MultiAgentEnv> {
+    cfg: Config,
+    algorithm: Algorithm,
+    learn: Learners<E>,
+    tester: Tester<E>,
+    /// The last trained episode whose test has not run yet (with the step
+    /// and episode counts after it).
+    pending: Option<(TrainedEpisode, u64, u64)>,
+    step: u64,
+    episode: u64,
+    rows: Vec<EpisodeRow>,
+}
+
+impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
+    /// A fresh run: every agent initialised from its own seeded RNG.
+    /// `cfg` must be validated and [`Config::resolved`].
+    pub fn new(cfg: Config, env: E) -> Self {
+        let algorithm = cfg.train.algorithm;
+        let t = &cfg.train;
+        let nets = agent_nets(algorithm, &env, t.n_fc, t.n_lstm);
+        let opt = RmsPropConfig {
+            lr: t.lr,
+            alpha: t.rmsprop_alpha,
+            eps: t.rmsprop_eps,
+        };
+        let n_step = cfg.env.n_step;
+        let agents: Vec<Agent> = nets
+            .iter()
+            .enumerate()
+            .map(|(i, net)| Agent::new(i, net.clone(), agent_seed(t.seed, i), n_step, opt))
+            .collect();
+        let params = agents.iter().map(|a| a.params().to_vec()).collect();
+        let kind = algorithm.input_kind();
+        let team = GreedyTeam::new(&env, kind, nets, params);
+        let n = env.n_agents();
+        let neighbors: Vec<Vec<usize>> = (0..n).map(|i| env.neighbors(i).to_vec()).collect();
+        let mixer = SpatialReward::new(
+            &env,
+            t.coop_gamma
+                .unwrap_or(algorithm.reference_coop_gamma(cfg.env.scenario)),
+            t.reward_norm.unwrap_or(algorithm.reference_reward_norm()),
+        );
+        let update = UpdateConfig {
+            gamma: t.gamma as f32,
+            coefs: A2cCoefs {
+                entropy: t.entropy_coef,
+                value: t.value_coef,
+            },
+            max_grad_norm: t.max_grad_norm as f32,
+        };
+        let learn = Learners {
+            inputs: JointInputs::new(&env, kind),
+            nbr_actions: neighbors.iter().map(|nb| vec![0; nb.len()]).collect(),
+            neighbors,
+            agents,
+            mixer,
+            update,
+            n_step,
+            actions: vec![0; n],
+            rewards: vec![0.0; n],
+            mixed: vec![0.0; n],
+            values: vec![0.0; n],
+            env: env.clone(),
+        };
+        Trainer {
+            tester: Tester { env, team },
+            learn,
+            pending: None,
+            step: 0,
+            episode: 0,
+            rows: Vec::new(),
+            algorithm,
+            cfg,
+        }
+    }
+
+    /// Training steps done.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+    /// Episodes done.
+    pub fn episode(&self) -> u64 {
+        self.episode
+    }
+    /// The training curve so far.
+    pub fn rows(&self) -> &[EpisodeRow] {
+        &self.rows
+    }
+    /// The run's configuration.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+    /// Whether the configured number of steps is done.
+    pub fn finished(&self) -> bool {
+        self.step >= self.cfg.train.steps
+    }
+
+    /// Train one episode while the previous episode's greedy test runs on
+    /// the other core; returns that previous episode's completed row.
+    pub fn advance(&mut self) -> Result<Option<EpisodeRow>> {
+        // Training episode k uses environment seed `seed + k` (the reference
+        // increments its seed every episode).
+        let seed = self.cfg.train.seed.wrapping_add(self.episode);
+        let (learn, tester) = (&mut self.learn, &mut self.tester);
+        let step0 = self.step;
+        let (trained, row) = match self.pending.take() {
+            Some((ep, step, episode)) => {
+                let (trained, row) = rayon::join(
+                    || learn.train_episode(seed, step0),
+                    || tester.test(&ep, step, episode),
+                );
+                (trained, Some(row))
+            }
+            None => (learn.train_episode(seed, step0), None),
+        };
+        if let Some(r) = row {
+            self.rows.push(r);
+        }
+        let trained = trained?;
+        self.step += trained.steps;
+        self.episode += 1;
+        self.tester.sync(&self.learn.agents);
+        self.pending = Some((trained, self.step, self.episode));
+        Ok(row)
+    }
+
+    /// Run the pending greedy test, if any, and return its row.
+    pub fn flush(&mut self) -> Option<EpisodeRow> {
+        let (ep, step, episode) = self.pending.take()?;
+        let row = self.tester.test(&ep, step, episode);
+        self.rows.push(row);
+        Some(row)
+    }
+
+    /// One training episode and its test episode, in order.
+    pub fn run_episode(&mut self) -> Result<EpisodeRow> {
+        self.flush();
+        self.advance()?;
+        // advance() left exactly this episode pending.
+        self.flush().context("no episode was trained")
+    }
+
+    /// Every agent's parameters.
+    pub fn params(&self) -> Vec<&[f32]> {
+        self.learn.agents.iter().map(Agent::params).collect()
+    }
+
+    /// Every agent's network.
+    pub fn nets(&self) -> Vec<crate::algo::net::AgentNet> {
+        self.learn.agents.iter().map(|a| a.net().clone()).collect()
+    }
+
+    /// The complete training state as a checkpoint file (the pending test
+    /// runs first, so the curve is complete).
+    pub fn checkpoint(&mut self) -> Result<TensorFile> {
+        self.flush();
+        let nets = self.nets();
+        let mut f = TensorFile::default();
+        insert_tensors(&mut f, "model.", &nets, &self.params());
+        let agents = &self.learn.agents;
+        let moments: Vec<&[f32]> = agents.iter().map(|a| a.optimizer().square_avg()).collect();
+        insert_tensors(&mut f, "optimizer.", &nets, &moments);
+        let extra: Vec<AgentCheckpoint> = agents.iter().map(Agent::checkpoint).collect();
+        let m = &mut f.metadata;
+        m.insert("format".into(), CHECKPOINT_FORMAT.into());
+        m.insert("version".into(), CHECKPOINT_VERSION.into());
+        m.insert("algorithm".into(), self.algorithm.name().into());
+        m.insert("step".into(), self.step.to_string());
+        m.insert("episode".into(), self.episode.to_string());
+        m.insert("agents".into(), serde_json::to_string(&extra)?);
+        m.insert("config".into(), self.cfg.to_toml());
+        m.insert("curve".into(), curve_csv(&self.rows));
+        Ok(f)
+    }
+
+    /// Continue from a checkpoint written by [`Trainer::checkpoint`] of a
+    /// run with the same configuration (apart from `train.steps`).
+    pub fn restore(&mut self, f: &TensorFile) -> Result<()> {
+        if f.meta("format")? != CHECKPOINT_FORMAT {
+            bail!("not a macacc checkpoint");
+        }
+        if f.meta("version")? != CHECKPOINT_VERSION {
+            bail!(
+                "checkpoint version {} is not supported (this build reads {CHECKPOINT_VERSION})",
+                f.meta("version")?
+            );
+        }
+        let alg = f.meta("algorithm")?;
+        if alg != self.algorithm.name() {
+            bail!(
+                "the checkpoint is from algorithm `{alg}`, the run is configured for `{}`",
+                self.algorithm
+            );
+        }
+        let nets = self.nets();
+        let params = extract_tensors(f, "model.", &nets)?;
+        let moments = extract_tensors(f, "optimizer.", &nets)?;
+        let extra: Vec<AgentCheckpoint> = serde_json::from_str(f.meta("agents")?)
+            .context("corrupt agent state in the checkpoint")?;
+        let agents = &mut self.learn.agents;
+        if extra.len() != agents.len() {
+            bail!(
+                "the checkpoint has {} agents, the run has {}",
+                extra.len(),
+                agents.len()
+            );
+        }
+        let bad = |k: &str| anyhow::anyhow!("corrupt `{k}` in the checkpoint");
+        self.step = f.meta("step")?.parse().map_err(|_| bad("step"))?;
+        self.episode = f.meta("episode")?.parse().map_err(|_| bad("episode"))?;
+        self.rows = parse_curve(f.meta("curve")?)?;
+        if self.rows.len() as u64 != self.episode {
+            bail!(
+                "the checkpoint's curve has {} rows for {} episodes",
+                self.rows.len(),
+                self.episode
+            );
+        }
+        for (((a, p), m), e) in agents.iter_mut().zip(params).zip(moments).zip(extra) {
+            a.params_mut().copy_from_slice(&p);
+            a.restore(e, &m);
+        }
+        self.pending = None;
+        self.tester.sync(&self.learn.agents);
+        Ok(())
+    }
+}
+
+/// What `macacc train` does with a run directory.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub dir: PathBuf,
+    /// Continue the run in `dir` instead of starting a new one.
+    pub resume: bool,
+    /// With `resume`: a new total number of steps.
+    pub steps: Option<u64>,
+}
+
+/// Called after every episode (progress display).
+pub trait Observer {
+    fn episode(&mut self, row: &EpisodeRow, total_steps: u64);
+}
+
+impl Observer for () {
+    fn episode(&mut self, _: &EpisodeRow, _: u64) {}
+}
+
+fn write_checkpoint<E: MultiAgentEnv + Clone + Send>(t: &mut Trainer<E>, dir: &Path) -> Result<()> {
+    t.checkpoint()?.save(&dir.join(CHECKPOINT_FILE))?;
+    write_atomic(&dir.join(CURVE_FILE), curve_csv(t.rows()).as_bytes())
+}
+
+/// Train on the CACC platoon into a run directory: a new run from `cfg`
+/// (validated), or with `opts.resume` the run already in `opts.dir`.
+pub fn train_cacc(
+    cfg: Option<Config>,
+    opts: &RunOptions,
+    observer: &mut dyn Observer,
+) -> Result<Trainer<CaccEnv>> {
+    let dir = &opts.dir;
+    let (cfg, checkpoint) = if opts.resume {
+        let ck_path = dir.join(CHECKPOINT_FILE);
+        if !ck_path.exists() {
+            bail!(
+                "no checkpoint to resume from: {} does not exist",
+                ck_path.display()
+            );
+        }
+        let f = TensorFile::load(&ck_path)?;
+        let mut cfg = Config::from_toml(
+            f.meta("config")?,
+            &format!("stored in {}", ck_path.display()),
+        )?;
+        if let Some(s) = opts.steps {
+            cfg.train.steps = s;
+        }
+        (cfg, Some(f))
+    } else {
+        let cfg = cfg.context("a new run needs a configuration")?.resolved();
+        if dir.join(CHECKPOINT_FILE).exists() || dir.join(MODEL_FILE).exists() {
+            bail!(
+                "{} already holds a run; continue it with --resume {} or choose another --output",
+                dir.display(),
+                dir.display()
+            );
+        }
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        (cfg, None)
+    };
+    write_atomic(&dir.join(CONFIG_FILE), cfg.to_toml().as_bytes())?;
+    let env = CaccEnv::new(&cfg.env);
+    let mut t = Trainer::new(cfg, env);
+    if let Some(f) = &checkpoint {
+        t.restore(f).with_context(|| {
+            format!("cannot resume from {}", dir.join(CHECKPOINT_FILE).display())
+        })?;
+    }
+    let every = t.config().train.checkpoint_every;
+    let total = t.config().train.steps;
+    let mut last_ckpt = t.step();
+    while !t.finished() {
+        match t.advance() {
+            Ok(row) => row.iter().for_each(|r| observer.episode(r, total)),
+            Err(e) => {
+                return Err(e.context(format!(
+                    "the last good checkpoint (step {last_ckpt}) is in {}",
+                    dir.join(CHECKPOINT_FILE).display()
+                )));
+            }
+        }
+        if t.step() - last_ckpt >= every && !t.finished() {
+            t.flush().iter().for_each(|r| observer.episode(r, total));
+            write_checkpoint(&mut t, dir)?;
+            last_ckpt = t.step();
+        }
+    }
+    t.flush().iter().for_each(|r| observer.episode(r, total));
+    write_checkpoint(&mut t, dir)?;
+    save_model(&dir.join(MODEL_FILE), t.algorithm, &t.nets(), &t.params())?;
+    Ok(t)
+}
+
+#[cfg(test)]
+mod tests;

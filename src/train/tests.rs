@@ -1,0 +1,166 @@
+//! Determinism, resumption and learning of the trainer.
+
+use super::*;
+use crate::config::EnvConfig;
+use crate::env::cacc::Scenario;
+
+fn small(algorithm: Algorithm, vehicles: usize, steps: u64) -> Config {
+    let mut c = Config {
+        env: EnvConfig {
+            scenario: Scenario::Catchup,
+            vehicles,
+            ..EnvConfig::default()
+        },
+        ..Config::default()
+    };
+    c.train.algorithm = algorithm;
+    c.train.steps = steps;
+    c.train.seed = 3;
+    c.resolved()
+}
+
+fn trainer(cfg: &Config) -> Trainer<CaccEnv> {
+    Trainer::new(cfg.clone(), CaccEnv::new(&cfg.env))
+}
+
+fn run(t: &mut Trainer<CaccEnv>, episodes: usize) {
+    for _ in 0..episodes {
+        t.run_episode().unwrap();
+    }
+}
+
+fn same_state(a: &Trainer<CaccEnv>, b: &Trainer<CaccEnv>) {
+    assert_eq!(a.rows(), b.rows());
+    for (pa, pb) in a.params().iter().zip(b.params()) {
+        assert!(pa.iter().zip(pb).all(|(x, y)| x.to_bits() == y.to_bits()));
+    }
+}
+
+#[test]
+fn same_seed_same_run_whatever_the_thread_count() {
+    for alg in [Algorithm::Ia2c, Algorithm::Fprint] {
+        let cfg = small(alg, 3, 10_000);
+        let mut a = trainer(&cfg);
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| run(&mut a, 2));
+        let mut b = trainer(&cfg);
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap()
+            .install(|| run(&mut b, 2));
+        same_state(&a, &b);
+        assert_eq!(a.step(), 1200);
+        // A different seed gives a different run.
+        let mut other = cfg.clone();
+        other.train.seed = 4;
+        let mut c = trainer(&other);
+        run(&mut c, 1);
+        assert_ne!(c.rows()[0].reward, a.rows()[0].reward);
+    }
+}
+
+#[test]
+fn checkpoint_restore_continues_bit_for_bit() {
+    let cfg = small(Algorithm::Fprint, 3, 10_000);
+    let mut straight = trainer(&cfg);
+    run(&mut straight, 3);
+    let mut first = trainer(&cfg);
+    run(&mut first, 1);
+    let bytes = first.checkpoint().unwrap().to_bytes().unwrap();
+    let mut resumed = trainer(&cfg);
+    resumed
+        .restore(&TensorFile::from_bytes(&bytes).unwrap())
+        .unwrap();
+    assert_eq!(resumed.step(), 600);
+    run(&mut resumed, 2);
+    same_state(&straight, &resumed);
+}
+
+#[test]
+fn restore_rejects_another_algorithm_or_platoon() {
+    let mut ia2c = trainer(&small(Algorithm::Ia2c, 3, 1000));
+    let f = ia2c.checkpoint().unwrap();
+    let mut fp = trainer(&small(Algorithm::Fprint, 3, 1000));
+    assert!(
+        fp.restore(&f)
+            .unwrap_err()
+            .to_string()
+            .contains("algorithm")
+    );
+    let mut bigger = trainer(&small(Algorithm::Ia2c, 4, 1000));
+    let e = format!("{:#}", bigger.restore(&f).unwrap_err());
+    assert!(e.contains("missing") || e.contains("shape"), "{e}");
+}
+
+#[test]
+fn run_directory_resume_matches_an_uninterrupted_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = small(Algorithm::Ia2c, 2, 2400);
+    cfg.train.checkpoint_every = 1200;
+    let whole = RunOptions {
+        dir: dir.path().join("whole"),
+        resume: false,
+        steps: None,
+    };
+    train_cacc(Some(cfg.clone()), &whole, &mut ()).unwrap();
+    // The same run, stopped after 1200 steps, then resumed to 2400.
+    let mut short = cfg.clone();
+    short.train.steps = 1200;
+    let part = RunOptions {
+        dir: dir.path().join("part"),
+        resume: false,
+        steps: None,
+    };
+    train_cacc(Some(short), &part, &mut ()).unwrap();
+    // Starting again over an existing run is refused.
+    assert!(train_cacc(Some(cfg.clone()), &part, &mut ()).is_err());
+    let resume = RunOptions {
+        resume: true,
+        steps: Some(2400),
+        ..part.clone()
+    };
+    train_cacc(None, &resume, &mut ()).unwrap();
+    for f in [MODEL_FILE, CURVE_FILE] {
+        let a = std::fs::read(whole.dir.join(f)).unwrap();
+        let b = std::fs::read(part.dir.join(f)).unwrap();
+        assert!(a == b, "{f} differs after resume");
+    }
+    let curve = std::fs::read_to_string(whole.dir.join(CURVE_FILE)).unwrap();
+    assert_eq!(curve.lines().count(), 5);
+    assert!(curve.starts_with(CURVE_HEADER));
+}
+
+#[test]
+fn non_finite_loss_stops_with_the_step_and_keeps_the_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = small(Algorithm::Ia2c, 2, 6000);
+    // Rewards / 1e-40 overflow f32: the first update sees an infinite loss.
+    cfg.train.reward_norm = Some(1e-40);
+    let opts = RunOptions {
+        dir: dir.path().join("nan"),
+        resume: false,
+        steps: None,
+    };
+    let e = format!("{:#}", train_cacc(Some(cfg), &opts, &mut ()).err().unwrap());
+    assert!(e.contains("step 60") && e.contains("non-finite"), "{e}");
+    assert!(!opts.dir.join(MODEL_FILE).exists());
+}
+
+#[test]
+fn curve_csv_round_trips() {
+    let rows = vec![EpisodeRow {
+        step: 600,
+        episode: 1,
+        seed: 12,
+        reward: -123.456789,
+        test_collided: false,
+        train_reward: -1e-7,
+        train_collided: true,
+    }];
+    assert_eq!(parse_curve(&curve_csv(&rows)).unwrap(), rows);
+    assert!(parse_curve("bogus\n").is_err());
+}
