@@ -329,16 +329,18 @@ fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
     let report = eval::evaluate(&mut env, &mut team, &seeds);
     let s = &report.summary;
     let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
-    println!("algorithm  scenario  reward    avg_headway  avg_velocity  collisions");
     println!(
-        "{:<10} {:<9} {:<9.2} {:<12} {:<13} {}/{}",
-        cfg.train.algorithm,
-        cfg.env.scenario,
+        "{:<10} {:<9} {:>10} {:>12} {:>13} {:>11}",
+        "algorithm", "scenario", "reward", "avg_headway", "avg_velocity", "collisions"
+    );
+    println!(
+        "{:<10} {:<9} {:>10.2} {:>12} {:>13} {:>11}",
+        cfg.train.algorithm.name(),
+        cfg.env.scenario.to_string(),
         s.reward,
         fmt(s.avg_headway),
         fmt(s.avg_velocity),
-        s.collisions,
-        s.episodes
+        format!("{}/{}", s.collisions, s.episodes)
     );
     if let Some(out) = &a.output {
         let json = serde_json::to_string_pretty(&report)?;

@@ -381,6 +381,17 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
         self.learn.agents.iter().map(Agent::params).collect()
     }
 
+    /// A greedy copy of the current policies (for evaluation).
+    pub fn greedy_team(&self) -> GreedyTeam {
+        let params = self.params().into_iter().map(<[f32]>::to_vec).collect();
+        GreedyTeam::new(
+            &self.learn.env,
+            self.algorithm.input_kind(),
+            self.nets(),
+            params,
+        )
+    }
+
     /// Every agent's network.
     pub fn nets(&self) -> Vec<crate::algo::net::AgentNet> {
         self.learn.agents.iter().map(|a| a.net().clone()).collect()

@@ -1,0 +1,25 @@
+//! Communication layer of MACACC / QMACACC (SPEC section 6; paper eqs. 9-11
+//! and Algorithm 2).
+//!
+//! - [`quant`]: the unbiased stochastic quantizer `Q` (eqs. 9-11, with the
+//!   paper's probabilities, not the reference code's complement; SPEC
+//!   section 10 item 1).
+//! - [`wire`]: versioned binary message format; quantized levels are
+//!   entropy-coded (adaptive binary range coder) or fixed-width packed.
+//! - [`link`]: communication graph, a byte-only [`link::Network`] between
+//!   agents, and [`link::CommStats`] accounting counted from encoded bytes.
+//!
+//! A cargo-fuzz target for the decoder lives in `src/comm/fuzz/` (its own
+//! workspace; run with `cargo +nightly fuzz run decode --fuzz-dir src/comm/fuzz`).
+
+pub mod link;
+pub mod quant;
+mod rc;
+pub mod wire;
+
+#[cfg(test)]
+mod testutil;
+
+pub use link::{CommGraph, CommReport, CommStats, Delivery, LinkError, Network};
+pub use quant::{QuantError, QuantizedTensor, Quantizer, RangeMode};
+pub use wire::{Coding, DecodeLimits, Message, Payload, TensorMsg, WireError};

@@ -1,0 +1,534 @@
+//! The paper's unbiased stochastic quantizer (paper eqs. 9-11, Algorithm 2;
+//! SPEC section 6 "Quantizer" and section 10 item 1).
+//!
+//! Per tensor, with `n >= 1` levels and range `r >= ||x||_inf`:
+//! `q_i = r * sign(x_i) * b_i`, `b_i in {0, 1/n, ..., 1}`; with
+//! `m = floor(n|x_i|/r)`, `P(b_i = (m+1)/n) = n|x_i|/r - m`, else
+//! `b_i = m/n` (eq. 10; for n = 1 this is eq. 11, `P(b_i = 1) = |x_i|/r`).
+//! Hence `E[q_i] = x_i` and `Var[q_i] = (r/n)^2 f (1 - f) <= (r/n)^2 / 4`
+//! with `f = n|x_i|/r - m`. The reference code draws the upper level with
+//! the complement probability `1 - f`, which is biased; we do not.
+//!
+//! A quantized tensor is stored exactly as `(n, r, levels)` with integer
+//! levels `sign(x_i) * n * b_i in -n..=n`, so the wire codec can transmit it
+//! losslessly; the dequantized value is `r * level / n`.
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// Largest supported number of levels `n` (levels then fit in 18 bits on
+/// the wire; larger `n` would also exceed f32's resolution for `level / n`).
+pub const MAX_LEVELS: u32 = 1 << 16;
+
+/// Errors of the quantizer.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum QuantError {
+    /// `n` must be in `1..=MAX_LEVELS`.
+    #[error("number of quantization levels n = {0} is not in 1..={MAX_LEVELS}")]
+    BadLevels(u32),
+    /// A fixed range must be finite and > 0.
+    #[error("fixed quantization range r = {0} must be finite and > 0")]
+    BadRange(f32),
+    /// The input tensor holds a NaN or an infinity.
+    #[error("non-finite value {value} at index {index}")]
+    NonFinite { index: usize, value: f32 },
+    /// A buffer does not have the tensor's length.
+    #[error("length mismatch: expected {expected}, got {got}")]
+    LengthMismatch { expected: usize, got: usize },
+    /// A level is outside `-n..=n`.
+    #[error("level {level} at index {index} is outside -{n}..={n}")]
+    LevelOutOfRange { index: usize, level: i32, n: u32 },
+}
+
+/// How the range `r` of eq. 9 is chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub enum RangeMode {
+    /// `r = ||x||_inf` of each tensor (SPEC section 6; the default). An
+    /// all-zero tensor gets `r = 0` and all-zero levels.
+    #[default]
+    InfNorm,
+    /// A fixed `r > 0` for every tensor. Coordinates with `|x_i| > r` are
+    /// **clipped** to `sign(x_i) * r` (level `+-n`); the quantizer is then
+    /// unbiased only for coordinates with `|x_i| <= r` (the paper requires
+    /// `r >= ||x||_inf`, which clipping makes true for the clipped tensor).
+    Fixed(f32),
+}
+
+/// The quantizer `Q` with `n` levels (QMACACC(n), n >= 1).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Quantizer {
+    n: u32,
+    range: RangeMode,
+}
+
+/// A quantized tensor: `value_i = r * levels_i / n` exactly as sent on the
+/// wire (levels in `-n..=n`, `r` finite and >= 0).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct QuantizedTensor {
+    /// Number of levels `n >= 1`.
+    pub n: u32,
+    /// Range `r` (eq. 9).
+    pub r: f32,
+    /// Signed levels `sign(x_i) * n * b_i`.
+    pub levels: Vec<i32>,
+}
+
+/// Infinity norm `max_i |x_i|` (0 for an empty slice); errors on NaN/inf.
+pub fn inf_norm(x: &[f32]) -> Result<f32, QuantError> {
+    let mut r = 0.0f32;
+    for (index, &v) in x.iter().enumerate() {
+        if !v.is_finite() {
+            return Err(QuantError::NonFinite { index, value: v });
+        }
+        r = r.max(v.abs());
+    }
+    Ok(r)
+}
+
+impl Quantizer {
+    /// Quantizer with `n` levels and `r = ||x||_inf` per tensor.
+    pub fn new(n: u32) -> Result<Self, QuantError> {
+        Self::with_range(n, RangeMode::InfNorm)
+    }
+
+    /// Quantizer with `n` levels and the given range rule.
+    pub fn with_range(n: u32, range: RangeMode) -> Result<Self, QuantError> {
+        if n == 0 || n > MAX_LEVELS {
+            return Err(QuantError::BadLevels(n));
+        }
+        if let RangeMode::Fixed(r) = range
+            && !(r > 0.0 && r.is_finite())
+        {
+            return Err(QuantError::BadRange(r));
+        }
+        Ok(Self { n, range })
+    }
+
+    /// Number of levels `n`.
+    pub fn levels(&self) -> u32 {
+        self.n
+    }
+
+    /// The range rule.
+    pub fn range_mode(&self) -> RangeMode {
+        self.range
+    }
+
+    /// Quantize `x` into `out`, reusing `out.levels` (no allocation once its
+    /// capacity suffices). Consumes exactly one `u64` from `rng` per
+    /// coordinate, whatever the values (so agents' RNG streams stay aligned).
+    pub fn quantize_into<R: Rng + ?Sized>(
+        &self,
+        x: &[f32],
+        rng: &mut R,
+        out: &mut QuantizedTensor,
+    ) -> Result<(), QuantError> {
+        let r = match self.range {
+            RangeMode::InfNorm => inf_norm(x)?,
+            RangeMode::Fixed(r) => {
+                // Only validates finiteness; the norm itself is not needed.
+                inf_norm(x)?;
+                r
+            }
+        };
+        out.n = self.n;
+        out.r = r;
+        out.levels.clear();
+        out.levels.resize(x.len(), 0);
+        quantize_levels(x, self.n, r, rng, &mut out.levels);
+        Ok(())
+    }
+
+    /// Allocating convenience wrapper of [`Quantizer::quantize_into`].
+    pub fn quantize<R: Rng + ?Sized>(
+        &self,
+        x: &[f32],
+        rng: &mut R,
+    ) -> Result<QuantizedTensor, QuantError> {
+        let mut q = QuantizedTensor::default();
+        self.quantize_into(x, rng, &mut q)?;
+        Ok(q)
+    }
+}
+
+/// Core of eq. 10 on finite `x` with a given `r >= 0` (values with
+/// `|x_i| >= r` get level `sign(x_i) * n`; `r = 0` gives all zeros).
+/// `levels.len()` must equal `x.len()` (extra entries are left untouched).
+fn quantize_levels<R: Rng + ?Sized>(x: &[f32], n: u32, r: f32, rng: &mut R, levels: &mut [i32]) {
+    debug_assert_eq!(x.len(), levels.len());
+    const SCALE: f64 = 1.0 / (1u64 << 53) as f64;
+    let nf = f64::from(n);
+    let rf = f64::from(r);
+    for (l, &v) in levels.iter_mut().zip(x) {
+        // One uniform draw in [0, 1) per coordinate, multiples of 2^-53.
+        let u = (rng.next_u64() >> 11) as f64 * SCALE;
+        let a = f64::from(v.abs());
+        let mag = if r == 0.0 || a == 0.0 {
+            0
+        } else if a >= rf {
+            n
+        } else {
+            // a*n is exact in f64 (24-bit mantissa times <= 17 bits), so t is
+            // the correctly rounded n|x|/r: exactly integral on a level.
+            // 0 <= t < n here, so truncation is floor.
+            let t = a * nf / rf;
+            let m = t as u32;
+            let f = t - f64::from(m);
+            (m + u32::from(u < f)).min(n)
+        };
+        let mag = mag as i32;
+        *l = if v < 0.0 { -mag } else { mag };
+    }
+}
+
+impl QuantizedTensor {
+    /// Number of coordinates.
+    pub fn len(&self) -> usize {
+        self.levels.len()
+    }
+
+    /// True iff the tensor has no coordinates.
+    pub fn is_empty(&self) -> bool {
+        self.levels.is_empty()
+    }
+
+    /// Check `n in 1..=MAX_LEVELS`, `r` finite and >= 0, levels in `-n..=n`.
+    pub fn validate(&self) -> Result<(), QuantError> {
+        if self.n == 0 || self.n > MAX_LEVELS {
+            return Err(QuantError::BadLevels(self.n));
+        }
+        if !(self.r >= 0.0 && self.r.is_finite()) {
+            return Err(QuantError::BadRange(self.r));
+        }
+        let n = self.n as i32;
+        if let Some((index, &level)) = self
+            .levels
+            .iter()
+            .enumerate()
+            .find(|&(_, &l)| l < -n || l > n)
+        {
+            return Err(QuantError::LevelOutOfRange {
+                index,
+                level,
+                n: self.n,
+            });
+        }
+        Ok(())
+    }
+
+    /// Dequantized value of one level: `r * level / n` (exactly `+-r` at
+    /// `level = +-n`, exactly 0 at level 0).
+    #[inline]
+    pub fn dequantize_level(&self, level: i32) -> f32 {
+        (f64::from(self.r) * f64::from(level) / f64::from(self.n)) as f32
+    }
+
+    /// Write `Q(x)` into `out` (must have the tensor's length).
+    pub fn dequantize_into(&self, out: &mut [f32]) -> Result<(), QuantError> {
+        self.check_len(out.len())?;
+        let (r, n) = (f64::from(self.r), f64::from(self.n));
+        for (o, &l) in out.iter_mut().zip(&self.levels) {
+            *o = (r * f64::from(l) / n) as f32;
+        }
+        Ok(())
+    }
+
+    /// Allocating wrapper of [`QuantizedTensor::dequantize_into`].
+    pub fn dequantize(&self) -> Vec<f32> {
+        let mut v = vec![0.0; self.len()];
+        // Length matches by construction.
+        let _ = self.dequantize_into(&mut v);
+        v
+    }
+
+    /// `acc += alpha * Q(x)`, for the consensus sum of Algorithm 2
+    /// (`eps * sum_j w_ij (Q(x_j) - Q(x_i))`).
+    pub fn add_scaled_to(&self, alpha: f32, acc: &mut [f32]) -> Result<(), QuantError> {
+        self.check_len(acc.len())?;
+        let (r, n) = (f64::from(self.r), f64::from(self.n));
+        for (a, &l) in acc.iter_mut().zip(&self.levels) {
+            *a += alpha * (r * f64::from(l) / n) as f32;
+        }
+        Ok(())
+    }
+
+    fn check_len(&self, got: usize) -> Result<(), QuantError> {
+        if got != self.len() {
+            return Err(QuantError::LengthMismatch {
+                expected: self.len(),
+                got,
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use rand::SeedableRng;
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    fn rng(seed: u64) -> Xoshiro256PlusPlus {
+        Xoshiro256PlusPlus::seed_from_u64(seed)
+    }
+
+    /// Test vector: on-level, near-level, tiny and extreme values (r = 1.3).
+    fn test_vector() -> Vec<f32> {
+        vec![
+            1.3, -1.3, 0.0, 0.65, -0.2, 0.01, -1e-6, 1.29, 0.433, -0.977, 0.5, 1e-3, -0.3, 0.7,
+            0.9, -1.1,
+        ]
+    }
+
+    /// Per-coordinate mean and (population) variance of Q(x) over `draws`.
+    fn moments(q: &Quantizer, x: &[f32], draws: usize, seed: u64) -> (Vec<f64>, Vec<f64>, f32) {
+        let mut rng = rng(seed);
+        let mut out = QuantizedTensor::default();
+        let mut deq = vec![0.0f32; x.len()];
+        let mut s1 = vec![0.0f64; x.len()];
+        let mut s2 = vec![0.0f64; x.len()];
+        let mut r = 0.0;
+        for _ in 0..draws {
+            q.quantize_into(x, &mut rng, &mut out).unwrap();
+            r = out.r;
+            out.dequantize_into(&mut deq).unwrap();
+            for i in 0..x.len() {
+                let v = f64::from(deq[i]);
+                s1[i] += v;
+                s2[i] += v * v;
+            }
+        }
+        let d = draws as f64;
+        let mean: Vec<f64> = s1.iter().map(|s| s / d).collect();
+        let var = s2
+            .iter()
+            .zip(&mean)
+            .map(|(s, m)| (s / d - m * m).max(0.0))
+            .collect();
+        (mean, var, r)
+    }
+
+    /// Exact per-coordinate variance (r/n)^2 f (1 - f) of eq. 10.
+    fn exact_var(x: f32, n: u32, r: f32) -> f64 {
+        let t = f64::from(x.abs()) * f64::from(n) / f64::from(r);
+        let f = t - t.floor();
+        (f64::from(r) / f64::from(n)).powi(2) * f * (1.0 - f)
+    }
+
+    #[test]
+    fn unbiased_within_five_sigma() {
+        let x = test_vector();
+        let draws = 20_000;
+        for (k, n) in [1u32, 2, 3, 4, 8].into_iter().enumerate() {
+            let q = Quantizer::new(n).unwrap();
+            let (mean, _, r) = moments(&q, &x, draws, 100 + k as u64);
+            assert_eq!(r, 1.3);
+            for i in 0..x.len() {
+                let sigma = exact_var(x[i], n, r).sqrt();
+                let bound = 5.0 * sigma / (draws as f64).sqrt() + 1e-6;
+                let err = (mean[i] - f64::from(x[i])).abs();
+                assert!(
+                    err <= bound,
+                    "n={n} x={} mean={} err={err} bound={bound}",
+                    x[i],
+                    mean[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn variance_bounded_and_matches_eq10() {
+        let x = test_vector();
+        let draws = 20_000;
+        for n in [1u32, 2, 4, 8] {
+            let q = Quantizer::new(n).unwrap();
+            let (_, var, r) = moments(&q, &x, draws, 7 + u64::from(n));
+            let cap = (f64::from(r) / f64::from(n)).powi(2) / 4.0;
+            for i in 0..x.len() {
+                // A two-valued sample has population variance
+                // s^2 p_hat (1 - p_hat) <= s^2/4 deterministically.
+                assert!(var[i] <= cap * (1.0 + 1e-6), "n={n} i={i}");
+                // And it matches the exact variance statistically: the sample
+                // variance s^2 p(1-p) has std <= s^2 sqrt(p(1-p)/D).
+                let s2 = (f64::from(r) / f64::from(n)).powi(2);
+                let tol = 5.0 * s2 * 0.5 / (draws as f64).sqrt() + 1e-9;
+                let ev = exact_var(x[i], n, r);
+                assert!((var[i] - ev).abs() <= tol, "n={n} i={i} {} {ev}", var[i]);
+            }
+        }
+    }
+
+    #[test]
+    fn outputs_are_on_the_grid() {
+        let x = test_vector();
+        let mut rng = rng(1);
+        for n in [1u32, 2, 3, 4, 8, 255, 256, MAX_LEVELS] {
+            let q = Quantizer::new(n).unwrap();
+            for _ in 0..200 {
+                let t = q.quantize(&x, &mut rng).unwrap();
+                t.validate().unwrap();
+                for (i, (&l, &xi)) in t.levels.iter().zip(&x).enumerate() {
+                    assert!(l.unsigned_abs() <= n);
+                    assert!(f64::from(l) * f64::from(xi) >= 0.0, "sign flip at {i}");
+                    // Only the two neighbouring levels of n|x|/r occur.
+                    let t_exact = f64::from(xi.abs()) * f64::from(n) / f64::from(t.r);
+                    let m = l.unsigned_abs() as f64;
+                    assert!(m == t_exact.floor() || m == t_exact.ceil(), "i={i}");
+                    let v = t.dequantize_level(l);
+                    let expect = f64::from(t.r) * f64::from(l) / f64::from(n);
+                    assert!((f64::from(v) - expect).abs() <= 1e-7 * f64::from(t.r));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn exact_on_levels_is_deterministic() {
+        // r = 2, n = 4: step 0.5; every value lies on a level.
+        let x = [2.0f32, -2.0, 0.0, 0.5, -0.5, 1.0, -1.5, 1.5, -0.0];
+        let q = Quantizer::new(4).unwrap();
+        for seed in 0..50 {
+            let t = q.quantize(&x, &mut rng(seed)).unwrap();
+            assert_eq!(t.r, 2.0);
+            assert_eq!(t.levels, vec![4, -4, 0, 1, -1, 2, -3, 3, 0]);
+            assert_eq!(t.dequantize(), x.to_vec());
+        }
+        // The extremes +-r are exact for any r and n.
+        let x = [0.3f32, -0.3, 0.1];
+        for n in [1u32, 3, 7] {
+            let t = Quantizer::new(n)
+                .unwrap()
+                .quantize(&x, &mut rng(9))
+                .unwrap();
+            assert_eq!(t.levels[0], n as i32);
+            assert_eq!(t.levels[1], -(n as i32));
+            assert_eq!(t.dequantize_level(t.levels[0]), 0.3);
+            assert_eq!(t.dequantize_level(t.levels[1]), -0.3);
+        }
+    }
+
+    #[test]
+    fn n1_hand_computed_probabilities() {
+        // r = 1: P(|q| = 1) = |x| (eq. 11); 0.25 -> 1/4, -0.75 -> 3/4
+        // (the reference's complement rule would give 3/4 and 1/4).
+        let x = [1.0f32, 0.25, -0.75, 0.0, 0.5];
+        let p = [1.0f64, 0.25, 0.75, 0.0, 0.5];
+        let q = Quantizer::new(1).unwrap();
+        let draws = 40_000;
+        let mut hits = [0usize; 5];
+        let mut rng = rng(11);
+        let mut t = QuantizedTensor::default();
+        for _ in 0..draws {
+            q.quantize_into(&x, &mut rng, &mut t).unwrap();
+            for i in 0..5 {
+                let l = t.levels[i];
+                let expected_sign = if x[i] < 0.0 { -1 } else { 1 };
+                assert!(l == 0 || l == expected_sign);
+                hits[i] += usize::from(l != 0);
+            }
+        }
+        for i in 0..5 {
+            let freq = hits[i] as f64 / draws as f64;
+            let sigma = (p[i] * (1.0 - p[i]) / draws as f64).sqrt();
+            assert!((freq - p[i]).abs() <= 5.0 * sigma + 1e-12, "i={i} {freq}");
+        }
+        assert_eq!(hits[0], draws);
+        assert_eq!(hits[3], 0);
+    }
+
+    #[test]
+    fn zero_tensor_gives_zeros_without_nan() {
+        let x = [0.0f32; 17];
+        let q = Quantizer::new(3).unwrap();
+        let t = q.quantize(&x, &mut rng(0)).unwrap();
+        assert_eq!(t.r, 0.0);
+        assert!(t.levels.iter().all(|&l| l == 0));
+        assert!(t.dequantize().iter().all(|&v| v == 0.0 && !v.is_nan()));
+        let e = q.quantize(&[], &mut rng(0)).unwrap();
+        assert!(e.is_empty() && e.r == 0.0);
+    }
+
+    #[test]
+    fn fixed_range_clips_and_validates() {
+        let q = Quantizer::with_range(2, RangeMode::Fixed(0.5)).unwrap();
+        let t = q.quantize(&[3.0, -0.7, 0.5, 0.25], &mut rng(0)).unwrap();
+        assert_eq!(t.r, 0.5);
+        assert_eq!(t.levels, vec![2, -2, 2, 1]);
+        assert!(Quantizer::with_range(2, RangeMode::Fixed(0.0)).is_err());
+        assert!(Quantizer::with_range(2, RangeMode::Fixed(f32::NAN)).is_err());
+        assert!(Quantizer::new(0).is_err());
+        assert!(Quantizer::new(MAX_LEVELS + 1).is_err());
+    }
+
+    #[test]
+    fn non_finite_input_is_an_error() {
+        let q = Quantizer::new(1).unwrap();
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let e = q.quantize(&[0.1, bad], &mut rng(0)).unwrap_err();
+            assert!(matches!(e, QuantError::NonFinite { index: 1, .. }));
+        }
+    }
+
+    #[test]
+    fn rng_consumption_is_one_draw_per_coordinate() {
+        use rand::Rng as _;
+        let q = Quantizer::new(2).unwrap();
+        for x in [vec![0.0f32; 10], vec![0.3; 10], test_vector()] {
+            let mut a = rng(5);
+            let mut b = rng(5);
+            q.quantize(&x, &mut a).unwrap();
+            for _ in 0..x.len() {
+                b.next_u64();
+            }
+            assert_eq!(a.next_u64(), b.next_u64());
+        }
+    }
+
+    #[test]
+    fn add_scaled_and_lengths() {
+        let q = QuantizedTensor {
+            n: 2,
+            r: 1.0,
+            levels: vec![2, -1, 0],
+        };
+        let mut acc = vec![1.0f32, 1.0, 1.0];
+        q.add_scaled_to(0.5, &mut acc).unwrap();
+        assert_eq!(acc, vec![1.5, 0.75, 1.0]);
+        assert!(q.add_scaled_to(1.0, &mut [0.0; 2]).is_err());
+        assert!(q.dequantize_into(&mut [0.0; 4]).is_err());
+        let bad = QuantizedTensor {
+            n: 2,
+            r: 1.0,
+            levels: vec![3],
+        };
+        assert!(matches!(
+            bad.validate(),
+            Err(QuantError::LevelOutOfRange { .. })
+        ));
+    }
+
+    proptest! {
+        #[test]
+        fn prop_levels_valid(
+            x in prop::collection::vec(-1e30f32..1e30f32, 0..200),
+            n in 1u32..=64,
+            seed in any::<u64>(),
+        ) {
+            let t = Quantizer::new(n).unwrap().quantize(&x, &mut rng(seed)).unwrap();
+            prop_assert!(t.validate().is_ok());
+            prop_assert_eq!(t.len(), x.len());
+            for (&l, &xi) in t.levels.iter().zip(&x) {
+                prop_assert!(f64::from(l) * f64::from(xi) >= 0.0);
+                let v = t.dequantize_level(l);
+                prop_assert!(v.is_finite());
+                // |q - x| < r/n: Q only picks the two neighbouring levels.
+                let err = (f64::from(v) - f64::from(xi)).abs();
+                prop_assert!(err <= f64::from(t.r) / f64::from(n) * (1.0 + 1e-6));
+            }
+        }
+    }
+}

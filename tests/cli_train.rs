@@ -1,0 +1,189 @@
+//! `macacc train`, `evaluate` and `simulate --policy` end to end, with
+//! their bad-input paths.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn macacc(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_macacc"))
+        .args(args)
+        .output()
+        .expect("the macacc binary runs")
+}
+
+fn ok(o: &Output) -> String {
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(o.status.success(), "failed: {err}");
+    String::from_utf8_lossy(&o.stdout).to_string()
+}
+
+fn fails(o: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "expected failure: {err}");
+    assert!(err.contains(needle), "{needle:?} not in {err:?}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+fn train(dir: &Path, alg: &str, n: &str) {
+    ok(&macacc(&[
+        "train",
+        "--algorithm",
+        alg,
+        "--vehicles",
+        n,
+        "--steps",
+        "1200",
+        "--output",
+        dir.to_str().unwrap(),
+    ]));
+}
+
+#[test]
+fn train_evaluate_simulate() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    train(&run, "fprint", "3");
+    for f in [
+        "config.toml",
+        "train.csv",
+        "model.safetensors",
+        "checkpoint.safetensors",
+    ] {
+        assert!(run.join(f).exists(), "{f}");
+    }
+    let curve = std::fs::read_to_string(run.join("train.csv")).unwrap();
+    assert!(curve.starts_with("step,episode,seed,reward,"));
+    let cfg = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    // The resolved reference settings of FPrint on catchup are recorded.
+    assert!(
+        cfg.contains("algorithm = \"fprint\"") && cfg.contains("coop_gamma = 1.0"),
+        "{cfg}"
+    );
+
+    let json = run.join("eval.json");
+    let table = ok(&macacc(&[
+        "evaluate",
+        "--run",
+        run.to_str().unwrap(),
+        "--episodes",
+        "3",
+        "--output",
+        json.to_str().unwrap(),
+    ]));
+    assert!(table.contains("fprint"));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for k in [
+        "reward",
+        "avg_headway",
+        "avg_velocity",
+        "collisions",
+        "episodes",
+    ] {
+        assert!(v["summary"].get(k).is_some(), "summary.{k}");
+    }
+    assert_eq!(v["summary"]["episodes"], 3);
+    assert_eq!(v["episodes"].as_array().unwrap().len(), 3);
+    assert_eq!(v["episodes"][0]["seed"], 2000);
+    // Unseen range: every init factor inside it.
+    ok(&macacc(&[
+        "evaluate",
+        "--run",
+        run.to_str().unwrap(),
+        "--seeds",
+        "7,8",
+        "--init-range",
+        "2.5,3.5",
+        "--output",
+        json.to_str().unwrap(),
+    ]));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for e in v["episodes"].as_array().unwrap() {
+        let a = e["init_factor"].as_f64().unwrap();
+        assert!((2.5..3.5).contains(&a), "{a}");
+    }
+
+    let csv = tmp.path().join("policy.csv");
+    ok(&macacc(&[
+        "simulate",
+        "--policy",
+        run.to_str().unwrap(),
+        "--init-factor",
+        "2",
+        "--output",
+        csv.to_str().unwrap(),
+    ]));
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert!(lines[0].ends_with(",a_1,a_2,a_3"));
+    assert!(lines[1].ends_with(",,,"), "{}", lines[1]);
+    let last: Vec<&str> = lines[2].rsplit(',').take(3).collect();
+    assert!(last.iter().all(|a| ["0", "1", "2", "3"].contains(a)));
+    assert_eq!(lines[0].split(',').count(), lines[2].split(',').count());
+}
+
+#[test]
+fn bad_runs_are_clear_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    train(&run, "ia2c", "2");
+    let r = run.to_str().unwrap();
+    fails(
+        &macacc(&[
+            "evaluate",
+            "--run",
+            tmp.path().join("nope").to_str().unwrap(),
+        ]),
+        "does not exist",
+    );
+    // Training into an existing run is refused; resuming a finished run with
+    // more steps continues it.
+    fails(
+        &macacc(&["train", "--vehicles", "2", "--steps", "1200", "--output", r]),
+        "--resume",
+    );
+    ok(&macacc(&["train", "--resume", r, "--steps", "2400"]));
+    fails(
+        &macacc(&["train", "--resume", r, "--vehicles", "3"]),
+        "only --steps",
+    );
+    // A config edited to another platoon or algorithm does not fit the model.
+    let cfg = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    std::fs::write(
+        run.join("config.toml"),
+        cfg.replace("vehicles = 2", "vehicles = 3"),
+    )
+    .unwrap();
+    fails(
+        &macacc(&["evaluate", "--run", r, "--episodes", "1"]),
+        "shape",
+    );
+    std::fs::write(
+        run.join("config.toml"),
+        cfg.replace("\"ia2c\"", "\"fprint\""),
+    )
+    .unwrap();
+    fails(
+        &macacc(&["evaluate", "--run", r, "--episodes", "1"]),
+        "algorithm",
+    );
+    std::fs::write(run.join("config.toml"), &cfg).unwrap();
+    // Corrupt files.
+    let model = std::fs::read(run.join("model.safetensors")).unwrap();
+    std::fs::write(run.join("model.safetensors"), &model[..model.len() / 2]).unwrap();
+    fails(
+        &macacc(&["evaluate", "--run", r, "--episodes", "1"]),
+        "model.safetensors",
+    );
+    std::fs::write(run.join("checkpoint.safetensors"), b"garbage").unwrap();
+    fails(
+        &macacc(&["train", "--resume", r, "--steps", "3600"]),
+        "checkpoint",
+    );
+    std::fs::remove_file(run.join("checkpoint.safetensors")).unwrap();
+    fails(
+        &macacc(&["train", "--resume", r, "--steps", "3600"]),
+        "no checkpoint",
+    );
+}
