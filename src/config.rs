@@ -36,6 +36,73 @@ pub enum ConfigError {
 pub struct Config {
     pub env: EnvConfig,
     pub train: TrainConfig,
+    pub consensus: ConsensusConfig,
+}
+
+/// The communication graph of the consensus algorithms.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GraphKind {
+    /// The platoon chain: i talks to i-1 and i+1 (the paper's).
+    Chain,
+    /// The chain closed into a ring.
+    Ring,
+    /// Everyone talks to everyone.
+    Complete,
+}
+
+/// Critic consensus of MACACC / QMACACC(n) and ConseNet (SPEC section 6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConsensusConfig {
+    /// Consensus step size eps_c of MACACC; absent = 1e-3 on catchup,
+    /// 1e-4 on slowdown (the paper's).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub eps_c: Option<f64>,
+    /// QMACACC(n): quantizer levels n; 0 sends full-precision f32.
+    pub quantize: u32,
+    /// A fixed quantizer range r (absent: each tensor's infinity norm).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fixed_range: Option<f64>,
+    /// Packing of quantized payloads on the wire.
+    pub coding: crate::comm::Coding,
+    /// Who talks to whom.
+    pub graph: GraphKind,
+    /// Link weight w_ij of every link.
+    pub weight: f64,
+}
+
+impl Default for ConsensusConfig {
+    fn default() -> Self {
+        Self {
+            eps_c: None,
+            quantize: 0,
+            fixed_range: None,
+            coding: crate::comm::Coding::default(),
+            graph: GraphKind::Chain,
+            weight: 1.0,
+        }
+    }
+}
+
+impl ConsensusConfig {
+    /// Reject out-of-range values, naming the key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if let Some(e) = self.eps_c {
+            non_negative("consensus.eps_c", e)?;
+        }
+        if self.quantize > crate::comm::quant::MAX_LEVELS {
+            return Err(range_err(
+                "consensus.quantize",
+                self.quantize,
+                "an integer in 0..=65536",
+            ));
+        }
+        if let Some(r) = self.fixed_range {
+            positive("consensus.fixed_range", r)?;
+        }
+        positive("consensus.weight", self.weight)
+    }
 }
 
 /// Environment constants of SPEC section 1 (defaults are SPEC's table).
@@ -143,7 +210,7 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
-            algorithm: Algorithm::Ia2c,
+            algorithm: Algorithm::Macacc,
             steps: 1_000_000,
             seed: 12,
             gamma: 0.99,
@@ -321,7 +388,8 @@ impl Config {
     /// Reject out-of-range values anywhere in the configuration.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.env.validate()?;
-        self.train.validate()
+        self.train.validate()?;
+        self.consensus.validate()
     }
 
     /// The algorithm's reference gamma_c and reward_norm (SPEC section 3)
@@ -408,6 +476,9 @@ mod tests {
             ("[train]\ngamma = 1.5\n", "train.gamma"),
             ("[train]\nlr = 0.0\n", "train.lr"),
             ("[train]\ncoop_gamma = -1.0\n", "train.coop_gamma"),
+            ("[consensus]\neps_c = -1.0\n", "consensus.eps_c"),
+            ("[consensus]\nweight = 0.0\n", "consensus.weight"),
+            ("[consensus]\nquantize = 70000\n", "consensus.quantize"),
         ] {
             let e = err(text);
             assert!(e.contains(key), "{text:?} -> {e}");

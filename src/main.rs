@@ -405,7 +405,7 @@ fn cmd_bench(a: &BenchArgs) -> Result<()> {
     let mut rates = Vec::with_capacity(a.repeats);
     for r in 0..a.repeats {
         let env = CaccEnv::new(&cfg.env);
-        let mut t = train::Trainer::new(cfg.clone(), env);
+        let mut t = train::Trainer::new(cfg.clone(), env)?;
         let start = Instant::now();
         while !t.finished() {
             t.advance()?;

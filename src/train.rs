@@ -14,9 +14,12 @@ use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
 use crate::algo::agent::{Agent, AgentCheckpoint, UpdateConfig};
+use crate::algo::consensus::Settings;
 use crate::algo::team::{GreedyTeam, JointInputs, greedy_episode, neighbour_actions};
 use crate::algo::{Algorithm, agent_nets};
+use crate::comm::{CommGraph, Network, Quantizer, RangeMode};
 use crate::config::Config;
+use crate::config::GraphKind;
 use crate::env::MultiAgentEnv;
 use crate::env::cacc::CaccEnv;
 use crate::env::reward::SpatialReward;
@@ -31,6 +34,7 @@ pub const CONFIG_FILE: &str = "config.toml";
 pub const CURVE_FILE: &str = "train.csv";
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 pub const MODEL_FILE: &str = "model.safetensors";
+pub const COMM_FILE: &str = "comm.json";
 const CHECKPOINT_FORMAT: &str = "macacc-checkpoint";
 const CHECKPOINT_VERSION: &str = "1";
 const CURVE_HEADER: &str = "step,episode,seed,reward,test_collided,train_reward,train_collided";
@@ -120,6 +124,91 @@ struct Learners<E> {
     rewards: Vec<f64>,
     mixed: Vec<f64>,
     values: Vec<f32>,
+    consensus: Option<Consensus>,
+}
+
+/// The critic consensus of MACACC / ConseNet: settings, the byte-level
+/// network between the agents, and the round counter.
+struct Consensus {
+    settings: Settings,
+    network: Network,
+    round: u64,
+}
+
+impl Consensus {
+    /// Every agent encodes its block; the network carries the bytes.
+    fn exchange(&mut self, agents: &mut [Agent]) -> Result<()> {
+        let (round, settings) = (self.round, self.settings);
+        agents
+            .par_iter_mut()
+            .map(|a| a.consensus_message(round, &settings).map(|_| ()))
+            .collect::<Result<Vec<()>, _>>()?;
+        self.network.clear();
+        for a in agents.iter() {
+            self.network.broadcast(a.id(), a.last_message())?;
+        }
+        self.round += 1;
+        Ok(())
+    }
+
+    /// Every agent moves its block by what it received.
+    fn absorb(&self, agent: &mut Agent) -> Result<()> {
+        let inbox = self.network.inbox(agent.id())?;
+        Ok(agent.absorb_consensus(self.settings.rule, inbox)?)
+    }
+}
+
+/// The communication graph of the configuration.
+fn comm_graph(kind: GraphKind, n: usize, w: f32) -> Result<CommGraph> {
+    let nbrs: Vec<Vec<(usize, f32)>> = (0..n)
+        .map(|i| {
+            let mut v: Vec<usize> = match kind {
+                GraphKind::Chain => [i.checked_sub(1), (i + 1 < n).then_some(i + 1)]
+                    .into_iter()
+                    .flatten()
+                    .collect(),
+                GraphKind::Ring => [(i + n - 1) % n, (i + 1) % n]
+                    .into_iter()
+                    .filter(|&j| j != i)
+                    .collect(),
+                GraphKind::Complete => (0..n).filter(|&j| j != i).collect(),
+            };
+            v.sort_unstable();
+            v.dedup();
+            v.into_iter().map(|j| (j, w)).collect()
+        })
+        .collect();
+    Ok(CommGraph::from_neighbours(nbrs)?)
+}
+
+/// The consensus stage an algorithm needs, if any.
+fn consensus_stage(cfg: &Config, n: usize) -> Result<Option<Consensus>> {
+    let c = &cfg.consensus;
+    let eps_c = c
+        .eps_c
+        .unwrap_or(crate::algo::macacc::reference_eps_c(cfg.env.scenario));
+    let Some(rule) = cfg.train.algorithm.consensus_rule(eps_c) else {
+        return Ok(None);
+    };
+    let quantizer = match c.quantize {
+        0 => None,
+        levels => {
+            let range = match c.fixed_range {
+                Some(r) => RangeMode::Fixed(r as f32),
+                None => RangeMode::InfNorm,
+            };
+            Some(Quantizer::with_range(levels, range)?)
+        }
+    };
+    Ok(Some(Consensus {
+        settings: Settings {
+            rule,
+            quantizer,
+            coding: c.coding,
+        },
+        network: Network::new(comm_graph(c.graph, n, c.weight as f32)?),
+        round: 0,
+    }))
 }
 
 /// What one training episode produced.
@@ -183,14 +272,7 @@ impl<E: MultiAgentEnv> Learners<E> {
                     self.values[i] = agent.peek_value(&self.nbr_actions[i]);
                 }
             }
-            let update = self.update;
-            let values = &self.values;
-            // Each agent updates only itself, so the order (and the thread
-            // count) cannot change the result.
-            self.agents
-                .par_iter_mut()
-                .map(|agent| agent.update(values[agent.id()], &update).map(|_| ()))
-                .collect::<Result<Vec<()>, _>>()
+            self.update_all()
                 .with_context(|| format!("training stopped at step {}", step0 + steps))?;
             if done {
                 break;
@@ -202,6 +284,50 @@ impl<E: MultiAgentEnv> Learners<E> {
             mean_reward: total / steps as f64,
             collided: self.env.collided(),
         })
+    }
+}
+
+impl<E> Learners<E> {
+    /// Every agent's A2C update of the batch, with the consensus round of
+    /// MACACC (messages of the pre-update blocks, eq. 8) or ConseNet
+    /// (messages of the post-update blocks). Each agent changes only
+    /// itself, so the order (and the thread count) cannot change the result.
+    fn update_all(&mut self) -> Result<()> {
+        let update = self.update;
+        let values = &self.values;
+        let local = |a: &mut Agent| a.update(values[a.id()], &update).map(|_| ());
+        match &mut self.consensus {
+            None => {
+                self.agents
+                    .par_iter_mut()
+                    .map(local)
+                    .collect::<Result<Vec<()>, _>>()?;
+            }
+            Some(c) if c.settings.rule.sends_before_update() => {
+                c.exchange(&mut self.agents)?;
+                let c = &*c;
+                self.agents
+                    .par_iter_mut()
+                    .map(|a| {
+                        local(a)?;
+                        c.absorb(a)
+                    })
+                    .collect::<Result<Vec<()>>>()?;
+            }
+            Some(c) => {
+                self.agents
+                    .par_iter_mut()
+                    .map(local)
+                    .collect::<Result<Vec<()>, _>>()?;
+                c.exchange(&mut self.agents)?;
+                let c = &*c;
+                self.agents
+                    .par_iter_mut()
+                    .map(|a| c.absorb(a))
+                    .collect::<Result<Vec<()>>>()?;
+            }
+        }
+        Ok(())
     }
 }
 
@@ -250,7 +376,7 @@ pub struct Trainer<E: MultiAgentEnv> {
 impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
     /// A fresh run: every agent initialised from its own seeded RNG.
     /// `cfg` must be validated and [`Config::resolved`].
-    pub fn new(cfg: Config, env: E) -> Self {
+    pub fn new(cfg: Config, env: E) -> Result<Self> {
         let algorithm = cfg.train.algorithm;
         let t = &cfg.train;
         let nets = agent_nets(algorithm, &env, t.n_fc, t.n_lstm);
@@ -296,9 +422,10 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
             rewards: vec![0.0; n],
             mixed: vec![0.0; n],
             values: vec![0.0; n],
+            consensus: consensus_stage(&cfg, n)?,
             env: env.clone(),
         };
-        Trainer {
+        Ok(Trainer {
             tester: Tester { env, team },
             learn,
             pending: None,
@@ -307,7 +434,15 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
             rows: Vec::new(),
             algorithm,
             cfg,
-        }
+        })
+    }
+
+    /// The communication accounting so far (consensus algorithms only).
+    pub fn comm_report(&self) -> Option<crate::comm::CommReport> {
+        self.learn
+            .consensus
+            .as_ref()
+            .map(|c| c.network.stats().report())
     }
 
     /// Training steps done.
@@ -536,7 +671,7 @@ pub fn train_cacc(
     };
     write_atomic(&dir.join(CONFIG_FILE), cfg.to_toml().as_bytes())?;
     let env = CaccEnv::new(&cfg.env);
-    let mut t = Trainer::new(cfg, env);
+    let mut t = Trainer::new(cfg, env)?;
     if let Some(f) = &checkpoint {
         t.restore(f).with_context(|| {
             format!("cannot resume from {}", dir.join(CHECKPOINT_FILE).display())
@@ -563,6 +698,13 @@ pub fn train_cacc(
     }
     t.flush().iter().for_each(|r| observer.episode(r, total));
     write_checkpoint(&mut t, dir)?;
+    let report = t
+        .comm_report()
+        .unwrap_or_else(|| crate::comm::CommStats::new().report());
+    write_atomic(
+        &dir.join(COMM_FILE),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
     save_model(&dir.join(MODEL_FILE), t.algorithm, &t.nets(), &t.params())?;
     Ok(t)
 }

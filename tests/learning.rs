@@ -20,7 +20,7 @@ fn ia2c_learns_the_small_catchup_platoon() {
         cfg.train.seed = seed;
         let cfg = cfg.resolved();
         let mut env = CaccEnv::new(&cfg.env);
-        let mut t = Trainer::new(cfg.clone(), CaccEnv::new(&cfg.env));
+        let mut t = Trainer::new(cfg.clone(), CaccEnv::new(&cfg.env)).unwrap();
         before.push(evaluate(&mut env, &mut t.greedy_team(), &seeds).summary);
         while !t.finished() {
             t.advance().unwrap();

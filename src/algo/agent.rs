@@ -9,8 +9,10 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use super::consensus::{ConsensusError, Port, Rule, Settings};
 use super::net::{AgentNet, Batch, RecState, Workspace};
 use super::returns::discounted_returns;
+use crate::comm::Delivery;
 use crate::nn::categorical::{argmax, sample};
 use crate::nn::{A2cCoefs, LossStats, RmsProp, RmsPropConfig, clip_grad_norm};
 
@@ -63,6 +65,8 @@ pub struct Agent {
     len: usize,
     returns: Vec<f32>,
     advantages: Vec<f32>,
+    /// Message buffers of the critic consensus (MACACC, ConseNet).
+    port: Port,
 }
 
 impl Agent {
@@ -94,9 +98,34 @@ impl Agent {
             len: 0,
             returns: vec![0.0; n_step],
             advantages: vec![0.0; n_step],
+            port: Port::new(id, net.layout(), net.critic_lstm_range()),
             params,
             net,
         }
+    }
+
+    /// This round's consensus message: the agent's critic recurrent layer,
+    /// quantized with its own RNG if the settings say so, encoded as bytes.
+    pub fn consensus_message(&mut self, round: u64, s: &Settings) -> Result<&[u8], ConsensusError> {
+        let block = self.port.block();
+        self.port
+            .encode(&self.params[block], round, s, &mut self.rng)
+    }
+
+    /// The bytes of the last [`Agent::consensus_message`].
+    pub fn last_message(&self) -> &[u8] {
+        self.port.last_message()
+    }
+
+    /// Move the agent's critic recurrent layer by the messages that arrived
+    /// (after its local update).
+    pub fn absorb_consensus<'a>(
+        &mut self,
+        rule: Rule,
+        inbox: impl Iterator<Item = Delivery<'a>>,
+    ) -> Result<(), ConsensusError> {
+        let block = self.port.block();
+        self.port.absorb(&mut self.params[block], rule, inbox)
     }
 
     /// The agent's index.

@@ -5,11 +5,16 @@
 //! the discounted returns, [`team`] the greedy joint policy. Every algorithm
 //! is that base A2C agent plus its own difference: [`ia2c`] (neighbour
 //! observations, shared trunk), [`fprint`] (neighbours' fingerprints through a
-//! second encoder).
+//! second encoder), [`macacc`] (separate critic, critic consensus over
+//! quantized messages), [`consenet`] (neighbourhood mean of the recurrent
+//! layer); [`consensus`] is the message machinery the last two share.
 
 pub mod agent;
+pub mod consenet;
+pub mod consensus;
 pub mod fprint;
 pub mod ia2c;
+pub mod macacc;
 pub mod net;
 pub mod returns;
 pub mod team;
@@ -31,25 +36,38 @@ pub enum Algorithm {
     Ia2c,
     /// IA2C plus the neighbours' fingerprints (previous action probabilities).
     Fprint,
+    /// MACACC / QMACACC(n): separate actor and critic, critic consensus over
+    /// (quantized) messages.
+    Macacc,
+    /// ConseNet: own observation only, neighbourhood mean of the recurrent layer.
+    Consensus,
 }
 
 impl Algorithm {
     /// Every algorithm, in CLI order.
-    pub const ALL: [Algorithm; 2] = [Algorithm::Ia2c, Algorithm::Fprint];
+    pub const ALL: [Algorithm; 4] = [
+        Algorithm::Macacc,
+        Algorithm::Ia2c,
+        Algorithm::Fprint,
+        Algorithm::Consensus,
+    ];
 
     /// The CLI / file name.
     pub fn name(self) -> &'static str {
         match self {
             Algorithm::Ia2c => "ia2c",
             Algorithm::Fprint => "fprint",
+            Algorithm::Macacc => "macacc",
+            Algorithm::Consensus => "consensus",
         }
     }
 
     /// What each agent observes (SPEC section 2).
     pub fn input_kind(self) -> InputKind {
         match self {
-            Algorithm::Ia2c => InputKind::WithNeighbours,
+            Algorithm::Ia2c | Algorithm::Macacc => InputKind::WithNeighbours,
             Algorithm::Fprint => InputKind::WithFingerprints,
+            Algorithm::Consensus => InputKind::Own,
         }
     }
 
@@ -60,6 +78,18 @@ impl Algorithm {
             (Algorithm::Ia2c, Scenario::Slowdown) => 0.0,
             (Algorithm::Fprint, Scenario::Catchup) => 1.0,
             (Algorithm::Fprint, Scenario::Slowdown) => 0.9,
+            (Algorithm::Macacc | Algorithm::Consensus, _) => 0.0,
+        }
+    }
+
+    /// The consensus rule of the algorithm, if it has one (SPEC section 6).
+    pub fn consensus_rule(self, eps_c: f64) -> Option<consensus::Rule> {
+        match self {
+            Algorithm::Macacc => Some(consensus::Rule::Macacc {
+                eps_c: eps_c as f32,
+            }),
+            Algorithm::Consensus => Some(consensus::Rule::Mean),
+            Algorithm::Ia2c | Algorithm::Fprint => None,
         }
     }
 
@@ -103,6 +133,8 @@ pub fn agent_net(
     let (names, n_fp) = match algorithm {
         Algorithm::Ia2c => (ia2c::layer_names(i), 0),
         Algorithm::Fprint => (fprint::layer_names(i, n_nbr > 0), n_nbr * n_a),
+        Algorithm::Macacc => (macacc::layer_names(i), 0),
+        Algorithm::Consensus => (consenet::layer_names(i), 0),
     };
     let shape = NetShape {
         n_in: input_dim(env, i, kind),

@@ -20,7 +20,7 @@ fn small(algorithm: Algorithm, vehicles: usize, steps: u64) -> Config {
 }
 
 fn trainer(cfg: &Config) -> Trainer<CaccEnv> {
-    Trainer::new(cfg.clone(), CaccEnv::new(&cfg.env))
+    Trainer::new(cfg.clone(), CaccEnv::new(&cfg.env)).unwrap()
 }
 
 fn run(t: &mut Trainer<CaccEnv>, episodes: usize) {
@@ -38,7 +38,7 @@ fn same_state(a: &Trainer<CaccEnv>, b: &Trainer<CaccEnv>) {
 
 #[test]
 fn same_seed_same_run_whatever_the_thread_count() {
-    for alg in [Algorithm::Ia2c, Algorithm::Fprint] {
+    for alg in Algorithm::ALL {
         let cfg = small(alg, 3, 10_000);
         let mut a = trainer(&cfg);
         rayon::ThreadPoolBuilder::new()
