@@ -15,6 +15,7 @@ use std::path::{Path, PathBuf};
 
 use crate::algo::agent::{Agent, AgentCheckpoint, UpdateConfig};
 use crate::algo::consensus::Settings;
+use crate::algo::net::A2cCoefs;
 use crate::algo::team::{GreedyTeam, JointInputs, greedy_episode, neighbour_actions};
 use crate::algo::{Algorithm, agent_nets};
 use crate::comm::{CommGraph, Network, Quantizer, RangeMode};
@@ -25,7 +26,7 @@ use crate::env::cacc::CaccEnv;
 use crate::env::reward::SpatialReward;
 use crate::io::write_atomic;
 use crate::model::{extract_tensors, insert_tensors, save_model};
-use crate::nn::{A2cCoefs, RmsPropConfig};
+use crate::nn::RmsPropConfig;
 use crate::simulate::push_f64;
 use crate::tensorfile::TensorFile;
 
@@ -235,7 +236,7 @@ impl<E: MultiAgentEnv> Learners<E> {
             for _ in 0..self.n_step {
                 self.inputs.observe(&self.env);
                 for (i, agent) in self.agents.iter_mut().enumerate() {
-                    self.actions[i] = agent.act(self.inputs.row(i), false);
+                    self.actions[i] = agent.act(self.inputs.row(i));
                 }
                 for (i, agent) in self.agents.iter_mut().enumerate() {
                     neighbour_actions(&self.neighbors[i], &self.actions, &mut self.nbr_actions[i]);

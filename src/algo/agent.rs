@@ -10,11 +10,12 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::consensus::{ConsensusError, Port, Rule, Settings};
+use super::net::{A2cCoefs, LossStats};
 use super::net::{AgentNet, Batch, RecState, Workspace};
 use super::returns::discounted_returns;
 use crate::comm::Delivery;
 use crate::nn::categorical::{argmax, sample};
-use crate::nn::{A2cCoefs, LossStats, RmsProp, RmsPropConfig, clip_grad_norm};
+use crate::nn::{RmsProp, RmsPropConfig, clip_grad_norm};
 
 /// Hyperparameters of one agent's update.
 #[derive(Debug, Clone, Copy)]
@@ -177,9 +178,13 @@ impl Agent {
         self.len = 0;
     }
 
-    /// Batch start: remember the recurrent state the backward pass starts from.
+    /// Batch start: the rollout records its forward pass from the current
+    /// recurrent state, and the update back-propagates through that record
+    /// (the weights do not change within a batch, so this is the re-run of
+    /// SPEC section 5 without computing it twice).
     pub fn begin_batch(&mut self) {
         self.start.copy_from(&self.state);
+        self.net.begin_batch(&self.start, &mut self.ws);
         self.len = 0;
     }
 
@@ -189,39 +194,25 @@ impl Agent {
         }
     }
 
-    /// Actor step on `input`: advances the recurrent state, and samples an
-    /// action from the categorical (or takes the argmax when `greedy`).
-    pub fn act(&mut self, input: &[f64], greedy: bool) -> usize {
+    /// Rollout actor step on `input` (recorded for the update): samples an
+    /// action from the categorical with the agent's own RNG.
+    pub fn act(&mut self, input: &[f64]) -> usize {
         self.load_input(input);
-        self.net.act(
-            &self.params,
-            &self.x,
-            &mut self.state,
-            &mut self.ws,
-            &mut self.probs,
-        );
-        self.choose(greedy)
+        self.net
+            .act_recorded(&self.params, &self.x, &mut self.ws, &mut self.probs);
+        self.sample()
     }
 
-    fn choose(&mut self, greedy: bool) -> usize {
-        if greedy {
-            argmax(&self.probs)
-        } else {
-            let u: f64 = self.rng.random();
-            sample(&self.probs, u)
-        }
+    fn sample(&mut self) -> usize {
+        let u: f64 = self.rng.random();
+        sample(&self.probs, u)
     }
 
     /// Critic value of the input of the last [`Agent::act`] given the
     /// neighbours' sampled actions.
     pub fn value(&mut self, nbr_actions: &[usize]) -> f32 {
-        self.net.value(
-            &self.params,
-            &self.x,
-            nbr_actions,
-            &mut self.state,
-            &mut self.ws,
-        )
+        self.net
+            .value_recorded(&self.params, &self.x, nbr_actions, &mut self.ws)
     }
 
     /// Store one transition of the current batch.
@@ -248,7 +239,7 @@ impl Agent {
     /// per observation: SPEC section 10, item 2).
     pub fn peek_act(&mut self, input: &[f64]) -> usize {
         self.load_input(input);
-        self.peek.copy_from(&self.state);
+        self.net.recorded_state(&self.ws, &mut self.peek);
         self.net.act(
             &self.params,
             &self.x,
@@ -256,7 +247,7 @@ impl Agent {
             &mut self.ws,
             &mut self.probs,
         );
-        self.choose(false)
+        self.sample()
     }
 
     /// Bootstrap, second half: the critic value of that observation with the
@@ -290,6 +281,8 @@ impl Agent {
             &mut self.returns[..b],
             &mut self.advantages[..b],
         );
+        // The state the next batch starts from.
+        self.net.recorded_state(&self.ws, &mut self.state);
         self.grads.fill(0.0);
         let batch = Batch {
             obs: &self.obs[..b * s.n_in],
@@ -299,7 +292,7 @@ impl Agent {
             advantages: &self.advantages[..b],
             start: &self.start,
         };
-        let stats = self.net.loss_backward(
+        let stats = self.net.backward_recorded(
             &self.params,
             &mut self.grads,
             &batch,

@@ -15,11 +15,42 @@
 use rand::Rng;
 use std::ops::Range;
 
+use crate::nn::Scalar;
 use crate::nn::categorical::{pg_entropy_grad, softmax};
 use crate::nn::linear::{Linear, relu_backward};
 use crate::nn::lstm::{LstmCell, LstmWorkspace};
 use crate::nn::params::ParamLayout;
-use crate::nn::{A2cCoefs, LossStats, Scalar};
+
+/// Loss coefficients of SPEC section 5.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct A2cCoefs {
+    /// Entropy bonus coefficient (0.05).
+    pub entropy: f64,
+    /// Value loss coefficient (0.5).
+    pub value: f64,
+}
+
+impl Default for A2cCoefs {
+    fn default() -> Self {
+        Self {
+            entropy: 0.05,
+            value: 0.5,
+        }
+    }
+}
+
+/// Components of one agent's A2C loss over a batch.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LossStats<T> {
+    /// `policy_loss - entropy_coef * entropy + value_coef * value_loss`.
+    pub loss: T,
+    /// `-mean(log pi(a_t) * A_t)`.
+    pub policy_loss: T,
+    /// `mean(H(pi_t))`.
+    pub entropy: T,
+    /// `mean((R_t - V_t)^2)`.
+    pub value_loss: T,
+}
 
 /// State-dict names of one agent's layers (SPEC section 4).
 #[derive(Debug, Clone)]
@@ -500,7 +531,18 @@ impl AgentNet {
         }
         self.critic_head
             .forward(params, &ws.critic_x[..b * ci], b, &mut ws.values[..b]);
+        Self::loss_from_cache(batch, coefs, na, ws)
+    }
 
+    /// The loss of SPEC section 5 from the cached logits and values, and
+    /// its gradients wrt them (`ws.dlogits`, `ws.dvalues`).
+    fn loss_from_cache<T: Scalar>(
+        batch: &Batch<'_, T>,
+        coefs: A2cCoefs,
+        na: usize,
+        ws: &mut Workspace<T>,
+    ) -> LossStats<T> {
+        let b = batch.actions.len();
         let inv_b = T::one() / T::from_f64(b as f64);
         let coef_ent = T::from_f64(coefs.entropy) * inv_b;
         let two_vc = T::from_f64(2.0 * coefs.value) * inv_b;
@@ -528,6 +570,110 @@ impl AgentNet {
         out
     }
 
+    // ---- Recorded rollout: the rollout's own forward pass is the training
+    // forward pass (the weights do not change within a batch), so training
+    // needs only the backward pass. Same gradients as the re-run.
+
+    /// Start recording a batch from the recurrent state `st`.
+    pub fn begin_batch<T: Scalar>(&self, st: &RecState<T>, ws: &mut Workspace<T>) {
+        self.lstm.begin(&mut ws.actor.lstm, &st.h, &st.c);
+        if let (Some((_, l)), Some(cw)) = (&self.critic_trunk, &mut ws.critic) {
+            l.begin(&mut cw.lstm, &st.h_c, &st.c_c);
+        }
+    }
+
+    /// Encode one input row into row `t` of the trunk's batch cache.
+    fn encode_row_cached<T: Scalar>(
+        e: &Encoder,
+        n_fp: usize,
+        params: &[T],
+        x: &[T],
+        t: usize,
+        tw: &mut TrunkWs<T>,
+    ) {
+        let ne = e.n_out();
+        e.forward_row(params, x, &mut tw.enc[t * ne..(t + 1) * ne]);
+        if e.fc_p.is_some() {
+            let nx = e.n_x();
+            tw.xs[t * nx..(t + 1) * nx].copy_from_slice(&x[..nx]);
+            tw.ps[t * n_fp..(t + 1) * n_fp].copy_from_slice(&x[nx..]);
+        }
+    }
+
+    /// Recorded actor step: like [`AgentNet::act`], with the trunk state
+    /// kept in (and advanced by) the workspace.
+    pub fn act_recorded<T: Scalar>(
+        &self,
+        params: &[T],
+        x: &[T],
+        ws: &mut Workspace<T>,
+        probs: &mut [T],
+    ) {
+        let (ne, na) = (self.enc.n_out(), self.shape.n_a);
+        let t = ws.actor.lstm.steps();
+        Self::encode_row_cached(&self.enc, self.shape.n_fp, params, x, t, &mut ws.actor);
+        let tw = &mut ws.actor;
+        self.lstm
+            .forward_step_cached(params, &mut tw.lstm, &tw.enc[t * ne..(t + 1) * ne]);
+        let logits = &mut ws.logits[t * na..(t + 1) * na];
+        self.actor_head
+            .forward_row(params, ws.actor.lstm.final_h(), logits);
+        softmax(logits, probs);
+    }
+
+    /// Recorded value of the input of the last [`AgentNet::act_recorded`].
+    pub fn value_recorded<T: Scalar>(
+        &self,
+        params: &[T],
+        x: &[T],
+        nbr_actions: &[usize],
+        ws: &mut Workspace<T>,
+    ) -> T {
+        let t = ws.actor.lstm.steps() - 1;
+        let ci = self.critic_head.n_in;
+        let h = match (&self.critic_trunk, &mut ws.critic) {
+            (Some((e, l)), Some(cw)) => {
+                let ne = e.n_out();
+                Self::encode_row_cached(e, 0, params, x, t, cw);
+                l.forward_step_cached(params, &mut cw.lstm, &cw.enc[t * ne..(t + 1) * ne]);
+                cw.lstm.final_h()
+            }
+            _ => ws.actor.lstm.final_h(),
+        };
+        self.critic_input(h, nbr_actions, &mut ws.critic_x[t * ci..(t + 1) * ci]);
+        let mut v = [T::zero()];
+        self.critic_head
+            .forward_row(params, &ws.critic_x[t * ci..(t + 1) * ci], &mut v);
+        ws.values[t] = v[0];
+        v[0]
+    }
+
+    /// The recurrent state after the recorded steps, into `st`.
+    pub fn recorded_state<T: Scalar>(&self, ws: &Workspace<T>, st: &mut RecState<T>) {
+        st.h.copy_from_slice(ws.actor.lstm.final_h());
+        st.c.copy_from_slice(ws.actor.lstm.final_c());
+        if let Some(cw) = &ws.critic {
+            st.h_c.copy_from_slice(cw.lstm.final_h());
+            st.c_c.copy_from_slice(cw.lstm.final_c());
+        }
+    }
+
+    /// Loss and backward of the recorded batch (`batch.start` is not used:
+    /// the recorded pass started from it).
+    pub fn backward_recorded<T: Scalar>(
+        &self,
+        params: &[T],
+        grads: &mut [T],
+        batch: &Batch<'_, T>,
+        coefs: A2cCoefs,
+        ws: &mut Workspace<T>,
+    ) -> LossStats<T> {
+        debug_assert_eq!(ws.actor.lstm.steps(), batch.actions.len());
+        let out = Self::loss_from_cache(batch, coefs, self.shape.n_a, ws);
+        self.backward_cached(params, grads, batch, ws);
+        out
+    }
+
     /// Forward, loss and backward of one batch: accumulates dLoss/dparams
     /// into `grads` (zero it first) and returns the loss components.
     pub fn loss_backward<T: Scalar>(
@@ -539,6 +685,18 @@ impl AgentNet {
         ws: &mut Workspace<T>,
     ) -> LossStats<T> {
         let out = self.forward_loss(params, batch, coefs, ws);
+        self.backward_cached(params, grads, batch, ws);
+        out
+    }
+
+    /// Backward from the cached forward pass and head gradients.
+    fn backward_cached<T: Scalar>(
+        &self,
+        params: &[T],
+        grads: &mut [T],
+        batch: &Batch<'_, T>,
+        ws: &mut Workspace<T>,
+    ) {
         let s = &self.shape;
         let b = batch.actions.len();
         let (hs, na, ci) = (s.n_lstm, s.n_a, self.critic_head.n_in);
@@ -572,7 +730,6 @@ impl AgentNet {
             b,
             &mut ws.actor,
         );
-        out
     }
 }
 

@@ -22,7 +22,7 @@ use rand::Rng;
 
 use super::kernels::{add_assign, matvec_acc, matvec_t_acc, sigmoid_slice, tanh_slice};
 use super::params::ParamLayout;
-use super::{Scalar, init};
+use super::{Scalar, init, simd};
 
 /// Descriptor of an LSTMCell inside a flat parameter vector. The four tensors
 /// are contiguous in the order `weight_ih [4H, in]`, `weight_hh [4H, H]`,
@@ -243,14 +243,10 @@ impl LstmCell {
         matvec_acc(self.w_ih(params), x, gates);
         matvec_acc(self.w_hh(params), h, gates);
         self.activate(gates);
-        let (gi, rest) = gates.split_at(hs);
-        let (gf, rest) = rest.split_at(hs);
-        let (gg, go) = rest.split_at(hs);
-        for j in 0..hs {
-            let cn = gf[j] * c[j] + gi[j] * gg[j];
-            c[j] = cn;
-            h[j] = go[j] * cn.tanh_act();
-        }
+        simd::dispatch(
+            #[inline(always)]
+            || cell_update_inplace(hs, gates, c, h),
+        );
     }
 
     /// Starts a cached sequence from the initial state `(h0, c0)`.
@@ -281,16 +277,10 @@ impl LstmCell {
         let c_prev = &c_prev[t * hs..];
         let c_next = &mut c_next[..hs];
         let tc = &mut ws.tanh_c[t * hs..(t + 1) * hs];
-        let (gi, rest) = gates.split_at(hs);
-        let (gf, rest) = rest.split_at(hs);
-        let (gg, go) = rest.split_at(hs);
-        for j in 0..hs {
-            let cn = gf[j] * c_prev[j] + gi[j] * gg[j];
-            c_next[j] = cn;
-            let t = cn.tanh_act();
-            tc[j] = t;
-            h_next[j] = go[j] * t;
-        }
+        simd::dispatch(
+            #[inline(always)]
+            || cell_update(hs, gates, c_prev, c_next, tc, h_next),
+        );
     }
 
     /// Appends one cached step with input `x` (after [`LstmCell::begin`]).
@@ -530,12 +520,72 @@ impl LstmCell {
     }
 }
 
+/// `c' = f*c + i*g`, `tanh(c')`, `h' = o*tanh(c')` from activated gates.
+#[inline(always)]
+fn cell_update<T: Scalar>(
+    hs: usize,
+    gates: &[T],
+    c_prev: &[T],
+    c_next: &mut [T],
+    tc: &mut [T],
+    h_next: &mut [T],
+) {
+    let (gi, rest) = gates.split_at(hs);
+    let (gf, rest) = rest.split_at(hs);
+    let (gg, go) = rest.split_at(hs);
+    let (c_prev, c_next, tc, h_next) = (
+        &c_prev[..hs],
+        &mut c_next[..hs],
+        &mut tc[..hs],
+        &mut h_next[..hs],
+    );
+    for j in 0..hs {
+        let cn = gf[j] * c_prev[j] + gi[j] * gg[j];
+        c_next[j] = cn;
+        let t = cn.tanh_act();
+        tc[j] = t;
+        h_next[j] = go[j] * t;
+    }
+}
+
+/// [`cell_update`] updating `(h, c)` in place (rollout).
+#[inline(always)]
+fn cell_update_inplace<T: Scalar>(hs: usize, gates: &[T], c: &mut [T], h: &mut [T]) {
+    let (gi, rest) = gates.split_at(hs);
+    let (gf, rest) = rest.split_at(hs);
+    let (gg, go) = rest.split_at(hs);
+    let (c, h) = (&mut c[..hs], &mut h[..hs]);
+    for j in 0..hs {
+        let cn = gf[j] * c[j] + gi[j] * gg[j];
+        c[j] = cn;
+        h[j] = go[j] * cn.tanh_act();
+    }
+}
+
 /// Gate backward of one step: from dL/dh' (`dh`) and dL/dc' from the future
 /// (`dc`), writes the pre-activation gate gradients `dg [4H]` and adds
 /// dL/dc (previous cell state) into `dc_prev`.
 #[allow(clippy::too_many_arguments)]
-#[inline]
+#[inline(always)]
 fn gate_backward<T: Scalar>(
+    hs: usize,
+    gates: &[T],
+    c_prev: &[T],
+    tc: &[T],
+    dh: &[T],
+    dc: &[T],
+    dg: &mut [T],
+    dc_prev: &mut [T],
+) {
+    simd::dispatch(
+        #[inline(always)]
+        || gate_backward_body(hs, gates, c_prev, tc, dh, dc, dg, dc_prev),
+    );
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn gate_backward_body<T: Scalar>(
     hs: usize,
     gates: &[T],
     c_prev: &[T],

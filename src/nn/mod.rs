@@ -15,12 +15,21 @@
 //! Conventions shared by every backward pass: gradients with respect to
 //! parameters *and* inputs are accumulated (`+=`), so the caller zeroes them
 //! once and several consumers of one tensor (e.g. actor and critic heads
-//! reading the same LSTM output) simply add into the same buffer. Shape
-//! mismatches are programming errors of this internal core: they are checked
-//! with `debug_assert!` (and by slice indexing), not reported as `Result`s.
+//! reading the same LSTM output) simply add into the same buffer. (Two
+//! documented exceptions write instead: the loss gradient of
+//! [`categorical::pg_entropy_grad`] and the workspace-owned dL/dh0, dL/dc0.)
+//! Shape mismatches are programming errors of this internal core: they are
+//! checked with `debug_assert!` (and by slice indexing), not reported as
+//! `Result`s.
+//!
+//! Speed (the rollout and training hot loop of SPEC section 5): all buffers
+//! live in caller-owned workspaces sized once, so the passes allocate nothing
+//! themselves (only `matrixmultiply` allocates its packing buffer inside each
+//! batched gemm call). Single-row passes use matrix-vector kernels; for f32
+//! they dispatch at run time to AVX2 + FMA versions (`simd`), otherwise to
+//! portable loops.
 
 pub mod categorical;
-pub mod ia2c;
 pub mod init;
 mod kernels;
 pub mod linear;
@@ -39,7 +48,6 @@ use std::iter::Sum;
 
 use num_traits::Float;
 
-pub use ia2c::{A2cCoefs, Ia2cBatch, Ia2cNet, Ia2cWorkspace, LossStats};
 pub use init::orthogonal;
 pub use linear::Linear;
 pub use lstm::{LstmCell, LstmWorkspace};
@@ -108,12 +116,14 @@ pub trait Scalar: Float + Copy + Default + Send + Sync + Debug + 'static + Sum {
         if m == 0 || n == 0 {
             return;
         }
-        assert!(c.len() >= extent(m, n, rsc, csc), "gemm: C too small");
+        assert!(fits(c.len(), m, n, rsc, csc), "gemm: C too small");
         if k > 0 {
-            assert!(a.len() >= extent(m, k, rsa, csa), "gemm: A too small");
-            assert!(b.len() >= extent(k, n, rsb, csb), "gemm: B too small");
+            assert!(fits(a.len(), m, k, rsa, csa), "gemm: A too small");
+            assert!(fits(b.len(), k, n, rsb, csb), "gemm: B too small");
         }
-        let s = |x: usize| isize::try_from(x).unwrap_or(isize::MAX);
+        // `fits` checked that the strides of every matrix that is read fit in
+        // isize (A's and B's are not read when k == 0).
+        let s = |x: usize| x as isize;
         // SAFETY: the asserts above keep every addressed element of A, B and
         // C inside its slice; `c` is a unique borrow so it cannot overlap the
         // shared borrows `a` and `b`.
@@ -184,14 +194,16 @@ pub trait Scalar: Float + Copy + Default + Send + Sync + Debug + 'static + Sum {
     }
 }
 
-/// Number of elements a `[rows, cols]` strided view spans (0 if empty).
+/// True when a non-empty `[rows, cols]` view with strides `(rs, cs)` lies
+/// inside a slice of length `len` and its offsets fit in `isize` (checked
+/// arithmetic: an overflowing extent must not pass the bounds check).
 #[inline]
-fn extent(rows: usize, cols: usize, rs: usize, cs: usize) -> usize {
-    if rows == 0 || cols == 0 {
-        0
-    } else {
-        (rows - 1) * rs + (cols - 1) * cs + 1
-    }
+fn fits(len: usize, rows: usize, cols: usize, rs: usize, cs: usize) -> bool {
+    let last = (rows - 1)
+        .checked_mul(rs)
+        .and_then(|a| (cols - 1).checked_mul(cs).and_then(|b| a.checked_add(b)));
+    let max = isize::MAX as usize;
+    matches!(last, Some(l) if l < len) && rs <= max && cs <= max
 }
 
 impl Scalar for f64 {
@@ -311,5 +323,58 @@ impl Scalar for f32 {
         } else {
             kernels::tanh_slice_portable(x);
         }
+    }
+}
+
+#[cfg(test)]
+mod gemm_tests {
+    use super::Scalar;
+
+    #[test]
+    fn gemm_strided_by_hand() {
+        // A = [[1, 2], [3, 4]] row-major, B = A^T via strides: C = A A^T.
+        let a = [1.0f64, 2.0, 3.0, 4.0];
+        let mut c = [1.0f64; 4];
+        f64::gemm(2, 2, 2, 1.0, &a, 2, 1, &a, 1, 2, 0.5, &mut c, 2, 1);
+        assert_eq!(c, [5.5, 11.5, 11.5, 25.5]);
+        let a32 = [1.0f32, 2.0, 3.0, 4.0];
+        let mut c32 = [0.0f32; 4];
+        f32::gemm(2, 2, 2, 2.0, &a32, 2, 1, &a32, 2, 1, 0.0, &mut c32, 1, 2);
+        // 2 * A A, stored column-major.
+        assert_eq!(c32, [14.0, 30.0, 20.0, 44.0]);
+        // k = 0 only scales C.
+        f64::gemm(2, 0, 2, 1.0, &[], 0, 0, &[], 0, 0, 2.0, &mut c, 2, 1);
+        assert_eq!(c, [11.0, 23.0, 23.0, 51.0]);
+    }
+
+    #[test]
+    #[should_panic(expected = "C too small")]
+    fn gemm_checks_bounds() {
+        let a = [1.0f64; 4];
+        let mut c = [0.0f64; 3];
+        f64::gemm(2, 2, 2, 1.0, &a, 2, 1, &a, 2, 1, 0.0, &mut c, 2, 1);
+    }
+
+    #[test]
+    #[should_panic(expected = "A too small")]
+    fn gemm_checks_overflowing_strides() {
+        let a = [1.0f64; 4];
+        let mut c = [0.0f64; 4];
+        f64::gemm(
+            2,
+            2,
+            2,
+            1.0,
+            &a,
+            usize::MAX / 2 + 1,
+            1,
+            &a,
+            2,
+            1,
+            0.0,
+            &mut c,
+            2,
+            1,
+        );
     }
 }

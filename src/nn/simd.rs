@@ -19,6 +19,24 @@ mod imp {
         is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
     }
 
+    /// Runs `f` inside a function compiled with AVX2 + FMA enabled when the
+    /// CPU has them, so that plain elementwise loops inlined into it are
+    /// auto-vectorised 8-wide (no FMA contraction happens: Rust does not
+    /// fuse `a * b + c`, so both paths round identically).
+    #[inline(always)]
+    pub(crate) fn dispatch<R>(f: impl FnOnce() -> R) -> R {
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if available() {
+            // SAFETY: the CPU supports AVX2 and FMA.
+            unsafe { avx2(f) }
+        } else {
+            f()
+        }
+    }
+
     /// Sum of each of the eight accumulators: lane k of the result is the
     /// horizontal sum of `a[k]`.
     #[target_feature(enable = "avx2,fma")]
@@ -52,7 +70,7 @@ mod imp {
     /// addresses are a moving base plus constant displacements.
     #[target_feature(enable = "avx2,fma")]
     fn matvec_acc_fixed<const C: usize>(w: &[f32], x: &[f32], y: &mut [f32]) {
-        const { assert!(C % 8 == 0) };
+        const { assert!(C.is_multiple_of(8)) };
         let rows = y.len();
         assert!(w.len() >= rows * C && x.len() == C);
         let xp = x.as_ptr();
@@ -85,71 +103,86 @@ mod imp {
         }
     }
 
-    /// [`matvec_acc`] for any width.
+    /// Lane mask with the first `rem` (< 8) lanes set.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn tail_mask(rem: usize) -> __m256i {
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(rem as i32), lanes)
+    }
+
+    /// [`matvec_acc`] for any width; the last partial chunk of each row is a
+    /// masked load (masked-off lanes are not accessed), so there is no
+    /// latency-bound scalar tail.
     #[target_feature(enable = "avx2,fma")]
     fn matvec_acc_any(w: &[f32], x: &[f32], y: &mut [f32]) {
         let (rows, cols) = (y.len(), x.len());
         assert!(w.len() >= rows * cols);
-        let c8 = cols / 8 * 8;
+        if cols == 0 {
+            return;
+        }
+        let (full, rem) = (cols / 8, cols % 8);
+        let mask = tail_mask(rem);
         let (wp, xp) = (w.as_ptr(), x.as_ptr());
         let mut r = 0;
         while r + 8 <= rows {
             let mut acc = [_mm256_setzero_ps(); 8];
-            // SAFETY: rows r..r+8 exist, so each row start is inside w.
-            let rp: [*const f32; 8] = std::array::from_fn(|k| unsafe { wp.add((r + k) * cols) });
-            let mut j = 0;
-            while j < c8 {
-                // SAFETY: j + 8 <= cols, so every load stays inside x and
-                // inside its row of w.
-                unsafe {
-                    let xv = _mm256_loadu_ps(xp.add(j));
-                    for (a, p) in acc.iter_mut().zip(&rp) {
-                        *a = _mm256_fmadd_ps(_mm256_loadu_ps(p.add(j)), xv, *a);
-                    }
-                }
-                j += 8;
+            let mut rp = [wp; 8];
+            for (k, p) in rp.iter_mut().enumerate() {
+                // SAFETY: row r + k < rows exists, so its start is inside w.
+                *p = unsafe { wp.add((r + k) * cols) };
             }
-            let mut sums = hsum8(&acc);
-            if c8 < cols {
-                let mut s = [0.0f32; 8];
-                for (k, sk) in s.iter_mut().enumerate() {
-                    for jj in c8..cols {
-                        *sk += w[(r + k) * cols + jj] * x[jj];
+            // SAFETY (all loads below): chunk c covers columns 8c..8c+8 <=
+            // cols of a row that exists; the tail chunk is masked to the
+            // `rem` columns that exist.
+            for c in 0..full {
+                unsafe {
+                    let xv = _mm256_loadu_ps(xp.add(8 * c));
+                    for (a, p) in acc.iter_mut().zip(&rp) {
+                        *a = _mm256_fmadd_ps(_mm256_loadu_ps(p.add(8 * c)), xv, *a);
                     }
                 }
-                // SAFETY: s has 8 elements.
-                sums = _mm256_add_ps(sums, unsafe { _mm256_loadu_ps(s.as_ptr()) });
+            }
+            if rem > 0 {
+                unsafe {
+                    let xv = _mm256_maskload_ps(xp.add(8 * full), mask);
+                    for (a, p) in acc.iter_mut().zip(&rp) {
+                        *a = _mm256_fmadd_ps(_mm256_maskload_ps(p.add(8 * full), mask), xv, *a);
+                    }
+                }
             }
             let yb = &mut y[r..r + 8];
             // SAFETY: yb has 8 elements.
             unsafe {
-                let yv = _mm256_add_ps(_mm256_loadu_ps(yb.as_ptr()), sums);
+                let yv = _mm256_add_ps(_mm256_loadu_ps(yb.as_ptr()), hsum8(&acc));
                 _mm256_storeu_ps(yb.as_mut_ptr(), yv);
             }
             r += 8;
         }
         while r < rows {
             let mut a = _mm256_setzero_ps();
-            let mut j = 0;
-            while j < c8 {
-                // SAFETY: as above for one row.
-                unsafe {
+            // SAFETY: as above, for the single existing row r.
+            unsafe {
+                let p = wp.add(r * cols);
+                for c in 0..full {
                     a = _mm256_fmadd_ps(
-                        _mm256_loadu_ps(wp.add(r * cols + j)),
-                        _mm256_loadu_ps(xp.add(j)),
+                        _mm256_loadu_ps(p.add(8 * c)),
+                        _mm256_loadu_ps(xp.add(8 * c)),
                         a,
                     );
                 }
-                j += 8;
+                if rem > 0 {
+                    a = _mm256_fmadd_ps(
+                        _mm256_maskload_ps(p.add(8 * full), mask),
+                        _mm256_maskload_ps(xp.add(8 * full), mask),
+                        a,
+                    );
+                }
             }
             let mut s = [0.0f32; 8];
             // SAFETY: s has 8 elements.
             unsafe { _mm256_storeu_ps(s.as_mut_ptr(), a) };
-            let mut t = ((s[0] + s[4]) + (s[1] + s[5])) + ((s[2] + s[6]) + (s[3] + s[7]));
-            for jj in c8..cols {
-                t += w[r * cols + jj] * x[jj];
-            }
-            y[r] += t;
+            y[r] += ((s[0] + s[4]) + (s[1] + s[5])) + ((s[2] + s[6]) + (s[3] + s[7]));
             r += 1;
         }
     }
@@ -199,50 +232,55 @@ mod imp {
         }
     }
 
-    /// [`matvec_t_acc`] for any width.
+    /// [`matvec_t_acc`] for any width, 8 rows per pass, with a masked
+    /// load/store for the last partial chunk of columns.
     #[target_feature(enable = "avx2,fma")]
     fn matvec_t_acc_any(w: &[f32], v: &[f32], y: &mut [f32]) {
         let (rows, cols) = (v.len(), y.len());
         assert!(w.len() >= rows * cols);
-        let c8 = cols / 8 * 8;
+        if cols == 0 {
+            return;
+        }
+        let (full, rem) = (cols / 8, cols % 8);
+        let mask = tail_mask(rem);
         let wp = w.as_ptr();
         let yp = y.as_mut_ptr();
         let mut r = 0;
-        while r + 8 <= rows {
-            let mut vb = [_mm256_setzero_ps(); 8];
-            for (k, b) in vb.iter_mut().enumerate() {
-                *b = _mm256_set1_ps(v[r + k]);
-            }
-            // SAFETY: rows r..r+8 exist, so each row start is inside w.
-            let rp: [*const f32; 8] = std::array::from_fn(|k| unsafe { wp.add((r + k) * cols) });
-            let mut j = 0;
-            while j < c8 {
-                // SAFETY: j + 8 <= cols keeps every access inside y and
-                // inside its row of w.
-                unsafe {
-                    let mut a = _mm256_loadu_ps(yp.add(j));
-                    for (vk, p) in vb.iter().zip(&rp) {
-                        a = _mm256_fmadd_ps(*vk, _mm256_loadu_ps(p.add(j)), a);
-                    }
-                    _mm256_storeu_ps(yp.add(j), a);
-                }
-                j += 8;
-            }
-            for jj in c8..cols {
-                let mut a = y[jj];
-                for k in 0..8 {
-                    a += v[r + k] * w[(r + k) * cols + jj];
-                }
-                y[jj] = a;
-            }
-            r += 8;
-        }
         while r < rows {
-            let vr = v[r];
-            for (yj, &wj) in y.iter_mut().zip(&w[r * cols..(r + 1) * cols]) {
-                *yj += vr * wj;
+            let n = (rows - r).min(8);
+            let mut vb = [_mm256_setzero_ps(); 8];
+            let mut rp = [wp; 8];
+            for k in 0..n {
+                vb[k] = _mm256_set1_ps(v[r + k]);
+                // SAFETY: row r + k < rows exists.
+                rp[k] = unsafe { wp.add((r + k) * cols) };
             }
-            r += 1;
+            // SAFETY (all accesses below): chunk c covers columns 8c..8c+8 <=
+            // cols of y and of the n existing rows; the tail chunk is masked
+            // to the `rem` columns that exist.
+            for c in 0..full {
+                unsafe {
+                    let mut a = _mm256_loadu_ps(yp.add(8 * c));
+                    for k in 0..n {
+                        a = _mm256_fmadd_ps(vb[k], _mm256_loadu_ps(rp[k].add(8 * c)), a);
+                    }
+                    _mm256_storeu_ps(yp.add(8 * c), a);
+                }
+            }
+            if rem > 0 {
+                unsafe {
+                    let mut a = _mm256_maskload_ps(yp.add(8 * full), mask);
+                    for k in 0..n {
+                        a = _mm256_fmadd_ps(
+                            vb[k],
+                            _mm256_maskload_ps(rp[k].add(8 * full), mask),
+                            a,
+                        );
+                    }
+                    _mm256_maskstore_ps(yp.add(8 * full), mask, a);
+                }
+            }
+            r += n;
         }
     }
 
@@ -271,6 +309,11 @@ mod imp {
 
 #[cfg(not(target_arch = "x86_64"))]
 mod imp {
+    /// Runs `f` (no SIMD variants on this architecture).
+    #[inline(always)]
+    pub(crate) fn dispatch<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
     /// No SIMD kernels on this architecture.
     #[inline(always)]
     pub(crate) fn available() -> bool {

@@ -195,3 +195,100 @@ fn names_and_shapes_are_the_reference_state_dict() {
         assert_eq!((gn.as_str(), gs), (*wn, ws));
     }
 }
+
+/// The recorded rollout (one step at a time, then backward only) gives the
+/// re-run's values, loss and gradients.
+#[test]
+fn recorded_rollout_matches_the_rerun() {
+    for (fp, sep) in [(false, false), (true, false), (false, true)] {
+        let c = case(fp, sep, 21);
+        let s = *c.net.shape();
+        let coefs = A2cCoefs::default();
+        let mut ws = c.net.workspace::<f64>(16);
+        let mut g_rerun = vec![0.0; c.params.len()];
+        let l_rerun = c
+            .net
+            .loss_backward(&c.params, &mut g_rerun, &batch(&c), coefs, &mut ws);
+        let mut wr = c.net.workspace::<f64>(16);
+        let mut probs = vec![0.0; s.n_a];
+        c.net.begin_batch(&c.start, &mut wr);
+        for t in 0..c.actions.len() {
+            let x = &c.obs[t * s.n_in..(t + 1) * s.n_in];
+            c.net.act_recorded(&c.params, x, &mut wr, &mut probs);
+            c.net
+                .value_recorded(&c.params, x, &c.nbr[t * 2..t * 2 + 2], &mut wr);
+        }
+        let mut g_rec = vec![0.0; c.params.len()];
+        let l_rec = c
+            .net
+            .backward_recorded(&c.params, &mut g_rec, &batch(&c), coefs, &mut wr);
+        assert!((l_rec.loss - l_rerun.loss).abs() < 1e-12);
+        let scale = g_rerun.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+        assert!(scale > 0.0);
+        for (a, b) in g_rec.iter().zip(&g_rerun) {
+            assert!((a - b).abs() <= 1e-11 * scale, "{a} vs {b}");
+        }
+        // The state after the batch is the re-run's final state.
+        let mut st = c.net.new_state::<f64>();
+        c.net.recorded_state(&wr, &mut st);
+        let mut st_rollout = c.start.clone();
+        let mut w1 = c.net.workspace::<f64>(1);
+        for t in 0..c.actions.len() {
+            let x = &c.obs[t * s.n_in..(t + 1) * s.n_in];
+            c.net
+                .act(&c.params, x, &mut st_rollout, &mut w1, &mut probs);
+            c.net.value(
+                &c.params,
+                x,
+                &c.nbr[t * 2..t * 2 + 2],
+                &mut st_rollout,
+                &mut w1,
+            );
+        }
+        for (a, b) in st.h.iter().chain(&st.c).chain(&st.h_c).zip(
+            st_rollout
+                .h
+                .iter()
+                .chain(&st_rollout.c)
+                .chain(&st_rollout.h_c),
+        ) {
+            assert!((a - b).abs() < 1e-12);
+        }
+    }
+}
+
+/// The f32 training path agrees with the f64 one (loss and gradients).
+#[test]
+fn f32_agrees_with_f64() {
+    let c = case(false, true, 31);
+    let coefs = A2cCoefs::default();
+    let mut ws = c.net.workspace::<f64>(16);
+    let mut g64 = vec![0.0; c.params.len()];
+    let l64 = c
+        .net
+        .loss_backward(&c.params, &mut g64, &batch(&c), coefs, &mut ws);
+    let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let (obs, ret, adv, p) = (f(&c.obs), f(&c.returns), f(&c.adv), f(&c.params));
+    let start = RecState {
+        h: f(&c.start.h),
+        c: f(&c.start.c),
+        h_c: f(&c.start.h_c),
+        c_c: f(&c.start.c_c),
+    };
+    let b32 = Batch {
+        obs: &obs,
+        actions: &c.actions,
+        nbr_actions: &c.nbr,
+        returns: &ret,
+        advantages: &adv,
+        start: &start,
+    };
+    let mut ws32 = c.net.workspace::<f32>(16);
+    let mut g32 = vec![0.0f32; p.len()];
+    let l32 = c.net.loss_backward(&p, &mut g32, &b32, coefs, &mut ws32);
+    assert!((l32.loss as f64 - l64.loss).abs() < 1e-5 * (1.0 + l64.loss.abs()));
+    let scale = g64.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+    for (a, b) in g64.iter().zip(&g32) {
+        assert!((a - *b as f64).abs() < 1e-4 * scale);
+    }
+}
