@@ -66,6 +66,9 @@ struct AlgoArgs {
     /// Seed of the run.
     #[arg(long)]
     seed: Option<u64>,
+    /// QMACACC(n): quantize the consensus messages to n levels (0: full precision).
+    #[arg(long, value_name = "N")]
+    quantize: Option<u32>,
 }
 
 #[derive(Args)]
@@ -186,6 +189,9 @@ impl AlgoArgs {
         }
         if let Some(s) = self.seed {
             cfg.train.seed = s;
+        }
+        if let Some(n) = self.quantize {
+            cfg.consensus.quantize = n;
         }
     }
 }

@@ -9,7 +9,7 @@ use crate::algo::team::GreedyTeam;
 use crate::config::Config;
 use crate::env::MultiAgentEnv;
 use crate::model::load_model;
-use crate::train::{CONFIG_FILE, CURVE_FILE, MODEL_FILE};
+use crate::train::{CONFIG_FILE, CURVE_FILE, MODEL_FILE, training_seed};
 
 /// A run directory: its configuration and where its model is.
 #[derive(Debug, Clone)]
@@ -38,16 +38,16 @@ impl RunDir {
         self.dir.join(MODEL_FILE)
     }
 
-    /// The first of `seeds` that the run also trained on, if any (training
-    /// episode k used seed `train.seed + k`).
+    /// The first of `seeds` that the run also trained on, if any.
     pub fn overlapping_training_seed(&self, seeds: &[u64]) -> Option<u64> {
         let text = std::fs::read_to_string(self.dir.join(CURVE_FILE)).ok()?;
         let episodes = text.lines().count().saturating_sub(1) as u64;
-        let lo = self.config.train.seed;
+        let seed = self.config.train.seed;
+        let first = training_seed(seed, 0);
         seeds
             .iter()
             .copied()
-            .find(|&s| s >= lo && s - lo < episodes)
+            .find(|&s| s.wrapping_sub(first) < episodes)
     }
 }
 

@@ -103,6 +103,13 @@ fn parse_curve(text: &str) -> Result<Vec<EpisodeRow>> {
         .collect()
 }
 
+/// Environment seed of training episode `k`: it increments every episode,
+/// as the reference's does, but lives above 2^63, so it can never coincide
+/// with an evaluation seed (those are below 2^63, e.g. 2000, 2010, ...).
+pub fn training_seed(run_seed: u64, k: u64) -> u64 {
+    (1 << 63) | ((run_seed << 32).wrapping_add(k) & !(1 << 63))
+}
+
 /// Seed of agent `i`'s own RNG (network init, then action sampling).
 fn agent_seed(run_seed: u64, i: usize) -> u64 {
     run_seed
@@ -235,13 +242,23 @@ impl<E: MultiAgentEnv> Learners<E> {
             let mut done = false;
             for _ in 0..self.n_step {
                 self.inputs.observe(&self.env);
-                for (i, agent) in self.agents.iter_mut().enumerate() {
-                    self.actions[i] = agent.act(self.inputs.row(i));
-                }
-                for (i, agent) in self.agents.iter_mut().enumerate() {
-                    neighbour_actions(&self.neighbors[i], &self.actions, &mut self.nbr_actions[i]);
-                    self.values[i] = agent.value(&self.nbr_actions[i]);
-                    self.inputs.set_fingerprint(i, agent.probs());
+                // Agents act in parallel: each touches only its own state.
+                let inputs = &self.inputs;
+                self.agents
+                    .par_iter_mut()
+                    .zip(self.actions.par_iter_mut())
+                    .for_each(|(agent, a)| *a = agent.act(inputs.row(agent.id())));
+                let (actions, neighbors) = (&self.actions, &self.neighbors);
+                self.agents
+                    .par_iter_mut()
+                    .zip(self.nbr_actions.par_iter_mut())
+                    .zip(self.values.par_iter_mut())
+                    .for_each(|((agent, nb), v)| {
+                        neighbour_actions(&neighbors[agent.id()], actions, nb);
+                        *v = agent.value(nb);
+                    });
+                for agent in &self.agents {
+                    self.inputs.set_fingerprint(agent.id(), agent.probs());
                 }
                 done = self.env.step(&self.actions, &mut self.rewards)?;
                 total += self.rewards.iter().sum::<f64>();
@@ -470,9 +487,7 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
     /// Train one episode while the previous episode's greedy test runs on
     /// the other core; returns that previous episode's completed row.
     pub fn advance(&mut self) -> Result<Option<EpisodeRow>> {
-        // Training episode k uses environment seed `seed + k` (the reference
-        // increments its seed every episode).
-        let seed = self.cfg.train.seed.wrapping_add(self.episode);
+        let seed = training_seed(self.cfg.train.seed, self.episode);
         let (learn, tester) = (&mut self.learn, &mut self.tester);
         let step0 = self.step;
         let (trained, row) = match self.pending.take() {

@@ -256,3 +256,158 @@ impl Port {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::comm::Network;
+    use rand::SeedableRng;
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    /// Three agents on a chain, each with a 3-parameter block.
+    fn ports() -> (ParamLayout, Vec<Port>) {
+        let mut layout = ParamLayout::new();
+        layout.add("x.weight_ih", &[2, 1]);
+        layout.add("x.bias_ih", &[1]);
+        let ports = (0..3).map(|i| Port::new(i, &layout, 0..3)).collect();
+        (layout, ports)
+    }
+
+    fn round(blocks: &mut [Vec<f32>], s: &Settings, rngs: &mut [Xoshiro256PlusPlus]) {
+        let (_, mut ports) = ports();
+        let mut net = Network::chain(3);
+        for (i, p) in ports.iter_mut().enumerate() {
+            let bytes = p.encode(&blocks[i], 7, s, &mut rngs[i]).unwrap().to_vec();
+            net.broadcast(i, &bytes).unwrap();
+        }
+        for (i, p) in ports.iter_mut().enumerate() {
+            p.absorb(&mut blocks[i], s.rule, net.inbox(i).unwrap())
+                .unwrap();
+        }
+    }
+
+    fn blocks() -> Vec<Vec<f32>> {
+        vec![
+            vec![1.0, 1.0, -1.0],
+            vec![2.0, 0.0, 0.5],
+            vec![4.0, 1.0, 1.0],
+        ]
+    }
+
+    fn rngs() -> Vec<Xoshiro256PlusPlus> {
+        (0..3).map(Xoshiro256PlusPlus::seed_from_u64).collect()
+    }
+
+    #[test]
+    fn macacc_full_precision_by_hand() {
+        let s = Settings {
+            rule: Rule::Macacc { eps_c: 0.1 },
+            quantizer: None,
+            coding: Coding::default(),
+        };
+        let mut b = blocks();
+        round(&mut b, &s, &mut rngs());
+        // x_i + 0.1 * sum_j (x_j - x_i) over chain neighbours.
+        let want = [
+            [1.0 + 0.1 * 1.0, 1.0 - 0.1, -1.0 + 0.1 * 1.5],
+            [
+                2.0 + 0.1 * (-1.0 + 2.0),
+                0.1 * (1.0 + 1.0),
+                0.5 + 0.1 * (-1.5 + 0.5),
+            ],
+            [4.0 - 0.1 * 2.0, 1.0 - 0.1, 1.0 - 0.1 * 0.5],
+        ];
+        for (got, want) in b.iter().zip(want) {
+            for (g, w) in got.iter().zip(want) {
+                assert!((g - w).abs() < 1e-6, "{got:?} vs {want:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn consenet_mean_by_hand() {
+        let s = Settings {
+            rule: Rule::Mean,
+            quantizer: None,
+            coding: Coding::default(),
+        };
+        let mut b = blocks();
+        round(&mut b, &s, &mut rngs());
+        let want = [
+            [1.5, 0.5, -0.25],
+            [7.0 / 3.0, 2.0 / 3.0, 0.5 / 3.0],
+            [3.0, 0.5, 0.75],
+        ];
+        for (got, want) in b.iter().zip(want) {
+            for (g, w) in got.iter().zip(want) {
+                assert!((g - w).abs() < 1e-6, "{got:?} vs {want:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn quantized_round_is_unbiased() {
+        // E[x + eps sum (Q(x_j) - Q(x_i))] = the full-precision round.
+        let full = Settings {
+            rule: Rule::Macacc { eps_c: 0.5 },
+            quantizer: None,
+            coding: Coding::default(),
+        };
+        let mut exact = blocks();
+        round(&mut exact, &full, &mut rngs());
+        let q = Settings {
+            quantizer: Some(Quantizer::new(1).unwrap()),
+            ..full
+        };
+        let draws = 4000;
+        let mut mean = vec![vec![0.0f64; 3]; 3];
+        let mut r = rngs();
+        for _ in 0..draws {
+            let mut b = blocks();
+            round(&mut b, &q, &mut r);
+            for (m, x) in mean.iter_mut().zip(&b) {
+                for (m, &x) in m.iter_mut().zip(x) {
+                    *m += x as f64 / draws as f64;
+                }
+            }
+        }
+        // Per coordinate at most 3 quantized terms of variance <= r^2/4 each
+        // (r <= 4), times eps: sd of the mean <= 0.5 * 2 * sqrt(3) / sqrt(draws).
+        let bound = 5.0 * 0.5 * 2.0 * 3f64.sqrt() / (draws as f64).sqrt();
+        for (m, e) in mean.iter().zip(&exact) {
+            for (m, &e) in m.iter().zip(e) {
+                assert!((m - e as f64).abs() < bound, "{m} vs {e} (bound {bound})");
+            }
+        }
+    }
+
+    #[test]
+    fn bad_messages_are_errors() {
+        let s = Settings {
+            rule: Rule::Mean,
+            quantizer: None,
+            coding: Coding::default(),
+        };
+        let (_, mut ps) = ports();
+        let mut x = vec![1.0f32; 3];
+        let good = ps[0].encode(&x, 0, &s, &mut rngs()[0]).unwrap().to_vec();
+        // Truncated bytes.
+        let e = ps[1].absorb(&mut x, s.rule, std::iter::once(d(&good[..good.len() - 1])));
+        assert!(matches!(e, Err(ConsensusError::Decode { .. })));
+        // A block of another shape.
+        let mut other = ParamLayout::new();
+        other.add("y.weight_ih", &[3]);
+        let mut p = Port::new(0, &other, 0..3);
+        let wrong = p.encode(&x, 0, &s, &mut rngs()[0]).unwrap().to_vec();
+        let e = ps[1].absorb(&mut x, s.rule, std::iter::once(d(&wrong)));
+        assert!(matches!(e, Err(ConsensusError::Mismatch { .. })));
+    }
+
+    fn d(bytes: &[u8]) -> Delivery<'_> {
+        Delivery {
+            from: 0,
+            weight: 1.0,
+            bytes,
+        }
+    }
+}

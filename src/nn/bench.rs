@@ -184,3 +184,30 @@ fn bench_kernels() {
         g3 / 1e3
     );
 }
+
+#[test]
+#[ignore = "benchmark; run explicitly with --ignored --nocapture in release mode"]
+fn bench_lstm_step_many_agents() {
+    // The trainer steps 8 agents' cells (and 8 test copies) round-robin: the
+    // weights no longer stay in L1/L2 between uses.
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(6);
+    for agents in [1usize, 8, 16] {
+        let mut layout = ParamLayout::new();
+        let cell = LstmCell::new(&mut layout, "lstm", 64, 64);
+        let ps: Vec<Vec<f32>> = (0..agents)
+            .map(|_| {
+                let mut p = layout.zeros::<f32>();
+                cell.init(&mut p, &mut rng);
+                p
+            })
+            .collect();
+        let x: Vec<f32> = (0..64).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let (mut h, mut c, mut gates) = (vec![0.0f32; 64], vec![0.0f32; 64], vec![0.0f32; 256]);
+        let t = median_ns(9, 20_000, || {
+            for p in &ps {
+                cell.step(black_box(p), black_box(&x), &mut h, &mut c, &mut gates);
+            }
+        }) / agents as f64;
+        eprintln!("  LSTM step 64->64, {agents} agents round-robin: {t:.0} ns per step");
+    }
+}
