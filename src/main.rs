@@ -241,6 +241,7 @@ impl Progress {
 impl Observer for Progress {
     fn episode(&mut self, row: &EpisodeRow, total: u64) {
         if let Some(b) = &self.bar {
+            b.set_length(total);
             b.set_position(row.step.min(total));
             b.set_message(format!("test reward {:.2}", row.reward));
         } else if row.step >= self.next_log || row.step >= total {

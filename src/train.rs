@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 use crate::algo::agent::{Agent, AgentCheckpoint, UpdateConfig};
 use crate::algo::consensus::Settings;
 use crate::algo::net::A2cCoefs;
+use crate::algo::net::AgentNet;
 use crate::algo::team::{GreedyTeam, JointInputs, greedy_episode, neighbour_actions};
 use crate::algo::{Algorithm, agent_nets};
 use crate::comm::{CommGraph, Network, Quantizer, RangeMode};
@@ -133,6 +134,8 @@ struct Learners<E> {
     mixed: Vec<f64>,
     values: Vec<f32>,
     consensus: Option<Consensus>,
+    /// Whether the agents have a separate critic trunk (MACACC).
+    separate_critic: bool,
 }
 
 /// The critic consensus of MACACC / ConseNet: settings, the byte-level
@@ -243,20 +246,32 @@ impl<E: MultiAgentEnv> Learners<E> {
             for _ in 0..self.n_step {
                 self.inputs.observe(&self.env);
                 // Agents act in parallel: each touches only its own state.
+                // Agents act in parallel: each touches only its own state.
                 let inputs = &self.inputs;
                 self.agents
                     .par_iter_mut()
                     .zip(self.actions.par_iter_mut())
                     .for_each(|(agent, a)| *a = agent.act(inputs.row(agent.id())));
                 let (actions, neighbors) = (&self.actions, &self.neighbors);
-                self.agents
-                    .par_iter_mut()
-                    .zip(self.nbr_actions.par_iter_mut())
-                    .zip(self.values.par_iter_mut())
-                    .for_each(|((agent, nb), v)| {
-                        neighbour_actions(&neighbors[agent.id()], actions, nb);
-                        *v = agent.value(nb);
-                    });
+                let value = |(agent, nb, v): (&mut Agent, &mut Vec<usize>, &mut f32)| {
+                    neighbour_actions(&neighbors[agent.id()], actions, nb);
+                    *v = agent.value(nb);
+                };
+                // A separate critic steps its own LSTM (worth a parallel
+                // phase); a shared trunk's value is only the head.
+                if self.separate_critic {
+                    self.agents
+                        .par_iter_mut()
+                        .zip(self.nbr_actions.par_iter_mut())
+                        .zip(self.values.par_iter_mut())
+                        .for_each(|((a, nb), v)| value((a, nb, v)));
+                } else {
+                    self.agents
+                        .iter_mut()
+                        .zip(self.nbr_actions.iter_mut())
+                        .zip(self.values.iter_mut())
+                        .for_each(|((a, nb), v)| value((a, nb, v)));
+                }
                 for agent in &self.agents {
                     self.inputs.set_fingerprint(agent.id(), agent.probs());
                 }
@@ -411,7 +426,7 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
             .collect();
         let params = agents.iter().map(|a| a.params().to_vec()).collect();
         let kind = algorithm.input_kind();
-        let team = GreedyTeam::new(&env, kind, nets, params);
+        let team = GreedyTeam::new(&env, kind, nets.clone(), params);
         let n = env.n_agents();
         let neighbors: Vec<Vec<usize>> = (0..n).map(|i| env.neighbors(i).to_vec()).collect();
         let mixer = SpatialReward::new(
@@ -441,6 +456,7 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
             mixed: vec![0.0; n],
             values: vec![0.0; n],
             consensus: consensus_stage(&cfg, n)?,
+            separate_critic: nets.iter().any(AgentNet::has_separate_critic),
             env: env.clone(),
         };
         Ok(Trainer {
@@ -544,7 +560,7 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
     }
 
     /// Every agent's network.
-    pub fn nets(&self) -> Vec<crate::algo::net::AgentNet> {
+    pub fn nets(&self) -> Vec<AgentNet> {
         self.learn.agents.iter().map(|a| a.net().clone()).collect()
     }
 

@@ -244,6 +244,12 @@ impl AgentNet {
         &self.layout
     }
 
+    /// Whether the critic has its own trunk (MACACC) rather than sharing
+    /// the actor's.
+    pub fn has_separate_critic(&self) -> bool {
+        self.critic_trunk.is_some()
+    }
+
     /// Sizes.
     pub fn shape(&self) -> &NetShape {
         &self.shape
