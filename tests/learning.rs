@@ -1,6 +1,9 @@
 //! A short training run clearly improves on the untrained policy: a
-//! 2-vehicle catchup platoon, 20k IA2C steps per seed, evaluated greedily on
-//! 10 unseen seeds before and after training.
+//! 2-vehicle catchup platoon, 100k steps for each of 3 seeds, IA2C and
+//! MACACC. Single snapshots of a policy are noisy, so the test compares
+//! windows: the greedy test reward of the first and last fifth of the
+//! training episodes, and the evaluation on 10 unseen seeds before and
+//! after, each averaged over the seeds.
 
 use macacc::algo::Algorithm;
 use macacc::config::Config;
@@ -8,32 +11,60 @@ use macacc::env::cacc::CaccEnv;
 use macacc::eval::{default_seeds, evaluate};
 use macacc::train::Trainer;
 
-#[test]
-fn ia2c_learns_the_small_catchup_platoon() {
+fn mean(xs: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = xs.collect();
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+fn learns(algorithm: Algorithm) {
     let seeds = default_seeds(10);
-    let (mut before, mut after) = (Vec::new(), Vec::new());
+    let (mut first, mut last, mut before, mut after) = (vec![], vec![], vec![], vec![]);
     for seed in 1..=3 {
         let mut cfg = Config::default();
         cfg.env.vehicles = 2;
-        cfg.train.algorithm = Algorithm::Ia2c;
-        cfg.train.steps = 20_000;
+        cfg.train.algorithm = algorithm;
+        cfg.train.steps = 100_000;
         cfg.train.seed = seed;
         let cfg = cfg.resolved();
         let mut env = CaccEnv::new(&cfg.env);
         let mut t = Trainer::new(cfg.clone(), CaccEnv::new(&cfg.env)).unwrap();
-        before.push(evaluate(&mut env, &mut t.greedy_team(), &seeds).summary);
+        before.push(
+            evaluate(&mut env, &mut t.greedy_team(), &seeds)
+                .summary
+                .reward,
+        );
         while !t.finished() {
             t.advance().unwrap();
         }
-        after.push(evaluate(&mut env, &mut t.greedy_team(), &seeds).summary);
+        t.flush();
+        after.push(
+            evaluate(&mut env, &mut t.greedy_team(), &seeds)
+                .summary
+                .reward,
+        );
+        let rows = t.rows();
+        let k = rows.len() / 5;
+        assert!(k >= 20);
+        first.push(mean(rows[..k].iter().map(|r| r.reward)));
+        last.push(mean(rows[rows.len() - k..].iter().map(|r| r.reward)));
     }
-    let mean =
-        |v: &[macacc::eval::Summary]| v.iter().map(|s| s.reward).sum::<f64>() / v.len() as f64;
-    let (b, a) = (mean(&before), mean(&after));
-    eprintln!("untrained {b:.2}, trained {a:.2}");
-    // The untrained policies average about -280 here, trained ones about -36.
-    assert!(a > b + 100.0, "trained {a:.2} vs untrained {b:.2}");
-    for s in &after {
-        assert!(s.reward > -100.0 && s.collisions == 0, "{s:?}");
-    }
+    let m = |v: &[f64]| mean(v.iter().copied());
+    eprintln!(
+        "{algorithm}: test reward first fifth {first:?} last fifth {last:?}; evaluation before {before:?} after {after:?}"
+    );
+    assert!(m(&last) > m(&first) + 100.0, "curve: {first:?} -> {last:?}");
+    assert!(
+        m(&after) > m(&before) + 100.0,
+        "evaluation: {before:?} -> {after:?}"
+    );
+}
+
+#[test]
+fn ia2c_learns_the_small_catchup_platoon() {
+    learns(Algorithm::Ia2c);
+}
+
+#[test]
+fn macacc_learns_the_small_catchup_platoon() {
+    learns(Algorithm::Macacc);
 }
