@@ -19,7 +19,7 @@ use crate::algo::net::A2cCoefs;
 use crate::algo::net::AgentNet;
 use crate::algo::team::{GreedyTeam, JointInputs, greedy_episode, neighbour_actions};
 use crate::algo::{Algorithm, agent_nets};
-use crate::comm::{CommGraph, Network, Quantizer, RangeMode};
+use crate::comm::{CommGraph, CommReport, Network, Quantizer, RangeMode};
 use crate::config::Config;
 use crate::config::GraphKind;
 use crate::env::MultiAgentEnv;
@@ -404,6 +404,34 @@ pub struct Trainer<E: MultiAgentEnv> {
     step: u64,
     episode: u64,
     rows: Vec<EpisodeRow>,
+    /// Communication counted before the checkpoint this run resumed from.
+    comm_base: Option<CommReport>,
+}
+
+/// The sum of two accounting reports of the same graph.
+fn merge_reports(a: &CommReport, b: &CommReport) -> CommReport {
+    let mut out = a.clone();
+    for (x, y) in out.per_agent.iter_mut().zip(&b.per_agent) {
+        x.messages_sent += y.messages_sent;
+        x.bytes_sent += y.bytes_sent;
+        x.parameters_sent += y.parameters_sent;
+        x.messages_received += y.messages_received;
+        x.bytes_received += y.bytes_received;
+    }
+    for (x, y) in out.per_link.iter_mut().zip(&b.per_link) {
+        x.messages += y.messages;
+        x.bytes += y.bytes;
+        x.parameters += y.parameters;
+    }
+    out.total_bits += b.total_bits;
+    out.total_bytes += b.total_bytes;
+    out.parameters_sent += b.parameters_sent;
+    out.full_precision_bits += b.full_precision_bits;
+    out.messages += b.messages;
+    let ratio = |n: u64, d: u64| if d == 0 { 0.0 } else { n as f64 / d as f64 };
+    out.bits_per_parameter = ratio(out.total_bits, out.parameters_sent);
+    out.fraction_of_full_precision = ratio(out.total_bits, out.full_precision_bits);
+    out
 }
 
 impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
@@ -466,17 +494,19 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
             step: 0,
             episode: 0,
             rows: Vec::new(),
+            comm_base: None,
             algorithm,
             cfg,
         })
     }
 
     /// The communication accounting so far (consensus algorithms only).
-    pub fn comm_report(&self) -> Option<crate::comm::CommReport> {
-        self.learn
-            .consensus
-            .as_ref()
-            .map(|c| c.network.stats().report())
+    pub fn comm_report(&self) -> Option<CommReport> {
+        let now = self.learn.consensus.as_ref()?.network.stats().report();
+        Some(match &self.comm_base {
+            Some(base) => merge_reports(base, &now),
+            None => now,
+        })
     }
 
     /// Training steps done.
@@ -584,6 +614,10 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
         m.insert("agents".into(), serde_json::to_string(&extra)?);
         m.insert("config".into(), self.cfg.to_toml());
         m.insert("curve".into(), curve_csv(&self.rows));
+        if let (Some(r), Some(c)) = (self.comm_report(), &self.learn.consensus) {
+            m.insert("comm".into(), serde_json::to_string(&r)?);
+            m.insert("round".into(), c.round.to_string());
+        }
         Ok(f)
     }
 
@@ -636,6 +670,14 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
         }
         self.pending = None;
         self.tester.sync(&self.learn.agents);
+        if let Some(c) = &mut self.learn.consensus {
+            let text = f.meta("comm")?;
+            self.comm_base =
+                Some(serde_json::from_str(text).context("corrupt `comm` in the checkpoint")?);
+            c.network.reset_stats();
+            // Rounds continue where they were (messages carry the round).
+            c.round = f.meta("round")?.parse().map_err(|_| bad("round"))?;
+        }
         Ok(())
     }
 }

@@ -99,7 +99,10 @@ fn restore_rejects_another_algorithm_or_platoon() {
 #[test]
 fn run_directory_resume_matches_an_uninterrupted_run() {
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = small(Algorithm::Ia2c, 2, 2400);
+    // QMACACC(1): consensus rounds, quantizer draws and their accounting
+    // must all continue where they were.
+    let mut cfg = small(Algorithm::Macacc, 2, 2400);
+    cfg.consensus.quantize = 1;
     cfg.train.checkpoint_every = 1200;
     let whole = RunOptions {
         dir: dir.path().join("whole"),
@@ -124,13 +127,19 @@ fn run_directory_resume_matches_an_uninterrupted_run() {
         ..part.clone()
     };
     train_cacc(None, &resume, &mut ()).unwrap();
-    for f in [MODEL_FILE, CURVE_FILE] {
+    for f in [MODEL_FILE, CURVE_FILE, COMM_FILE] {
         let a = std::fs::read(whole.dir.join(f)).unwrap();
         let b = std::fs::read(part.dir.join(f)).unwrap();
         assert!(a == b, "{f} differs after resume");
     }
     let curve = std::fs::read_to_string(whole.dir.join(CURVE_FILE)).unwrap();
     assert_eq!(curve.lines().count(), 5);
+    let comm: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(whole.dir.join(COMM_FILE)).unwrap()).unwrap();
+    // 2 agents on a chain, one message each way per 60-step batch.
+    assert_eq!(comm["messages"], 2 * 2400 / 60);
+    let bpp = comm["bits_per_parameter"].as_f64().unwrap();
+    assert!(bpp > 0.0 && bpp < 1.6, "{bpp}");
     assert!(curve.starts_with(CURVE_HEADER));
 }
 
