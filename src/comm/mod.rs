@@ -5,7 +5,10 @@
 //!   paper's probabilities, not the reference code's complement; SPEC
 //!   section 10 item 1).
 //! - [`wire`]: versioned binary message format; quantized levels are
-//!   entropy-coded (adaptive binary range coder) or fixed-width packed.
+//!   run-length Golomb-Rice coded (the default: ~0.94 bits/parameter at
+//!   n = 1, well under a nanosecond per parameter), entropy-coded
+//!   (adaptive binary range coder: smallest, but ~10x slower) or
+//!   fixed-width packed.
 //! - [`link`]: communication graph, a byte-only [`link::Network`] between
 //!   agents, and [`link::CommStats`] accounting counted from encoded bytes.
 //!
@@ -15,6 +18,7 @@
 pub mod link;
 pub mod quant;
 mod rc;
+mod runs;
 pub mod wire;
 
 #[cfg(test)]

@@ -195,13 +195,17 @@ impl QuantizedTensor {
 
     /// Check `n in 1..=MAX_LEVELS`, `r` finite and >= 0, levels in `-n..=n`.
     pub fn validate(&self) -> Result<(), QuantError> {
-        if self.n == 0 || self.n > MAX_LEVELS {
-            return Err(QuantError::BadLevels(self.n));
-        }
-        if !(self.r >= 0.0 && self.r.is_finite()) {
-            return Err(QuantError::BadRange(self.r));
-        }
+        self.validate_params()?;
         let n = self.n as i32;
+        // A branch-free scan first (vectorises); locate only on failure.
+        // `l + n` maps -n..=n to 0..=2n and everything else above 2n.
+        let span = 2 * self.n;
+        let bad = self.levels.iter().fold(0u32, |acc, &l| {
+            acc | u32::from(l.wrapping_add(n) as u32 > span)
+        });
+        if bad == 0 {
+            return Ok(());
+        }
         if let Some((index, &level)) = self
             .levels
             .iter()
@@ -213,6 +217,17 @@ impl QuantizedTensor {
                 level,
                 n: self.n,
             });
+        }
+        Ok(())
+    }
+
+    /// Check `n in 1..=MAX_LEVELS` and `r` finite and >= 0 (not the levels).
+    pub fn validate_params(&self) -> Result<(), QuantError> {
+        if self.n == 0 || self.n > MAX_LEVELS {
+            return Err(QuantError::BadLevels(self.n));
+        }
+        if !(self.r >= 0.0 && self.r.is_finite()) {
+            return Err(QuantError::BadRange(self.r));
         }
         Ok(())
     }

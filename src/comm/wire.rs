@@ -21,20 +21,42 @@
 //!         then magnitude-1 (bit tree of ceil(log2 n) bits for n <= 256;
 //!         else magnitude class floor(log2 mag) by a 5-bit tree and the
 //!         mantissa as raw bits)
+//! kind 3  (quantized, run-length Rice coded): n:varint r:f32 L:u8
+//!         (code:u8 events:varint)*L [rem_k:u8, iff L < n]
+//!         len:varint data[len]
+//!         L = number of binary layers, 1..=min(n, 4); per layer j,
+//!         code = k << 1 | zeros (Rice parameter k <= 31; zeros: the
+//!         events are the false flags) and its number of events; rem_k =
+//!         Rice parameter of the remainder; numel <= u32::MAX
+//!         data = the bit sections of [`super::runs`] (signs, per layer the
+//!         gaps' fields then their unary quotients, the remainder),
+//!         LSB-first, zero-padded to a byte
 //! ```
 //!
 //! The level-to-value mapping is [`QuantizedTensor`]'s (`r * level / n`).
-//! [`Coding::Entropy`] falls back to kind 1 for a tensor whenever that is
-//! not larger, so it never costs more than fixed width.
+//! [`Coding::RunLength`] (kind 3, the default) and [`Coding::Entropy`]
+//! (kind 2) fall back to kind 1 for a tensor whenever that is not larger,
+//! so they never cost more than fixed width.
+//!
+//! Kind 3 came without a version bump: messages of kinds 0-2 keep their
+//! exact layout, and a decoder that predates kind 3 rejects it as
+//! [`WireError::UnknownKind`].
 //!
 //! Decoding validates every declared length against the remaining input and
 //! against [`DecodeLimits`] before allocating: allocation is bounded by the
 //! limits and by a constant times the input length (an entropy-coded
 //! payload can declare at most `MAX_DECISIONS_PER_BYTE` levels per coded
-//! byte, a bound every stream our encoder writes satisfies).
+//! byte, a bound every stream our encoder writes satisfies; a run-length
+//! tensor at most `MAX_RUN_LEVELS_PER_BYTE` = 4096 levels per byte of its
+//! record, shape through data, and at least one bit per declared sign,
+//! field bit and unary terminator; the encoder writes kind 2 or 1 for a
+//! tensor too sparse for that bound).
 
 use super::quant::{MAX_LEVELS, QuantError, QuantizedTensor};
 use super::rc::{BitModel, MAX_DECISIONS_PER_BYTE, RangeDecoder, RangeEncoder};
+use super::runs::{
+    Layer, MAX_RICE_K, MAX_RUN_LAYERS, MAX_RUN_LEVELS_PER_BYTE, Plan, RunDecoder, RunEncoder, Sizes,
+};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -52,6 +74,7 @@ pub const MAX_ELEMENTS: usize = 1 << 24;
 const KIND_F32: u8 = 0;
 const KIND_FIXED: u8 = 1;
 const KIND_RANGE: u8 = 2;
+const KIND_RUNS: u8 = 3;
 /// Magnitudes up to this many levels are coded with a full bit tree.
 const TREE_MAX_BITS: u32 = 8;
 /// Bits of the magnitude-class tree (classes 0..=16 occur).
@@ -61,9 +84,13 @@ const CLASS_BITS: u32 = 5;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Coding {
-    /// Adaptive range coding of the levels (default), or fixed width when
-    /// that is not larger.
+    /// Layered zero-run-length Golomb-Rice coding (kind 3, the default):
+    /// within a few percent of the level entropy at a small fraction of the
+    /// range coder's time. Fixed width when that is not larger.
     #[default]
+    RunLength,
+    /// Adaptive range coding of the levels (kind 2): the smallest, but
+    /// slow. Fixed width when that is not larger.
     Entropy,
     /// Plain `ceil(log2(2n+1))` bits per level (for comparison).
     FixedWidth,
@@ -307,6 +334,7 @@ fn encode_body(msg: &Message, coding: Coding, out: &mut Vec<u8>) -> Result<(), W
     }
     out.extend_from_slice(&MAGIC);
     out.push(VERSION);
+    let mut runs = RunEncoder::default();
     put_varint(out, u64::from(msg.sender));
     put_varint(out, msg.round);
     put_varint(out, msg.tensors.len() as u64);
@@ -336,6 +364,7 @@ fn encode_body(msg: &Message, coding: Coding, out: &mut Vec<u8>) -> Result<(), W
                 limit: MAX_ELEMENTS as u64,
             });
         }
+        let record_start = out.len();
         put_varint(out, t.shape.len() as u64);
         for &d in &t.shape {
             put_varint(out, u64::from(d));
@@ -349,11 +378,27 @@ fn encode_body(msg: &Message, coding: Coding, out: &mut Vec<u8>) -> Result<(), W
                 }
             }
             Payload::Quantized(q) => {
-                q.validate()
-                    .map_err(|source| WireError::InvalidTensor { tensor: ti, source })?;
+                let invalid = |source| WireError::InvalidTensor { tensor: ti, source };
                 match coding {
-                    Coding::FixedWidth => write_fixed(q, out),
-                    Coding::Entropy => write_entropy_or_fixed(q, out),
+                    Coding::FixedWidth => {
+                        q.validate().map_err(invalid)?;
+                        write_fixed(q, out);
+                    }
+                    Coding::Entropy => {
+                        q.validate().map_err(invalid)?;
+                        write_entropy_or_fixed(q, out);
+                    }
+                    Coding::RunLength => {
+                        // The run-length encoder checks the levels itself,
+                        // in its first pass; `validate` then names the
+                        // offending level (the two checks agree, but the
+                        // range coder would be correct either way).
+                        q.validate_params().map_err(invalid)?;
+                        if !write_runs_or_fallback(q, record_start, &mut runs, out) {
+                            q.validate().map_err(invalid)?;
+                            write_entropy_or_fixed(q, out);
+                        }
+                    }
                 }
             }
         }
@@ -404,6 +449,53 @@ fn write_entropy_or_fixed(q: &QuantizedTensor, out: &mut Vec<u8>) {
     } else {
         out[len_pos..data_start].copy_from_slice(&(coded as u32).to_le_bytes());
     }
+}
+
+fn varint_len(v: u64) -> u64 {
+    u64::from((64 - (v | 1).leading_zeros()).div_ceil(7))
+}
+
+/// Bytes of a fixed-width payload record (kind byte through data).
+fn fixed_record_len(q: &QuantizedTensor) -> u64 {
+    1 + varint_len(u64::from(q.n)) + 4 + fixed_len(q.levels.len(), fixed_width_bits(q.n))
+}
+
+/// Kind 3, or kind 1 when that is not larger; a tensor too sparse for the
+/// run-length density bound goes to [`write_entropy_or_fixed`]. `q` must
+/// pass [`QuantizedTensor::validate_params`]; returns false (writing
+/// nothing) if a level lies outside `-n..=n`.
+fn write_runs_or_fallback(
+    q: &QuantizedTensor,
+    record_start: usize,
+    enc: &mut RunEncoder,
+    out: &mut Vec<u8>,
+) -> bool {
+    let start = out.len();
+    let Some(plan) = enc.encode(&q.levels, q.n) else {
+        return false;
+    };
+    write_quant_head(KIND_RUNS, q, out);
+    out.push(plan.layers as u8);
+    for l in &plan.layer[..plan.layers] {
+        out.push(((l.k << 1) | u32::from(l.zeros)) as u8);
+        put_varint(out, l.events);
+    }
+    if plan.has_remainder(q.n) {
+        out.push(plan.rem_k as u8);
+    }
+    let len = enc.out.bits().div_ceil(8);
+    put_varint(out, len);
+    let record = (out.len() - record_start) as u64 + len;
+    if q.levels.len() as u64 > MAX_RUN_LEVELS_PER_BYTE * record {
+        out.truncate(start);
+        write_entropy_or_fixed(q, out);
+    } else if (out.len() - start) as u64 + len >= fixed_record_len(q) {
+        out.truncate(start);
+        write_fixed(q, out);
+    } else {
+        enc.out.write_bytes(out);
+    }
+    true
 }
 
 /// How magnitudes (given nonzero) are binarised for the range coder.
@@ -607,8 +699,23 @@ struct TensorHead<'a> {
 
 enum Body<'a> {
     F32(&'a [u8]),
-    Fixed { n: u32, r: f32, data: &'a [u8] },
-    Range { n: u32, r: f32, data: &'a [u8] },
+    Fixed {
+        n: u32,
+        r: f32,
+        data: &'a [u8],
+    },
+    Range {
+        n: u32,
+        r: f32,
+        data: &'a [u8],
+    },
+    Runs {
+        n: u32,
+        r: f32,
+        plan: Plan,
+        sizes: Sizes,
+        data: &'a [u8],
+    },
 }
 
 struct Parser<'a> {
@@ -682,7 +789,59 @@ impl<'a> Parser<'a> {
         Ok((n as u32, r))
     }
 
+    /// The kind-3 header after `n` and `r`, and the payload; `start` is the
+    /// offset of the tensor record.
+    fn runs_head(
+        &mut self,
+        tensor: usize,
+        n: u32,
+        numel: usize,
+        start: usize,
+    ) -> Result<(Plan, Sizes, &'a [u8]), WireError> {
+        let corrupt = WireError::CorruptPayload { tensor };
+        let layers = usize::from(self.rd.u8()?);
+        if layers == 0 || layers > MAX_RUN_LAYERS.min(n as usize) {
+            return Err(corrupt);
+        }
+        let mut plan = Plan {
+            layers,
+            ..Plan::default()
+        };
+        for l in &mut plan.layer[..layers] {
+            let code = self.rd.u8()?;
+            let k = u32::from(code >> 1);
+            if k > MAX_RICE_K {
+                return Err(corrupt);
+            }
+            *l = Layer {
+                k,
+                zeros: code & 1 == 1,
+                events: self.rd.varint()?,
+            };
+        }
+        if plan.has_remainder(n) {
+            plan.rem_k = u32::from(self.rd.u8()?);
+            if plan.rem_k > MAX_RICE_K {
+                return Err(corrupt);
+            }
+        }
+        let len = self.rd.varint()?;
+        let data = self.rd.take(len)?;
+        let record = (self.rd.pos - start) as u64;
+        if numel as u64 > MAX_RUN_LEVELS_PER_BYTE.saturating_mul(record)
+            || numel as u64 > u64::from(u32::MAX)
+        {
+            return Err(corrupt);
+        }
+        let sizes = plan.sizes(numel as u64).ok_or(corrupt.clone())?;
+        if plan.min_bits(&sizes, n) > 8 * len {
+            return Err(corrupt);
+        }
+        Ok((plan, sizes, data))
+    }
+
     fn tensor(&mut self, tensor: usize) -> Result<TensorHead<'a>, WireError> {
+        let start = self.rd.pos;
         let ndims =
             self.rd
                 .varint_max("tensor dimensions", self.limits.max_dims as u64)? as usize;
@@ -717,6 +876,17 @@ impl<'a> Parser<'a> {
                     return Err(WireError::CorruptPayload { tensor });
                 }
                 Body::Range { n, r, data }
+            }
+            KIND_RUNS => {
+                let (n, r) = self.quant_head(tensor)?;
+                let (plan, sizes, data) = self.runs_head(tensor, n, numel, start)?;
+                Body::Runs {
+                    n,
+                    r,
+                    plan,
+                    sizes,
+                    data,
+                }
             }
             kind => return Err(WireError::UnknownKind { tensor, kind }),
         };
@@ -778,6 +948,7 @@ pub fn decode_with_limits(
     msg.tensors.truncate(count);
     // `count` is bounded by the input length (2 bytes per tensor).
     msg.tensors.reserve(count - msg.tensors.len());
+    let mut runs = RunDecoder::default();
     for ti in 0..count {
         let head = p.tensor(ti)?;
         if ti == msg.tensors.len() {
@@ -786,7 +957,7 @@ pub fn decode_with_limits(
         let t = &mut msg.tensors[ti];
         t.shape.clear();
         t.shape.extend_from_slice(&head.dims[..head.ndims]);
-        fill_payload(ti, &head, &mut t.payload)?;
+        fill_payload(ti, &head, &mut runs, &mut t.payload)?;
     }
     p.finish()
 }
@@ -794,6 +965,7 @@ pub fn decode_with_limits(
 fn fill_payload(
     tensor: usize,
     head: &TensorHead<'_>,
+    runs: &mut RunDecoder,
     payload: &mut Payload,
 ) -> Result<(), WireError> {
     match head.body {
@@ -810,7 +982,7 @@ fn fill_payload(
                     .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
             );
         }
-        Body::Fixed { n, r, data } | Body::Range { n, r, data } => {
+        Body::Fixed { n, r, .. } | Body::Range { n, r, .. } | Body::Runs { n, r, .. } => {
             if !matches!(payload, Payload::Quantized(_)) {
                 *payload = Payload::Quantized(QuantizedTensor::default());
             }
@@ -821,17 +993,21 @@ fn fill_payload(
             q.r = r;
             q.levels.clear();
             q.levels.resize(head.numel, 0);
-            if matches!(head.body, Body::Fixed { .. }) {
-                unpack_fixed(tensor, data, n, &mut q.levels)?;
-            } else {
-                decode_levels(data, n, &mut q.levels).map_err(|index| {
-                    if index == usize::MAX {
-                        WireError::CorruptPayload { tensor }
-                    } else {
-                        WireError::LevelOutOfRange { tensor, index }
-                    }
-                })?;
-            }
+            let res = match &head.body {
+                Body::Fixed { data, .. } => return unpack_fixed(tensor, data, n, &mut q.levels),
+                Body::Range { data, .. } => decode_levels(data, n, &mut q.levels),
+                Body::Runs {
+                    plan, sizes, data, ..
+                } => runs.decode(plan, sizes, n, data, &mut q.levels),
+                Body::F32(_) => unreachable!("handled above"),
+            };
+            res.map_err(|index| {
+                if index == usize::MAX {
+                    WireError::CorruptPayload { tensor }
+                } else {
+                    WireError::LevelOutOfRange { tensor, index }
+                }
+            })?;
         }
     }
     Ok(())

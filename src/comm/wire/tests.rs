@@ -4,7 +4,7 @@ use crate::comm::testutil::{LSTM_PARAMS, lstm_message, lstm_tensors, rng};
 use proptest::prelude::*;
 use rand::Rng;
 
-const CODINGS: [Coding; 2] = [Coding::Entropy, Coding::FixedWidth];
+const CODINGS: [Coding; 3] = [Coding::RunLength, Coding::Entropy, Coding::FixedWidth];
 
 fn roundtrip(m: &Message) {
     for c in CODINGS {
@@ -42,6 +42,56 @@ fn random_levels(seed: u64, len: usize, n: u32, zero: f64) -> Vec<i32> {
             }
         })
         .collect()
+}
+
+/// How [`shaped_levels`] draws the nonzero magnitudes.
+#[derive(Debug, Clone, Copy)]
+enum Mags {
+    /// Uniform in 1..=n.
+    Uniform,
+    /// 1 + geometric with ratio `rho`, capped at n (like quantized
+    /// Gaussians: most magnitudes small).
+    Geometric(f64),
+    /// Always n.
+    Max,
+}
+
+/// Levels with a share `zero` of zeros (exactly none at 0.0) and random
+/// signs, the magnitudes drawn by `mags`.
+fn shaped_levels(seed: u64, len: usize, n: u32, zero: f64, mags: Mags) -> Vec<i32> {
+    let mut g = rng(seed);
+    let mut unit = move || (g.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+    (0..len)
+        .map(|_| {
+            if unit() < zero {
+                return 0;
+            }
+            let mag = match mags {
+                Mags::Uniform => 1 + ((unit() * f64::from(n)) as u32).min(n - 1),
+                Mags::Geometric(rho) => {
+                    let mut m = 1;
+                    while m < n && unit() < rho {
+                        m += 1;
+                    }
+                    m
+                }
+                Mags::Max => n,
+            };
+            if unit() < 0.5 {
+                -(mag as i32)
+            } else {
+                mag as i32
+            }
+        })
+        .collect()
+}
+
+fn arb_mags() -> impl Strategy<Value = Mags> {
+    prop_oneof![
+        Just(Mags::Uniform),
+        (0.0f64..0.95).prop_map(Mags::Geometric),
+        Just(Mags::Max),
+    ]
 }
 
 #[test]
@@ -112,14 +162,16 @@ fn fixed_width_size_is_exact() {
 }
 
 #[test]
-fn entropy_never_larger_than_fixed() {
-    for n in [1u32, 2, 3, 8, 300] {
-        for zero in [0.0, 0.5, 0.95] {
-            for len in [0usize, 1, 3, 17, 1000] {
+fn entropy_and_run_length_never_larger_than_fixed() {
+    for n in [1u32, 2, 3, 8, 300, MAX_LEVELS] {
+        for zero in [0.0, 0.5, 0.95, 1.0] {
+            for len in [0usize, 1, 3, 17, 1000, 5000] {
                 let m = levels_msg(n, 1.0, random_levels(9, len, n, zero));
-                let e = encode(&m, Coding::Entropy).unwrap().len();
                 let f = encode(&m, Coding::FixedWidth).unwrap().len();
-                assert!(e <= f, "n={n} zero={zero} len={len}: {e} > {f}");
+                for c in [Coding::Entropy, Coding::RunLength] {
+                    let e = encode(&m, c).unwrap().len();
+                    assert!(e <= f, "{c:?} n={n} zero={zero} len={len}: {e} > {f}");
+                }
             }
         }
     }
@@ -141,6 +193,10 @@ fn qmacacc1_meets_the_bit_budget() {
             let t = lstm_tensors(seed, ortho);
             let e = bits_per_param(&t, 1, Coding::Entropy, seed);
             assert!(e <= 1.6, "ortho={ortho}: {e} bits/param");
+            // The default coding, headers included.
+            let rl = bits_per_param(&t, 1, Coding::RunLength, seed);
+            assert!(rl <= 1.0, "ortho={ortho}: {rl} bits/param");
+            assert_eq!(Coding::default(), Coding::RunLength);
             let f = bits_per_param(&t, 1, Coding::FixedWidth, seed);
             assert!(f > 2.0 && f < 2.02, "{f}");
             // Full precision is 32 bits plus headers.
@@ -185,12 +241,18 @@ fn every_truncation_is_an_error() {
         }
     }
     // The full LSTM message: every truncation (peek for all, decode sampled).
-    let m = lstm_message(&t, 1, 3);
-    let bytes = encode(&m, Coding::Entropy).unwrap();
-    for cut in 0..bytes.len() {
-        assert!(peek(&bytes[..cut]).is_err());
-        if cut % 97 == 0 || cut + 8 > bytes.len() {
-            assert!(decode(&bytes[..cut]).is_err());
+    for (n, c) in [
+        (1, Coding::Entropy),
+        (1, Coding::RunLength),
+        (4, Coding::RunLength),
+    ] {
+        let m = lstm_message(&t, n, 3);
+        let bytes = encode(&m, c).unwrap();
+        for cut in 0..bytes.len() {
+            assert!(peek(&bytes[..cut]).is_err());
+            if cut % 97 == 0 || cut + 8 > bytes.len() {
+                assert!(decode(&bytes[..cut]).is_err());
+            }
         }
     }
 }
@@ -371,9 +433,17 @@ fn corrupt_entropy_payloads_are_detected_or_consistent() {
 fn decode_into_reuses_buffers() {
     let t = lstm_tensors(2, false);
     let mut m = Message::default();
-    for n in [1u32, 0, 4, 1, 0] {
+    for (n, c) in [
+        (1u32, Coding::Entropy),
+        (0, Coding::RunLength),
+        (4, Coding::RunLength),
+    ]
+    .into_iter()
+    .cycle()
+    .take(7)
+    {
         let src = lstm_message(&t, n, u64::from(n));
-        let bytes = encode(&src, Coding::Entropy).unwrap();
+        let bytes = encode(&src, c).unwrap();
         decode_into(&bytes, &mut m).unwrap();
         assert_eq!(m, src);
     }
@@ -397,18 +467,23 @@ fn arb_tensor(max_dim: u32) -> impl Strategy<Value = TensorMsg> {
                 prop::collection::vec(any::<u32>().prop_map(f32::from_bits), numel),
                 n,
                 prop_oneof![Just(0.0f32), 0.0f32..1e30],
-                0.0f64..=1.0,
+                prop_oneof![Just(0.0f64), Just(1.0f64), 0.0f64..=1.0],
+                prop::option::of(arb_mags()),
                 Just(seed),
             )
         })
-        .prop_map(|(shape, full, values, n, r, zero, seed)| {
+        .prop_map(|(shape, full, values, n, r, zero, mags, seed)| {
             let payload = if full {
                 Payload::Full(values)
             } else {
+                let len = values.len();
                 Payload::Quantized(QuantizedTensor {
                     n,
                     r,
-                    levels: random_levels(seed, values.len(), n, zero),
+                    levels: match mags {
+                        None => random_levels(seed, len, n, zero),
+                        Some(mags) => shaped_levels(seed, len, n, zero, mags),
+                    },
                 })
             };
             TensorMsg { shape, payload }
@@ -470,17 +545,18 @@ proptest! {
         m in arb_message(),
         edits in prop::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..4),
     ) {
-        let mut bytes = encode(&m, Coding::Entropy).unwrap();
-        if !bytes.is_empty() {
-            for (i, v) in edits {
+        for c in CODINGS {
+            let mut bytes = encode(&m, c).unwrap();
+            for &(i, v) in &edits {
                 let k = i.index(bytes.len());
                 bytes[k] = v;
             }
+            if let Ok(d) = decode(&bytes) {
+                prop_assert!(peek(&bytes).is_ok());
+                prop_assert_eq!(decode(&encode(&d, c).unwrap()), Ok(d));
+            }
+            let _ = peek(&bytes);
         }
-        if let Ok(d) = decode(&bytes) {
-            prop_assert_eq!(decode(&encode(&d, Coding::Entropy).unwrap()), Ok(d));
-        }
-        let _ = peek(&bytes);
     }
 }
 
@@ -510,32 +586,37 @@ fn bits_and_throughput() {
     use std::time::Instant;
     println!("bits/parameter, 33,280-parameter LSTM message incl. headers (mean of 5 seeds)");
     println!(
-        "{:>6} {:>3} {:>9} {:>9} {:>9} {:>8}",
-        "values", "n", "entropy", "fixed", "log2(2n+1)", "H(lvl)"
+        "{:>6} {:>3} {:>9} {:>9} {:>9} {:>10} {:>8}",
+        "values", "n", "runlength", "entropy", "fixed", "log2(2n+1)", "H(lvl)"
     );
     for ortho in [false, true] {
-        for n in [1u32, 2, 4, 8] {
-            let (mut e, mut f, mut h) = (0.0, 0.0, 0.0);
+        for n in [1u32, 2, 3, 4, 8, 16] {
+            let (mut rl, mut e, mut f, mut h) = (0.0, 0.0, 0.0, 0.0);
             for seed in 0..5 {
                 let t = lstm_tensors(100 + seed, ortho);
+                rl += bits_per_param(&t, n, Coding::RunLength, seed) / 5.0;
                 e += bits_per_param(&t, n, Coding::Entropy, seed) / 5.0;
                 f += bits_per_param(&t, n, Coding::FixedWidth, seed) / 5.0;
                 h += level_entropy(&lstm_message(&t, n, seed)) / 5.0;
             }
             let name = if ortho { "ortho" } else { "gauss" };
             println!(
-                "{name:>6} {n:>3} {e:>9.4} {f:>9.4} {:>9.4} {h:>8.4}",
+                "{name:>6} {n:>3} {rl:>9.4} {e:>9.4} {f:>9.4} {:>10.4} {h:>8.4}",
                 f64::from(2 * n + 1).log2()
             );
         }
     }
     let t = lstm_tensors(7, false);
     let raw_mb = (LSTM_PARAMS * 4) as f64 / 1e6;
-    println!("\nthroughput, MB/s of f32 parameter data (median of 15 runs x 20 reps)");
     println!(
-        "{:>3} {:>8} {:>10} {:>10} {:>10}",
-        "n", "coding", "quantize", "encode", "decode"
+        "\nthroughput, MB/s of f32 parameter data and ns/parameter \
+         (median of 15 runs x 20 reps; timings on a shared machine are noisy)"
     );
+    println!(
+        "{:>3} {:>10} {:>9} {:>9} {:>9} {:>8} {:>8}",
+        "n", "coding", "quantize", "encode", "decode", "enc ns/p", "dec ns/p"
+    );
+    // Median seconds per call.
     let time = |f: &mut dyn FnMut()| -> f64 {
         let mut v: Vec<f64> = (0..15)
             .map(|_| {
@@ -547,11 +628,12 @@ fn bits_and_throughput() {
             })
             .collect();
         v.sort_by(f64::total_cmp);
-        raw_mb / v[7]
+        v[7]
     };
+    let ns = |s: f64| s * 1e9 / LSTM_PARAMS as f64;
     for n in [0u32, 1, 2, 4, 8] {
         for c in CODINGS {
-            if n == 0 && c == Coding::FixedWidth {
+            if n == 0 && c != Coding::RunLength {
                 continue;
             }
             let m = lstm_message(&t, n, 1);
@@ -562,13 +644,14 @@ fn bits_and_throughput() {
                 f64::NAN
             } else {
                 let qz = Quantizer::new(n).unwrap();
-                time(&mut || {
-                    for (tm, x) in qm.tensors.iter_mut().zip(&t) {
-                        if let Payload::Quantized(q) = &mut tm.payload {
-                            qz.quantize_into(x, &mut g, q).unwrap();
+                raw_mb
+                    / time(&mut || {
+                        for (tm, x) in qm.tensors.iter_mut().zip(&t) {
+                            if let Payload::Quantized(q) = &mut tm.payload {
+                                qz.quantize_into(x, &mut g, q).unwrap();
+                            }
                         }
-                    }
-                })
+                    })
             };
             let enc = time(&mut || {
                 encode_into(&m, c, &mut buf).unwrap();
@@ -578,9 +661,14 @@ fn bits_and_throughput() {
             let dec = time(&mut || {
                 decode_into(&buf, &mut out).unwrap();
             });
+            assert_eq!(out, m);
             println!(
-                "{n:>3} {:>8} {quant:>10.1} {enc:>10.1} {dec:>10.1}",
-                format!("{c:?}")
+                "{n:>3} {:>10} {quant:>9.1} {:>9.1} {:>9.1} {:>8.3} {:>8.3}",
+                format!("{c:?}"),
+                raw_mb / enc,
+                raw_mb / dec,
+                ns(enc),
+                ns(dec)
             );
         }
     }
@@ -605,4 +693,359 @@ fn level_entropy(m: &Message) -> f64 {
             -p * p.log2()
         })
         .sum()
+}
+
+// ------------------------------------------------ run-length coding (kind 3)
+
+/// Bit-by-bit reference of the kind-3 payload for `plan`, straight from the
+/// format description in `comm/runs.rs` (independent of the word-at-a-time
+/// encoder). Panics if `plan`'s event counts do not fit the levels.
+fn reference_runs(levels: &[i32], n: u32, plan: &Plan) -> Vec<u8> {
+    fn put(bits: &mut Vec<bool>, v: u64, w: u32) {
+        bits.extend((0..w).map(|i| v >> i & 1 == 1));
+    }
+    fn rice(bits: &mut Vec<bool>, vals: &[u64], k: u32) {
+        for &v in vals {
+            put(bits, v & ((1 << k) - 1), k);
+        }
+        for &v in vals {
+            bits.extend(std::iter::repeat_n(false, (v >> k) as usize));
+            bits.push(true);
+        }
+    }
+    let mut bits = Vec::new();
+    let l1 = plan.layer[0];
+    if l1.zeros {
+        bits.extend(levels.iter().filter(|&&l| l != 0).map(|&l| l < 0));
+    }
+    let mut seq: Vec<usize> = (0..levels.len()).collect();
+    for j in 1..=plan.layers {
+        let layer = plan.layer[j - 1];
+        let flag = |i: usize| levels[i].unsigned_abs() >= j as u32;
+        let (mut gaps, mut signs, mut run) = (Vec::new(), Vec::new(), 0u64);
+        for &i in &seq {
+            if flag(i) != layer.zeros {
+                gaps.push(run);
+                signs.push(levels[i] < 0);
+                run = 0;
+            } else {
+                run += 1;
+            }
+        }
+        assert_eq!(gaps.len() as u64, layer.events, "layer {j}");
+        if j == 1 && !layer.zeros {
+            // Fields: the sign, then the gap's low bits.
+            for (&g, &s) in gaps.iter().zip(&signs) {
+                bits.push(s);
+                put(&mut bits, g & ((1 << layer.k) - 1), layer.k);
+            }
+            let q: Vec<u64> = gaps.iter().map(|&g| (g >> layer.k) << layer.k).collect();
+            for &v in &q {
+                bits.extend(std::iter::repeat_n(false, (v >> layer.k) as usize));
+                bits.push(true);
+            }
+        } else {
+            rice(&mut bits, &gaps, layer.k);
+        }
+        seq.retain(|&i| flag(i));
+    }
+    if (plan.layers as u32) < n {
+        let vals: Vec<u64> = seq
+            .iter()
+            .map(|&i| u64::from(levels[i].unsigned_abs()) - plan.layers as u64)
+            .collect();
+        rice(&mut bits, &vals, plan.rem_k);
+    }
+    bits.chunks(8)
+        .map(|c| c.iter().enumerate().map(|(i, &b)| u8::from(b) << i).sum())
+        .collect()
+}
+
+/// A one-tensor message of kind 3, `[numel]`-shaped, by hand.
+fn runs_message(numel: u64, n: u32, plan: &Plan, data: &[u8]) -> Vec<u8> {
+    runs_message_raw(numel, n, plan.layers as u8, plan, data)
+}
+
+/// [`runs_message`] with the given layer-count byte (the layers written
+/// are still `plan.layers`).
+fn runs_message_raw(numel: u64, n: u32, layers: u8, plan: &Plan, data: &[u8]) -> Vec<u8> {
+    let mut tail = Vec::new();
+    put_varint(&mut tail, u64::from(n));
+    tail.extend_from_slice(&0.5f32.to_le_bytes());
+    tail.push(layers);
+    for l in &plan.layer[..plan.layers] {
+        tail.push(((l.k << 1) | u32::from(l.zeros)) as u8);
+        put_varint(&mut tail, l.events);
+    }
+    if (plan.layers as u32) < n {
+        tail.push(plan.rem_k as u8);
+    }
+    put_varint(&mut tail, data.len() as u64);
+    tail.extend_from_slice(data);
+    handmade(&[numel], KIND_RUNS, &tail)
+}
+
+/// The plan and payload of every kind-3 tensor of an encoded message.
+fn runs_bodies(bytes: &[u8]) -> Vec<(usize, Plan, Vec<u8>)> {
+    let (mut p, _, _, _, count) = Parser::header(bytes, &DecodeLimits::default()).unwrap();
+    (0..count)
+        .filter_map(|ti| match p.tensor(ti).unwrap().body {
+            Body::Runs { plan, data, .. } => Some((ti, plan, data.to_vec())),
+            _ => None,
+        })
+        .collect()
+}
+
+/// The plan with the events of `levels` for the given shape (layers,
+/// polarities, Rice parameters).
+fn plan_for(levels: &[i32], layers: usize, zeros: &[bool], ks: &[u32], rem_k: u32) -> Plan {
+    let mut plan = Plan {
+        layers,
+        rem_k,
+        ..Plan::default()
+    };
+    for j in 1..=layers {
+        let m = levels
+            .iter()
+            .filter(|l| l.unsigned_abs() >= j as u32 - 1)
+            .count();
+        let e = levels
+            .iter()
+            .filter(|l| l.unsigned_abs() >= j as u32)
+            .count();
+        let z = zeros[j - 1];
+        plan.layer[j - 1] = Layer {
+            k: ks[j - 1],
+            zeros: z,
+            events: if z { m - e } else { e } as u64,
+        };
+    }
+    plan
+}
+
+#[test]
+fn run_length_payload_matches_the_reference_bit_layout() {
+    let mut checked = [0usize; MAX_RUN_LAYERS + 1];
+    let mut with_rem = 0;
+    let mut seed = 0;
+    for n in [1u32, 2, 3, 4, 5, 8, 16, 300, MAX_LEVELS] {
+        for zero in [0.0, 0.3, 0.7, 0.97, 0.999] {
+            for mags in [
+                Mags::Uniform,
+                Mags::Geometric(0.3),
+                Mags::Geometric(0.7),
+                Mags::Max,
+            ] {
+                for len in [200usize, 1000, 4099] {
+                    seed += 1;
+                    let levels = shaped_levels(seed, len, n, zero, mags);
+                    let m = levels_msg(n, 1.0, levels.clone());
+                    let bytes = encode(&m, Coding::RunLength).unwrap();
+                    assert_eq!(decode(&bytes).as_ref(), Ok(&m));
+                    for (_, plan, data) in runs_bodies(&bytes) {
+                        assert_eq!(data, reference_runs(&levels, n, &plan), "n={n} {plan:?}");
+                        checked[plan.layers] += 1;
+                        with_rem += usize::from(plan.has_remainder(n));
+                    }
+                }
+            }
+        }
+    }
+    // Every number of layers and the remainder got exercised.
+    assert!(checked[1..].iter().all(|&c| c > 0), "{checked:?}");
+    assert!(with_rem > 20, "{with_rem}");
+    // The LSTM messages are kind 3 throughout.
+    for n in [1u32, 2, 4, 8] {
+        let m = lstm_message(&lstm_tensors(3, false), n, 1);
+        let bytes = encode(&m, Coding::RunLength).unwrap();
+        assert_eq!(runs_bodies(&bytes).len(), 4, "n={n}");
+    }
+}
+
+#[test]
+fn run_length_decoder_accepts_every_valid_plan() {
+    // Plans the encoder would not choose: every polarity, number of layers
+    // and (also large) Rice parameter.
+    let mut g = rng(11);
+    for case in 0..3000u64 {
+        let n = [1u32, 2, 3, 4, 6, 9, 100, MAX_LEVELS][(case % 8) as usize];
+        let len = [0usize, 1, 2, 63, 64, 65, 130, 700][(case / 8 % 8) as usize];
+        let zero = [0.0, 0.5, 0.9, 1.0][(case / 64 % 4) as usize];
+        let mags = [Mags::Uniform, Mags::Geometric(0.5), Mags::Max][(case % 3) as usize];
+        let levels = shaped_levels(case, len, n, zero, mags);
+        let layers = 1 + (g.next_u32() as usize) % (n as usize).min(MAX_RUN_LAYERS);
+        let big = |g: &mut rand_xoshiro::Xoshiro256PlusPlus| {
+            if g.next_u32().is_multiple_of(8) {
+                g.next_u32() % 32
+            } else {
+                g.next_u32() % 5
+            }
+        };
+        let zeros: Vec<bool> = (0..layers)
+            .map(|_| g.next_u32().is_multiple_of(2))
+            .collect();
+        let ks: Vec<u32> = (0..layers).map(|_| big(&mut g)).collect();
+        let plan = plan_for(&levels, layers, &zeros, &ks, big(&mut g));
+        let data = reference_runs(&levels, n, &plan);
+        let bytes = runs_message(len as u64, n, &plan, &data);
+        let mut m = levels_msg(n, 0.5, levels);
+        m.sender = 0;
+        m.round = 0;
+        assert_eq!(decode(&bytes), Ok(m), "case {case}: {plan:?}");
+        assert_eq!(peek(&bytes).unwrap().parameters, len as u64);
+    }
+}
+
+#[test]
+fn run_length_specific_errors() {
+    let corrupt = Some(WireError::CorruptPayload { tensor: 0 });
+    let levels = vec![0, 2, 0, 0, -1, 0, 3, 0, 0, 0];
+    let n = 3;
+    // 17 payload bits: 7 of padding.
+    let good = plan_for(&levels, 2, &[false, false], &[1, 0], 1);
+    let data = reference_runs(&levels, n, &good);
+    assert_eq!(data.len(), 3);
+    assert_eq!(
+        decode(&runs_message(10, n, &good, &data)).map(|m| m.parameters()),
+        Ok(10)
+    );
+    // Header: no layers, too many for n or at all, k above 31.
+    for layers in [0, 4, 5, 255] {
+        let b = runs_message_raw(10, n, layers, &good, &data);
+        assert_eq!(decode(&b).err(), corrupt, "{layers}");
+    }
+    let mut p = good;
+    p.layer[0].k = 32;
+    assert_eq!(decode(&runs_message(10, n, &p, &data)).err(), corrupt);
+    let mut p = good;
+    p.rem_k = 32;
+    assert_eq!(decode(&runs_message(10, 4, &p, &data)).err(), corrupt);
+    // More events than elements; more bits declared than the payload has.
+    let mut p = good;
+    p.layer[0].events = 11;
+    assert_eq!(decode(&runs_message(10, n, &p, &data)).err(), corrupt);
+    let mut p = good;
+    p.layer[1].events = 4; // only 3 nonzeros
+    assert_eq!(decode(&runs_message(10, n, &p, &data)).err(), corrupt);
+    let mut p = good;
+    p.layer[0].k = 20;
+    assert_eq!(decode(&runs_message(10, n, &p, &data)).err(), corrupt);
+    // A run length that overruns the tensor: one event after 12 zeros.
+    let p = Plan {
+        layers: 1,
+        layer: [Layer {
+            k: 0,
+            zeros: false,
+            events: 1,
+        }; MAX_RUN_LAYERS],
+        rem_k: 0,
+    };
+    let over = [0u8, 0b0010_0000]; // sign 0, then 12 zeros and a one
+    assert_eq!(decode(&runs_message(10, 1, &p, &over)).err(), corrupt);
+    assert!(decode(&runs_message(13, 1, &p, &over)).is_ok());
+    // An unterminated unary section.
+    assert_eq!(decode(&runs_message(10, 1, &p, &[0, 0, 0])).err(), corrupt);
+    // Nonzero padding, and a byte too many.
+    let mut d = data.clone();
+    *d.last_mut().unwrap() |= 0x80;
+    assert_eq!(decode(&runs_message(10, n, &good, &d)).err(), corrupt);
+    let mut d = data.clone();
+    d.push(0);
+    assert_eq!(decode(&runs_message(10, n, &good, &d)).err(), corrupt);
+    // A remainder value above n - L: |level| = 3 + 1 with n = 3, L = 2.
+    let hi = vec![0, 2, 0, 0, -1, 0, 4, 0, 0, 0];
+    let p = plan_for(&hi, 2, &[false, false], &[1, 0], 0);
+    assert_eq!(
+        decode(&runs_message(10, n, &p, &reference_runs(&hi, 4, &p))),
+        Err(WireError::LevelOutOfRange {
+            tensor: 0,
+            index: 6
+        })
+    );
+    // Empty tensors with any number of layers decode to empty levels.
+    for layers in 1..=MAX_RUN_LAYERS {
+        let p = plan_for(&[], layers, &[true; 4], &[3; 4], 5);
+        let m = decode(&runs_message(0, 8, &p, &[])).unwrap();
+        assert_eq!(m.parameters(), 0);
+    }
+    // The density bound: 2^20 zeros in a few bytes, also without limits.
+    let p = plan_for(&[], 1, &[false], &[0], 0);
+    let b = runs_message(1 << 20, 1, &p, &[]);
+    assert_eq!(decode(&b).err(), corrupt);
+    let unlimited = DecodeLimits {
+        max_elements: usize::MAX,
+        ..DecodeLimits::default()
+    };
+    assert_eq!(
+        decode_with_limits(&b, &unlimited, &mut Message::default()).err(),
+        corrupt
+    );
+    assert_eq!(peek(&b).err(), corrupt);
+    // ... and the encoder keeps to it: a long all-zero tensor goes to the
+    // range coder, which codes it in a few hundred bytes.
+    let zeros = levels_msg(1, 0.0, vec![0; 1 << 20]);
+    let bytes = encode(&zeros, Coding::RunLength).unwrap();
+    assert!(runs_bodies(&bytes).is_empty());
+    assert!(bytes.len() < 2000, "{}", bytes.len());
+    assert_eq!(decode(&bytes), Ok(zeros));
+    // Short all-zero tensors are kind 3 with an empty payload.
+    let zeros = levels_msg(1, 0.0, vec![0; 3000]);
+    let bytes = encode(&zeros, Coding::RunLength).unwrap();
+    assert_eq!(runs_bodies(&bytes)[0].2, Vec::<u8>::new());
+    assert_eq!(decode(&bytes), Ok(zeros));
+}
+
+#[test]
+fn corrupt_run_length_payloads_are_detected_or_consistent() {
+    let t = lstm_tensors(5, false);
+    for n in [1u32, 3, 8] {
+        let m = lstm_message(&t, n, 2);
+        let bytes = encode(&m, Coding::RunLength).unwrap();
+        let mut g = rng(78);
+        let mut detected = 0;
+        for _ in 0..1000 {
+            let mut b = bytes.clone();
+            let i = (g.next_u64() as usize) % b.len();
+            b[i] ^= 1 << (g.next_u32() % 8);
+            match decode(&b) {
+                Err(_) => detected += 1,
+                Ok(d) => {
+                    assert!(peek(&b).is_ok());
+                    assert_eq!(decode(&encode(&d, Coding::RunLength).unwrap()), Ok(d));
+                }
+            }
+        }
+        // A flipped unary bit shifts the section boundaries: usually caught.
+        assert!(detected > 300, "n={n}: {detected}");
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(2000))]
+    /// Arbitrary kind-3 headers over random payload bytes: a typed error or
+    /// a message that round-trips, never a panic.
+    #[test]
+    fn prop_run_length_headers_never_panic(
+        n in prop_oneof![1u32..=6, Just(300u32), Just(MAX_LEVELS)],
+        numel in prop_oneof![0u64..=3, 0u64..300],
+        layers in 0usize..=5,
+        codes in prop::collection::vec((any::<u8>(), 0u64..40), 5),
+        rem_k in prop_oneof![0u32..4, any::<u8>().prop_map(u32::from)],
+        data in prop::collection::vec(any::<u8>(), 0..80),
+    ) {
+        let mut plan = Plan { layers: layers.min(MAX_RUN_LAYERS), rem_k, ..Plan::default() };
+        for (l, &(code, events)) in plan.layer.iter_mut().zip(&codes) {
+            *l = Layer { k: u32::from(code >> 1), zeros: code & 1 == 1, events };
+        }
+        let b = runs_message_raw(numel, n, layers as u8, &plan, &data);
+        match decode(&b) {
+            Ok(d) => {
+                prop_assert!(peek(&b).is_ok());
+                for c in CODINGS {
+                    prop_assert_eq!(decode(&encode(&d, c).unwrap()), Ok(d.clone()));
+                }
+            }
+            Err(_) => prop_assert!(decode(&b).is_err()),
+        }
+    }
 }

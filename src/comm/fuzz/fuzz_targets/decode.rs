@@ -1,6 +1,6 @@
 //! Fuzz the wire decoder (SPEC section 6 message format): arbitrary bytes
 //! must decode to a typed error or to a message that re-encodes and decodes
-//! to itself, in both codings; `peek` must agree with `decode`.
+//! to itself, in every coding; `peek` must agree with `decode`.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
@@ -12,7 +12,7 @@ fuzz_target!(|data: &[u8]| {
         let header = peeked.expect("peek must accept what decode accepts");
         assert_eq!(header.parameters, msg.parameters());
         assert_eq!(header.tensors, msg.tensors.len());
-        for coding in [Coding::Entropy, Coding::FixedWidth] {
+        for coding in [Coding::RunLength, Coding::Entropy, Coding::FixedWidth] {
             let bytes = wire::encode(&msg, coding).expect("decoded messages are encodable");
             assert_eq!(wire::decode(&bytes).as_ref(), Ok(&msg));
         }
