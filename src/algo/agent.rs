@@ -66,8 +66,9 @@ pub struct Agent {
     len: usize,
     returns: Vec<f32>,
     advantages: Vec<f32>,
-    /// Message buffers of the critic consensus (MACACC, ConseNet).
-    port: Port,
+    /// Message buffers of the critic consensus (MACACC, ConseNet), made on
+    /// the first round: the other algorithms never need their ~1 MB.
+    port: Option<Port>,
 }
 
 impl Agent {
@@ -99,7 +100,7 @@ impl Agent {
             len: 0,
             returns: vec![0.0; n_step],
             advantages: vec![0.0; n_step],
-            port: Port::new(id, net.layout(), net.critic_lstm_range()),
+            port: None,
             params,
             net,
         }
@@ -108,25 +109,32 @@ impl Agent {
     /// This round's consensus message: the agent's critic recurrent layer,
     /// quantized with its own RNG if the settings say so, encoded as bytes.
     pub fn consensus_message(&mut self, round: u64, s: &Settings) -> Result<&[u8], ConsensusError> {
-        let block = self.port.block();
-        self.port
-            .encode(&self.params[block], round, s, &mut self.rng)
+        let (id, net) = (self.id, &self.net);
+        let port = self
+            .port
+            .get_or_insert_with(|| Port::new(id, net.layout(), net.critic_lstm_range()));
+        let block = port.block();
+        port.encode(&self.params[block], round, s, &mut self.rng)
     }
 
     /// The bytes of the last [`Agent::consensus_message`].
     pub fn last_message(&self) -> &[u8] {
-        self.port.last_message()
+        self.port.as_ref().map_or(&[], Port::last_message)
     }
 
     /// Move the agent's critic recurrent layer by the messages that arrived
-    /// (after its local update).
+    /// (after its local update; it has sent its own message this round).
     pub fn absorb_consensus<'a>(
         &mut self,
         rule: Rule,
         inbox: impl Iterator<Item = Delivery<'a>>,
     ) -> Result<(), ConsensusError> {
-        let block = self.port.block();
-        self.port.absorb(&mut self.params[block], rule, inbox)
+        let (id, net) = (self.id, &self.net);
+        let port = self
+            .port
+            .get_or_insert_with(|| Port::new(id, net.layout(), net.critic_lstm_range()));
+        let block = port.block();
+        port.absorb(&mut self.params[block], rule, inbox)
     }
 
     /// The agent's index.
