@@ -10,12 +10,16 @@
 //! layer); [`consensus`] is the message machinery the last two share.
 
 pub mod agent;
+pub mod commnet;
 pub mod consenet;
 pub mod consensus;
+pub mod dial;
 pub mod fprint;
 pub mod ia2c;
 pub mod macacc;
+pub mod msgnet;
 pub mod net;
+pub mod neurcomm;
 pub mod returns;
 pub mod team;
 

@@ -1,0 +1,625 @@
+//! The networks of the communicating baselines, NeurComm, CommNet and DIAL
+//! (SPEC section 4), and their backward pass through the messages.
+//!
+//! Every agent has `fc_x` (its own and its neighbours' raw states -> 64,
+//! ReLU), an LSTMCell and the two heads of the A2C core; what differs is how
+//! the neighbours' messages (their hidden states of the previous step, and
+//! for NeurComm their fingerprints) enter the LSTM input `s_i`. That
+//! difference lives in [`super::neurcomm`], [`super::commnet`] and
+//! [`super::dial`]; this module holds what they share.
+//!
+//! Training runs through the messages: agent i's loss depends on neighbour
+//! j's parameters through `h_j(t-1)`, so [`joint_backward`] walks the batch
+//! backwards in time for all agents at once, and at each step sends every
+//! neighbour the gradient of its hidden state (a message of `n_h` floats on
+//! each link). The message of step 0 reads the states the batch started
+//! from, which are constants (truncated BPTT, as the reference's detached
+//! `states_bw`).
+
+use rand::Rng;
+
+use super::net::{A2cCoefs, LossStats};
+use super::{commnet, dial, neurcomm};
+use crate::nn::Scalar;
+use crate::nn::categorical::{pg_entropy_grad, softmax};
+use crate::nn::linear::{Linear, relu_backward};
+use crate::nn::lstm::{LstmCell, LstmWorkspace};
+use crate::nn::params::ParamLayout;
+
+/// Which message architecture.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MsgKind {
+    /// `s = [relu(fc_x(x)), relu(fc_p(p_nbrs)), relu(fc_m(h_nbrs))]`.
+    NeurComm,
+    /// `s = relu(fc_x(x)) + fc_m(mean(h_nbrs))`.
+    CommNet,
+    /// `s = relu(fc_x(x)) + relu(fc_m(h_nbrs)) + onehot(argmax p_i)`.
+    Dial,
+}
+
+/// Sizes of one agent's network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MsgShape {
+    /// Length of one agent's own state (5 in the platoon).
+    pub n_s: usize,
+    pub n_nbr: usize,
+    pub n_a: usize,
+    pub n_fc: usize,
+    pub n_h: usize,
+}
+
+/// One agent's network: descriptors into its flat parameter vector.
+#[derive(Debug, Clone)]
+pub struct MsgNet {
+    pub(super) kind: MsgKind,
+    pub(super) shape: MsgShape,
+    layout: ParamLayout,
+    pub(super) fc_x: Linear,
+    pub(super) fc_p: Option<Linear>,
+    pub(super) fc_m: Option<Linear>,
+    pub(super) lstm: LstmCell,
+    actor: Linear,
+    critic: Linear,
+}
+
+/// One agent's inputs at one step, besides what it computes itself.
+#[derive(Debug, Clone, Copy)]
+pub struct StepInput<'a, T> {
+    /// `[x_i, x_nbr_1, ...]`, `n_s * (n_nbr + 1)`.
+    pub x: &'a [T],
+    /// Neighbours' fingerprints (NeurComm), `n_a * n_nbr`; empty otherwise.
+    pub p: &'a [T],
+    /// The message input of `fc_m`: neighbours' hidden states concatenated
+    /// (NeurComm, DIAL) or their mean (CommNet); empty without neighbours.
+    pub m: &'a [T],
+    /// The agent's own greedy action of the previous step (DIAL).
+    pub a_prev: usize,
+}
+
+/// Caller-owned buffers of one agent's batch (forward cache and backward
+/// scratch), sized once.
+#[derive(Debug, Clone)]
+pub struct MsgWs<T> {
+    cap: usize,
+    pub(super) lstm: LstmWorkspace<T>,
+    pub(super) x: Vec<T>,
+    pub(super) p: Vec<T>,
+    pub(super) m: Vec<T>,
+    /// Encodings after their activation `[cap, n_fc]` each.
+    pub(super) ex: Vec<T>,
+    pub(super) ep: Vec<T>,
+    pub(super) em: Vec<T>,
+    logits: Vec<T>,
+    critic_x: Vec<T>,
+    values: Vec<T>,
+    dlogits: Vec<T>,
+    dvalues: Vec<T>,
+    /// dL/dh from the heads `[cap, H]`.
+    dh_head: Vec<T>,
+    /// dL/ds, the LSTM input `[cap, n_in]`.
+    pub(super) ds: Vec<T>,
+    /// dL/d(fc_m output before its activation) `[cap, n_fc]`.
+    pub(super) dem: Vec<T>,
+    /// Scratch `[cap, n_fc]` for dL/d(fc_x, fc_p pre-activation).
+    pub(super) dtmp: Vec<T>,
+    dh: Vec<T>,
+    dh_rec: Vec<T>,
+    dc: Vec<T>,
+    dh_prev: Vec<T>,
+    dc_prev: Vec<T>,
+    /// dL/dm at the current backward step (the gradient messages).
+    pub(super) dm: Vec<T>,
+    // Single-row scratch (rollout, bootstrap peek).
+    pub(super) row_s: Vec<T>,
+    pub(super) row_ex: Vec<T>,
+    pub(super) row_ep: Vec<T>,
+    pub(super) row_em: Vec<T>,
+    row_gates: Vec<T>,
+    row_h: Vec<T>,
+    row_c: Vec<T>,
+    row_logits: Vec<T>,
+    row_critic: Vec<T>,
+}
+
+impl<T: Scalar> MsgWs<T> {
+    /// Steps cached so far in this batch.
+    pub fn steps(&self) -> usize {
+        self.lstm.steps()
+    }
+    /// Hidden state after the cached steps.
+    pub fn final_h(&self) -> &[T] {
+        self.lstm.final_h()
+    }
+    /// Cell state after the cached steps.
+    pub fn final_c(&self) -> &[T] {
+        self.lstm.final_c()
+    }
+    /// The gradient message of the last [`MsgNet::backward_step`]: dL/dm.
+    pub fn message_grad(&self) -> &[T] {
+        &self.dm
+    }
+    /// Rollout value of step `t`.
+    pub fn value(&self, t: usize) -> T {
+        self.values[t]
+    }
+}
+
+/// One agent's batch for the loss: actions, neighbours' actions, returns,
+/// advantages (from the stored rollout values).
+#[derive(Debug, Clone, Copy)]
+pub struct MsgBatch<'a, T> {
+    pub actions: &'a [usize],
+    pub returns: &'a [T],
+    pub advantages: &'a [T],
+}
+
+impl MsgNet {
+    /// Agent `i`'s network, tensors under the reference's multi-agent
+    /// `state_dict` names (SPEC section 4).
+    pub fn new(kind: MsgKind, i: usize, shape: MsgShape) -> Self {
+        let s = shape;
+        let mut layout = ParamLayout::new();
+        let fc_x = Linear::new(
+            &mut layout,
+            &format!("fc_x_layers.{i}"),
+            s.n_s * (s.n_nbr + 1),
+            s.n_fc,
+        );
+        let has_nbrs = s.n_nbr > 0;
+        let fc_p = (has_nbrs && kind == MsgKind::NeurComm).then(|| {
+            Linear::new(
+                &mut layout,
+                &format!("fc_p_layers.{i}"),
+                s.n_a * s.n_nbr,
+                s.n_fc,
+            )
+        });
+        let fc_m = has_nbrs.then(|| {
+            let n_m = match kind {
+                MsgKind::CommNet => s.n_h,
+                MsgKind::NeurComm | MsgKind::Dial => s.n_h * s.n_nbr,
+            };
+            Linear::new(&mut layout, &format!("fc_m_layers.{i}"), n_m, s.n_fc)
+        });
+        let n_in = match kind {
+            MsgKind::NeurComm if has_nbrs => 3 * s.n_fc,
+            _ => s.n_fc,
+        };
+        let lstm = LstmCell::new(&mut layout, &format!("lstm_layers.{i}"), n_in, s.n_h);
+        let actor = Linear::new(&mut layout, &format!("actor_heads.{i}"), s.n_h, s.n_a);
+        let critic = Linear::new(
+            &mut layout,
+            &format!("critic_heads.{i}"),
+            s.n_h + s.n_a * s.n_nbr,
+            1,
+        );
+        MsgNet {
+            kind,
+            shape,
+            layout,
+            fc_x,
+            fc_p,
+            fc_m,
+            lstm,
+            actor,
+            critic,
+        }
+    }
+
+    /// Parameter layout (names, shapes, offsets).
+    pub fn layout(&self) -> &ParamLayout {
+        &self.layout
+    }
+    /// Sizes.
+    pub fn shape(&self) -> &MsgShape {
+        &self.shape
+    }
+    /// The architecture.
+    pub fn kind(&self) -> MsgKind {
+        self.kind
+    }
+    /// Length of the fingerprint input (NeurComm with neighbours).
+    pub fn n_p(&self) -> usize {
+        self.fc_p.map_or(0, |l| l.n_in)
+    }
+    /// Length of the message input of `fc_m` (0 without neighbours).
+    pub fn n_m(&self) -> usize {
+        self.fc_m.map_or(0, |l| l.n_in)
+    }
+    /// Length of `[x_i, x_nbrs]`.
+    pub fn n_x(&self) -> usize {
+        self.fc_x.n_in
+    }
+
+    /// Orthogonal weights, zero biases (SPEC section 4), in layout order.
+    pub fn init<T: Scalar, R: Rng + ?Sized>(&self, params: &mut [T], rng: &mut R) {
+        self.fc_x.init(params, rng);
+        if let Some(l) = &self.fc_p {
+            l.init(params, rng);
+        }
+        if let Some(l) = &self.fc_m {
+            l.init(params, rng);
+        }
+        self.lstm.init(params, rng);
+        self.actor.init(params, rng);
+        self.critic.init(params, rng);
+    }
+
+    /// Buffers for batches of up to `cap` steps.
+    pub fn workspace<T: Scalar>(&self, cap: usize) -> MsgWs<T> {
+        let s = &self.shape;
+        let z = |n: usize| vec![T::zero(); n];
+        let (nf, h, ni) = (s.n_fc, s.n_h, self.lstm.n_in);
+        MsgWs {
+            cap,
+            lstm: LstmWorkspace::new(&self.lstm, cap),
+            x: z(cap * self.n_x()),
+            p: z(cap * self.n_p()),
+            m: z(cap * self.n_m()),
+            ex: z(cap * nf),
+            ep: z(cap * nf),
+            em: z(cap * nf),
+            logits: z(cap * s.n_a),
+            critic_x: z(cap * self.critic.n_in),
+            values: z(cap),
+            dlogits: z(cap * s.n_a),
+            dvalues: z(cap),
+            dh_head: z(cap * h),
+            ds: z(cap * ni),
+            dem: z(cap * nf),
+            dtmp: z(cap * nf),
+            dh: z(h),
+            dh_rec: z(h),
+            dc: z(h),
+            dh_prev: z(h),
+            dc_prev: z(h),
+            dm: z(self.n_m()),
+            row_s: z(ni),
+            row_ex: z(nf),
+            row_ep: z(nf),
+            row_em: z(nf),
+            row_gates: z(4 * h),
+            row_h: z(h),
+            row_c: z(h),
+            row_logits: z(s.n_a),
+            row_critic: z(self.critic.n_in),
+        }
+    }
+
+    /// Start a batch from the recurrent state `(h0, c0)`.
+    pub fn begin<T: Scalar>(&self, ws: &mut MsgWs<T>, h0: &[T], c0: &[T]) {
+        self.lstm.begin(&mut ws.lstm, h0, c0);
+    }
+
+    /// The LSTM input `s` from `inp`, with the encodings written to
+    /// `ex`, `ep`, `em` (the algorithm's difference).
+    fn encode<T: Scalar>(
+        &self,
+        params: &[T],
+        inp: &StepInput<'_, T>,
+        ex: &mut [T],
+        ep: &mut [T],
+        em: &mut [T],
+        s: &mut [T],
+    ) {
+        match self.kind {
+            MsgKind::NeurComm => neurcomm::encode(self, params, inp, ex, ep, em, s),
+            MsgKind::CommNet => commnet::encode(self, params, inp, ex, em, s),
+            MsgKind::Dial => dial::encode(self, params, inp, ex, em, s),
+        }
+    }
+
+    /// Recorded rollout step: the step's inputs and activations are cached
+    /// for the update, the action probabilities written to `probs`.
+    ///
+    /// # Panics
+    /// If the batch is full.
+    pub fn forward_step<T: Scalar>(
+        &self,
+        params: &[T],
+        inp: &StepInput<'_, T>,
+        ws: &mut MsgWs<T>,
+        probs: &mut [T],
+    ) {
+        let t = ws.lstm.steps();
+        assert!(t < ws.cap, "batch capacity {} exceeded", ws.cap);
+        let (nx, np, nm, nf) = (self.n_x(), self.n_p(), self.n_m(), self.shape.n_fc);
+        ws.x[t * nx..(t + 1) * nx].copy_from_slice(inp.x);
+        ws.p[t * np..(t + 1) * np].copy_from_slice(inp.p);
+        ws.m[t * nm..(t + 1) * nm].copy_from_slice(inp.m);
+        let r = t * nf..(t + 1) * nf;
+        self.encode(
+            params,
+            inp,
+            &mut ws.ex[r.clone()],
+            &mut ws.ep[r.clone()],
+            &mut ws.em[r],
+            &mut ws.row_s,
+        );
+        self.lstm
+            .forward_step_cached(params, &mut ws.lstm, &ws.row_s);
+        let na = self.shape.n_a;
+        let logits = &mut ws.logits[t * na..(t + 1) * na];
+        self.actor.forward_row(params, ws.lstm.final_h(), logits);
+        softmax(logits, probs);
+    }
+
+    /// Write `[h, one-hot of each neighbour's action]` into `out`.
+    fn critic_input<T: Scalar>(&self, h: &[T], nbr_actions: &[usize], out: &mut [T]) {
+        let (hs, na) = (self.shape.n_h, self.shape.n_a);
+        out[..hs].copy_from_slice(h);
+        out[hs..].fill(T::zero());
+        for (k, &a) in nbr_actions.iter().enumerate() {
+            out[hs + k * na + a] = T::one();
+        }
+    }
+
+    /// Recorded value of the last [`MsgNet::forward_step`] given the
+    /// neighbours' current actions.
+    pub fn value_step<T: Scalar>(
+        &self,
+        params: &[T],
+        nbr_actions: &[usize],
+        ws: &mut MsgWs<T>,
+    ) -> T {
+        let t = ws.lstm.steps() - 1;
+        let ci = self.critic.n_in;
+        let row = t * ci..(t + 1) * ci;
+        let h = ws.lstm.h(t);
+        let mut cx = std::mem::take(&mut ws.critic_x);
+        self.critic_input(h, nbr_actions, &mut cx[row.clone()]);
+        let mut v = [T::zero()];
+        self.critic.forward_row(params, &cx[row], &mut v);
+        ws.critic_x = cx;
+        ws.values[t] = v[0];
+        v[0]
+    }
+
+    /// A step that is not recorded (greedy play, bootstrap peek): from the
+    /// state after the cached steps, without advancing it. The new hidden
+    /// state is in [`MsgNet::peek_h`].
+    pub fn peek_step<T: Scalar>(
+        &self,
+        params: &[T],
+        inp: &StepInput<'_, T>,
+        ws: &mut MsgWs<T>,
+        probs: &mut [T],
+    ) {
+        let mut s = std::mem::take(&mut ws.row_s);
+        let (mut ex, mut ep, mut em) = (
+            std::mem::take(&mut ws.row_ex),
+            std::mem::take(&mut ws.row_ep),
+            std::mem::take(&mut ws.row_em),
+        );
+        self.encode(params, inp, &mut ex, &mut ep, &mut em, &mut s);
+        ws.row_h.copy_from_slice(ws.lstm.final_h());
+        ws.row_c.copy_from_slice(ws.lstm.final_c());
+        self.lstm
+            .step(params, &s, &mut ws.row_h, &mut ws.row_c, &mut ws.row_gates);
+        self.actor
+            .forward_row(params, &ws.row_h, &mut ws.row_logits);
+        softmax(&ws.row_logits, probs);
+        (ws.row_s, ws.row_ex, ws.row_ep, ws.row_em) = (s, ex, ep, em);
+    }
+
+    /// Hidden state of the last [`MsgNet::peek_step`].
+    pub fn peek_h<'a, T>(&self, ws: &'a MsgWs<T>) -> &'a [T] {
+        &ws.row_h
+    }
+
+    /// Cell state of the last [`MsgNet::peek_step`].
+    pub fn peek_c<'a, T>(&self, ws: &'a MsgWs<T>) -> &'a [T] {
+        &ws.row_c
+    }
+
+    /// Value of the last [`MsgNet::peek_step`].
+    pub fn peek_value<T: Scalar>(
+        &self,
+        params: &[T],
+        nbr_actions: &[usize],
+        ws: &mut MsgWs<T>,
+    ) -> T {
+        let mut cx = std::mem::take(&mut ws.row_critic);
+        self.critic_input(&ws.row_h, nbr_actions, &mut cx);
+        let mut v = [T::zero()];
+        self.critic.forward_row(params, &cx, &mut v);
+        ws.row_critic = cx;
+        v[0]
+    }
+
+    /// The A2C loss of SPEC section 5 from the cached batch, its gradient
+    /// through both heads into the parameters and into dL/dh (kept in the
+    /// workspace for [`joint_backward`]).
+    pub fn head_backward<T: Scalar>(
+        &self,
+        params: &[T],
+        grads: &mut [T],
+        batch: &MsgBatch<'_, T>,
+        coefs: A2cCoefs,
+        ws: &mut MsgWs<T>,
+    ) -> LossStats<T> {
+        let b = batch.actions.len();
+        debug_assert_eq!(b, ws.lstm.steps());
+        let (na, hs, ci) = (self.shape.n_a, self.shape.n_h, self.critic.n_in);
+        let inv_b = T::one() / T::from_f64(b as f64);
+        let coef_ent = T::from_f64(coefs.entropy) * inv_b;
+        let two_vc = T::from_f64(2.0 * coefs.value) * inv_b;
+        let mut out = LossStats::<T>::default();
+        for t in 0..b {
+            let (lp, h) = pg_entropy_grad(
+                &ws.logits[t * na..(t + 1) * na],
+                batch.actions[t],
+                batch.advantages[t],
+                inv_b,
+                coef_ent,
+                &mut ws.dlogits[t * na..(t + 1) * na],
+            );
+            out.policy_loss = out.policy_loss - lp * batch.advantages[t];
+            out.entropy = out.entropy + h;
+            let err = ws.values[t] - batch.returns[t];
+            out.value_loss = out.value_loss + err * err;
+            ws.dvalues[t] = two_vc * err;
+        }
+        out.policy_loss = out.policy_loss * inv_b;
+        out.entropy = out.entropy * inv_b;
+        out.value_loss = out.value_loss * inv_b;
+        out.loss = out.policy_loss - T::from_f64(coefs.entropy) * out.entropy
+            + T::from_f64(coefs.value) * out.value_loss;
+        let hseq = ws.lstm.outputs();
+        let dh = &mut ws.dh_head[..b * hs];
+        dh.fill(T::zero());
+        let dlogits = &ws.dlogits[..b * na];
+        self.actor.backward_params(grads, hseq, dlogits, b);
+        self.actor.backward_input(params, dlogits, b, hs, dh);
+        let dv = &ws.dvalues[..b];
+        self.critic
+            .backward_params(grads, &ws.critic_x[..b * ci], dv, b);
+        self.critic.backward_input(params, dv, b, hs, dh);
+        ws.dh_rec.fill(T::zero());
+        ws.dc.fill(T::zero());
+        out
+    }
+
+    /// Backward step `t` (call for `t = B-1` down to 0 after
+    /// [`MsgNet::head_backward`]). `dh_in` is the gradient the neighbours
+    /// sent for this agent's hidden state `h(t)` (they read it at step t+1).
+    /// Leaves dL/dm of step t in [`MsgWs::message_grad`]: the gradient of
+    /// the neighbours' `h(t-1)`, to be sent back to them.
+    pub fn backward_step<T: Scalar>(&self, params: &[T], ws: &mut MsgWs<T>, t: usize, dh_in: &[T]) {
+        let (hs, ni) = (self.shape.n_h, self.lstm.n_in);
+        let head = &ws.dh_head[t * hs..(t + 1) * hs];
+        for (((d, &a), &r), &m) in ws.dh.iter_mut().zip(head).zip(&ws.dh_rec).zip(dh_in) {
+            *d = a + r + m;
+        }
+        ws.dh_prev.fill(T::zero());
+        ws.dc_prev.fill(T::zero());
+        let ds = &mut ws.ds[t * ni..(t + 1) * ni];
+        ds.fill(T::zero());
+        self.lstm.backward_step(
+            params,
+            &mut ws.lstm,
+            t,
+            &ws.dh,
+            &ws.dc,
+            &mut ws.dh_prev,
+            &mut ws.dc_prev,
+            Some(ds),
+        );
+        std::mem::swap(&mut ws.dh_rec, &mut ws.dh_prev);
+        std::mem::swap(&mut ws.dc, &mut ws.dc_prev);
+        let Some(fc_m) = &self.fc_m else {
+            return;
+        };
+        let nf = self.shape.n_fc;
+        let dem = &mut ws.dem[t * nf..(t + 1) * nf];
+        let ds = &ws.ds[t * ni..(t + 1) * ni];
+        match self.kind {
+            MsgKind::NeurComm => dem.copy_from_slice(&ds[2 * nf..]),
+            MsgKind::CommNet | MsgKind::Dial => dem.copy_from_slice(ds),
+        }
+        if self.kind != MsgKind::CommNet {
+            relu_backward(&ws.em[t * nf..(t + 1) * nf], dem);
+        }
+        // dL/dm = W_m^T dem.
+        let nm = fc_m.n_in;
+        let w = fc_m.weight(params);
+        ws.dm.fill(T::zero());
+        for (r, &d) in dem.iter().enumerate() {
+            for (g, &wv) in ws.dm.iter_mut().zip(&w[r * nm..(r + 1) * nm]) {
+                *g = *g + d * wv;
+            }
+        }
+        if self.kind == MsgKind::CommNet {
+            // m is the mean of the neighbours' states.
+            let inv = T::one() / T::from_f64(self.shape.n_nbr as f64);
+            ws.dm.iter_mut().for_each(|g| *g = *g * inv);
+        }
+    }
+
+    /// The batched parameter gradients once every step is back-propagated:
+    /// the LSTM's (two gemms), `fc_m`'s and the encoders'.
+    pub fn finish_backward<T: Scalar>(&self, params: &[T], grads: &mut [T], ws: &mut MsgWs<T>) {
+        let _ = params;
+        let b = ws.lstm.steps();
+        let (nf, ni) = (self.shape.n_fc, self.lstm.n_in);
+        self.lstm.backward_finish(grads, &ws.lstm);
+        if let Some(fc_m) = &self.fc_m {
+            fc_m.backward_params(grads, &ws.m[..b * fc_m.n_in], &ws.dem[..b * nf], b);
+        }
+        // fc_x reads columns [0, nf) of s (NeurComm) or all of it (the sums).
+        let encode_grad = |col: usize, act: &[T], dtmp: &mut [T], ds: &[T]| {
+            for t in 0..b {
+                let d = &mut dtmp[t * nf..(t + 1) * nf];
+                d.copy_from_slice(&ds[t * ni + col..t * ni + col + nf]);
+                relu_backward(&act[t * nf..(t + 1) * nf], d);
+            }
+        };
+        encode_grad(0, &ws.ex, &mut ws.dtmp, &ws.ds);
+        self.fc_x
+            .backward_params(grads, &ws.x[..b * self.n_x()], &ws.dtmp[..b * nf], b);
+        if let Some(fc_p) = &self.fc_p {
+            encode_grad(nf, &ws.ep, &mut ws.dtmp, &ws.ds);
+            fc_p.backward_params(grads, &ws.p[..b * fc_p.n_in], &ws.dtmp[..b * nf], b);
+        }
+    }
+}
+
+/// One member of a team in [`joint_backward`]: its network, parameters,
+/// gradient accumulator and recorded batch.
+pub trait JointMember<T> {
+    fn parts(&mut self) -> (&MsgNet, &[T], &mut [T], &mut MsgWs<T>);
+}
+
+/// Back-propagate a recorded batch through the whole team (after every
+/// member's [`MsgNet::head_backward`]): backwards in time, each agent's
+/// gradient of its neighbours' hidden states is delivered to them at the
+/// previous step. `nbrs[i]` are agent i's neighbours (message order), `inbox`
+/// scratch of `n * n_h`; `on_message(from, to, floats)` is told of every
+/// gradient message sent (communication accounting). Deterministic: sums
+/// run in a fixed order.
+pub fn joint_backward<T: Scalar, M: JointMember<T>>(
+    members: &mut [M],
+    nbrs: &[Vec<usize>],
+    b: usize,
+    inbox: &mut [T],
+    on_message: &mut dyn FnMut(usize, usize, usize),
+) {
+    let Some(first) = members.first_mut() else {
+        return;
+    };
+    let hs = first.parts().0.shape.n_h;
+    inbox.fill(T::zero());
+    for t in (0..b).rev() {
+        for (i, m) in members.iter_mut().enumerate() {
+            let (net, params, _, ws) = m.parts();
+            net.backward_step(params, ws, t, &inbox[i * hs..(i + 1) * hs]);
+        }
+        inbox.fill(T::zero());
+        if t == 0 {
+            // Step 0 read the batch-start states: constants.
+            break;
+        }
+        // Deliver dL/dh_j(t-1) to every neighbour j.
+        for (i, m) in members.iter_mut().enumerate() {
+            let (net, _, _, ws) = m.parts();
+            let dm = ws.message_grad();
+            for (k, &j) in nbrs[i].iter().enumerate() {
+                let part = match net.kind {
+                    MsgKind::CommNet => dm,
+                    MsgKind::NeurComm | MsgKind::Dial => &dm[k * hs..(k + 1) * hs],
+                };
+                for (g, &d) in inbox[j * hs..(j + 1) * hs].iter_mut().zip(part) {
+                    *g = *g + d;
+                }
+                on_message(i, j, hs);
+            }
+        }
+    }
+    for m in members.iter_mut() {
+        let (net, params, grads, ws) = m.parts();
+        net.finish_backward(params, grads, ws);
+    }
+}
+
+#[cfg(test)]
+mod tests;
