@@ -8,7 +8,7 @@ use anyhow::{Result, bail};
 use std::path::Path;
 
 use crate::algo::Algorithm;
-use crate::algo::net::AgentNet;
+use crate::nn::ParamLayout;
 use crate::tensorfile::TensorFile;
 
 /// Metadata value of `format` in model files.
@@ -18,9 +18,14 @@ pub const MODEL_VERSION: &str = "1";
 
 /// Put every agent's tensors into `file`, names prefixed by `prefix` (empty
 /// in model files; `model.` and `optimizer.` in checkpoints).
-pub fn insert_tensors(file: &mut TensorFile, prefix: &str, nets: &[AgentNet], values: &[&[f32]]) {
+pub fn insert_tensors(
+    file: &mut TensorFile,
+    prefix: &str,
+    nets: &[&ParamLayout],
+    values: &[&[f32]],
+) {
     for (net, v) in nets.iter().zip(values) {
-        for spec in net.layout().tensors() {
+        for spec in net.tensors() {
             file.insert(
                 format!("{prefix}{}", spec.name),
                 &spec.shape,
@@ -35,13 +40,13 @@ pub fn insert_tensors(file: &mut TensorFile, prefix: &str, nets: &[AgentNet], va
 pub fn extract_tensors(
     file: &TensorFile,
     prefix: &str,
-    nets: &[AgentNet],
+    nets: &[&ParamLayout],
 ) -> Result<Vec<Vec<f32>>> {
     let mut out = Vec::with_capacity(nets.len());
     let mut used = 0;
     for net in nets {
-        let mut v = net.layout().zeros::<f32>();
-        for spec in net.layout().tensors() {
+        let mut v = net.zeros::<f32>();
+        for spec in net.tensors() {
             let data = file.get(&format!("{prefix}{}", spec.name), &spec.shape)?;
             v[spec.range()].copy_from_slice(data);
             used += 1;
@@ -59,7 +64,7 @@ pub fn extract_tensors(
             .tensors
             .keys()
             .filter_map(|k| k.strip_prefix(prefix).map(|name| (k, name)))
-            .filter(|(_, name)| !nets.iter().any(|n| n.layout().get(name).is_some()))
+            .filter(|(_, name)| !nets.iter().any(|n| n.get(name).is_some()))
             .map(|(k, _)| k)
             .take(3)
             .collect();
@@ -75,7 +80,7 @@ pub fn extract_tensors(
 pub fn save_model(
     path: &Path,
     algorithm: Algorithm,
-    nets: &[AgentNet],
+    nets: &[&ParamLayout],
     params: &[&[f32]],
 ) -> Result<()> {
     let mut f = TensorFile::default();
@@ -89,7 +94,11 @@ pub fn save_model(
 }
 
 /// Load a team's model for the configured networks.
-pub fn load_model(path: &Path, algorithm: Algorithm, nets: &[AgentNet]) -> Result<Vec<Vec<f32>>> {
+pub fn load_model(
+    path: &Path,
+    algorithm: Algorithm,
+    nets: &[&ParamLayout],
+) -> Result<Vec<Vec<f32>>> {
     let f = TensorFile::load(path)?;
     check_algorithm(&f, algorithm, path)?;
     extract_tensors(&f, "", nets).map_err(|e| anyhow::anyhow!("in {}: {e}", path.display()))

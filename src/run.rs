@@ -4,8 +4,8 @@
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 
-use crate::algo::agent_nets;
 use crate::algo::team::GreedyTeam;
+use crate::algo::{greedy_team, team_nets};
 use crate::config::Config;
 use crate::env::MultiAgentEnv;
 use crate::model::load_model;
@@ -63,7 +63,7 @@ pub fn load_team(run: &RunDir, env: &impl MultiAgentEnv) -> Result<GreedyTeam> {
         );
     }
     let alg = cfg.train.algorithm;
-    let nets = agent_nets(alg, env, cfg.train.n_fc, cfg.train.n_lstm);
-    let params = load_model(&path, alg, &nets)?;
-    Ok(GreedyTeam::new(env, alg.input_kind(), nets, params))
+    let nets = team_nets(alg, env, cfg.train.n_fc, cfg.train.n_lstm);
+    let params = load_model(&path, alg, &nets.layouts())?;
+    Ok(greedy_team(alg, env, nets, params))
 }

@@ -15,15 +15,17 @@ use std::path::{Path, PathBuf};
 
 use crate::algo::agent::{Agent, AgentCheckpoint, UpdateConfig};
 use crate::algo::consensus::Settings;
+use crate::algo::msgteam::{MsgTeam, msg_nets};
 use crate::algo::net::A2cCoefs;
 use crate::algo::net::AgentNet;
 use crate::algo::team::{GreedyTeam, JointInputs, greedy_episode, neighbour_actions};
-use crate::algo::{Algorithm, agent_nets};
-use crate::comm::{CommGraph, CommReport, Network, Quantizer, RangeMode};
+use crate::algo::{Algorithm, TeamNets, agent_nets, greedy_team};
+use crate::comm::{CommGraph, CommReport, Network, Quantizer, RangeMode, StepTraffic};
 use crate::config::Config;
 use crate::config::GraphKind;
 use crate::env::MultiAgentEnv;
 use crate::env::cacc::CaccEnv;
+use crate::env::obs::InputKind;
 use crate::env::reward::SpatialReward;
 use crate::io::write_atomic;
 use crate::model::{extract_tensors, insert_tensors, save_model};
@@ -136,6 +138,189 @@ struct Learners<E> {
     consensus: Option<Consensus>,
     /// Whether the agents have a separate critic trunk (MACACC).
     separate_critic: bool,
+    /// What each agent shares with each neighbour every step (its state
+    /// and fingerprint when the neighbours' inputs hold them, its action
+    /// for their critics).
+    traffic: StepTraffic,
+    step_floats: usize,
+}
+
+/// The values agent i shares with each neighbour per step for inputs of
+/// `kind`: its state and fingerprint when their inputs hold them, and its
+/// action, which their critics read.
+fn shared_floats(env: &impl MultiAgentEnv, kind: InputKind) -> (usize, &'static str) {
+    match kind {
+        InputKind::Own => (1, "action"),
+        InputKind::WithNeighbours => (env.obs_dim() + 1, "state, action"),
+        InputKind::WithFingerprints => (
+            env.obs_dim() + env.n_actions() + 1,
+            "state, fingerprint, action",
+        ),
+    }
+}
+
+/// The learning side of the communicating baselines: the team trained
+/// through its messages.
+struct MsgLearners<E> {
+    env: E,
+    team: MsgTeam,
+    mixer: SpatialReward,
+    update: UpdateConfig,
+    n_step: usize,
+    actions: Vec<usize>,
+    rewards: Vec<f64>,
+    mixed: Vec<f64>,
+    values: Vec<f32>,
+}
+
+impl<E: MultiAgentEnv> MsgLearners<E> {
+    /// One training episode (SPEC section 5 with the step messages).
+    fn train_episode(&mut self, seed: u64, step0: u64) -> Result<TrainedEpisode> {
+        self.env.set_train_mode(true);
+        self.env.reset(seed);
+        self.team.begin_episode();
+        let (mut total, mut steps) = (0.0, 0u64);
+        loop {
+            self.team.begin_batch();
+            let mut done = false;
+            for _ in 0..self.n_step {
+                self.team.act(&self.env, &mut self.actions);
+                done = self.env.step(&self.actions, &mut self.rewards)?;
+                total += self.rewards.iter().sum::<f64>();
+                steps += 1;
+                self.mixer.apply(&self.rewards, &mut self.mixed);
+                self.team.record(&self.actions, &self.mixed, done);
+                if done {
+                    break;
+                }
+            }
+            if done {
+                self.values.fill(0.0);
+            } else {
+                self.team
+                    .bootstrap(&self.env, &mut self.actions, &mut self.values);
+            }
+            self.team
+                .update(&self.values, &self.update)
+                .with_context(|| format!("training stopped at step {}", step0 + steps))?;
+            if done {
+                break;
+            }
+        }
+        Ok(TrainedEpisode {
+            seed,
+            steps,
+            mean_reward: total / steps as f64,
+            collided: self.env.collided(),
+        })
+    }
+}
+
+/// The learning side of a run.
+enum Learn<E> {
+    /// Independent learners (IA2C, FPrint, MACACC, ConseNet).
+    Independent(Learners<E>),
+    /// A team trained through its messages (NeurComm, CommNet, DIAL).
+    Message(MsgLearners<E>),
+}
+
+impl<E: MultiAgentEnv> Learn<E> {
+    fn train_episode(&mut self, seed: u64, step0: u64) -> Result<TrainedEpisode> {
+        match self {
+            Learn::Independent(l) => l.train_episode(seed, step0),
+            Learn::Message(l) => l.train_episode(seed, step0),
+        }
+    }
+}
+
+impl<E> Learn<E> {
+    fn params(&self) -> Vec<&[f32]> {
+        match self {
+            Learn::Independent(l) => l.agents.iter().map(Agent::params).collect(),
+            Learn::Message(l) => l.team.params(),
+        }
+    }
+
+    fn moments(&self) -> Vec<&[f32]> {
+        match self {
+            Learn::Independent(l) => l
+                .agents
+                .iter()
+                .map(|a| a.optimizer().square_avg())
+                .collect(),
+            Learn::Message(l) => l.team.moments(),
+        }
+    }
+
+    fn extras(&self) -> Vec<AgentCheckpoint> {
+        match self {
+            Learn::Independent(l) => l.agents.iter().map(Agent::checkpoint).collect(),
+            Learn::Message(l) => l.team.checkpoints(),
+        }
+    }
+
+    fn nets(&self) -> TeamNets {
+        match self {
+            Learn::Independent(l) => {
+                TeamNets::Independent(l.agents.iter().map(|a| a.net().clone()).collect())
+            }
+            Learn::Message(l) => TeamNets::Message(l.team.nets()),
+        }
+    }
+
+    fn restore(&mut self, params: &[Vec<f32>], moments: &[Vec<f32>], extra: Vec<AgentCheckpoint>) {
+        match self {
+            Learn::Independent(l) => {
+                for (((a, p), m), e) in l.agents.iter_mut().zip(params).zip(moments).zip(extra) {
+                    a.params_mut().copy_from_slice(p);
+                    a.restore(e, m);
+                }
+            }
+            Learn::Message(l) => l.team.restore(params, moments, extra),
+        }
+    }
+
+    fn env(&self) -> &E {
+        match self {
+            Learn::Independent(l) => &l.env,
+            Learn::Message(l) => &l.env,
+        }
+    }
+
+    fn consensus(&self) -> Option<&Consensus> {
+        match self {
+            Learn::Independent(l) => l.consensus.as_ref(),
+            Learn::Message(_) => None,
+        }
+    }
+
+    /// The per-step traffic counted so far.
+    fn traffic(&self) -> StepTraffic {
+        let mut t = match self {
+            Learn::Independent(l) => l.traffic.clone(),
+            Learn::Message(l) => l.team.traffic(),
+        };
+        let n = self.params().len();
+        t.finish(n);
+        t
+    }
+
+    fn reset_counts(&mut self) {
+        match self {
+            Learn::Independent(l) => {
+                let fresh = StepTraffic::new(
+                    &l.neighbors,
+                    l.traffic.message.clone(),
+                    l.traffic.floats_per_message as usize,
+                );
+                l.traffic = fresh;
+                if let Some(c) = &mut l.consensus {
+                    c.network.reset_stats();
+                }
+            }
+            Learn::Message(l) => l.team.reset_traffic(),
+        }
+    }
 }
 
 /// The critic consensus of MACACC / ConseNet: settings, the byte-level
@@ -311,6 +496,7 @@ impl<E: MultiAgentEnv> Learners<E> {
                 break;
             }
         }
+        self.traffic.add_uniform_steps(steps, self.step_floats);
         Ok(TrainedEpisode {
             seed,
             steps,
@@ -372,10 +558,8 @@ struct Tester<E> {
 }
 
 impl<E: MultiAgentEnv> Tester<E> {
-    fn sync(&mut self, agents: &[Agent]) {
-        for (g, a) in self.team.agents_mut().iter_mut().zip(agents) {
-            g.sync_from(a);
-        }
+    fn sync(&mut self, params: &[&[f32]]) {
+        self.team.set_params(params);
     }
 
     fn test(&mut self, ep: &TrainedEpisode, step: u64, episode: u64) -> EpisodeRow {
@@ -396,7 +580,7 @@ impl<E: MultiAgentEnv> Tester<E> {
 pub struct Trainer<E: MultiAgentEnv> {
     cfg: Config,
     algorithm: Algorithm,
-    learn: Learners<E>,
+    learn: Learn<E>,
     tester: Tester<E>,
     /// The last trained episode whose test has not run yet (with the step
     /// and episode counts after it).
@@ -406,6 +590,19 @@ pub struct Trainer<E: MultiAgentEnv> {
     rows: Vec<EpisodeRow>,
     /// Communication counted before the checkpoint this run resumed from.
     comm_base: Option<CommReport>,
+    step_base: Option<StepTraffic>,
+}
+
+/// `comm.json`: the parameter messages of the consensus algorithms (empty
+/// for the others) and every algorithm's per-step messages.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct CommFile {
+    #[serde(flatten)]
+    pub params: CommReport,
+    pub step_messages: StepTraffic,
+    /// All bytes sent (parameter and step messages) per agent per training
+    /// environment step.
+    pub total_bytes_per_agent_per_step: f64,
 }
 
 /// The sum of two accounting reports of the same graph.
@@ -440,21 +637,12 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
     pub fn new(cfg: Config, env: E) -> Result<Self> {
         let algorithm = cfg.train.algorithm;
         let t = &cfg.train;
-        let nets = agent_nets(algorithm, &env, t.n_fc, t.n_lstm);
         let opt = RmsPropConfig {
             lr: t.lr,
             alpha: t.rmsprop_alpha,
             eps: t.rmsprop_eps,
         };
         let n_step = cfg.env.n_step;
-        let agents: Vec<Agent> = nets
-            .iter()
-            .enumerate()
-            .map(|(i, net)| Agent::new(i, net.clone(), agent_seed(t.seed, i), n_step, opt))
-            .collect();
-        let params = agents.iter().map(|a| a.params().to_vec()).collect();
-        let kind = algorithm.input_kind();
-        let team = GreedyTeam::new(&env, kind, nets.clone(), params);
         let n = env.n_agents();
         let neighbors: Vec<Vec<usize>> = (0..n).map(|i| env.neighbors(i).to_vec()).collect();
         let mixer = SpatialReward::new(
@@ -471,7 +659,45 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
             },
             max_grad_norm: t.max_grad_norm as f32,
         };
+        if let Some(kind) = algorithm.msg_kind() {
+            if kind == crate::algo::msgnet::MsgKind::Dial && t.n_fc < env.n_actions() {
+                bail!(
+                    "DIAL adds the previous action as a one-hot to the {}-wide encoding: n_fc must be at least the {} actions",
+                    t.n_fc,
+                    env.n_actions()
+                );
+            }
+            let nets = msg_nets(kind, &env, t.n_fc, t.n_lstm);
+            let seed = t.seed;
+            let team = MsgTeam::new(nets.clone(), &env, |i| agent_seed(seed, i), n_step, opt);
+            let params = team.params().into_iter().map(<[f32]>::to_vec).collect();
+            let greedy = greedy_team(algorithm, &env, TeamNets::Message(nets), params);
+            let learn = Learn::Message(MsgLearners {
+                team,
+                mixer,
+                update,
+                n_step,
+                actions: vec![0; n],
+                rewards: vec![0.0; n],
+                mixed: vec![0.0; n],
+                values: vec![0.0; n],
+                env: env.clone(),
+            });
+            return Ok(Self::assemble(cfg, learn, Tester { env, team: greedy }));
+        }
+        let nets = agent_nets(algorithm, &env, t.n_fc, t.n_lstm);
+        let agents: Vec<Agent> = nets
+            .iter()
+            .enumerate()
+            .map(|(i, net)| Agent::new(i, net.clone(), agent_seed(t.seed, i), n_step, opt))
+            .collect();
+        let params = agents.iter().map(|a| a.params().to_vec()).collect();
+        let kind = algorithm.input_kind();
+        let team = GreedyTeam::new(&env, kind, nets.clone(), params);
+        let (step_floats, what) = shared_floats(&env, kind);
         let learn = Learners {
+            traffic: StepTraffic::new(&neighbors, what.into(), step_floats),
+            step_floats,
             inputs: JointInputs::new(&env, kind),
             nbr_actions: neighbors.iter().map(|nb| vec![0; nb.len()]).collect(),
             neighbors,
@@ -487,26 +713,59 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
             separate_critic: nets.iter().any(AgentNet::has_separate_critic),
             env: env.clone(),
         };
-        Ok(Trainer {
-            tester: Tester { env, team },
+        Ok(Self::assemble(
+            cfg,
+            Learn::Independent(learn),
+            Tester { env, team },
+        ))
+    }
+
+    fn assemble(cfg: Config, learn: Learn<E>, tester: Tester<E>) -> Self {
+        Trainer {
+            tester,
             learn,
             pending: None,
             step: 0,
             episode: 0,
             rows: Vec::new(),
             comm_base: None,
-            algorithm,
+            step_base: None,
+            algorithm: cfg.train.algorithm,
             cfg,
-        })
+        }
     }
 
-    /// The communication accounting so far (consensus algorithms only).
+    /// The parameter-message accounting so far (consensus algorithms only).
     pub fn comm_report(&self) -> Option<CommReport> {
-        let now = self.learn.consensus.as_ref()?.network.stats().report();
+        let now = self.learn.consensus()?.network.stats().report();
         Some(match &self.comm_base {
             Some(base) => merge_reports(base, &now),
             None => now,
         })
+    }
+
+    /// The per-step message accounting so far.
+    pub fn step_traffic(&self) -> StepTraffic {
+        let now = self.learn.traffic();
+        match &self.step_base {
+            Some(base) => base.merged(&now, self.params().len()),
+            None => now,
+        }
+    }
+
+    /// Everything `comm.json` reports.
+    pub fn comm_file(&self) -> CommFile {
+        let params = self
+            .comm_report()
+            .unwrap_or_else(|| crate::comm::CommStats::new().report());
+        let step_messages = self.step_traffic();
+        let d = (self.params().len() as u64 * step_messages.env_steps) as f64;
+        let bytes = params.total_bytes + step_messages.forward_bytes + step_messages.gradient_bytes;
+        CommFile {
+            total_bytes_per_agent_per_step: if d > 0.0 { bytes as f64 / d } else { 0.0 },
+            params,
+            step_messages,
+        }
     }
 
     /// Training steps done.
@@ -552,7 +811,7 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
         let trained = trained?;
         self.step += trained.steps;
         self.episode += 1;
-        self.tester.sync(&self.learn.agents);
+        self.tester.sync(&self.learn.params());
         self.pending = Some((trained, self.step, self.episode));
         Ok(row)
     }
@@ -575,23 +834,18 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
 
     /// Every agent's parameters.
     pub fn params(&self) -> Vec<&[f32]> {
-        self.learn.agents.iter().map(Agent::params).collect()
+        self.learn.params()
     }
 
     /// A greedy copy of the current policies (for evaluation).
     pub fn greedy_team(&self) -> GreedyTeam {
         let params = self.params().into_iter().map(<[f32]>::to_vec).collect();
-        GreedyTeam::new(
-            &self.learn.env,
-            self.algorithm.input_kind(),
-            self.nets(),
-            params,
-        )
+        greedy_team(self.algorithm, self.learn.env(), self.nets(), params)
     }
 
     /// Every agent's network.
-    pub fn nets(&self) -> Vec<AgentNet> {
-        self.learn.agents.iter().map(|a| a.net().clone()).collect()
+    pub fn nets(&self) -> TeamNets {
+        self.learn.nets()
     }
 
     /// The complete training state as a checkpoint file (the pending test
@@ -599,12 +853,11 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
     pub fn checkpoint(&mut self) -> Result<TensorFile> {
         self.flush();
         let nets = self.nets();
+        let layouts = nets.layouts();
         let mut f = TensorFile::default();
-        insert_tensors(&mut f, "model.", &nets, &self.params());
-        let agents = &self.learn.agents;
-        let moments: Vec<&[f32]> = agents.iter().map(|a| a.optimizer().square_avg()).collect();
-        insert_tensors(&mut f, "optimizer.", &nets, &moments);
-        let extra: Vec<AgentCheckpoint> = agents.iter().map(Agent::checkpoint).collect();
+        insert_tensors(&mut f, "model.", &layouts, &self.params());
+        insert_tensors(&mut f, "optimizer.", &layouts, &self.learn.moments());
+        let extra = self.learn.extras();
         let m = &mut f.metadata;
         m.insert("format".into(), CHECKPOINT_FORMAT.into());
         m.insert("version".into(), CHECKPOINT_VERSION.into());
@@ -614,10 +867,14 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
         m.insert("agents".into(), serde_json::to_string(&extra)?);
         m.insert("config".into(), self.cfg.to_toml());
         m.insert("curve".into(), curve_csv(&self.rows));
-        if let (Some(r), Some(c)) = (self.comm_report(), &self.learn.consensus) {
+        if let (Some(r), Some(c)) = (self.comm_report(), self.learn.consensus()) {
             m.insert("comm".into(), serde_json::to_string(&r)?);
             m.insert("round".into(), c.round.to_string());
         }
+        m.insert(
+            "steps_comm".into(),
+            serde_json::to_string(&self.step_traffic())?,
+        );
         Ok(f)
     }
 
@@ -641,16 +898,16 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
             );
         }
         let nets = self.nets();
-        let params = extract_tensors(f, "model.", &nets)?;
-        let moments = extract_tensors(f, "optimizer.", &nets)?;
+        let layouts = nets.layouts();
+        let params = extract_tensors(f, "model.", &layouts)?;
+        let moments = extract_tensors(f, "optimizer.", &layouts)?;
         let extra: Vec<AgentCheckpoint> = serde_json::from_str(f.meta("agents")?)
             .context("corrupt agent state in the checkpoint")?;
-        let agents = &mut self.learn.agents;
-        if extra.len() != agents.len() {
+        if extra.len() != layouts.len() {
             bail!(
                 "the checkpoint has {} agents, the run has {}",
                 extra.len(),
-                agents.len()
+                layouts.len()
             );
         }
         let bad = |k: &str| anyhow::anyhow!("corrupt `{k}` in the checkpoint");
@@ -664,17 +921,25 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
                 self.episode
             );
         }
-        for (((a, p), m), e) in agents.iter_mut().zip(params).zip(moments).zip(extra) {
-            a.params_mut().copy_from_slice(&p);
-            a.restore(e, &m);
-        }
+        self.learn.restore(&params, &moments, extra);
         self.pending = None;
-        self.tester.sync(&self.learn.agents);
-        if let Some(c) = &mut self.learn.consensus {
+        let now = self.learn.params();
+        self.tester.sync(&now);
+        self.learn.reset_counts();
+        // Checkpoints written before per-step accounting existed lack it.
+        self.step_base = match f.metadata.get("steps_comm") {
+            Some(text) => {
+                Some(serde_json::from_str(text).context("corrupt `steps_comm` in the checkpoint")?)
+            }
+            None => None,
+        };
+        if let Learn::Independent(Learners {
+            consensus: Some(c), ..
+        }) = &mut self.learn
+        {
             let text = f.meta("comm")?;
             self.comm_base =
                 Some(serde_json::from_str(text).context("corrupt `comm` in the checkpoint")?);
-            c.network.reset_stats();
             // Rounds continue where they were (messages carry the round).
             c.round = f.meta("round")?.parse().map_err(|_| bad("round"))?;
         }
@@ -772,14 +1037,17 @@ pub fn train_cacc(
     }
     t.flush().iter().for_each(|r| observer.episode(r, total));
     write_checkpoint(&mut t, dir)?;
-    let report = t
-        .comm_report()
-        .unwrap_or_else(|| crate::comm::CommStats::new().report());
     write_atomic(
         &dir.join(COMM_FILE),
-        serde_json::to_string_pretty(&report)?.as_bytes(),
+        serde_json::to_string_pretty(&t.comm_file())?.as_bytes(),
     )?;
-    save_model(&dir.join(MODEL_FILE), t.algorithm, &t.nets(), &t.params())?;
+    let nets = t.nets();
+    save_model(
+        &dir.join(MODEL_FILE),
+        t.algorithm,
+        &nets.layouts(),
+        &t.params(),
+    )?;
     Ok(t)
 }
 

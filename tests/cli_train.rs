@@ -187,3 +187,42 @@ fn bad_runs_are_clear_errors() {
         "no checkpoint",
     );
 }
+
+#[test]
+fn communicating_baselines_train_evaluate_simulate() {
+    let tmp = tempfile::tempdir().unwrap();
+    for alg in ["neurcomm", "commnet", "dial"] {
+        let run = tmp.path().join(alg);
+        train(&run, alg, "3");
+        let cfg = std::fs::read_to_string(run.join("config.toml")).unwrap();
+        // The reference's reward settings for these methods (SPEC section 3).
+        assert!(
+            cfg.contains("coop_gamma = 1.0") && cfg.contains("reward_norm = 5000.0"),
+            "{cfg}"
+        );
+        let comm: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("comm.json")).unwrap()).unwrap();
+        assert!(comm["step_messages"]["gradient_bytes"].as_u64().unwrap() > 0);
+        assert!(comm["total_bytes_per_agent_per_step"].as_f64().unwrap() > 0.0);
+        let table = ok(&macacc(&[
+            "evaluate",
+            "--run",
+            run.to_str().unwrap(),
+            "--episodes",
+            "2",
+        ]));
+        assert!(table.contains(alg), "{table}");
+        let csv = run.join("sim.csv");
+        ok(&macacc(&[
+            "simulate",
+            "--policy",
+            run.to_str().unwrap(),
+            "--init-factor",
+            "1.2",
+            "--output",
+            csv.to_str().unwrap(),
+        ]));
+        let text = std::fs::read_to_string(&csv).unwrap();
+        assert!(text.lines().next().unwrap().ends_with("a_1,a_2,a_3"));
+    }
+}

@@ -352,9 +352,9 @@ impl GreedyAgent {
         }
     }
 
-    /// Copy the current parameters of a learning agent (reusing buffers).
-    pub fn sync_from(&mut self, agent: &Agent) {
-        self.params.copy_from_slice(agent.params());
+    /// Copy in new parameters of the same shape (reusing buffers).
+    pub fn set_params(&mut self, params: &[f32]) {
+        self.params.copy_from_slice(params);
     }
 
     /// Episode start.

@@ -18,6 +18,7 @@ pub mod fprint;
 pub mod ia2c;
 pub mod macacc;
 pub mod msgnet;
+pub mod msgteam;
 pub mod net;
 pub mod neurcomm;
 pub mod returns;
@@ -30,6 +31,8 @@ use std::str::FromStr;
 use crate::env::MultiAgentEnv;
 use crate::env::cacc::Scenario;
 use crate::env::obs::{InputKind, input_dim};
+use crate::nn::ParamLayout;
+use msgnet::{MsgKind, MsgNet};
 use net::{AgentNet, NetShape};
 
 /// The algorithms of the paper.
@@ -45,15 +48,25 @@ pub enum Algorithm {
     Macacc,
     /// ConseNet: own observation only, neighbourhood mean of the recurrent layer.
     Consensus,
+    /// NeurComm: neighbours' states, fingerprints and hidden states, trained
+    /// through the messages.
+    Neurcomm,
+    /// CommNet: the mean of the neighbours' hidden states added to the input.
+    Commnet,
+    /// DIAL: neighbours' hidden states and the own previous greedy action.
+    Dial,
 }
 
 impl Algorithm {
     /// Every algorithm, in CLI order.
-    pub const ALL: [Algorithm; 4] = [
+    pub const ALL: [Algorithm; 7] = [
         Algorithm::Macacc,
         Algorithm::Ia2c,
         Algorithm::Fprint,
         Algorithm::Consensus,
+        Algorithm::Neurcomm,
+        Algorithm::Commnet,
+        Algorithm::Dial,
     ];
 
     /// The CLI / file name.
@@ -63,6 +76,19 @@ impl Algorithm {
             Algorithm::Fprint => "fprint",
             Algorithm::Macacc => "macacc",
             Algorithm::Consensus => "consensus",
+            Algorithm::Neurcomm => "neurcomm",
+            Algorithm::Commnet => "commnet",
+            Algorithm::Dial => "dial",
+        }
+    }
+
+    /// The message architecture of the communicating baselines.
+    pub fn msg_kind(self) -> Option<MsgKind> {
+        match self {
+            Algorithm::Neurcomm => Some(MsgKind::NeurComm),
+            Algorithm::Commnet => Some(MsgKind::CommNet),
+            Algorithm::Dial => Some(MsgKind::Dial),
+            _ => None,
         }
     }
 
@@ -72,6 +98,8 @@ impl Algorithm {
             Algorithm::Ia2c | Algorithm::Macacc => InputKind::WithNeighbours,
             Algorithm::Fprint => InputKind::WithFingerprints,
             Algorithm::Consensus => InputKind::Own,
+            // Their neighbours' states arrive in the step messages.
+            Algorithm::Neurcomm | Algorithm::Commnet | Algorithm::Dial => InputKind::Own,
         }
     }
 
@@ -83,6 +111,7 @@ impl Algorithm {
             (Algorithm::Fprint, Scenario::Catchup) => 1.0,
             (Algorithm::Fprint, Scenario::Slowdown) => 0.9,
             (Algorithm::Macacc | Algorithm::Consensus, _) => 0.0,
+            (Algorithm::Neurcomm | Algorithm::Commnet | Algorithm::Dial, _) => 1.0,
         }
     }
 
@@ -93,13 +122,17 @@ impl Algorithm {
                 eps_c: eps_c as f32,
             }),
             Algorithm::Consensus => Some(consensus::Rule::Mean),
-            Algorithm::Ia2c | Algorithm::Fprint => None,
+            _ => None,
         }
     }
 
     /// The reference's reward normalisation (SPEC section 3).
     pub fn reference_reward_norm(self) -> f64 {
-        800.0
+        if self.msg_kind().is_some() {
+            5000.0
+        } else {
+            800.0
+        }
     }
 }
 
@@ -139,6 +172,8 @@ pub fn agent_net(
         Algorithm::Fprint => (fprint::layer_names(i, n_nbr > 0), n_nbr * n_a),
         Algorithm::Macacc => (macacc::layer_names(i), 0),
         Algorithm::Consensus => (consenet::layer_names(i), 0),
+        // Not an independent learner: see [`team_nets`].
+        Algorithm::Neurcomm | Algorithm::Commnet | Algorithm::Dial => (consenet::layer_names(i), 0),
     };
     let shape = NetShape {
         n_in: input_dim(env, i, kind),
@@ -161,4 +196,48 @@ pub fn agent_nets(
     (0..env.n_agents())
         .map(|i| agent_net(algorithm, env, i, n_fc, n_lstm))
         .collect()
+}
+
+/// Every agent's network of a team: independent learners' actor-critics,
+/// or the message-passing networks of NeurComm, CommNet and DIAL.
+#[derive(Debug, Clone)]
+pub enum TeamNets {
+    Independent(Vec<AgentNet>),
+    Message(Vec<MsgNet>),
+}
+
+impl TeamNets {
+    /// Every agent's parameter layout.
+    pub fn layouts(&self) -> Vec<&ParamLayout> {
+        match self {
+            TeamNets::Independent(n) => n.iter().map(AgentNet::layout).collect(),
+            TeamNets::Message(n) => n.iter().map(MsgNet::layout).collect(),
+        }
+    }
+}
+
+/// The networks of `algorithm`'s team in `env` (SPEC section 4).
+pub fn team_nets(
+    algorithm: Algorithm,
+    env: &impl MultiAgentEnv,
+    n_fc: usize,
+    n_lstm: usize,
+) -> TeamNets {
+    match algorithm.msg_kind() {
+        Some(kind) => TeamNets::Message(msgteam::msg_nets(kind, env, n_fc, n_lstm)),
+        None => TeamNets::Independent(agent_nets(algorithm, env, n_fc, n_lstm)),
+    }
+}
+
+/// The greedy team of `nets` with `params` (one vector per agent).
+pub fn greedy_team(
+    algorithm: Algorithm,
+    env: &impl MultiAgentEnv,
+    nets: TeamNets,
+    params: Vec<Vec<f32>>,
+) -> team::GreedyTeam {
+    match nets {
+        TeamNets::Independent(n) => team::GreedyTeam::new(env, algorithm.input_kind(), n, params),
+        TeamNets::Message(n) => team::GreedyTeam::message(msgteam::MsgGreedy::new(n, params, env)),
+    }
 }

@@ -20,11 +20,11 @@ use rand::Rng;
 
 use super::net::{A2cCoefs, LossStats};
 use super::{commnet, dial, neurcomm};
-use crate::nn::Scalar;
 use crate::nn::categorical::{pg_entropy_grad, softmax};
 use crate::nn::linear::{Linear, relu_backward};
 use crate::nn::lstm::{LstmCell, LstmWorkspace};
 use crate::nn::params::ParamLayout;
+use crate::nn::{Scalar, matvec_t_acc_cols};
 
 /// Which message architecture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -229,6 +229,12 @@ impl MsgNet {
     /// Length of `[x_i, x_nbrs]`.
     pub fn n_x(&self) -> usize {
         self.fc_x.n_in
+    }
+
+    /// Whether the LSTM input is NeurComm's concatenation with a message
+    /// third (whose gradient is needed step by step).
+    fn split_input(&self) -> bool {
+        self.kind == MsgKind::NeurComm && self.fc_m.is_some()
     }
 
     /// Orthogonal weights, zero biases (SPEC section 4), in layout order.
@@ -495,6 +501,9 @@ impl MsgNet {
         ws.dc_prev.fill(T::zero());
         let ds = &mut ws.ds[t * ni..(t + 1) * ni];
         ds.fill(T::zero());
+        // NeurComm needs only the message third of dL/ds step by step; the
+        // rest is one gemm in `finish_backward`.
+        let split = self.split_input();
         self.lstm.backward_step(
             params,
             &mut ws.lstm,
@@ -503,8 +512,21 @@ impl MsgNet {
             &ws.dc,
             &mut ws.dh_prev,
             &mut ws.dc_prev,
-            Some(ds),
+            if split { None } else { Some(ds) },
         );
+        if split {
+            let g4 = 4 * hs;
+            let dg = &ws.lstm.dgates()[t * g4..(t + 1) * g4];
+            let w_ih = &params[self.lstm.w_ih..self.lstm.w_ih + g4 * ni];
+            let nf = self.shape.n_fc;
+            matvec_t_acc_cols(
+                w_ih,
+                ni,
+                2 * nf,
+                dg,
+                &mut ws.ds[t * ni + 2 * nf..(t + 1) * ni],
+            );
+        }
         std::mem::swap(&mut ws.dh_rec, &mut ws.dh_prev);
         std::mem::swap(&mut ws.dc, &mut ws.dc_prev);
         let Some(fc_m) = &self.fc_m else {
@@ -539,10 +561,29 @@ impl MsgNet {
     /// The batched parameter gradients once every step is back-propagated:
     /// the LSTM's (two gemms), `fc_m`'s and the encoders'.
     pub fn finish_backward<T: Scalar>(&self, params: &[T], grads: &mut [T], ws: &mut MsgWs<T>) {
-        let _ = params;
         let b = ws.lstm.steps();
         let (nf, ni) = (self.shape.n_fc, self.lstm.n_in);
         self.lstm.backward_finish(grads, &ws.lstm);
+        if self.split_input() {
+            // dS[:, ..2nf] += dG W_ih[:, ..2nf] (the message third is done).
+            let g4 = 4 * self.shape.n_h;
+            T::gemm(
+                b,
+                g4,
+                2 * nf,
+                T::one(),
+                &ws.lstm.dgates()[..b * g4],
+                g4,
+                1,
+                &params[self.lstm.w_ih..self.lstm.w_ih + g4 * ni],
+                ni,
+                1,
+                T::one(),
+                &mut ws.ds[..b * ni],
+                ni,
+                1,
+            );
+        }
         if let Some(fc_m) = &self.fc_m {
             fc_m.backward_params(grads, &ws.m[..b * fc_m.n_in], &ws.dem[..b * nf], b);
         }

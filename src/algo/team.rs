@@ -3,6 +3,7 @@
 //! joint policy used by test episodes, evaluation and `simulate --policy`.
 
 use super::agent::GreedyAgent;
+use super::msgteam::MsgGreedy;
 use super::net::AgentNet;
 use crate::env::MultiAgentEnv;
 use crate::env::obs::{InputKind, input_dim, write_input};
@@ -70,8 +71,18 @@ pub fn neighbour_actions(nbrs: &[usize], actions: &[usize], out: &mut [usize]) {
 /// The greedy joint policy: every agent takes its argmax action.
 #[derive(Debug, Clone)]
 pub struct GreedyTeam {
-    agents: Vec<GreedyAgent>,
-    inputs: JointInputs,
+    inner: Inner,
+}
+
+#[derive(Debug, Clone)]
+enum Inner {
+    /// Independent policies on their inputs.
+    Independent {
+        agents: Vec<GreedyAgent>,
+        inputs: JointInputs,
+    },
+    /// Policies that exchange step messages (NeurComm, CommNet, DIAL).
+    Message(MsgGreedy),
 }
 
 impl GreedyTeam {
@@ -88,30 +99,55 @@ impl GreedyTeam {
             .map(|(n, p)| GreedyAgent::new(n, p))
             .collect();
         GreedyTeam {
-            agents,
-            inputs: JointInputs::new(env, kind),
+            inner: Inner::Independent {
+                agents,
+                inputs: JointInputs::new(env, kind),
+            },
         }
     }
 
-    /// The agents (to refresh their parameters).
-    pub fn agents_mut(&mut self) -> &mut [GreedyAgent] {
-        &mut self.agents
+    /// A team of message-passing policies.
+    pub fn message(team: MsgGreedy) -> Self {
+        GreedyTeam {
+            inner: Inner::Message(team),
+        }
+    }
+
+    /// Refresh every agent's parameters (same shapes).
+    pub fn set_params(&mut self, params: &[&[f32]]) {
+        match &mut self.inner {
+            Inner::Independent { agents, .. } => {
+                for (g, p) in agents.iter_mut().zip(params) {
+                    g.set_params(p);
+                }
+            }
+            Inner::Message(t) => t.set_params(params),
+        }
     }
 
     /// Episode start.
     pub fn reset(&mut self) {
-        self.agents.iter_mut().for_each(GreedyAgent::reset);
-        self.inputs.reset_fingerprints();
+        match &mut self.inner {
+            Inner::Independent { agents, inputs } => {
+                agents.iter_mut().for_each(GreedyAgent::reset);
+                inputs.reset_fingerprints();
+            }
+            Inner::Message(t) => t.reset(),
+        }
     }
 
     /// Choose every agent's action for the environment's current step.
     pub fn choose(&mut self, env: &impl MultiAgentEnv, actions: &mut [usize]) {
-        self.inputs.observe(env);
-        for (i, (agent, a)) in self.agents.iter_mut().zip(actions.iter_mut()).enumerate() {
-            *a = agent.act(self.inputs.row(i));
+        let (agents, inputs) = match &mut self.inner {
+            Inner::Independent { agents, inputs } => (agents, inputs),
+            Inner::Message(t) => return t.choose(env, actions),
+        };
+        inputs.observe(env);
+        for (i, (agent, a)) in agents.iter_mut().zip(actions.iter_mut()).enumerate() {
+            *a = agent.act(inputs.row(i));
         }
-        for (i, agent) in self.agents.iter().enumerate() {
-            self.inputs.set_fingerprint(i, agent.probs());
+        for (i, agent) in agents.iter().enumerate() {
+            inputs.set_fingerprint(i, agent.probs());
         }
     }
 }

@@ -19,6 +19,7 @@ pub mod link;
 pub mod quant;
 mod rc;
 mod runs;
+pub mod step;
 pub mod wire;
 
 #[cfg(test)]
@@ -26,4 +27,5 @@ mod testutil;
 
 pub use link::{CommGraph, CommReport, CommStats, Delivery, LinkError, Network};
 pub use quant::{QuantError, QuantizedTensor, Quantizer, RangeMode};
+pub use step::{LinkTraffic, StepTraffic};
 pub use wire::{Coding, DecodeLimits, Message, Payload, TensorMsg, WireError};

@@ -178,6 +178,26 @@ pub(crate) fn add_assign<T: Scalar>(y: &mut [T], x: &[T]) {
     }
 }
 
+/// `y += W[:, col0..col0 + y.len()]^T v` for a row-major `W` of `v.len()`
+/// rows and row stride `ld`: the input gradient of a column block of a
+/// layer's input (the message part of NeurComm's LSTM input), without
+/// computing the other columns.
+pub fn matvec_t_acc_cols<T: Scalar>(w: &[T], ld: usize, col0: usize, v: &[T], y: &mut [T]) {
+    let n = y.len();
+    assert!(col0 + n <= ld && w.len() >= v.len() * ld);
+    super::simd::dispatch(
+        #[inline(always)]
+        || {
+            for (r, &vr) in v.iter().enumerate() {
+                let row = &w[r * ld + col0..r * ld + col0 + n];
+                for (a, &b) in y.iter_mut().zip(row) {
+                    *a = *a + vr * b;
+                }
+            }
+        },
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

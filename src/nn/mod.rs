@@ -49,6 +49,7 @@ use std::iter::Sum;
 use num_traits::Float;
 
 pub use init::orthogonal;
+pub use kernels::matvec_t_acc_cols;
 pub use linear::Linear;
 pub use lstm::{LstmCell, LstmWorkspace};
 pub use optim::{RmsProp, RmsPropConfig, clip_grad_norm};

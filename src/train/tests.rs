@@ -65,19 +65,71 @@ fn same_seed_same_run_whatever_the_thread_count() {
 
 #[test]
 fn checkpoint_restore_continues_bit_for_bit() {
-    let cfg = small(Algorithm::Fprint, 3, 10_000);
-    let mut straight = trainer(&cfg);
-    run(&mut straight, 3);
-    let mut first = trainer(&cfg);
-    run(&mut first, 1);
-    let bytes = first.checkpoint().unwrap().to_bytes().unwrap();
-    let mut resumed = trainer(&cfg);
-    resumed
-        .restore(&TensorFile::from_bytes(&bytes).unwrap())
+    for alg in [Algorithm::Fprint, Algorithm::Neurcomm, Algorithm::Dial] {
+        let cfg = small(alg, 3, 10_000);
+        let mut straight = trainer(&cfg);
+        run(&mut straight, 3);
+        let mut first = trainer(&cfg);
+        run(&mut first, 1);
+        let bytes = first.checkpoint().unwrap().to_bytes().unwrap();
+        let mut resumed = trainer(&cfg);
+        resumed
+            .restore(&TensorFile::from_bytes(&bytes).unwrap())
+            .unwrap();
+        assert_eq!(resumed.step(), 600);
+        run(&mut resumed, 2);
+        same_state(&straight, &resumed);
+        assert_eq!(straight.step_traffic(), resumed.step_traffic(), "{alg}");
+    }
+}
+
+#[test]
+fn step_messages_are_counted_per_link() {
+    // 3 agents on a chain: 4 directed links; batches of 60 steps (episodes
+    // always end on a batch boundary).
+    let links = 4u64;
+    for (alg, floats) in [
+        // state 5 + action 1
+        (Algorithm::Ia2c, 6u64),
+        // state 5 + fingerprint 4 + action 1
+        (Algorithm::Fprint, 10),
+        // the critic's neighbour action only
+        (Algorithm::Consensus, 1),
+        // state 5 + fingerprint 4 + hidden 64, then the action
+        (Algorithm::Neurcomm, 74),
+        // state 5 + hidden 64, then the action
+        (Algorithm::Commnet, 70),
+        (Algorithm::Dial, 70),
+    ] {
+        let mut t = trainer(&small(alg, 3, 10_000));
+        run(&mut t, 2);
+        let steps = t.step();
+        let tr = t.step_traffic();
+        assert_eq!(tr.env_steps, steps, "{alg}");
+        assert_eq!(tr.forward_bytes, steps * links * floats * 4, "{alg}");
+        let per_link: u64 = tr.per_link.iter().map(|l| l.forward_bytes).sum();
+        assert_eq!(per_link, tr.forward_bytes);
+        let grads = if alg.msg_kind().is_some() {
+            // 59 gradient steps per batch (step 0 reads the batch-start
+            // state), 64 floats per link each.
+            (steps / 60) * 59 * links * 64 * 4
+        } else {
+            0
+        };
+        assert_eq!(tr.gradient_bytes, grads, "{alg}");
+        let expect = (tr.forward_bytes + grads) as f64 / (3 * steps) as f64;
+        assert!((tr.bytes_per_agent_per_step - expect).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn dial_needs_room_for_the_action_one_hot() {
+    let mut cfg = small(Algorithm::Dial, 3, 1000);
+    cfg.train.n_fc = 3;
+    let e = Trainer::new(cfg.clone(), CaccEnv::new(&cfg.env))
+        .err()
         .unwrap();
-    assert_eq!(resumed.step(), 600);
-    run(&mut resumed, 2);
-    same_state(&straight, &resumed);
+    assert!(e.to_string().contains("n_fc"), "{e}");
 }
 
 #[test]
