@@ -59,10 +59,14 @@ mod imp {
     /// The CPU must support AVX2 and FMA ([`available`]).
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn matvec_acc(w: &[f32], x: &[f32], y: &mut [f32]) {
-        if x.len() == 64 {
-            matvec_acc_fixed::<64>(w, x, y)
-        } else {
-            matvec_acc_any(w, x, y)
+        // Fixed widths of the networks' products: LSTM hidden (64), DIAL's
+        // and NeurComm's two-neighbour message (128), NeurComm's LSTM input
+        // (192).
+        match x.len() {
+            64 => matvec_acc_fixed::<64>(w, x, y),
+            128 => matvec_acc_fixed::<128>(w, x, y),
+            192 => matvec_acc_fixed::<192>(w, x, y),
+            _ => matvec_acc_any(w, x, y),
         }
     }
 
