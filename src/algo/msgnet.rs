@@ -17,6 +17,7 @@
 //! `states_bw`).
 
 use rand::Rng;
+use rayon::prelude::*;
 
 use super::net::{A2cCoefs, LossStats};
 use super::{commnet, dial, neurcomm};
@@ -618,7 +619,7 @@ pub trait JointMember<T> {
 /// scratch of `n * n_h`; `on_message(from, to, floats)` is told of every
 /// gradient message sent (communication accounting). Deterministic: sums
 /// run in a fixed order.
-pub fn joint_backward<T: Scalar, M: JointMember<T>>(
+pub fn joint_backward<T: Scalar, M: JointMember<T> + Send>(
     members: &mut [M],
     nbrs: &[Vec<usize>],
     b: usize,
@@ -631,10 +632,12 @@ pub fn joint_backward<T: Scalar, M: JointMember<T>>(
     let hs = first.parts().0.shape.n_h;
     inbox.fill(T::zero());
     for t in (0..b).rev() {
-        for (i, m) in members.iter_mut().enumerate() {
+        // Agents step back in parallel: each reads only its own inbox.
+        let inb = &*inbox;
+        members.par_iter_mut().enumerate().for_each(|(i, m)| {
             let (net, params, _, ws) = m.parts();
-            net.backward_step(params, ws, t, &inbox[i * hs..(i + 1) * hs]);
-        }
+            net.backward_step(params, ws, t, &inb[i * hs..(i + 1) * hs]);
+        });
         inbox.fill(T::zero());
         if t == 0 {
             // Step 0 read the batch-start states: constants.
@@ -656,10 +659,10 @@ pub fn joint_backward<T: Scalar, M: JointMember<T>>(
             }
         }
     }
-    for m in members.iter_mut() {
+    members.par_iter_mut().for_each(|m| {
         let (net, params, grads, ws) = m.parts();
         net.finish_backward(params, grads, ws);
-    }
+    });
 }
 
 #[cfg(test)]
