@@ -1,6 +1,6 @@
 //! A short training run clearly improves on the untrained policy: a
-//! 2-vehicle catchup platoon, 100k steps for each of 3 seeds, IA2C and
-//! MACACC. Single snapshots of a policy are noisy, so the test compares
+//! 2-vehicle catchup platoon, 100k steps for each of 3 seeds, IA2C,
+//! MACACC and DIAL (trained through its messages). Single snapshots of a policy are noisy, so the test compares
 //! windows: the greedy test reward of the first and last fifth of the
 //! training episodes, and the evaluation on 10 unseen seeds before and
 //! after, each averaged over the seeds.
@@ -67,4 +67,10 @@ fn ia2c_learns_the_small_catchup_platoon() {
 #[test]
 fn macacc_learns_the_small_catchup_platoon() {
     learns(Algorithm::Macacc);
+}
+
+#[test]
+fn dial_learns_the_small_catchup_platoon() {
+    // Trained through its messages (one team graph, global clip).
+    learns(Algorithm::Dial);
 }
