@@ -15,7 +15,7 @@ use super::net::{AgentNet, Batch, RecState, Workspace};
 use super::returns::discounted_returns;
 use crate::comm::Delivery;
 use crate::nn::categorical::{argmax, sample};
-use crate::nn::{RmsProp, RmsPropConfig, clip_grad_norm};
+use crate::nn::{AlignedParams, RmsProp, RmsPropConfig, clip_grad_norm};
 
 /// Hyperparameters of one agent's update.
 #[derive(Debug, Clone, Copy)]
@@ -45,7 +45,8 @@ pub struct AgentCheckpoint {
 pub struct Agent {
     id: usize,
     net: AgentNet,
-    params: Vec<f32>,
+    /// Cache-line aligned (see [`AlignedParams`]).
+    params: AlignedParams,
     grads: Vec<f32>,
     opt: RmsProp<f32>,
     rng: Xoshiro256PlusPlus,
@@ -101,7 +102,7 @@ impl Agent {
             returns: vec![0.0; n_step],
             advantages: vec![0.0; n_step],
             port: None,
-            params,
+            params: AlignedParams::from_slice(&params),
             net,
         }
     }
@@ -207,7 +208,7 @@ impl Agent {
     pub fn act(&mut self, input: &[f64]) -> usize {
         self.load_input(input);
         self.net
-            .act_recorded(&self.params, &self.x, &mut self.ws, &mut self.probs);
+            .act_recorded(&self.params[..], &self.x, &mut self.ws, &mut self.probs);
         self.sample()
     }
 
@@ -220,7 +221,7 @@ impl Agent {
     /// neighbours' sampled actions.
     pub fn value(&mut self, nbr_actions: &[usize]) -> f32 {
         self.net
-            .value_recorded(&self.params, &self.x, nbr_actions, &mut self.ws)
+            .value_recorded(&self.params[..], &self.x, nbr_actions, &mut self.ws)
     }
 
     /// Store one transition of the current batch.
@@ -249,7 +250,7 @@ impl Agent {
         self.load_input(input);
         self.net.recorded_state(&self.ws, &mut self.peek);
         self.net.act(
-            &self.params,
+            &self.params[..],
             &self.x,
             &mut self.peek,
             &mut self.ws,
@@ -262,7 +263,7 @@ impl Agent {
     /// neighbours' freshly sampled actions.
     pub fn peek_value(&mut self, nbr_actions: &[usize]) -> f32 {
         self.net.value(
-            &self.params,
+            &self.params[..],
             &self.x,
             nbr_actions,
             &mut self.peek,
@@ -301,7 +302,7 @@ impl Agent {
             start: &self.start,
         };
         let stats = self.net.backward_recorded(
-            &self.params,
+            &self.params[..],
             &mut self.grads,
             &batch,
             cfg.coefs,
@@ -320,7 +321,7 @@ impl Agent {
                 what: "gradient",
             });
         }
-        self.opt.step(&mut self.params, &self.grads);
+        self.opt.step(&mut self.params[..], &self.grads);
         self.len = 0;
         Ok(stats)
     }
@@ -331,7 +332,7 @@ impl Agent {
 #[derive(Debug, Clone)]
 pub struct GreedyAgent {
     net: AgentNet,
-    params: Vec<f32>,
+    params: AlignedParams,
     state: RecState<f32>,
     ws: Workspace<f32>,
     x: Vec<f32>,
@@ -347,7 +348,7 @@ impl GreedyAgent {
             ws: net.workspace(1),
             x: vec![0.0; s.n_in],
             probs: vec![0.0; s.n_a],
-            params,
+            params: AlignedParams::from_slice(&params),
             net,
         }
     }
@@ -368,7 +369,7 @@ impl GreedyAgent {
             *x = v as f32;
         }
         self.net.act(
-            &self.params,
+            &self.params[..],
             &self.x,
             &mut self.state,
             &mut self.ws,

@@ -96,6 +96,56 @@ impl ParamLayout {
     }
 }
 
+/// 16 floats on a 64-byte boundary (one cache line).
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[repr(C, align(64))]
+struct Line([f32; 16]);
+
+/// A flat f32 parameter vector whose first element starts a cache line.
+///
+/// Why: the rollout's matrix-vector kernels stream the LSTM weights with
+/// 32-byte loads; a `Vec<f32>` from the allocator typically starts 16 bytes
+/// into a line, so half of those loads would straddle two lines (about 25%
+/// slower). With an aligned base every tensor at an offset that is a
+/// multiple of 16 (e.g. an LSTM after a 64-unit encoder) is line-aligned.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AlignedParams {
+    lines: Vec<Line>,
+    len: usize,
+}
+
+impl AlignedParams {
+    /// A copy of `v`.
+    pub fn from_slice(v: &[f32]) -> Self {
+        let mut lines = vec![Line([0.0; 16]); v.len().div_ceil(16)];
+        for (l, c) in lines.iter_mut().zip(v.chunks(16)) {
+            l.0[..c.len()].copy_from_slice(c);
+        }
+        Self {
+            lines,
+            len: v.len(),
+        }
+    }
+}
+
+impl std::ops::Deref for AlignedParams {
+    type Target = [f32];
+    #[inline]
+    fn deref(&self) -> &[f32] {
+        // SAFETY: `lines` holds `lines.len() * 16 >= len` contiguous,
+        // initialised f32s (`Line` is `repr(C)` over `[f32; 16]`).
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast::<f32>(), self.len) }
+    }
+}
+
+impl std::ops::DerefMut for AlignedParams {
+    #[inline]
+    fn deref_mut(&mut self) -> &mut [f32] {
+        // SAFETY: as in `deref`, with a unique borrow of `lines`.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast::<f32>(), self.len) }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -113,6 +163,21 @@ mod tests {
         assert!(l.get("missing").is_none());
         assert_eq!(l.tensors().len(), 3);
         assert_eq!(l.zeros::<f32>().len(), 10);
+    }
+
+    #[test]
+    fn aligned_params_roundtrip() {
+        for n in [0usize, 1, 15, 16, 17, 1000] {
+            let v: Vec<f32> = (0..n).map(|i| i as f32 * 0.5).collect();
+            let mut a = AlignedParams::from_slice(&v);
+            assert_eq!(&a[..], &v[..]);
+            assert_eq!(a.as_ptr() as usize % 64, 0);
+            if n > 0 {
+                a[n - 1] = -1.0;
+                assert_eq!(a[n - 1], -1.0);
+            }
+            assert_eq!(a.clone(), a);
+        }
     }
 
     #[test]
