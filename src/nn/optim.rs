@@ -1,7 +1,7 @@
 //! RMSprop and gradient-norm clipping with PyTorch semantics (SPEC
 //! section 5), on flat parameter / gradient slices.
 
-use super::Scalar;
+use super::{Scalar, simd};
 
 /// RMSprop hyperparameters (PyTorch `torch.optim.RMSprop` without momentum,
 /// centering or weight decay).
@@ -93,10 +93,18 @@ impl<T: Scalar> RmsProp<T> {
         let one_m_a = T::from_f64(1.0 - self.cfg.alpha);
         let neg_lr = T::from_f64(-self.cfg.lr);
         let eps = T::from_f64(self.cfg.eps);
-        for ((s, &g), d) in self.square_avg.iter_mut().zip(grads).zip(delta.iter_mut()) {
-            *s = a * *s + one_m_a * g * g;
-            *d = neg_lr * (g / (s.sqrt() + eps));
-        }
+        let sq = &mut self.square_avg;
+        // Inside an AVX2 function this loop is vectorised 8-wide; sqrt and
+        // division are correctly rounded either way, so the bits match.
+        simd::dispatch(
+            #[inline(always)]
+            || {
+                for ((s, &g), d) in sq.iter_mut().zip(grads).zip(delta.iter_mut()) {
+                    *s = a * *s + one_m_a * g * g;
+                    *d = neg_lr * (g / (s.sqrt() + eps));
+                }
+            },
+        );
         self.steps += 1;
     }
 
@@ -115,10 +123,16 @@ impl<T: Scalar> RmsProp<T> {
         let one_m_a = T::from_f64(1.0 - self.cfg.alpha);
         let neg_lr = T::from_f64(-self.cfg.lr);
         let eps = T::from_f64(self.cfg.eps);
-        for ((s, &g), p) in self.square_avg.iter_mut().zip(grads).zip(params.iter_mut()) {
-            *s = a * *s + one_m_a * g * g;
-            *p = *p + neg_lr * (g / (s.sqrt() + eps));
-        }
+        let sq = &mut self.square_avg;
+        simd::dispatch(
+            #[inline(always)]
+            || {
+                for ((s, &g), p) in sq.iter_mut().zip(grads).zip(params.iter_mut()) {
+                    *s = a * *s + one_m_a * g * g;
+                    *p = *p + neg_lr * (g / (s.sqrt() + eps));
+                }
+            },
+        );
         self.steps += 1;
     }
 }
@@ -129,6 +143,16 @@ impl<T: Scalar> RmsProp<T> {
 /// accumulated in f64. A non-finite norm leaves the gradient untouched (and
 /// is returned so the caller can notice).
 pub fn clip_grad_norm<T: Scalar>(grads: &mut [T], max_norm: T) -> T {
+    // Vectorised 4-wide (f64) / 8-wide inside an AVX2 function; the lanes
+    // are explicit and nothing is contracted, so the bits do not change.
+    simd::dispatch(
+        #[inline(always)]
+        || clip_grad_norm_body(grads, max_norm),
+    )
+}
+
+#[inline(always)]
+fn clip_grad_norm_body<T: Scalar>(grads: &mut [T], max_norm: T) -> T {
     let mut acc = [0.0f64; 4];
     let mut chunks = grads.chunks_exact(4);
     for c in &mut chunks {
