@@ -135,6 +135,7 @@ impl Agent {
             .port
             .get_or_insert_with(|| Port::new(id, net.layout(), net.critic_lstm_range()));
         let block = port.block();
+        self.net.params_changed(&mut self.ws);
         port.absorb(&mut self.params[block], rule, inbox)
     }
 
@@ -152,6 +153,7 @@ impl Agent {
     }
     /// Mutable parameters (loading a model, consensus).
     pub fn params_mut(&mut self) -> &mut [f32] {
+        self.net.params_changed(&mut self.ws);
         &mut self.params
     }
     /// RMSprop state.
@@ -194,6 +196,7 @@ impl Agent {
     pub fn begin_batch(&mut self) {
         self.start.copy_from(&self.state);
         self.net.begin_batch(&self.start, &mut self.ws);
+        self.net.prepare_rollout(&self.params[..], &mut self.ws);
         self.len = 0;
     }
 
@@ -321,6 +324,7 @@ impl Agent {
                 what: "gradient",
             });
         }
+        self.net.params_changed(&mut self.ws);
         self.opt.step(&mut self.params[..], &self.grads);
         self.len = 0;
         Ok(stats)

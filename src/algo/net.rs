@@ -19,7 +19,7 @@ use crate::nn::Scalar;
 use crate::nn::categorical::{pg_entropy_grad, softmax};
 use crate::nn::linear::{Linear, relu_backward};
 use crate::nn::lstm::{LstmCell, LstmWorkspace};
-use crate::nn::params::ParamLayout;
+use crate::nn::params::{AlignedVec, ParamLayout};
 
 /// Loss coefficients of SPEC section 5.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -200,6 +200,11 @@ pub struct Workspace<T> {
     row_gates: Vec<T>,
     row_logits: Vec<T>,
     row_critic: Vec<T>,
+    /// Cache-line aligned copy of the separate critic's LSTM block when it
+    /// sits at a misaligned offset (see [`AgentNet::prepare_rollout`]).
+    critic_copy: Option<AlignedVec<T>>,
+    /// Whether `critic_copy` holds the current parameters.
+    critic_copy_fresh: bool,
 }
 
 /// The network of one agent.
@@ -210,6 +215,10 @@ pub struct AgentNet {
     enc: Encoder,
     lstm: LstmCell,
     critic_trunk: Option<(Encoder, LstmCell)>,
+    /// The critic LSTM addressed inside its aligned copy, when its block
+    /// starts at an offset that is not a multiple of 16 (the actor LSTM of
+    /// a 64-unit encoder always is).
+    critic_copy_cell: Option<LstmCell>,
     actor_head: Linear,
     critic_head: Linear,
 }
@@ -228,12 +237,23 @@ impl AgentNet {
         });
         let n_ci = shape.n_lstm + shape.n_a * shape.n_nbr;
         let critic_head = Linear::new(&mut layout, &names.critic_head, n_ci, 1);
+        let critic_copy_cell = critic_trunk.as_ref().and_then(|(_, l)| {
+            let base = l.param_range().start;
+            (!base.is_multiple_of(16)).then(|| LstmCell {
+                w_ih: l.w_ih - base,
+                w_hh: l.w_hh - base,
+                b_ih: l.b_ih - base,
+                b_hh: l.b_hh - base,
+                ..*l
+            })
+        });
         AgentNet {
             layout,
             shape,
             enc,
             lstm,
             critic_trunk,
+            critic_copy_cell,
             actor_head,
             critic_head,
         }
@@ -334,7 +354,34 @@ impl AgentNet {
             row_gates: z(4 * s.n_lstm),
             row_logits: z(s.n_a),
             row_critic: z(n_ci),
+            critic_copy: self
+                .critic_copy_cell
+                .and(self.critic_trunk.as_ref())
+                .map(|(_, l)| {
+                    let r = l.param_range();
+                    AlignedVec::from_slice(&z(r.len()))
+                }),
+            critic_copy_fresh: false,
         }
+    }
+
+    /// Before a recorded rollout: refresh the aligned copy of a misaligned
+    /// critic LSTM block from `params`, which the recorded critic steps then
+    /// read (same weights, same kernel, so the same bits; 32-byte loads that
+    /// straddle cache lines cost about 25% of the matvec). Call again after
+    /// any change of `params` before recording more steps, or call
+    /// [`AgentNet::params_changed`] so that the steps read `params` itself.
+    pub fn prepare_rollout<T: Scalar>(&self, params: &[T], ws: &mut Workspace<T>) {
+        if let (Some((_, l)), Some(copy)) = (&self.critic_trunk, &mut ws.critic_copy) {
+            copy.copy_from_slice(&params[l.param_range()]);
+            ws.critic_copy_fresh = true;
+        }
+    }
+
+    /// The parameters changed since [`AgentNet::prepare_rollout`]: the
+    /// recorded steps read them directly until the next `prepare_rollout`.
+    pub fn params_changed<T>(&self, ws: &mut Workspace<T>) {
+        ws.critic_copy_fresh = false;
     }
 
     /// Rollout actor step: advance the actor (or shared) trunk on input `x`
@@ -641,7 +688,15 @@ impl AgentNet {
             (Some((e, l)), Some(cw)) => {
                 let ne = e.n_out();
                 Self::encode_row_cached(e, 0, params, x, t, cw);
-                l.forward_step_cached(params, &mut cw.lstm, &cw.enc[t * ne..(t + 1) * ne]);
+                let enc = &cw.enc[t * ne..(t + 1) * ne];
+                match (&self.critic_copy_cell, &ws.critic_copy) {
+                    (Some(cl), Some(copy)) if ws.critic_copy_fresh => {
+                        cl.forward_step_cached(copy, &mut cw.lstm, enc);
+                    }
+                    _ => {
+                        l.forward_step_cached(params, &mut cw.lstm, enc);
+                    }
+                }
                 cw.lstm.final_h()
             }
             _ => ws.actor.lstm.final_h(),

@@ -96,12 +96,12 @@ impl ParamLayout {
     }
 }
 
-/// 16 floats on a 64-byte boundary (one cache line).
+/// 16 elements on a 64-byte boundary (one cache line for f32).
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[repr(C, align(64))]
-struct Line([f32; 16]);
+struct Line<T>([T; 16]);
 
-/// A flat f32 parameter vector whose first element starts a cache line.
+/// A flat vector whose first element starts a cache line.
 ///
 /// Why: the rollout's matrix-vector kernels stream the LSTM weights with
 /// 32-byte loads; a `Vec<f32>` from the allocator typically starts 16 bytes
@@ -109,15 +109,18 @@ struct Line([f32; 16]);
 /// slower). With an aligned base every tensor at an offset that is a
 /// multiple of 16 (e.g. an LSTM after a 64-unit encoder) is line-aligned.
 #[derive(Clone, Debug, PartialEq)]
-pub struct AlignedParams {
-    lines: Vec<Line>,
+pub struct AlignedVec<T> {
+    lines: Vec<Line<T>>,
     len: usize,
 }
 
-impl AlignedParams {
+/// Aligned f32 parameters.
+pub type AlignedParams = AlignedVec<f32>;
+
+impl<T: Copy + Default> AlignedVec<T> {
     /// A copy of `v`.
-    pub fn from_slice(v: &[f32]) -> Self {
-        let mut lines = vec![Line([0.0; 16]); v.len().div_ceil(16)];
+    pub fn from_slice(v: &[T]) -> Self {
+        let mut lines = vec![Line([T::default(); 16]); v.len().div_ceil(16)];
         for (l, c) in lines.iter_mut().zip(v.chunks(16)) {
             l.0[..c.len()].copy_from_slice(c);
         }
@@ -128,21 +131,21 @@ impl AlignedParams {
     }
 }
 
-impl std::ops::Deref for AlignedParams {
-    type Target = [f32];
+impl<T> std::ops::Deref for AlignedVec<T> {
+    type Target = [T];
     #[inline]
-    fn deref(&self) -> &[f32] {
+    fn deref(&self) -> &[T] {
         // SAFETY: `lines` holds `lines.len() * 16 >= len` contiguous,
-        // initialised f32s (`Line` is `repr(C)` over `[f32; 16]`).
-        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast::<f32>(), self.len) }
+        // initialised elements (`Line` is `repr(C)` over `[T; 16]`).
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast::<T>(), self.len) }
     }
 }
 
-impl std::ops::DerefMut for AlignedParams {
+impl<T> std::ops::DerefMut for AlignedVec<T> {
     #[inline]
-    fn deref_mut(&mut self) -> &mut [f32] {
+    fn deref_mut(&mut self) -> &mut [T] {
         // SAFETY: as in `deref`, with a unique borrow of `lines`.
-        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast::<f32>(), self.len) }
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast::<T>(), self.len) }
     }
 }
 

@@ -292,3 +292,52 @@ fn f32_agrees_with_f64() {
         assert!((a - *b as f64).abs() < 1e-4 * scale);
     }
 }
+
+/// The aligned copy of a misaligned critic LSTM gives the same bits as the
+/// parameters themselves, and a change announced by `params_changed` is
+/// seen before the next `prepare_rollout`.
+#[test]
+fn critic_copy_is_exact_and_follows_changes() {
+    let c = case(false, true, 31);
+    assert!(
+        c.net.critic_copy_cell.is_some(),
+        "test shape must be misaligned"
+    );
+    let s = *c.net.shape();
+    let record = |params: &[f64], prepare: bool, change: Option<&[f64]>| {
+        let mut ws = c.net.workspace::<f64>(16);
+        let mut probs = vec![0.0; s.n_a];
+        c.net.begin_batch(&c.start, &mut ws);
+        if prepare {
+            c.net.prepare_rollout(params, &mut ws);
+        }
+        let mut p = params;
+        let mut values = Vec::new();
+        for t in 0..c.actions.len() {
+            if t == 3
+                && let Some(q) = change
+            {
+                c.net.params_changed(&mut ws);
+                p = q;
+            }
+            let x = &c.obs[t * s.n_in..(t + 1) * s.n_in];
+            c.net.act_recorded(p, x, &mut ws, &mut probs);
+            let v = c
+                .net
+                .value_recorded(p, x, &c.nbr[t * 2..t * 2 + 2], &mut ws);
+            values.push(v.to_bits());
+        }
+        values
+    };
+    assert_eq!(
+        record(&c.params, true, None),
+        record(&c.params, false, None)
+    );
+    let mut q = c.params.clone();
+    let r = c.net.critic_lstm_range();
+    q[r].iter_mut().for_each(|w| *w *= 0.5);
+    assert_eq!(
+        record(&c.params, true, Some(&q)),
+        record(&c.params, false, Some(&q))
+    );
+}
