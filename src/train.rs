@@ -245,32 +245,29 @@ impl<E: MultiAgentEnv> Learners<E> {
             let mut done = false;
             for _ in 0..self.n_step {
                 self.inputs.observe(&self.env);
-                // Agents act in parallel: each touches only its own state.
-                // Agents act in parallel: each touches only its own state.
+                // Agents act in parallel: each touches only its own state. A
+                // separate critic trunk steps in the same phase (it does not
+                // need the others' actions); the critic heads, which do,
+                // are cheap and run afterwards.
                 let inputs = &self.inputs;
+                let separate = self.separate_critic;
                 self.agents
                     .par_iter_mut()
                     .zip(self.actions.par_iter_mut())
-                    .for_each(|(agent, a)| *a = agent.act(inputs.row(agent.id())));
-                let (actions, neighbors) = (&self.actions, &self.neighbors);
-                let value = |(agent, nb, v): (&mut Agent, &mut Vec<usize>, &mut f32)| {
-                    neighbour_actions(&neighbors[agent.id()], actions, nb);
-                    *v = agent.value(nb);
-                };
-                // A separate critic steps its own LSTM (worth a parallel
-                // phase); a shared trunk's value is only the head.
-                if self.separate_critic {
-                    self.agents
-                        .par_iter_mut()
-                        .zip(self.nbr_actions.par_iter_mut())
-                        .zip(self.values.par_iter_mut())
-                        .for_each(|((a, nb), v)| value((a, nb, v)));
-                } else {
-                    self.agents
-                        .iter_mut()
-                        .zip(self.nbr_actions.iter_mut())
-                        .zip(self.values.iter_mut())
-                        .for_each(|((a, nb), v)| value((a, nb, v)));
+                    .for_each(|(agent, a)| {
+                        *a = agent.act(inputs.row(agent.id()));
+                        if separate {
+                            agent.critic_step();
+                        }
+                    });
+                for ((agent, nb), v) in self
+                    .agents
+                    .iter_mut()
+                    .zip(self.nbr_actions.iter_mut())
+                    .zip(self.values.iter_mut())
+                {
+                    neighbour_actions(&self.neighbors[agent.id()], &self.actions, nb);
+                    *v = agent.critic_value(nb);
                 }
                 for agent in &self.agents {
                     self.inputs.set_fingerprint(agent.id(), agent.probs());

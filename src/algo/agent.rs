@@ -227,6 +227,21 @@ impl Agent {
             .value_recorded(&self.params[..], &self.x, nbr_actions, &mut self.ws)
     }
 
+    /// The first half of [`Agent::value`], which does not need the
+    /// neighbours' actions (a separate critic trunk steps on the input of
+    /// the last [`Agent::act`]; nothing for a shared trunk).
+    pub fn critic_step(&mut self) {
+        self.net
+            .critic_step_recorded(&self.params[..], &self.x, &mut self.ws);
+    }
+
+    /// The second half of [`Agent::value`], after [`Agent::critic_step`]:
+    /// the critic head given the neighbours' sampled actions.
+    pub fn critic_value(&mut self, nbr_actions: &[usize]) -> f32 {
+        self.net
+            .critic_head_recorded(&self.params[..], nbr_actions, &mut self.ws)
+    }
+
     /// Store one transition of the current batch.
     pub fn record(
         &mut self,

@@ -674,7 +674,9 @@ impl AgentNet {
         softmax(logits, probs);
     }
 
-    /// Recorded value of the input of the last [`AgentNet::act_recorded`].
+    /// Recorded value of the input of the last [`AgentNet::act_recorded`]:
+    /// [`AgentNet::critic_step_recorded`] then
+    /// [`AgentNet::critic_head_recorded`].
     pub fn value_recorded<T: Scalar>(
         &self,
         params: &[T],
@@ -682,25 +684,47 @@ impl AgentNet {
         nbr_actions: &[usize],
         ws: &mut Workspace<T>,
     ) -> T {
+        self.critic_step_recorded(params, x, ws);
+        self.critic_head_recorded(params, nbr_actions, ws)
+    }
+
+    /// The part of [`AgentNet::value_recorded`] that does not depend on the
+    /// neighbours' actions: a separate critic trunk advances on `x` (the
+    /// input of the last [`AgentNet::act_recorded`]); a shared trunk has
+    /// nothing to do. So it can run in the same parallel phase as acting.
+    pub fn critic_step_recorded<T: Scalar>(&self, params: &[T], x: &[T], ws: &mut Workspace<T>) {
+        let t = ws.actor.lstm.steps() - 1;
+        if let (Some((e, l)), Some(cw)) = (&self.critic_trunk, &mut ws.critic) {
+            let ne = e.n_out();
+            Self::encode_row_cached(e, 0, params, x, t, cw);
+            let enc = &cw.enc[t * ne..(t + 1) * ne];
+            match (&self.critic_copy_cell, &ws.critic_copy) {
+                (Some(cl), Some(copy)) if ws.critic_copy_fresh => {
+                    cl.forward_step_cached(copy, &mut cw.lstm, enc);
+                }
+                _ => {
+                    l.forward_step_cached(params, &mut cw.lstm, enc);
+                }
+            }
+        }
+    }
+
+    /// The rest of [`AgentNet::value_recorded`], after
+    /// [`AgentNet::critic_step_recorded`]: the critic head on the trunk
+    /// output and the neighbours' actions.
+    pub fn critic_head_recorded<T: Scalar>(
+        &self,
+        params: &[T],
+        nbr_actions: &[usize],
+        ws: &mut Workspace<T>,
+    ) -> T {
         let t = ws.actor.lstm.steps() - 1;
         let ci = self.critic_head.n_in;
-        let h = match (&self.critic_trunk, &mut ws.critic) {
-            (Some((e, l)), Some(cw)) => {
-                let ne = e.n_out();
-                Self::encode_row_cached(e, 0, params, x, t, cw);
-                let enc = &cw.enc[t * ne..(t + 1) * ne];
-                match (&self.critic_copy_cell, &ws.critic_copy) {
-                    (Some(cl), Some(copy)) if ws.critic_copy_fresh => {
-                        cl.forward_step_cached(copy, &mut cw.lstm, enc);
-                    }
-                    _ => {
-                        l.forward_step_cached(params, &mut cw.lstm, enc);
-                    }
-                }
-                cw.lstm.final_h()
-            }
-            _ => ws.actor.lstm.final_h(),
+        let h = match &ws.critic {
+            Some(cw) => cw.lstm.final_h(),
+            None => ws.actor.lstm.final_h(),
         };
+        debug_assert!(ws.critic.as_ref().is_none_or(|cw| cw.lstm.steps() == t + 1));
         self.critic_input(h, nbr_actions, &mut ws.critic_x[t * ci..(t + 1) * ci]);
         let mut v = [T::zero()];
         self.critic_head
