@@ -294,13 +294,20 @@ impl<E: MultiAgentEnv> Learners<E> {
                 self.values.fill(0.0);
             } else {
                 self.inputs.observe(&self.env);
-                for (i, agent) in self.agents.iter_mut().enumerate() {
-                    self.actions[i] = agent.peek_act(self.inputs.row(i));
-                }
-                for (i, agent) in self.agents.iter_mut().enumerate() {
-                    neighbour_actions(&self.neighbors[i], &self.actions, &mut self.nbr_actions[i]);
-                    self.values[i] = agent.peek_value(&self.nbr_actions[i]);
-                }
+                let inputs = &self.inputs;
+                self.agents
+                    .par_iter_mut()
+                    .zip(self.actions.par_iter_mut())
+                    .for_each(|(agent, a)| *a = agent.peek_act(inputs.row(agent.id())));
+                let (actions, neighbors) = (&self.actions, &self.neighbors);
+                self.agents
+                    .par_iter_mut()
+                    .zip(self.nbr_actions.par_iter_mut())
+                    .zip(self.values.par_iter_mut())
+                    .for_each(|((agent, nb), v)| {
+                        neighbour_actions(&neighbors[agent.id()], actions, nb);
+                        *v = agent.peek_value(nb);
+                    });
             }
             self.update_all()
                 .with_context(|| format!("training stopped at step {}", step0 + steps))?;
