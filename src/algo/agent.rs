@@ -15,7 +15,7 @@ use super::net::{AgentNet, Batch, RecState, Workspace};
 use super::returns::discounted_returns;
 use crate::comm::Delivery;
 use crate::nn::categorical::{argmax, sample};
-use crate::nn::{RmsProp, RmsPropConfig, clip_grad_norm};
+use crate::nn::{AlignedParams, RmsProp, RmsPropConfig, clip_grad_norm};
 
 /// Hyperparameters of one agent's update.
 #[derive(Debug, Clone, Copy)]
@@ -45,7 +45,8 @@ pub struct AgentCheckpoint {
 pub struct Agent {
     id: usize,
     net: AgentNet,
-    params: Vec<f32>,
+    /// Cache-line aligned (see [`AlignedParams`]).
+    params: AlignedParams,
     grads: Vec<f32>,
     opt: RmsProp<f32>,
     rng: Xoshiro256PlusPlus,
@@ -101,7 +102,7 @@ impl Agent {
             returns: vec![0.0; n_step],
             advantages: vec![0.0; n_step],
             port: None,
-            params,
+            params: AlignedParams::from_slice(&params),
             net,
         }
     }
@@ -134,6 +135,7 @@ impl Agent {
             .port
             .get_or_insert_with(|| Port::new(id, net.layout(), net.critic_lstm_range()));
         let block = port.block();
+        self.net.params_changed(&mut self.ws);
         port.absorb(&mut self.params[block], rule, inbox)
     }
 
@@ -151,6 +153,7 @@ impl Agent {
     }
     /// Mutable parameters (loading a model, consensus).
     pub fn params_mut(&mut self) -> &mut [f32] {
+        self.net.params_changed(&mut self.ws);
         &mut self.params
     }
     /// RMSprop state.
@@ -193,6 +196,7 @@ impl Agent {
     pub fn begin_batch(&mut self) {
         self.start.copy_from(&self.state);
         self.net.begin_batch(&self.start, &mut self.ws);
+        self.net.prepare_rollout(&self.params[..], &mut self.ws);
         self.len = 0;
     }
 
@@ -207,7 +211,7 @@ impl Agent {
     pub fn act(&mut self, input: &[f64]) -> usize {
         self.load_input(input);
         self.net
-            .act_recorded(&self.params, &self.x, &mut self.ws, &mut self.probs);
+            .act_recorded(&self.params[..], &self.x, &mut self.ws, &mut self.probs);
         self.sample()
     }
 
@@ -220,7 +224,22 @@ impl Agent {
     /// neighbours' sampled actions.
     pub fn value(&mut self, nbr_actions: &[usize]) -> f32 {
         self.net
-            .value_recorded(&self.params, &self.x, nbr_actions, &mut self.ws)
+            .value_recorded(&self.params[..], &self.x, nbr_actions, &mut self.ws)
+    }
+
+    /// The first half of [`Agent::value`], which does not need the
+    /// neighbours' actions (a separate critic trunk steps on the input of
+    /// the last [`Agent::act`]; nothing for a shared trunk).
+    pub fn critic_step(&mut self) {
+        self.net
+            .critic_step_recorded(&self.params[..], &self.x, &mut self.ws);
+    }
+
+    /// The second half of [`Agent::value`], after [`Agent::critic_step`]:
+    /// the critic head given the neighbours' sampled actions.
+    pub fn critic_value(&mut self, nbr_actions: &[usize]) -> f32 {
+        self.net
+            .critic_head_recorded(&self.params[..], nbr_actions, &mut self.ws)
     }
 
     /// Store one transition of the current batch.
@@ -249,7 +268,7 @@ impl Agent {
         self.load_input(input);
         self.net.recorded_state(&self.ws, &mut self.peek);
         self.net.act(
-            &self.params,
+            &self.params[..],
             &self.x,
             &mut self.peek,
             &mut self.ws,
@@ -262,7 +281,7 @@ impl Agent {
     /// neighbours' freshly sampled actions.
     pub fn peek_value(&mut self, nbr_actions: &[usize]) -> f32 {
         self.net.value(
-            &self.params,
+            &self.params[..],
             &self.x,
             nbr_actions,
             &mut self.peek,
@@ -301,7 +320,7 @@ impl Agent {
             start: &self.start,
         };
         let stats = self.net.backward_recorded(
-            &self.params,
+            &self.params[..],
             &mut self.grads,
             &batch,
             cfg.coefs,
@@ -320,7 +339,8 @@ impl Agent {
                 what: "gradient",
             });
         }
-        self.opt.step(&mut self.params, &self.grads);
+        self.net.params_changed(&mut self.ws);
+        self.opt.step(&mut self.params[..], &self.grads);
         self.len = 0;
         Ok(stats)
     }
@@ -331,7 +351,7 @@ impl Agent {
 #[derive(Debug, Clone)]
 pub struct GreedyAgent {
     net: AgentNet,
-    params: Vec<f32>,
+    params: AlignedParams,
     state: RecState<f32>,
     ws: Workspace<f32>,
     x: Vec<f32>,
@@ -347,7 +367,7 @@ impl GreedyAgent {
             ws: net.workspace(1),
             x: vec![0.0; s.n_in],
             probs: vec![0.0; s.n_a],
-            params,
+            params: AlignedParams::from_slice(&params),
             net,
         }
     }
@@ -368,7 +388,7 @@ impl GreedyAgent {
             *x = v as f32;
         }
         self.net.act(
-            &self.params,
+            &self.params[..],
             &self.x,
             &mut self.state,
             &mut self.ws,

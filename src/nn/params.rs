@@ -96,6 +96,59 @@ impl ParamLayout {
     }
 }
 
+/// 16 elements on a 64-byte boundary (one cache line for f32).
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[repr(C, align(64))]
+struct Line<T>([T; 16]);
+
+/// A flat vector whose first element starts a cache line.
+///
+/// Why: the rollout's matrix-vector kernels stream the LSTM weights with
+/// 32-byte loads; a `Vec<f32>` from the allocator typically starts 16 bytes
+/// into a line, so half of those loads would straddle two lines (about 25%
+/// slower). With an aligned base every tensor at an offset that is a
+/// multiple of 16 (e.g. an LSTM after a 64-unit encoder) is line-aligned.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AlignedVec<T> {
+    lines: Vec<Line<T>>,
+    len: usize,
+}
+
+/// Aligned f32 parameters.
+pub type AlignedParams = AlignedVec<f32>;
+
+impl<T: Copy + Default> AlignedVec<T> {
+    /// A copy of `v`.
+    pub fn from_slice(v: &[T]) -> Self {
+        let mut lines = vec![Line([T::default(); 16]); v.len().div_ceil(16)];
+        for (l, c) in lines.iter_mut().zip(v.chunks(16)) {
+            l.0[..c.len()].copy_from_slice(c);
+        }
+        Self {
+            lines,
+            len: v.len(),
+        }
+    }
+}
+
+impl<T> std::ops::Deref for AlignedVec<T> {
+    type Target = [T];
+    #[inline]
+    fn deref(&self) -> &[T] {
+        // SAFETY: `lines` holds `lines.len() * 16 >= len` contiguous,
+        // initialised elements (`Line` is `repr(C)` over `[T; 16]`).
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast::<T>(), self.len) }
+    }
+}
+
+impl<T> std::ops::DerefMut for AlignedVec<T> {
+    #[inline]
+    fn deref_mut(&mut self) -> &mut [T] {
+        // SAFETY: as in `deref`, with a unique borrow of `lines`.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast::<T>(), self.len) }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -113,6 +166,21 @@ mod tests {
         assert!(l.get("missing").is_none());
         assert_eq!(l.tensors().len(), 3);
         assert_eq!(l.zeros::<f32>().len(), 10);
+    }
+
+    #[test]
+    fn aligned_params_roundtrip() {
+        for n in [0usize, 1, 15, 16, 17, 1000] {
+            let v: Vec<f32> = (0..n).map(|i| i as f32 * 0.5).collect();
+            let mut a = AlignedParams::from_slice(&v);
+            assert_eq!(&a[..], &v[..]);
+            assert_eq!(a.as_ptr() as usize % 64, 0);
+            if n > 0 {
+                a[n - 1] = -1.0;
+                assert_eq!(a[n - 1], -1.0);
+            }
+            assert_eq!(a.clone(), a);
+        }
     }
 
     #[test]
