@@ -24,7 +24,7 @@ use super::returns::discounted_returns;
 use crate::comm::StepTraffic;
 use crate::env::MultiAgentEnv;
 use crate::nn::categorical::{argmax, sample};
-use crate::nn::{RmsProp, RmsPropConfig};
+use crate::nn::{AlignedParams, RmsProp, RmsPropConfig};
 
 /// Every agent's network of a message-passing team.
 pub fn msg_nets(kind: MsgKind, env: &impl MultiAgentEnv, n_fc: usize, n_h: usize) -> Vec<MsgNet> {
@@ -213,7 +213,8 @@ impl Body {
 #[derive(Debug, Clone)]
 pub struct MsgAgent {
     body: Body,
-    params: Vec<f32>,
+    /// Cache-line aligned, so the weight rows load without splits.
+    params: AlignedParams,
     grads: Vec<f32>,
     opt: RmsProp<f32>,
     rng: Xoshiro256PlusPlus,
@@ -261,7 +262,7 @@ impl MsgAgent {
             len: 0,
             scratch_nbr: vec![0; n_nbr],
             peek_probs: vec![0.0; body.net.shape().n_a],
-            params,
+            params: AlignedParams::from_slice(&params),
             body,
         }
     }
@@ -500,7 +501,7 @@ impl MsgTeam {
 
     /// Every agent's parameters.
     pub fn params(&self) -> Vec<&[f32]> {
-        self.agents.iter().map(|a| a.params.as_slice()).collect()
+        self.agents.iter().map(|a| &a.params[..]).collect()
     }
     /// Every agent's RMSprop moments.
     pub fn moments(&self) -> Vec<&[f32]> {
@@ -559,7 +560,7 @@ impl MsgTeam {
 #[derive(Debug, Clone)]
 pub struct MsgGreedy {
     bodies: Vec<Body>,
-    params: Vec<Vec<f32>>,
+    params: Vec<AlignedParams>,
     outboxes: Vec<Vec<f32>>,
     obs: Vec<f64>,
 }
@@ -575,7 +576,7 @@ impl MsgGreedy {
         MsgGreedy {
             outboxes: vec![Vec::new(); bodies.len()],
             bodies,
-            params,
+            params: params.iter().map(|p| AlignedParams::from_slice(p)).collect(),
             obs: vec![0.0; env.obs_dim()],
         }
     }
