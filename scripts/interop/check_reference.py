@@ -618,7 +618,7 @@ def main():
     ap.add_argument('--seed', type=int, default=0, help='torch seed for direction 2')
     ap.add_argument('--strict', action='store_true',
                     help='fail on float rounding near-ties and amplified rounding too')
-    ap.add_argument('--ulp-runs', type=int, default=4,
+    ap.add_argument('--ulp-runs', type=int, default=12,
                     help='reference copies moved by 1 ulp per tensor element, run at a divergence that '
                          'is not a near-tie to see whether rounding alone parts the reference from '
                          'itself that early (0: off)')
