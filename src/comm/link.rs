@@ -5,8 +5,9 @@
 //!
 //! Agents exchange nothing but encoded bytes through a [`Network`] built
 //! from a [`CommGraph`] (neighbour lists `N_i` with weights `w_ij`, the
-//! platoon chain by default). The network copies each delivery into a
-//! per-link buffer that is reused from round to round, and records the
+//! platoon chain by default). The network copies each message once into a
+//! buffer that is reused from round to round (per link for a
+//! [`Network::send`], per sender for a [`Network::broadcast`]), and records the
 //! delivered byte count in its [`CommStats`]; receivers decode with
 //! [`super::wire::decode_into`].
 
@@ -374,22 +375,35 @@ pub struct Delivery<'a> {
     pub bytes: &'a [u8],
 }
 
+/// What a link holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Held {
+    Nothing,
+    /// The slot's own buffer (a [`Network::send`]).
+    Own,
+    /// The sender's broadcast buffer (a [`Network::broadcast`]).
+    Broadcast,
+}
+
 #[derive(Debug, Clone)]
 struct Slot {
     from: usize,
     weight: f32,
     buf: Vec<u8>,
-    full: bool,
+    held: Held,
 }
 
 /// Byte-level network over a [`CommGraph`]: one reusable buffer per
-/// directed link; a newer delivery on a link replaces an unread one (both
-/// are counted).
+/// directed link and one per sender for its broadcasts (a broadcast is
+/// stored once and read by all its receivers); a newer delivery on a link
+/// replaces an unread one (both are counted).
 #[derive(Debug, Clone)]
 pub struct Network {
     graph: CommGraph,
     /// `inbox[i][slot]` holds the last message from `neighbours(i)[slot]`.
     inbox: Vec<Vec<Slot>>,
+    /// `sent[j]`: the last broadcast of agent `j`.
+    sent: Vec<Vec<u8>>,
     stats: CommStats,
 }
 
@@ -405,13 +419,14 @@ impl Network {
                         from,
                         weight,
                         buf: Vec::new(),
-                        full: false,
+                        held: Held::Nothing,
                     })
                     .collect()
             })
             .collect();
         let stats = CommStats::for_graph(&graph);
         Self {
+            sent: vec![Vec::new(); graph.n_agents()],
             graph,
             inbox,
             stats,
@@ -449,15 +464,6 @@ impl Network {
         Ok(h.parameters)
     }
 
-    fn deliver(&mut self, from: usize, to: usize, slot: usize, bytes: &[u8], params: u64) {
-        let s = &mut self.inbox[to][slot];
-        s.buf.clear();
-        s.buf.extend_from_slice(bytes);
-        s.full = true;
-        self.stats
-            .record_counts(from, to, bytes.len() as u64, params);
-    }
-
     /// Deliver `bytes` from `from` to `to` (`from` must be in `N_to`).
     pub fn send(&mut self, from: usize, to: usize, bytes: &[u8]) -> Result<(), LinkError> {
         self.check_agent(to)?;
@@ -466,7 +472,12 @@ impl Network {
             .iter()
             .position(|&(j, _)| j == from)
             .ok_or(LinkError::NoLink { from, to })?;
-        self.deliver(from, to, slot, bytes, params);
+        let s = &mut self.inbox[to][slot];
+        s.buf.clear();
+        s.buf.extend_from_slice(bytes);
+        s.held = Held::Own;
+        self.stats
+            .record_counts(from, to, bytes.len() as u64, params);
         Ok(())
     }
 
@@ -475,22 +486,39 @@ impl Network {
     /// of deliveries.
     pub fn broadcast(&mut self, from: usize, bytes: &[u8]) -> Result<usize, LinkError> {
         let params = self.admit(from, bytes)?;
-        let k = self.graph.receivers[from].len();
-        for r in 0..k {
-            let (to, slot) = self.graph.receivers[from][r];
-            self.deliver(from, to, slot, bytes, params);
+        let receivers = &self.graph.receivers[from];
+        if !receivers.is_empty() {
+            let buf = &mut self.sent[from];
+            buf.clear();
+            buf.extend_from_slice(bytes);
         }
-        Ok(k)
+        for &(to, slot) in receivers {
+            self.inbox[to][slot].held = Held::Broadcast;
+            self.stats
+                .record_counts(from, to, bytes.len() as u64, params);
+        }
+        Ok(receivers.len())
     }
 
     /// Unread messages of agent `to`, in `N_to` order.
     pub fn inbox(&self, to: usize) -> Result<impl Iterator<Item = Delivery<'_>>, LinkError> {
         self.check_agent(to)?;
-        Ok(self.inbox[to].iter().filter(|s| s.full).map(|s| Delivery {
-            from: s.from,
-            weight: s.weight,
-            bytes: &s.buf,
+        Ok(self.inbox[to].iter().filter_map(|s| {
+            self.held(s).map(|bytes| Delivery {
+                from: s.from,
+                weight: s.weight,
+                bytes,
+            })
         }))
+    }
+
+    /// The bytes a slot holds, if any.
+    fn held<'a>(&'a self, s: &'a Slot) -> Option<&'a [u8]> {
+        match s.held {
+            Held::Nothing => None,
+            Held::Own => Some(&s.buf),
+            Held::Broadcast => self.sent.get(s.from).map(Vec::as_slice),
+        }
     }
 
     /// The unread message from `from` to `to`, if any.
@@ -498,14 +526,14 @@ impl Network {
         self.inbox
             .get(to)?
             .iter()
-            .find(|s| s.from == from && s.full)
-            .map(|s| s.buf.as_slice())
+            .find(|s| s.from == from && s.held != Held::Nothing)
+            .and_then(|s| self.held(s))
     }
 
     /// Empty every inbox (buffers are kept for reuse).
     pub fn clear(&mut self) {
         for s in self.inbox.iter_mut().flatten() {
-            s.full = false;
+            s.held = Held::Nothing;
         }
     }
 
@@ -653,6 +681,30 @@ mod tests {
         ));
         assert!(net.inbox(3).is_err());
         assert_eq!(net.stats().messages(), 0);
+    }
+
+    #[test]
+    fn newest_delivery_wins_between_send_and_broadcast() {
+        let mut net = Network::chain(3);
+        let (a, b, c) = (small_msg(1, 1), small_msg(1, 2), small_msg(1, 3));
+        net.broadcast(1, &a).unwrap();
+        net.send(1, 0, &b).unwrap();
+        assert_eq!(net.recv(0, 1), Some(b.as_slice()));
+        assert_eq!(net.recv(2, 1), Some(a.as_slice()));
+        net.broadcast(1, &c).unwrap();
+        assert_eq!(net.recv(0, 1), Some(c.as_slice()));
+        assert_eq!(net.recv(2, 1), Some(c.as_slice()));
+        net.send(1, 2, &a).unwrap();
+        let got: Vec<Vec<u8>> = (0..3)
+            .flat_map(|i| {
+                net.inbox(i)
+                    .unwrap()
+                    .map(|d| d.bytes.to_vec())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        assert_eq!(got, vec![c.clone(), a.clone()]);
+        assert_eq!(net.stats().messages(), 6);
     }
 
     #[test]
