@@ -11,7 +11,9 @@
 use rand::Rng;
 use std::ops::Range;
 
-use crate::comm::wire::{self, Coding, Message, Payload, TensorMsg};
+use crate::comm::wire::{
+    self, Coding, Frame, FramePayload, Message, Payload, PayloadRef, TensorMsg,
+};
 use crate::comm::{Delivery, Quantizer};
 use crate::nn::params::ParamLayout;
 
@@ -78,13 +80,16 @@ pub struct Port {
     /// sub-range (relative to the block) and shape.
     block: Range<usize>,
     tensors: Vec<(Range<usize>, Vec<u32>)>,
+    /// The quantized message (unused at full precision, which is encoded
+    /// straight from the block).
     out_msg: Message,
     out: Vec<u8>,
-    in_msg: Message,
+    /// A received message, decoded (full-precision values stay in the
+    /// received bytes).
+    in_frame: Frame,
     /// The agent's own block as it sent it (`Q(x_i)` for MACACC).
     own: Vec<f32>,
-    /// A received block, decoded; and the running correction.
-    received: Vec<f32>,
+    /// The running correction.
     acc: Vec<f32>,
 }
 
@@ -107,18 +112,17 @@ impl Port {
             round: 0,
             tensors: tensors
                 .iter()
-                .map(|(r, shape)| TensorMsg::full(shape.clone(), vec![0.0; r.len()]))
+                .map(|(_, shape)| TensorMsg::quantized(shape.clone(), Default::default()))
                 .collect(),
         };
         Port {
             agent,
             block,
             tensors,
-            in_msg: out_msg.clone(),
             out_msg,
             out: Vec::new(),
+            in_frame: Frame::default(),
             own: vec![0.0; n],
-            received: vec![0.0; n],
             acc: vec![0.0; n],
         }
     }
@@ -139,29 +143,36 @@ impl Port {
         rng: &mut R,
     ) -> Result<&[u8], ConsensusError> {
         let agent = self.agent;
+        let Some(q) = s.quantizer else {
+            // Full precision: the block's tensors go on the wire as they are.
+            self.own.copy_from_slice(x);
+            let tensors = &self.tensors;
+            wire::encode_parts_into(
+                agent as u32,
+                round,
+                tensors.len(),
+                |ti| {
+                    let (r, shape) = &tensors[ti];
+                    (shape.as_slice(), PayloadRef::Full(&x[r.clone()]))
+                },
+                s.coding,
+                &mut self.out,
+            )
+            .map_err(|source| ConsensusError::Encode { agent, source })?;
+            return Ok(&self.out);
+        };
         self.out_msg.round = round;
         for ((r, _), t) in self.tensors.iter().zip(self.out_msg.tensors.iter_mut()) {
             let xs = &x[r.clone()];
-            match s.quantizer {
-                None => match &mut t.payload {
-                    Payload::Full(v) => v.copy_from_slice(xs),
-                    p => *p = Payload::Full(xs.to_vec()),
-                },
-                Some(q) => {
-                    if !matches!(t.payload, Payload::Quantized(_)) {
-                        t.payload = Payload::Quantized(Default::default());
-                    }
-                    if let Payload::Quantized(qt) = &mut t.payload {
-                        q.quantize_into(xs, rng, qt)
-                            .map_err(|source| ConsensusError::Quantize { agent, source })?;
-                        qt.dequantize_into(&mut self.own[r.clone()])
-                            .map_err(|source| ConsensusError::Quantize { agent, source })?;
-                    }
-                }
+            if !matches!(t.payload, Payload::Quantized(_)) {
+                t.payload = Payload::Quantized(Default::default());
             }
-        }
-        if s.quantizer.is_none() {
-            self.own.copy_from_slice(x);
+            if let Payload::Quantized(qt) = &mut t.payload {
+                q.quantize_into(xs, rng, qt)
+                    .map_err(|source| ConsensusError::Quantize { agent, source })?;
+                qt.dequantize_into(&mut self.own[r.clone()])
+                    .map_err(|source| ConsensusError::Quantize { agent, source })?;
+            }
         }
         wire::encode_into(&self.out_msg, s.coding, &mut self.out)
             .map_err(|source| ConsensusError::Encode { agent, source })?;
@@ -173,22 +184,28 @@ impl Port {
         &self.out
     }
 
-    /// Decode one delivery into `self.received`.
-    fn receive(&mut self, d: &Delivery<'_>) -> Result<(), ConsensusError> {
+    /// Decode one delivery and add it into `self.acc`: `w (Q(x_j) - Q(x_i))`
+    /// (MACACC) or `x_j` (mean), element by element as the decoded values
+    /// arrive.
+    fn receive(&mut self, d: &Delivery<'_>, rule: Rule) -> Result<(), ConsensusError> {
         let (agent, from) = (self.agent, d.from);
-        wire::decode_into(d.bytes, &mut self.in_msg).map_err(|source| ConsensusError::Decode {
-            agent,
-            from,
-            source,
+        wire::decode_frame_into(d.bytes, &mut self.in_frame).map_err(|source| {
+            ConsensusError::Decode {
+                agent,
+                from,
+                source,
+            }
         })?;
-        if self.in_msg.tensors.len() != self.tensors.len() {
+        let tensors = self.in_frame.tensors();
+        if tensors.len() != self.tensors.len() {
             return Err(ConsensusError::Mismatch {
                 agent,
                 from,
                 why: "wrong number of tensors",
             });
         }
-        for ((r, shape), t) in self.tensors.iter().zip(&self.in_msg.tensors) {
+        let w = d.weight;
+        for ((r, shape), t) in self.tensors.iter().zip(tensors) {
             if &t.shape != shape {
                 return Err(ConsensusError::Mismatch {
                     agent,
@@ -196,16 +213,34 @@ impl Port {
                     why: "tensor shape differs",
                 });
             }
-            let dst = &mut self.received[r.clone()];
+            let acc = &mut self.acc[r.clone()];
+            let own = &self.own[r.clone()];
             match &t.payload {
-                Payload::Full(v) => dst.copy_from_slice(v),
-                Payload::Quantized(q) => {
-                    q.dequantize_into(dst)
-                        .map_err(|_| ConsensusError::Mismatch {
+                FramePayload::Full(bytes) => {
+                    let values = d
+                        .bytes
+                        .get(bytes.clone())
+                        .map(wire::f32_values)
+                        .filter(|v| v.len() == acc.len())
+                        .ok_or(ConsensusError::Mismatch {
+                            agent,
+                            from,
+                            why: "invalid full-precision payload",
+                        })?;
+                    add_into(acc, own, values, w, rule);
+                }
+                FramePayload::Quantized(q) => {
+                    if q.levels.len() != acc.len() {
+                        return Err(ConsensusError::Mismatch {
                             agent,
                             from,
                             why: "invalid quantized payload",
-                        })?
+                        });
+                    }
+                    // As `QuantizedTensor::dequantize_into`.
+                    let (qr, qn) = (f64::from(q.r), f64::from(q.n));
+                    let values = q.levels.iter().map(|&l| (qr * f64::from(l) / qn) as f32);
+                    add_into(acc, own, values, w, rule);
                 }
             }
         }
@@ -222,20 +257,7 @@ impl Port {
         self.acc.fill(0.0);
         let mut count = 0usize;
         for d in inbox {
-            self.receive(&d)?;
-            match rule {
-                // sum_j w_ij (Q(x_j) - Q(x_i))
-                Rule::Macacc { .. } => {
-                    for ((a, &q), &own) in self.acc.iter_mut().zip(&self.received).zip(&self.own) {
-                        *a += d.weight * (q - own);
-                    }
-                }
-                Rule::Mean => {
-                    for (a, &q) in self.acc.iter_mut().zip(&self.received) {
-                        *a += q;
-                    }
-                }
-            }
+            self.receive(&d, rule)?;
             count += 1;
         }
         match rule {
@@ -254,6 +276,24 @@ impl Port {
             }
         }
         Ok(())
+    }
+}
+
+/// One neighbour's term of the correction: `acc += w (q - own)` (MACACC,
+/// `sum_j w_ij (Q(x_j) - Q(x_i))`) or `acc += q` (mean).
+#[inline]
+fn add_into(acc: &mut [f32], own: &[f32], values: impl Iterator<Item = f32>, w: f32, rule: Rule) {
+    match rule {
+        Rule::Macacc { .. } => {
+            for ((a, q), &own) in acc.iter_mut().zip(values).zip(own) {
+                *a += w * (q - own);
+            }
+        }
+        Rule::Mean => {
+            for (a, q) in acc.iter_mut().zip(values) {
+                *a += q;
+            }
+        }
     }
 }
 

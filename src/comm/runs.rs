@@ -928,7 +928,7 @@ fn choose_plan(ge: &[u64; MAX_RUN_LAYERS + 1], sum: u64, n: u32) -> Plan {
 // ---------------------------------------------------------------- decoder
 
 /// Per-message scratch buffers of the decoder (reused across tensors).
-#[derive(Debug, Default)]
+#[derive(Debug, Clone, Default)]
 pub(crate) struct RunDecoder {
     /// Per layer, one word per 64 levels (as [`RunEncoder::planes`]).
     planes: Vec<u64>,

@@ -309,12 +309,17 @@ fn fixed_len(numel: usize, w: u32) -> u64 {
 /// Encode `msg` into `out` (cleared first; its capacity is reused).
 /// Returns the number of bytes written.
 pub fn encode_into(msg: &Message, coding: Coding, out: &mut Vec<u8>) -> Result<usize, WireError> {
-    out.clear();
-    let res = encode_body(msg, coding, out);
-    if res.is_err() {
-        out.clear();
-    }
-    res.map(|()| out.len())
+    encode_parts_into(
+        msg.sender,
+        msg.round,
+        msg.tensors.len(),
+        |ti| {
+            let t = &msg.tensors[ti];
+            (t.shape.as_slice(), t.payload.as_ref())
+        },
+        coding,
+        out,
+    )
 }
 
 /// Allocating wrapper of [`encode_into`].
@@ -324,31 +329,92 @@ pub fn encode(msg: &Message, coding: Coding) -> Result<Vec<u8>, WireError> {
     Ok(out)
 }
 
-fn encode_body(msg: &Message, coding: Coding, out: &mut Vec<u8>) -> Result<(), WireError> {
-    if msg.tensors.len() > MAX_TENSORS {
+/// A tensor's payload, borrowed (see [`encode_parts_into`]).
+#[derive(Debug, Clone, Copy)]
+pub enum PayloadRef<'a> {
+    /// Raw f32 values.
+    Full(&'a [f32]),
+    /// Quantized levels.
+    Quantized(&'a QuantizedTensor),
+}
+
+impl PayloadRef<'_> {
+    /// Number of parameters.
+    pub fn len(&self) -> usize {
+        match self {
+            PayloadRef::Full(v) => v.len(),
+            PayloadRef::Quantized(q) => q.levels.len(),
+        }
+    }
+
+    /// True iff there are no parameters.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl Payload {
+    /// The payload, borrowed.
+    pub fn as_ref(&self) -> PayloadRef<'_> {
+        match self {
+            Payload::Full(v) => PayloadRef::Full(v),
+            Payload::Quantized(q) => PayloadRef::Quantized(q),
+        }
+    }
+}
+
+/// [`encode_into`] of the message from `sender` in round `round` whose
+/// `count` tensors are `tensor(0..count)` (shape and payload, borrowed):
+/// the same bytes as encoding the owned [`Message`], without building it.
+pub fn encode_parts_into<'a>(
+    sender: u32,
+    round: u64,
+    count: usize,
+    tensor: impl FnMut(usize) -> (&'a [u32], PayloadRef<'a>),
+    coding: Coding,
+    out: &mut Vec<u8>,
+) -> Result<usize, WireError> {
+    out.clear();
+    let res = encode_body(sender, round, count, tensor, coding, out);
+    if res.is_err() {
+        out.clear();
+    }
+    res.map(|()| out.len())
+}
+
+fn encode_body<'a>(
+    sender: u32,
+    round: u64,
+    count: usize,
+    mut tensor: impl FnMut(usize) -> (&'a [u32], PayloadRef<'a>),
+    coding: Coding,
+    out: &mut Vec<u8>,
+) -> Result<(), WireError> {
+    if count > MAX_TENSORS {
         return Err(WireError::LimitExceeded {
             what: "tensor count",
-            value: msg.tensors.len() as u64,
+            value: count as u64,
             limit: MAX_TENSORS as u64,
         });
     }
     out.extend_from_slice(&MAGIC);
     out.push(VERSION);
     let mut runs = RunEncoder::default();
-    put_varint(out, u64::from(msg.sender));
-    put_varint(out, msg.round);
-    put_varint(out, msg.tensors.len() as u64);
+    put_varint(out, u64::from(sender));
+    put_varint(out, round);
+    put_varint(out, count as u64);
     let mut total: u64 = 0;
-    for (ti, t) in msg.tensors.iter().enumerate() {
-        if t.shape.len() > MAX_DIMS {
+    for ti in 0..count {
+        let (shape, payload) = tensor(ti);
+        if shape.len() > MAX_DIMS {
             return Err(WireError::LimitExceeded {
                 what: "tensor dimensions",
-                value: t.shape.len() as u64,
+                value: shape.len() as u64,
                 limit: MAX_DIMS as u64,
             });
         }
-        let numel = shape_numel(&t.shape);
-        let len = t.payload.len();
+        let numel = shape_numel(shape);
+        let len = payload.len();
         if numel != len as u64 {
             return Err(WireError::ShapeMismatch {
                 tensor: ti,
@@ -365,19 +431,20 @@ fn encode_body(msg: &Message, coding: Coding, out: &mut Vec<u8>) -> Result<(), W
             });
         }
         let record_start = out.len();
-        put_varint(out, t.shape.len() as u64);
-        for &d in &t.shape {
+        put_varint(out, shape.len() as u64);
+        for &d in shape {
             put_varint(out, u64::from(d));
         }
-        match &t.payload {
-            Payload::Full(v) => {
+        match payload {
+            PayloadRef::Full(v) => {
                 out.push(KIND_F32);
-                out.reserve(4 * v.len());
-                for x in v {
-                    out.extend_from_slice(&x.to_le_bytes());
+                let start = out.len();
+                out.resize(start + 4 * v.len(), 0);
+                for (c, x) in out[start..].chunks_exact_mut(4).zip(v) {
+                    c.copy_from_slice(&x.to_le_bytes());
                 }
             }
-            Payload::Quantized(q) => {
+            PayloadRef::Quantized(q) => {
                 let invalid = |source| WireError::InvalidTensor { tensor: ti, source };
                 match coding {
                     Coding::FixedWidth => {
@@ -698,7 +765,8 @@ struct TensorHead<'a> {
 }
 
 enum Body<'a> {
-    F32(&'a [u8]),
+    /// The payload bytes and their offset in the message.
+    F32(&'a [u8], usize),
     Fixed {
         n: u32,
         r: f32,
@@ -862,7 +930,10 @@ impl<'a> Parser<'a> {
         let numel = numel as usize;
         let kind = self.rd.u8()?;
         let body = match kind {
-            KIND_F32 => Body::F32(self.rd.take((numel as u64).saturating_mul(4))?),
+            KIND_F32 => {
+                let offset = self.rd.pos;
+                Body::F32(self.rd.take((numel as u64).saturating_mul(4))?, offset)
+            }
             KIND_FIXED => {
                 let (n, r) = self.quant_head(tensor)?;
                 let data = self.rd.take(fixed_len(numel, fixed_width_bits(n)))?;
@@ -969,7 +1040,7 @@ fn fill_payload(
     payload: &mut Payload,
 ) -> Result<(), WireError> {
     match head.body {
-        Body::F32(data) => {
+        Body::F32(data, _) => {
             if !matches!(payload, Payload::Full(_)) {
                 *payload = Payload::Full(Vec::new());
             }
@@ -981,36 +1052,139 @@ fn fill_payload(
                 data.chunks_exact(4)
                     .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
             );
+            Ok(())
         }
-        Body::Fixed { n, r, .. } | Body::Range { n, r, .. } | Body::Runs { n, r, .. } => {
+        _ => {
             if !matches!(payload, Payload::Quantized(_)) {
                 *payload = Payload::Quantized(QuantizedTensor::default());
             }
             let Payload::Quantized(q) = payload else {
                 unreachable!("payload was just set to Quantized")
             };
-            q.n = n;
-            q.r = r;
-            q.levels.clear();
-            q.levels.resize(head.numel, 0);
-            let res = match &head.body {
-                Body::Fixed { data, .. } => return unpack_fixed(tensor, data, n, &mut q.levels),
-                Body::Range { data, .. } => decode_levels(data, n, &mut q.levels),
-                Body::Runs {
-                    plan, sizes, data, ..
-                } => runs.decode(plan, sizes, n, data, &mut q.levels),
-                Body::F32(_) => unreachable!("handled above"),
-            };
-            res.map_err(|index| {
-                if index == usize::MAX {
-                    WireError::CorruptPayload { tensor }
-                } else {
-                    WireError::LevelOutOfRange { tensor, index }
-                }
-            })?;
+            fill_quantized(tensor, head, runs, q)
         }
     }
+}
+
+/// Decode a quantized body into `q` (reusing its buffer).
+fn fill_quantized(
+    tensor: usize,
+    head: &TensorHead<'_>,
+    runs: &mut RunDecoder,
+    q: &mut QuantizedTensor,
+) -> Result<(), WireError> {
+    let (n, r) = match head.body {
+        Body::Fixed { n, r, .. } | Body::Range { n, r, .. } | Body::Runs { n, r, .. } => (n, r),
+        Body::F32(..) => unreachable!("only called for quantized bodies"),
+    };
+    q.n = n;
+    q.r = r;
+    q.levels.clear();
+    q.levels.resize(head.numel, 0);
+    let res = match &head.body {
+        Body::Fixed { data, .. } => return unpack_fixed(tensor, data, n, &mut q.levels),
+        Body::Range { data, .. } => decode_levels(data, n, &mut q.levels),
+        Body::Runs {
+            plan, sizes, data, ..
+        } => runs.decode(plan, sizes, n, data, &mut q.levels),
+        Body::F32(..) => unreachable!("handled above"),
+    };
+    res.map_err(|index| {
+        if index == usize::MAX {
+            WireError::CorruptPayload { tensor }
+        } else {
+            WireError::LevelOutOfRange { tensor, index }
+        }
+    })
+}
+
+/// A decoded message whose full-precision payloads stay in the message
+/// bytes (see [`decode_frame_into`]): decoding it copies no f32 values.
+#[derive(Debug, Clone, Default)]
+pub struct Frame {
+    /// Sending agent.
+    pub sender: u32,
+    /// Consensus round.
+    pub round: u64,
+    /// Number of valid entries of `tensors` (the rest are kept for reuse).
+    count: usize,
+    tensors: Vec<FrameTensor>,
+    runs: RunDecoder,
+}
+
+/// One tensor of a [`Frame`].
+#[derive(Debug, Clone)]
+pub struct FrameTensor {
+    /// Dimensions (row-major).
+    pub shape: Vec<u32>,
+    /// The values.
+    pub payload: FramePayload,
+}
+
+/// The payload of a [`FrameTensor`].
+#[derive(Debug, Clone)]
+pub enum FramePayload {
+    /// Full precision: the byte range (in the decoded message) of the
+    /// little-endian f32 values, a multiple of 4 bytes long.
+    Full(std::ops::Range<usize>),
+    /// Quantized levels, decoded and validated.
+    Quantized(QuantizedTensor),
+}
+
+impl Frame {
+    /// The tensors of the last successful [`decode_frame_into`].
+    pub fn tensors(&self) -> &[FrameTensor] {
+        &self.tensors[..self.count.min(self.tensors.len())]
+    }
+}
+
+/// [`decode_into`] into a [`Frame`], reusing its buffers: the same checks
+/// and errors, but full-precision payloads are left in `bytes` (read them
+/// with [`f32_values`]). On error the frame holds no tensors.
+pub fn decode_frame_into(bytes: &[u8], frame: &mut Frame) -> Result<(), WireError> {
+    frame.count = 0;
+    let (mut p, _, sender, round, count) = Parser::header(bytes, &DecodeLimits::default())?;
+    frame.sender = sender;
+    frame.round = round;
+    // `count` is bounded by the input length (2 bytes per tensor).
+    frame
+        .tensors
+        .reserve(count.saturating_sub(frame.tensors.len()));
+    for ti in 0..count {
+        let head = p.tensor(ti)?;
+        if ti == frame.tensors.len() {
+            frame.tensors.push(FrameTensor {
+                shape: Vec::new(),
+                payload: FramePayload::Full(0..0),
+            });
+        }
+        let t = &mut frame.tensors[ti];
+        t.shape.clear();
+        t.shape.extend_from_slice(&head.dims[..head.ndims]);
+        match head.body {
+            Body::F32(data, offset) => t.payload = FramePayload::Full(offset..offset + data.len()),
+            _ => {
+                if !matches!(t.payload, FramePayload::Quantized(_)) {
+                    t.payload = FramePayload::Quantized(QuantizedTensor::default());
+                }
+                let FramePayload::Quantized(q) = &mut t.payload else {
+                    unreachable!("payload was just set to Quantized")
+                };
+                fill_quantized(ti, &head, &mut frame.runs, q)?;
+            }
+        }
+    }
+    p.finish()?;
+    frame.count = count;
     Ok(())
+}
+
+/// The little-endian f32 values of `bytes` (a trailing partial value is
+/// ignored).
+pub fn f32_values(bytes: &[u8]) -> impl ExactSizeIterator<Item = f32> + '_ {
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
 }
 
 fn unpack_fixed(tensor: usize, data: &[u8], n: u32, levels: &mut [i32]) -> Result<(), WireError> {

@@ -560,6 +560,76 @@ proptest! {
     }
 }
 
+/// `decode_frame_into` agrees with `decode`: the same error, or the same
+/// message (full-precision values read from the bytes).
+fn frame_agrees(bytes: &[u8], frame: &mut Frame) -> Result<(), TestCaseError> {
+    let res = decode_frame_into(bytes, frame);
+    match decode(bytes) {
+        Err(e) => {
+            prop_assert_eq!(res, Err(e));
+            prop_assert!(frame.tensors().is_empty());
+        }
+        Ok(m) => {
+            prop_assert_eq!(res, Ok(()));
+            prop_assert_eq!((frame.sender, frame.round), (m.sender, m.round));
+            prop_assert_eq!(frame.tensors().len(), m.tensors.len());
+            for (f, t) in frame.tensors().iter().zip(&m.tensors) {
+                prop_assert_eq!(&f.shape, &t.shape);
+                let p = match &f.payload {
+                    FramePayload::Full(r) => Payload::Full(f32_values(&bytes[r.clone()]).collect()),
+                    FramePayload::Quantized(q) => Payload::Quantized(q.clone()),
+                };
+                prop_assert_eq!(&p, &t.payload);
+            }
+        }
+    }
+    Ok(())
+}
+
+proptest! {
+    #[test]
+    fn prop_frame_decode_matches_decode(
+        m in arb_message(),
+        edits in prop::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 0..3),
+        cut in any::<prop::sample::Index>(),
+    ) {
+        // One frame reused over all cases, as a receiver does.
+        let mut frame = Frame::default();
+        for c in CODINGS {
+            let mut bytes = encode(&m, c).unwrap();
+            frame_agrees(&bytes, &mut frame)?;
+            let k = cut.index(bytes.len());
+            frame_agrees(&bytes[..k], &mut frame)?;
+            for &(i, v) in &edits {
+                let k = i.index(bytes.len());
+                bytes[k] = v;
+            }
+            frame_agrees(&bytes, &mut frame)?;
+        }
+    }
+}
+
+#[test]
+fn parts_encode_like_the_message() {
+    let x = lstm_tensors(3, false);
+    let mut a = Vec::new();
+    let mut b = Vec::new();
+    for (c, n) in CODINGS.into_iter().flat_map(|c| [(c, 0), (c, 1), (c, 7)]) {
+        let m = lstm_message(&x, n, 9);
+        encode_into(&m, c, &mut a).unwrap();
+        encode_parts_into(
+            m.sender,
+            m.round,
+            m.tensors.len(),
+            |i| (m.tensors[i].shape.as_slice(), m.tensors[i].payload.as_ref()),
+            c,
+            &mut b,
+        )
+        .unwrap();
+        assert_eq!(a, b);
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(3000))]
     #[test]
