@@ -184,11 +184,11 @@ impl Port {
         &self.out
     }
 
-    /// Decode one delivery and add it into `self.acc`: `w (Q(x_j) - Q(x_i))`
-    /// (MACACC) or `x_j` (mean), element by element as the decoded values
-    /// arrive.
-    fn receive(&mut self, d: &Delivery<'_>, rule: Rule) -> Result<(), ConsensusError> {
+    /// Decode one delivery and check it fits the block (nothing is
+    /// changed on error).
+    fn receive(&mut self, d: &Delivery<'_>) -> Result<(), ConsensusError> {
         let (agent, from) = (self.agent, d.from);
+        let mismatch = |why| ConsensusError::Mismatch { agent, from, why };
         wire::decode_frame_into(d.bytes, &mut self.in_frame).map_err(|source| {
             ConsensusError::Decode {
                 agent,
@@ -198,53 +198,53 @@ impl Port {
         })?;
         let tensors = self.in_frame.tensors();
         if tensors.len() != self.tensors.len() {
-            return Err(ConsensusError::Mismatch {
-                agent,
-                from,
-                why: "wrong number of tensors",
-            });
+            return Err(mismatch("wrong number of tensors"));
         }
-        let w = d.weight;
         for ((r, shape), t) in self.tensors.iter().zip(tensors) {
             if &t.shape != shape {
-                return Err(ConsensusError::Mismatch {
-                    agent,
-                    from,
-                    why: "tensor shape differs",
-                });
+                return Err(mismatch("tensor shape differs"));
             }
-            let acc = &mut self.acc[r.clone()];
-            let own = &self.own[r.clone()];
-            match &t.payload {
+            let ok = match &t.payload {
                 FramePayload::Full(bytes) => {
-                    let values = d
-                        .bytes
-                        .get(bytes.clone())
-                        .map(wire::f32_values)
-                        .filter(|v| v.len() == acc.len())
-                        .ok_or(ConsensusError::Mismatch {
-                            agent,
-                            from,
-                            why: "invalid full-precision payload",
-                        })?;
-                    add_into(acc, own, values, w, rule);
+                    d.bytes.get(bytes.clone()).map(<[u8]>::len) == Some(4 * r.len())
                 }
-                FramePayload::Quantized(q) => {
-                    if q.levels.len() != acc.len() {
-                        return Err(ConsensusError::Mismatch {
-                            agent,
-                            from,
-                            why: "invalid quantized payload",
-                        });
-                    }
-                    // As `QuantizedTensor::dequantize_into`.
-                    let (qr, qn) = (f64::from(q.r), f64::from(q.n));
-                    let values = q.levels.iter().map(|&l| (qr * f64::from(l) / qn) as f32);
-                    add_into(acc, own, values, w, rule);
-                }
+                FramePayload::Quantized(q) => q.levels.len() == r.len(),
+            };
+            if !ok {
+                return Err(mismatch(match t.payload {
+                    FramePayload::Full(_) => "invalid full-precision payload",
+                    FramePayload::Quantized(_) => "invalid quantized payload",
+                }));
             }
         }
         Ok(())
+    }
+
+    /// Add the message [`Port::receive`] decoded from `bytes` into the
+    /// correction, element by element as its values decode: `w (Q(x_j) -
+    /// Q(x_i))` (MACACC) or `x_j` (mean). The last message of the round
+    /// also moves `x` (the block) in the same pass.
+    fn accumulate(&mut self, bytes: &[u8], w: f32, rule: Rule, step: Step, x: &mut [f32]) {
+        for ((r, _), t) in self.tensors.iter().zip(self.in_frame.tensors()) {
+            let (acc, own) = (&mut self.acc[r.clone()], &self.own[r.clone()]);
+            // The caller passes the block (`x.len() == self.block.len()`).
+            let Some(x) = x.get_mut(r.clone()) else {
+                continue;
+            };
+            match &t.payload {
+                FramePayload::Full(b) => {
+                    // `receive` checked the range.
+                    let values = wire::f32_values(bytes.get(b.clone()).unwrap_or(&[]));
+                    add_into(acc, own, x, values, w, rule, step);
+                }
+                FramePayload::Quantized(q) => {
+                    // As `QuantizedTensor::dequantize_into`.
+                    let (qr, qn) = (f64::from(q.r), f64::from(q.n));
+                    let values = q.levels.iter().map(|&l| (qr * f64::from(l) / qn) as f32);
+                    add_into(acc, own, x, values, w, rule, step);
+                }
+            }
+        }
     }
 
     /// Move the agent's block `x` (after its local step) by what arrived.
@@ -254,24 +254,43 @@ impl Port {
         rule: Rule,
         inbox: impl Iterator<Item = Delivery<'a>>,
     ) -> Result<(), ConsensusError> {
-        self.acc.fill(0.0);
+        // The result is that of summing into a zeroed `acc` and then
+        // applying it: x += eps_c * acc (MACACC), x = (own + acc) / (k + 1)
+        // (mean); the first term is added to 0.0 explicitly (as the zeroed
+        // sum does) and the last one is applied as it is added.
+        let mut inbox = inbox.peekable();
         let mut count = 0usize;
-        for d in inbox {
-            self.receive(&d, rule)?;
+        while let Some(d) = inbox.next() {
+            self.receive(&d)?;
+            let (first, last) = (count == 0, inbox.peek().is_none());
             count += 1;
+            let step = match (last, rule) {
+                (false, _) => Step::Sum { first },
+                (true, Rule::Macacc { eps_c }) => Step::Last {
+                    first,
+                    scale: eps_c,
+                },
+                (true, Rule::Mean) => Step::Last {
+                    first,
+                    scale: 1.0 / (count + 1) as f32,
+                },
+            };
+            self.accumulate(d.bytes, d.weight, rule, step, x);
         }
-        match rule {
-            Rule::Macacc { eps_c } => {
-                for (x, &a) in x.iter_mut().zip(&self.acc) {
-                    *x += eps_c * a;
+        if count == 0 {
+            // Nothing arrived: apply a zero correction.
+            self.acc.fill(0.0);
+            match rule {
+                Rule::Macacc { eps_c } => {
+                    for (x, &a) in x.iter_mut().zip(&self.acc) {
+                        *x += eps_c * a;
+                    }
                 }
-            }
-            Rule::Mean => {
-                // The mean over itself and its neighbours, from the
-                // post-update values every agent sent.
-                let inv = 1.0 / (count + 1) as f32;
-                for ((x, &a), &own) in x.iter_mut().zip(&self.acc).zip(&self.own) {
-                    *x = (own + a) * inv;
+                Rule::Mean => {
+                    let inv = 1.0 / (count + 1) as f32;
+                    for ((x, &a), &own) in x.iter_mut().zip(&self.acc).zip(&self.own) {
+                        *x = (own + a) * inv;
+                    }
                 }
             }
         }
@@ -279,21 +298,73 @@ impl Port {
     }
 }
 
-/// One neighbour's term of the correction: `acc += w (q - own)` (MACACC,
-/// `sum_j w_ij (Q(x_j) - Q(x_i))`) or `acc += q` (mean).
+/// Where a message stands in the round's sum (see [`Port::absorb`]).
+#[derive(Debug, Clone, Copy)]
+enum Step {
+    /// Add into the correction (the first term into 0.0).
+    Sum { first: bool },
+    /// The last term: move the block by the finished sum (`scale`: eps_c
+    /// for MACACC, 1 / (k + 1) for the mean).
+    Last { first: bool, scale: f32 },
+}
+
+/// One neighbour's term of the correction, `w (q - own)` (MACACC,
+/// `sum_j w_ij (Q(x_j) - Q(x_i))`) or `q` (mean), added as `step` says.
 #[inline]
-fn add_into(acc: &mut [f32], own: &[f32], values: impl Iterator<Item = f32>, w: f32, rule: Rule) {
+fn add_into(
+    acc: &mut [f32],
+    own: &[f32],
+    x: &mut [f32],
+    values: impl Iterator<Item = f32>,
+    w: f32,
+    rule: Rule,
+    step: Step,
+) {
+    #[inline(always)]
+    fn each(
+        acc: &mut [f32],
+        own: &[f32],
+        x: &mut [f32],
+        values: impl Iterator<Item = f32>,
+        term: impl Fn(f32, f32) -> f32,
+        step: Step,
+        apply: impl Fn(&mut f32, f32, f32),
+    ) {
+        let it = acc.iter_mut().zip(own).zip(values);
+        match step {
+            Step::Sum { first: true } => it.for_each(|((a, &o), q)| *a = 0.0 + term(q, o)),
+            Step::Sum { first: false } => it.for_each(|((a, &o), q)| *a += term(q, o)),
+            Step::Last { first: true, .. } => it
+                .zip(x)
+                .for_each(|(((_, &o), q), x)| apply(x, 0.0 + term(q, o), o)),
+            Step::Last { first: false, .. } => it
+                .zip(x)
+                .for_each(|(((a, &o), q), x)| apply(x, *a + term(q, o), o)),
+        }
+    }
+    let scale = match step {
+        Step::Last { scale, .. } => scale,
+        Step::Sum { .. } => 0.0,
+    };
     match rule {
-        Rule::Macacc { .. } => {
-            for ((a, q), &own) in acc.iter_mut().zip(values).zip(own) {
-                *a += w * (q - own);
-            }
-        }
-        Rule::Mean => {
-            for (a, q) in acc.iter_mut().zip(values) {
-                *a += q;
-            }
-        }
+        Rule::Macacc { .. } => each(
+            acc,
+            own,
+            x,
+            values,
+            |q, o| w * (q - o),
+            step,
+            |x, a, _| *x += scale * a,
+        ),
+        Rule::Mean => each(
+            acc,
+            own,
+            x,
+            values,
+            |q, _| q,
+            step,
+            |x, a, o| *x = (o + a) * scale,
+        ),
     }
 }
 
@@ -441,6 +512,29 @@ mod tests {
         let wrong = p.encode(&x, 0, &s, &mut rngs()[0]).unwrap().to_vec();
         let e = ps[1].absorb(&mut x, s.rule, std::iter::once(d(&wrong)));
         assert!(matches!(e, Err(ConsensusError::Mismatch { .. })));
+    }
+
+    #[test]
+    fn nothing_received_moves_nothing() {
+        let (_, mut ps) = ports();
+        for rule in [Rule::Macacc { eps_c: 0.5 }, Rule::Mean] {
+            let s = Settings {
+                rule,
+                quantizer: None,
+                coding: Coding::default(),
+            };
+            let mut x = vec![1.0f32, -2.0, 0.25];
+            let sent = x.clone();
+            ps[0].encode(&sent, 0, &s, &mut rngs()[0]).unwrap();
+            x[0] = 3.0;
+            ps[0].absorb(&mut x, rule, std::iter::empty()).unwrap();
+            let want = if rule == Rule::Mean {
+                sent
+            } else {
+                vec![3.0, -2.0, 0.25]
+            };
+            assert_eq!(x, want);
+        }
     }
 
     fn d(bytes: &[u8]) -> Delivery<'_> {
