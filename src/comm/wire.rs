@@ -287,6 +287,24 @@ fn put_varint(out: &mut Vec<u8>, mut v: u64) {
     out.push(v as u8);
 }
 
+/// Append `v` as little-endian f32s (through a small stack block, so the
+/// output is written once, without zeroing it first).
+fn put_f32s(out: &mut Vec<u8>, v: &[f32]) {
+    const BLOCK: usize = 64;
+    out.reserve(4 * v.len());
+    let mut blocks = v.chunks_exact(BLOCK);
+    let mut buf = [0u8; 4 * BLOCK];
+    for b in &mut blocks {
+        for (c, x) in buf.chunks_exact_mut(4).zip(b) {
+            c.copy_from_slice(&x.to_le_bytes());
+        }
+        out.extend_from_slice(&buf);
+    }
+    for x in blocks.remainder() {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+}
+
 /// `ceil(log2(2n+1))`: bits per level in fixed-width packing.
 pub fn fixed_width_bits(n: u32) -> u32 {
     32 - (2 * n).leading_zeros()
@@ -438,11 +456,7 @@ fn encode_body<'a>(
         match payload {
             PayloadRef::Full(v) => {
                 out.push(KIND_F32);
-                let start = out.len();
-                out.resize(start + 4 * v.len(), 0);
-                for (c, x) in out[start..].chunks_exact_mut(4).zip(v) {
-                    c.copy_from_slice(&x.to_le_bytes());
-                }
+                put_f32s(out, v);
             }
             PayloadRef::Quantized(q) => {
                 let invalid = |source| WireError::InvalidTensor { tensor: ti, source };
