@@ -87,12 +87,8 @@ pub struct Port {
     /// A received message, decoded (full-precision values stay in the
     /// received bytes).
     in_frame: Frame,
-    /// The agent's own block as it sent it (`Q(x_i)` for MACACC), when
-    /// quantized; at full precision it is read from `out`, at the payload
-    /// ranges `own_frame` decoded.
+    /// The agent's own block as it sent it (`Q(x_i)` for MACACC).
     own: Vec<f32>,
-    own_frame: Frame,
-    own_in_out: bool,
     /// The running correction.
     acc: Vec<f32>,
 }
@@ -127,8 +123,6 @@ impl Port {
             out: Vec::new(),
             in_frame: Frame::default(),
             own: vec![0.0; n],
-            own_frame: Frame::default(),
-            own_in_out: false,
             acc: vec![0.0; n],
         }
     }
@@ -150,9 +144,8 @@ impl Port {
     ) -> Result<&[u8], ConsensusError> {
         let agent = self.agent;
         let Some(q) = s.quantizer else {
-            // Full precision: the block's tensors go on the wire as they are
-            // (and the agent's own copy is those bytes).
-            self.own_in_out = false;
+            // Full precision: the block's tensors go on the wire as they are.
+            self.own.copy_from_slice(x);
             let tensors = &self.tensors;
             wire::encode_parts_into(
                 agent as u32,
@@ -166,12 +159,8 @@ impl Port {
                 &mut self.out,
             )
             .map_err(|source| ConsensusError::Encode { agent, source })?;
-            wire::decode_frame_into(&self.out, &mut self.own_frame)
-                .map_err(|source| ConsensusError::Encode { agent, source })?;
-            self.own_in_out = true;
             return Ok(&self.out);
         };
-        self.own_in_out = false;
         self.out_msg.round = round;
         for ((r, _), t) in self.tensors.iter().zip(self.out_msg.tensors.iter_mut()) {
             let xs = &x[r.clone()];
@@ -236,16 +225,8 @@ impl Port {
     /// Q(x_i))` (MACACC) or `x_j` (mean). The last message of the round
     /// also moves `x` (the block) in the same pass.
     fn accumulate(&mut self, bytes: &[u8], w: f32, rule: Rule, step: Step, x: &mut [f32]) {
-        for (ti, ((r, _), t)) in self.tensors.iter().zip(self.in_frame.tensors()).enumerate() {
-            let own = own_values(
-                self.own_in_out,
-                &self.out,
-                &self.own_frame,
-                &self.own,
-                ti,
-                r,
-            );
-            let acc = &mut self.acc[r.clone()];
+        for ((r, _), t) in self.tensors.iter().zip(self.in_frame.tensors()) {
+            let (acc, own) = (&mut self.acc[r.clone()], &self.own[r.clone()]);
             // The caller passes the block (`x.len() == self.block.len()`).
             let Some(x) = x.get_mut(r.clone()) else {
                 continue;
@@ -254,13 +235,13 @@ impl Port {
                 FramePayload::Full(b) => {
                     // `receive` checked the range.
                     let values = wire::f32_values(bytes.get(b.clone()).unwrap_or(&[]));
-                    own.add_into(acc, x, values, w, rule, step);
+                    add_into(acc, own, x, values, w, rule, step);
                 }
                 FramePayload::Quantized(q) => {
                     // As `QuantizedTensor::dequantize_into`.
                     let (qr, qn) = (f64::from(q.r), f64::from(q.n));
                     let values = q.levels.iter().map(|&l| (qr * f64::from(l) / qn) as f32);
-                    own.add_into(acc, x, values, w, rule, step);
+                    add_into(acc, own, x, values, w, rule, step);
                 }
             }
         }
@@ -307,28 +288,8 @@ impl Port {
                 }
                 Rule::Mean => {
                     let inv = 1.0 / (count + 1) as f32;
-                    for (ti, (r, _)) in self.tensors.iter().enumerate() {
-                        let own = own_values(
-                            self.own_in_out,
-                            &self.out,
-                            &self.own_frame,
-                            &self.own,
-                            ti,
-                            r,
-                        );
-                        let acc = &self.acc[r.clone()];
-                        let Some(x) = x.get_mut(r.clone()) else {
-                            continue;
-                        };
-                        let mut set = |own: &mut dyn Iterator<Item = f32>| {
-                            for ((x, &a), own) in x.iter_mut().zip(acc).zip(own) {
-                                *x = (own + a) * inv;
-                            }
-                        };
-                        match own {
-                            Own::Values(v) => set(&mut v.iter().copied()),
-                            Own::Bytes(b) => set(&mut wire::f32_values(b)),
-                        }
+                    for ((x, &a), &own) in x.iter_mut().zip(&self.acc).zip(&self.own) {
+                        *x = (own + a) * inv;
                     }
                 }
             }
@@ -347,53 +308,12 @@ enum Step {
     Last { first: bool, scale: f32 },
 }
 
-/// The agent's own sent values of tensor `ti` (block range `r`).
-fn own_values<'a>(
-    in_out: bool,
-    out: &'a [u8],
-    frame: &Frame,
-    own: &'a [f32],
-    ti: usize,
-    r: &Range<usize>,
-) -> Own<'a> {
-    match frame.tensors().get(ti).map(|t| &t.payload) {
-        Some(FramePayload::Full(b)) if in_out => Own::Bytes(out.get(b.clone()).unwrap_or(&[])),
-        _ => Own::Values(own.get(r.clone()).unwrap_or(&[])),
-    }
-}
-
-/// Where the agent's own sent values are.
-#[derive(Debug, Clone, Copy)]
-enum Own<'a> {
-    Values(&'a [f32]),
-    /// Little-endian f32s of the sent message.
-    Bytes(&'a [u8]),
-}
-
-impl Own<'_> {
-    #[inline]
-    fn add_into(
-        self,
-        acc: &mut [f32],
-        x: &mut [f32],
-        values: impl Iterator<Item = f32>,
-        w: f32,
-        rule: Rule,
-        step: Step,
-    ) {
-        match self {
-            Own::Values(v) => add_into(acc, v.iter().copied(), x, values, w, rule, step),
-            Own::Bytes(b) => add_into(acc, wire::f32_values(b), x, values, w, rule, step),
-        }
-    }
-}
-
 /// One neighbour's term of the correction, `w (q - own)` (MACACC,
 /// `sum_j w_ij (Q(x_j) - Q(x_i))`) or `q` (mean), added as `step` says.
 #[inline]
 fn add_into(
     acc: &mut [f32],
-    own: impl Iterator<Item = f32>,
+    own: &[f32],
     x: &mut [f32],
     values: impl Iterator<Item = f32>,
     w: f32,
@@ -403,7 +323,7 @@ fn add_into(
     #[inline(always)]
     fn each(
         acc: &mut [f32],
-        own: impl Iterator<Item = f32>,
+        own: &[f32],
         x: &mut [f32],
         values: impl Iterator<Item = f32>,
         term: impl Fn(f32, f32) -> f32,
@@ -412,14 +332,14 @@ fn add_into(
     ) {
         let it = acc.iter_mut().zip(own).zip(values);
         match step {
-            Step::Sum { first: true } => it.for_each(|((a, o), q)| *a = 0.0 + term(q, o)),
-            Step::Sum { first: false } => it.for_each(|((a, o), q)| *a += term(q, o)),
+            Step::Sum { first: true } => it.for_each(|((a, &o), q)| *a = 0.0 + term(q, o)),
+            Step::Sum { first: false } => it.for_each(|((a, &o), q)| *a += term(q, o)),
             Step::Last { first: true, .. } => it
                 .zip(x)
-                .for_each(|(((_, o), q), x)| apply(x, 0.0 + term(q, o), o)),
+                .for_each(|(((_, &o), q), x)| apply(x, 0.0 + term(q, o), o)),
             Step::Last { first: false, .. } => it
                 .zip(x)
-                .for_each(|(((a, o), q), x)| apply(x, *a + term(q, o), o)),
+                .for_each(|(((a, &o), q), x)| apply(x, *a + term(q, o), o)),
         }
     }
     let scale = match step {
