@@ -576,7 +576,10 @@ impl MsgGreedy {
         MsgGreedy {
             outboxes: vec![Vec::new(); bodies.len()],
             bodies,
-            params: params.iter().map(|p| AlignedParams::from_slice(p)).collect(),
+            params: params
+                .iter()
+                .map(|p| AlignedParams::from_slice(p))
+                .collect(),
             obs: vec![0.0; env.obs_dim()],
         }
     }
