@@ -17,6 +17,8 @@ SETTINGS=(
   "macacc catchup" "macacc slowdown" "macacc catchup --quantize 1"
   "ia2c catchup" "ia2c slowdown" "fprint catchup" "fprint slowdown"
   "consensus catchup" "consensus slowdown"
+  "neurcomm catchup" "neurcomm slowdown" "commnet catchup" "commnet slowdown"
+  "dial catchup" "dial slowdown"
 )
 SEEDS=(1 2 3)
 
