@@ -25,6 +25,10 @@ pub(super) fn encode<T: Scalar>(
         for (v, &e) in s.iter_mut().zip(em.iter()) {
             *v = *v + e;
         }
-        s[inp.a_prev] = s[inp.a_prev] + T::one();
+        // The trainer rejects n_fc < n_actions; a model loaded with such
+        // shapes just loses the one-hot rather than panicking.
+        if let Some(v) = s.get_mut(inp.a_prev) {
+            *v = *v + T::one();
+        }
     }
 }
