@@ -63,6 +63,14 @@ pub fn load_team(run: &RunDir, env: &impl MultiAgentEnv) -> Result<GreedyTeam> {
         );
     }
     let alg = cfg.train.algorithm;
+    if alg == crate::algo::Algorithm::Dial && cfg.train.n_fc < env.n_actions() {
+        bail!(
+            "DIAL needs n_fc >= the {} actions (its encoding holds the previous action as a one-hot); {} has n_fc = {}",
+            env.n_actions(),
+            run.dir.display(),
+            cfg.train.n_fc
+        );
+    }
     let nets = team_nets(alg, env, cfg.train.n_fc, cfg.train.n_lstm);
     let params = load_model(&path, alg, &nets.layouts())?;
     Ok(greedy_team(alg, env, nets, params))

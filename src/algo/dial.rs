@@ -25,8 +25,8 @@ pub(super) fn encode<T: Scalar>(
         for (v, &e) in s.iter_mut().zip(em.iter()) {
             *v = *v + e;
         }
-        // The trainer rejects n_fc < n_actions; a model loaded with such
-        // shapes just loses the one-hot rather than panicking.
+        // Training and loading reject n_fc < n_actions; this only keeps a
+        // programming error from panicking.
         if let Some(v) = s.get_mut(inp.a_prev) {
             *v = *v + T::one();
         }
