@@ -216,7 +216,9 @@ impl<E: MultiAgentEnv> MsgLearners<E> {
     }
 }
 
-/// The learning side of a run.
+/// The learning side of a run (one per trainer, so the variants' sizes
+/// do not matter).
+#[allow(clippy::large_enum_variant)]
 enum Learn<E> {
     /// Independent learners (IA2C, FPrint, MACACC, ConseNet).
     Independent(Learners<E>),
@@ -308,12 +310,7 @@ impl<E> Learn<E> {
     fn reset_counts(&mut self) {
         match self {
             Learn::Independent(l) => {
-                let fresh = StepTraffic::new(
-                    &l.neighbors,
-                    l.traffic.message.clone(),
-                    l.traffic.floats_per_message as usize,
-                );
-                l.traffic = fresh;
+                l.traffic = l.traffic.cleared();
                 if let Some(c) = &mut l.consensus {
                     c.network.reset_stats();
                 }

@@ -19,9 +19,9 @@
 use rand::Rng;
 use rayon::prelude::*;
 
-use super::net::{A2cCoefs, LossStats};
+use super::net::{A2cCoefs, LossStats, a2c_loss};
 use super::{commnet, dial, neurcomm};
-use crate::nn::categorical::{pg_entropy_grad, softmax};
+use crate::nn::categorical::softmax;
 use crate::nn::linear::{Linear, relu_backward};
 use crate::nn::lstm::{LstmCell, LstmWorkspace};
 use crate::nn::params::ParamLayout;
@@ -138,10 +138,6 @@ impl<T: Scalar> MsgWs<T> {
     /// The gradient message of the last [`MsgNet::backward_step`]: dL/dm.
     pub fn message_grad(&self) -> &[T] {
         &self.dm
-    }
-    /// Rollout value of step `t`.
-    pub fn value(&self, t: usize) -> T {
-        self.values[t]
     }
 }
 
@@ -414,11 +410,6 @@ impl MsgNet {
         &ws.row_h
     }
 
-    /// Cell state of the last [`MsgNet::peek_step`].
-    pub fn peek_c<'a, T>(&self, ws: &'a MsgWs<T>) -> &'a [T] {
-        &ws.row_c
-    }
-
     /// Value of the last [`MsgNet::peek_step`].
     pub fn peek_value<T: Scalar>(
         &self,
@@ -448,30 +439,16 @@ impl MsgNet {
         let b = batch.actions.len();
         debug_assert_eq!(b, ws.lstm.steps());
         let (na, hs, ci) = (self.shape.n_a, self.shape.n_h, self.critic.n_in);
-        let inv_b = T::one() / T::from_f64(b as f64);
-        let coef_ent = T::from_f64(coefs.entropy) * inv_b;
-        let two_vc = T::from_f64(2.0 * coefs.value) * inv_b;
-        let mut out = LossStats::<T>::default();
-        for t in 0..b {
-            let (lp, h) = pg_entropy_grad(
-                &ws.logits[t * na..(t + 1) * na],
-                batch.actions[t],
-                batch.advantages[t],
-                inv_b,
-                coef_ent,
-                &mut ws.dlogits[t * na..(t + 1) * na],
-            );
-            out.policy_loss = out.policy_loss - lp * batch.advantages[t];
-            out.entropy = out.entropy + h;
-            let err = ws.values[t] - batch.returns[t];
-            out.value_loss = out.value_loss + err * err;
-            ws.dvalues[t] = two_vc * err;
-        }
-        out.policy_loss = out.policy_loss * inv_b;
-        out.entropy = out.entropy * inv_b;
-        out.value_loss = out.value_loss * inv_b;
-        out.loss = out.policy_loss - T::from_f64(coefs.entropy) * out.entropy
-            + T::from_f64(coefs.value) * out.value_loss;
+        let out = a2c_loss(
+            &ws.logits[..b * na],
+            &ws.values[..b],
+            batch.actions,
+            batch.advantages,
+            batch.returns,
+            coefs,
+            &mut ws.dlogits[..b * na],
+            &mut ws.dvalues[..b],
+        );
         let hseq = ws.lstm.outputs();
         let dh = &mut ws.dh_head[..b * hs];
         dh.fill(T::zero());

@@ -21,6 +21,7 @@ use super::msgnet::{
     JointMember, MsgBatch, MsgKind, MsgNet, MsgShape, MsgWs, StepInput, joint_backward,
 };
 use super::returns::discounted_returns;
+use super::team::neighbour_actions;
 use crate::comm::StepTraffic;
 use crate::env::MultiAgentEnv;
 use crate::nn::categorical::{argmax, sample};
@@ -196,12 +197,6 @@ impl Body {
         self.probs = probs;
     }
 
-    fn nbr_actions(&self, actions: &[usize], out: &mut [usize]) {
-        for (o, &j) in out.iter_mut().zip(&self.nbrs) {
-            *o = actions[j];
-        }
-    }
-
     /// Commit the recorded steps as the state of the next batch.
     fn commit(&mut self) {
         self.h.copy_from_slice(self.ws.final_h());
@@ -219,7 +214,6 @@ pub struct MsgAgent {
     opt: RmsProp<f32>,
     rng: Xoshiro256PlusPlus,
     actions: Vec<usize>,
-    nbr_actions: Vec<usize>,
     rewards: Vec<f32>,
     values: Vec<f32>,
     dones: Vec<bool>,
@@ -253,7 +247,6 @@ impl MsgAgent {
             opt: RmsProp::new(n, opt),
             rng,
             actions: vec![0; n_step],
-            nbr_actions: vec![0; n_step * n_nbr],
             rewards: vec![0.0; n_step],
             values: vec![0.0; n_step],
             dones: vec![false; n_step],
@@ -282,7 +275,6 @@ pub struct MsgTeam {
     nbrs: Vec<Vec<usize>>,
     obs: Vec<f64>,
     traffic: StepTraffic,
-    n_h: usize,
 }
 
 impl MsgTeam {
@@ -322,7 +314,6 @@ impl MsgTeam {
             obs: vec![0.0; env.obs_dim()],
             nbrs,
             traffic,
-            n_h,
         }
     }
 
@@ -375,12 +366,8 @@ impl MsgTeam {
         }
         for a in &mut self.agents {
             let mut nb = std::mem::take(&mut a.scratch_nbr);
-            a.body.nbr_actions(actions, &mut nb);
-            let v = a.body.net.value_step(&a.params, &nb, &mut a.body.ws);
-            let t = a.len;
-            let n = nb.len();
-            a.nbr_actions[t * n..(t + 1) * n].copy_from_slice(&nb);
-            a.values[t] = v;
+            neighbour_actions(&a.body.nbrs, actions, &mut nb);
+            a.values[a.len] = a.body.net.value_step(&a.params, &nb, &mut a.body.ws);
             a.scratch_nbr = nb;
         }
     }
@@ -411,7 +398,7 @@ impl MsgTeam {
         }
         for (a, v) in self.agents.iter_mut().zip(out.iter_mut()) {
             let mut nb = std::mem::take(&mut a.scratch_nbr);
-            a.body.nbr_actions(actions, &mut nb);
+            neighbour_actions(&a.body.nbrs, actions, &mut nb);
             *v = a.body.net.peek_value(&a.params, &nb, &mut a.body.ws);
             a.scratch_nbr = nb;
         }
@@ -542,16 +529,7 @@ impl MsgTeam {
     }
     /// Forget the traffic counted so far (a resumed run adds its base).
     pub fn reset_traffic(&mut self) {
-        let fresh = StepTraffic::new(
-            &self.nbrs,
-            self.traffic.message.clone(),
-            self.traffic.floats_per_message as usize,
-        );
-        self.traffic = fresh;
-    }
-    /// Hidden width.
-    pub fn n_h(&self) -> usize {
-        self.n_h
+        self.traffic = self.traffic.cleared();
     }
 }
 

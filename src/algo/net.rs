@@ -596,31 +596,16 @@ impl AgentNet {
         ws: &mut Workspace<T>,
     ) -> LossStats<T> {
         let b = batch.actions.len();
-        let inv_b = T::one() / T::from_f64(b as f64);
-        let coef_ent = T::from_f64(coefs.entropy) * inv_b;
-        let two_vc = T::from_f64(2.0 * coefs.value) * inv_b;
-        let mut out = LossStats::<T>::default();
-        for t in 0..b {
-            let (lp, h) = pg_entropy_grad(
-                &ws.logits[t * na..(t + 1) * na],
-                batch.actions[t],
-                batch.advantages[t],
-                inv_b,
-                coef_ent,
-                &mut ws.dlogits[t * na..(t + 1) * na],
-            );
-            out.policy_loss = out.policy_loss - lp * batch.advantages[t];
-            out.entropy = out.entropy + h;
-            let err = ws.values[t] - batch.returns[t];
-            out.value_loss = out.value_loss + err * err;
-            ws.dvalues[t] = two_vc * err;
-        }
-        out.policy_loss = out.policy_loss * inv_b;
-        out.entropy = out.entropy * inv_b;
-        out.value_loss = out.value_loss * inv_b;
-        out.loss = out.policy_loss - T::from_f64(coefs.entropy) * out.entropy
-            + T::from_f64(coefs.value) * out.value_loss;
-        out
+        a2c_loss(
+            &ws.logits[..b * na],
+            &ws.values[..b],
+            batch.actions,
+            batch.advantages,
+            batch.returns,
+            coefs,
+            &mut ws.dlogits[..b * na],
+            &mut ws.dvalues[..b],
+        )
     }
 
     // ---- Recorded rollout: the rollout's own forward pass is the training
@@ -816,6 +801,50 @@ impl AgentNet {
             &mut ws.actor,
         );
     }
+}
+
+/// The A2C loss of SPEC section 5 over a batch of B steps,
+/// `-mean(log pi(a) A) - c_e mean(H(pi)) + c_v mean((R - V)^2)`, from the
+/// logits `[B, n_a]` and values `[B]`; writes its gradients wrt them into
+/// `dlogits` and `dvalues`. Shared by every network of the project.
+#[allow(clippy::too_many_arguments)]
+pub fn a2c_loss<T: Scalar>(
+    logits: &[T],
+    values: &[T],
+    actions: &[usize],
+    advantages: &[T],
+    returns: &[T],
+    coefs: A2cCoefs,
+    dlogits: &mut [T],
+    dvalues: &mut [T],
+) -> LossStats<T> {
+    let b = actions.len();
+    let na = logits.len() / b.max(1);
+    let inv_b = T::one() / T::from_f64(b as f64);
+    let coef_ent = T::from_f64(coefs.entropy) * inv_b;
+    let two_vc = T::from_f64(2.0 * coefs.value) * inv_b;
+    let mut out = LossStats::<T>::default();
+    for t in 0..b {
+        let (lp, h) = pg_entropy_grad(
+            &logits[t * na..(t + 1) * na],
+            actions[t],
+            advantages[t],
+            inv_b,
+            coef_ent,
+            &mut dlogits[t * na..(t + 1) * na],
+        );
+        out.policy_loss = out.policy_loss - lp * advantages[t];
+        out.entropy = out.entropy + h;
+        let err = values[t] - returns[t];
+        out.value_loss = out.value_loss + err * err;
+        dvalues[t] = two_vc * err;
+    }
+    out.policy_loss = out.policy_loss * inv_b;
+    out.entropy = out.entropy * inv_b;
+    out.value_loss = out.value_loss * inv_b;
+    out.loss = out.policy_loss - T::from_f64(coefs.entropy) * out.entropy
+        + T::from_f64(coefs.value) * out.value_loss;
+    out
 }
 
 #[cfg(test)]

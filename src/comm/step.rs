@@ -89,6 +89,20 @@ impl StepTraffic {
         };
     }
 
+    /// The same links and message description with every count at zero.
+    pub fn cleared(&self) -> StepTraffic {
+        let mut out = StepTraffic {
+            message: self.message.clone(),
+            floats_per_message: self.floats_per_message,
+            per_link: self.per_link.clone(),
+            ..StepTraffic::default()
+        };
+        for l in &mut out.per_link {
+            (l.forward_bytes, l.gradient_bytes) = (0, 0);
+        }
+        out
+    }
+
     /// The sum of two counts of the same team (a resumed run).
     pub fn merged(&self, other: &StepTraffic, n_agents: usize) -> StepTraffic {
         let mut out = self.clone();
