@@ -417,7 +417,7 @@ fn cmd_bench(a: &BenchArgs) -> Result<()> {
         while !t.finished() {
             t.advance()?;
         }
-        t.flush();
+        t.flush()?;
         let secs = start.elapsed().as_secs_f64();
         let rate = t.step() as f64 / secs;
         eprintln!(

@@ -18,7 +18,7 @@ use crate::algo::consensus::Settings;
 use crate::algo::msgteam::{MsgTeam, msg_nets};
 use crate::algo::net::A2cCoefs;
 use crate::algo::net::AgentNet;
-use crate::algo::team::{GreedyTeam, JointInputs, greedy_episode, neighbour_actions};
+use crate::algo::team::{GreedyTeam, JointInputs, neighbour_actions};
 use crate::algo::{Algorithm, TeamNets, agent_nets, greedy_team};
 use crate::comm::{CommGraph, CommReport, Network, Quantizer, RangeMode, StepTraffic};
 use crate::config::Config;
@@ -516,11 +516,14 @@ impl<E> Learners<E> {
         let update = self.update;
         let values = &self.values;
         let local = |a: &mut Agent| a.update(values[a.id()], &update).map(|_| ());
+        // Each agent's step copies refresh on its own thread right after
+        // its last change, while its parameters are in that core's cache.
+        let done = |a: &mut Agent| a.prepare_steps();
         match &mut self.consensus {
             None => {
                 self.agents
                     .par_iter_mut()
-                    .map(local)
+                    .map(|a| local(a).map(|_| done(a)))
                     .collect::<Result<Vec<()>, _>>()?;
             }
             Some(c) if c.settings.rule.sends_before_update() => {
@@ -530,7 +533,9 @@ impl<E> Learners<E> {
                     .par_iter_mut()
                     .map(|a| {
                         local(a)?;
-                        c.absorb(a)
+                        c.absorb(a)?;
+                        done(a);
+                        Ok(())
                     })
                     .collect::<Result<Vec<()>>>()?;
             }
@@ -543,7 +548,11 @@ impl<E> Learners<E> {
                 let c = &*c;
                 self.agents
                     .par_iter_mut()
-                    .map(|a| c.absorb(a))
+                    .map(|a| {
+                        c.absorb(a)?;
+                        done(a);
+                        Ok(())
+                    })
                     .collect::<Result<Vec<()>>>()?;
             }
         }
@@ -551,41 +560,15 @@ impl<E> Learners<E> {
     }
 }
 
-/// The test side: its own environment and a snapshot of the policies, so
-/// the greedy test of episode k can run while episode k+1 trains.
-struct Tester<E> {
-    env: E,
-    team: GreedyTeam,
-}
-
-impl<E: MultiAgentEnv> Tester<E> {
-    fn sync(&mut self, params: &[&[f32]]) {
-        self.team.set_params(params);
-    }
-
-    fn test(&mut self, ep: &TrainedEpisode, step: u64, episode: u64) -> EpisodeRow {
-        let test = greedy_episode(&mut self.env, &mut self.team, ep.seed, |_| {});
-        EpisodeRow {
-            step,
-            episode,
-            seed: ep.seed,
-            reward: test.reward,
-            test_collided: test.collided,
-            train_reward: ep.mean_reward,
-            train_collided: ep.collided,
-        }
-    }
-}
-
-/// The decentralised trainer of the independent learners (IA2C, FPrint).
+/// The trainer of every algorithm: the learners, the greedy tests queued
+/// behind them, the curve and the communication accounting.
 pub struct Trainer<E: MultiAgentEnv> {
     cfg: Config,
     algorithm: Algorithm,
     learn: Learn<E>,
-    tester: Tester<E>,
-    /// The last trained episode whose test has not run yet (with the step
-    /// and episode counts after it).
-    pending: Option<(TrainedEpisode, u64, u64)>,
+    tests: TestPool<E>,
+    /// Finished test rows waiting for an earlier episode's row.
+    early: Vec<EpisodeRow>,
     step: u64,
     episode: u64,
     rows: Vec<EpisodeRow>,
@@ -632,7 +615,7 @@ fn merge_reports(a: &CommReport, b: &CommReport) -> CommReport {
     out
 }
 
-impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
+impl<E: MultiAgentEnv + Clone + Send + 'static> Trainer<E> {
     /// A fresh run: every agent initialised from its own seeded RNG.
     /// `cfg` must be validated and [`Config::resolved`].
     pub fn new(cfg: Config, env: E) -> Result<Self> {
@@ -723,9 +706,9 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
 
     fn assemble(cfg: Config, learn: Learn<E>, tester: Tester<E>) -> Self {
         Trainer {
-            tester,
+            tests: TestPool::new(tester, rayon::current_num_threads()),
             learn,
-            pending: None,
+            early: Vec::new(),
             step: 0,
             episode: 0,
             rows: Vec::new(),
@@ -790,47 +773,51 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
         self.step >= self.cfg.train.steps
     }
 
-    /// Train one episode while the previous episode's greedy test runs on
-    /// the other core; returns that previous episode's completed row.
-    pub fn advance(&mut self) -> Result<Option<EpisodeRow>> {
+    /// Train one episode, queue its greedy test, and return the test rows
+    /// completed since the last call, in episode order (tests run on
+    /// whichever thread is free; see [`tester`]).
+    pub fn advance(&mut self) -> Result<Vec<EpisodeRow>> {
         let seed = training_seed(self.cfg.train.seed, self.episode);
-        let (learn, tester) = (&mut self.learn, &mut self.tester);
-        let step0 = self.step;
-        let (trained, row) = match self.pending.take() {
-            Some((ep, step, episode)) => {
-                let (trained, row) = rayon::join(
-                    || learn.train_episode(seed, step0),
-                    || tester.test(&ep, step, episode),
-                );
-                (trained, Some(row))
-            }
-            None => (learn.train_episode(seed, step0), None),
-        };
-        if let Some(r) = row {
-            self.rows.push(r);
-        }
-        let trained = trained?;
+        let (learn, step0) = (&mut self.learn, self.step);
+        // On a pool thread, so that the rollout's parallel loops start
+        // from a worker rather than from outside the pool.
+        let trained = rayon::scope(|_| learn.train_episode(seed, step0))?;
         self.step += trained.steps;
         self.episode += 1;
-        self.tester.sync(&self.learn.params());
-        self.pending = Some((trained, self.step, self.episode));
-        Ok(row)
+        let done = self
+            .tests
+            .submit(trained, self.step, self.episode, &self.learn.params())?;
+        Ok(self.collect(done))
     }
 
-    /// Run the pending greedy test, if any, and return its row.
-    pub fn flush(&mut self) -> Option<EpisodeRow> {
-        let (ep, step, episode) = self.pending.take()?;
-        let row = self.tester.test(&ep, step, episode);
-        self.rows.push(row);
-        Some(row)
+    /// Append finished rows to the curve in episode order; returns those
+    /// appended.
+    fn collect(&mut self, done: Vec<EpisodeRow>) -> Vec<EpisodeRow> {
+        self.early.extend(done);
+        self.early.sort_by_key(|r| r.episode);
+        let mut out = Vec::new();
+        while let Some(r) = self.early.first()
+            && r.episode == (self.rows.len() + out.len()) as u64 + 1
+        {
+            out.push(self.early.remove(0));
+        }
+        self.rows.extend_from_slice(&out);
+        out
+    }
+
+    /// Run the queued greedy tests and return their rows (episode order).
+    pub fn flush(&mut self) -> Result<Vec<EpisodeRow>> {
+        let done = self.tests.finish()?;
+        let out = self.collect(done);
+        debug_assert!(self.early.is_empty());
+        Ok(out)
     }
 
     /// One training episode and its test episode, in order.
     pub fn run_episode(&mut self) -> Result<EpisodeRow> {
-        self.flush();
+        self.flush()?;
         self.advance()?;
-        // advance() left exactly this episode pending.
-        self.flush().context("no episode was trained")
+        self.flush()?.pop().context("no episode was trained")
     }
 
     /// Every agent's parameters.
@@ -852,7 +839,7 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
     /// The complete training state as a checkpoint file (the pending test
     /// runs first, so the curve is complete).
     pub fn checkpoint(&mut self) -> Result<TensorFile> {
-        self.flush();
+        self.flush()?;
         let nets = self.nets();
         let layouts = nets.layouts();
         let mut f = TensorFile::default();
@@ -923,9 +910,7 @@ impl<E: MultiAgentEnv + Clone + Send> Trainer<E> {
             );
         }
         self.learn.restore(&params, &moments, extra);
-        self.pending = None;
-        let now = self.learn.params();
-        self.tester.sync(&now);
+        self.early.clear();
         self.learn.reset_counts();
         // Checkpoints written before per-step accounting existed lack it.
         self.step_base = match f.metadata.get("steps_comm") {
@@ -967,7 +952,10 @@ impl Observer for () {
     fn episode(&mut self, _: &EpisodeRow, _: u64) {}
 }
 
-fn write_checkpoint<E: MultiAgentEnv + Clone + Send>(t: &mut Trainer<E>, dir: &Path) -> Result<()> {
+fn write_checkpoint<E: MultiAgentEnv + Clone + Send + 'static>(
+    t: &mut Trainer<E>,
+    dir: &Path,
+) -> Result<()> {
     t.checkpoint()?.save(&dir.join(CHECKPOINT_FILE))?;
     write_atomic(&dir.join(CURVE_FILE), curve_csv(t.rows()).as_bytes())
 }
@@ -1022,7 +1010,7 @@ pub fn train_cacc(
     let mut last_ckpt = t.step();
     while !t.finished() {
         match t.advance() {
-            Ok(row) => row.iter().for_each(|r| observer.episode(r, total)),
+            Ok(rows) => rows.iter().for_each(|r| observer.episode(r, total)),
             Err(e) => {
                 return Err(e.context(format!(
                     "the last good checkpoint (step {last_ckpt}) is in {}",
@@ -1031,12 +1019,12 @@ pub fn train_cacc(
             }
         }
         if t.step() - last_ckpt >= every && !t.finished() {
-            t.flush().iter().for_each(|r| observer.episode(r, total));
+            t.flush()?.iter().for_each(|r| observer.episode(r, total));
             write_checkpoint(&mut t, dir)?;
             last_ckpt = t.step();
         }
     }
-    t.flush().iter().for_each(|r| observer.episode(r, total));
+    t.flush()?.iter().for_each(|r| observer.episode(r, total));
     write_checkpoint(&mut t, dir)?;
     write_atomic(
         &dir.join(COMM_FILE),
@@ -1051,6 +1039,9 @@ pub fn train_cacc(
     )?;
     Ok(t)
 }
+
+mod tester;
+use tester::{TestPool, Tester};
 
 #[cfg(test)]
 mod tests;

@@ -36,7 +36,7 @@ fn learns(algorithm: Algorithm) {
         while !t.finished() {
             t.advance().unwrap();
         }
-        t.flush();
+        t.flush().unwrap();
         after.push(
             evaluate(&mut env, &mut t.greedy_team(), &seeds)
                 .summary

@@ -139,6 +139,12 @@ impl Agent {
         port.absorb(&mut self.params[block], rule, inbox)
     }
 
+    /// After the batch's parameter changes (update, consensus): refresh
+    /// the step copies while the parameters are in cache.
+    pub fn prepare_steps(&mut self) {
+        self.net.prepare_steps(&self.params[..], &mut self.ws);
+    }
+
     /// The agent's index.
     pub fn id(&self) -> usize {
         self.id
@@ -196,7 +202,6 @@ impl Agent {
     pub fn begin_batch(&mut self) {
         self.start.copy_from(&self.state);
         self.net.begin_batch(&self.start, &mut self.ws);
-        self.net.prepare_rollout(&self.params[..], &mut self.ws);
         self.len = 0;
     }
 
@@ -375,6 +380,7 @@ impl GreedyAgent {
     /// Copy in new parameters of the same shape (reusing buffers).
     pub fn set_params(&mut self, params: &[f32]) {
         self.params.copy_from_slice(params);
+        self.net.params_changed(&mut self.ws);
     }
 
     /// Episode start.

@@ -23,7 +23,7 @@ use super::net::{A2cCoefs, LossStats, a2c_loss};
 use super::{commnet, dial, neurcomm};
 use crate::nn::categorical::softmax;
 use crate::nn::linear::{Linear, relu_backward};
-use crate::nn::lstm::{LstmCell, LstmWorkspace};
+use crate::nn::lstm::{LstmCell, LstmWorkspace, StepWeights};
 use crate::nn::params::ParamLayout;
 use crate::nn::{Scalar, matvec_t_acc_cols};
 
@@ -83,6 +83,8 @@ pub struct StepInput<'a, T> {
 pub struct MsgWs<T> {
     cap: usize,
     pub(super) lstm: LstmWorkspace<T>,
+    /// The LSTM's weights laid out for single steps.
+    sw: StepWeights<T>,
     pub(super) x: Vec<T>,
     pub(super) p: Vec<T>,
     pub(super) m: Vec<T>,
@@ -248,6 +250,19 @@ impl MsgNet {
         self.critic.init(params, rng);
     }
 
+    /// The parameters changed: the LSTM's step copy refreshes before its
+    /// next step. Every change of the parameters must be followed by this.
+    pub fn params_changed<T>(&self, ws: &mut MsgWs<T>) {
+        ws.sw.invalidate();
+    }
+
+    /// Refresh the step copy now (see [`AgentNet::prepare_steps`]).
+    ///
+    /// [`AgentNet::prepare_steps`]: super::net::AgentNet::prepare_steps
+    pub fn prepare_steps<T: Scalar>(&self, params: &[T], ws: &mut MsgWs<T>) {
+        self.lstm.ensure_step_weights(params, &mut ws.sw);
+    }
+
     /// Buffers for batches of up to `cap` steps.
     pub fn workspace<T: Scalar>(&self, cap: usize) -> MsgWs<T> {
         let s = &self.shape;
@@ -256,6 +271,7 @@ impl MsgNet {
         MsgWs {
             cap,
             lstm: LstmWorkspace::new(&self.lstm, cap),
+            sw: StepWeights::new(&self.lstm),
             x: z(cap * self.n_x()),
             p: z(cap * self.n_p()),
             m: z(cap * self.n_m()),
@@ -340,7 +356,7 @@ impl MsgNet {
             &mut ws.row_s,
         );
         self.lstm
-            .forward_step_cached(params, &mut ws.lstm, &ws.row_s);
+            .forward_step_cached(params, &mut ws.sw, &mut ws.lstm, &ws.row_s);
         let na = self.shape.n_a;
         let logits = &mut ws.logits[t * na..(t + 1) * na];
         self.actor.forward_row(params, ws.lstm.final_h(), logits);
@@ -397,8 +413,14 @@ impl MsgNet {
         self.encode(params, inp, &mut ex, &mut ep, &mut em, &mut s);
         ws.row_h.copy_from_slice(ws.lstm.final_h());
         ws.row_c.copy_from_slice(ws.lstm.final_c());
-        self.lstm
-            .step(params, &s, &mut ws.row_h, &mut ws.row_c, &mut ws.row_gates);
+        self.lstm.step(
+            params,
+            &mut ws.sw,
+            &s,
+            &mut ws.row_h,
+            &mut ws.row_c,
+            &mut ws.row_gates,
+        );
         self.actor
             .forward_row(params, &ws.row_h, &mut ws.row_logits);
         softmax(&ws.row_logits, probs);

@@ -480,6 +480,8 @@ impl MsgTeam {
                 a.grads.iter_mut().for_each(|g| *g *= c);
             }
             a.opt.step(&mut a.params, &a.grads);
+            a.body.net.params_changed(&mut a.body.ws);
+            a.body.net.prepare_steps(&a.params[..], &mut a.body.ws);
             a.body.commit();
             a.len = 0;
         });
@@ -517,6 +519,7 @@ impl MsgTeam {
     ) {
         for (((a, p), m), e) in self.agents.iter_mut().zip(params).zip(moments).zip(extra) {
             a.params.copy_from_slice(p);
+            a.body.net.params_changed(&mut a.body.ws);
             a.rng = e.rng;
             a.opt = RmsProp::from_state(*a.opt.config(), m.clone(), e.optimizer_steps);
         }
@@ -564,8 +567,9 @@ impl MsgGreedy {
 
     /// Replace the parameters (same shapes).
     pub fn set_params(&mut self, params: &[&[f32]]) {
-        for (p, src) in self.params.iter_mut().zip(params) {
+        for ((p, src), b) in self.params.iter_mut().zip(params).zip(&mut self.bodies) {
             p.copy_from_slice(src);
+            b.net.params_changed(&mut b.ws);
         }
     }
 

@@ -18,8 +18,8 @@ use std::ops::Range;
 use crate::nn::Scalar;
 use crate::nn::categorical::{pg_entropy_grad, softmax};
 use crate::nn::linear::{Linear, relu_backward};
-use crate::nn::lstm::{LstmCell, LstmWorkspace};
-use crate::nn::params::{AlignedVec, ParamLayout};
+use crate::nn::lstm::{LstmCell, LstmWorkspace, StepWeights};
+use crate::nn::params::ParamLayout;
 
 /// Loss coefficients of SPEC section 5.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -171,6 +171,8 @@ pub struct Batch<'a, T> {
 #[derive(Debug, Clone)]
 struct TrunkWs<T> {
     lstm: LstmWorkspace<T>,
+    /// The trunk LSTM's weights laid out for single steps.
+    sw: StepWeights<T>,
     /// Encoder output `[B, n_enc]` (ReLU applied).
     enc: Vec<T>,
     /// Split-encoder scratch: state part `[B, n_x]`, fingerprint part
@@ -200,11 +202,6 @@ pub struct Workspace<T> {
     row_gates: Vec<T>,
     row_logits: Vec<T>,
     row_critic: Vec<T>,
-    /// Cache-line aligned copy of the separate critic's LSTM block when it
-    /// sits at a misaligned offset (see [`AgentNet::prepare_rollout`]).
-    critic_copy: Option<AlignedVec<T>>,
-    /// Whether `critic_copy` holds the current parameters.
-    critic_copy_fresh: bool,
 }
 
 /// The network of one agent.
@@ -215,10 +212,6 @@ pub struct AgentNet {
     enc: Encoder,
     lstm: LstmCell,
     critic_trunk: Option<(Encoder, LstmCell)>,
-    /// The critic LSTM addressed inside its aligned copy, when its block
-    /// starts at an offset that is not a multiple of 16 (the actor LSTM of
-    /// a 64-unit encoder always is).
-    critic_copy_cell: Option<LstmCell>,
     actor_head: Linear,
     critic_head: Linear,
 }
@@ -237,23 +230,12 @@ impl AgentNet {
         });
         let n_ci = shape.n_lstm + shape.n_a * shape.n_nbr;
         let critic_head = Linear::new(&mut layout, &names.critic_head, n_ci, 1);
-        let critic_copy_cell = critic_trunk.as_ref().and_then(|(_, l)| {
-            let base = l.param_range().start;
-            (!base.is_multiple_of(16)).then(|| LstmCell {
-                w_ih: l.w_ih - base,
-                w_hh: l.w_hh - base,
-                b_ih: l.b_ih - base,
-                b_hh: l.b_hh - base,
-                ..*l
-            })
-        });
         AgentNet {
             layout,
             shape,
             enc,
             lstm,
             critic_trunk,
-            critic_copy_cell,
             actor_head,
             critic_head,
         }
@@ -315,6 +297,7 @@ impl AgentNet {
         let z = |n: usize| vec![T::zero(); n];
         let trunk = |e: &Encoder, l: &LstmCell| TrunkWs {
             lstm: LstmWorkspace::new(l, cap),
+            sw: StepWeights::new(l),
             enc: z(cap * e.n_out()),
             xs: if e.fc_p.is_some() {
                 z(cap * e.n_x())
@@ -354,34 +337,27 @@ impl AgentNet {
             row_gates: z(4 * s.n_lstm),
             row_logits: z(s.n_a),
             row_critic: z(n_ci),
-            critic_copy: self
-                .critic_copy_cell
-                .and(self.critic_trunk.as_ref())
-                .map(|(_, l)| {
-                    let r = l.param_range();
-                    AlignedVec::from_slice(&z(r.len()))
-                }),
-            critic_copy_fresh: false,
         }
     }
 
-    /// Before a recorded rollout: refresh the aligned copy of a misaligned
-    /// critic LSTM block from `params`, which the recorded critic steps then
-    /// read (same weights, same kernel, so the same bits; 32-byte loads that
-    /// straddle cache lines cost about 25% of the matvec). Call again after
-    /// any change of `params` before recording more steps, or call
-    /// [`AgentNet::params_changed`] so that the steps read `params` itself.
-    pub fn prepare_rollout<T: Scalar>(&self, params: &[T], ws: &mut Workspace<T>) {
-        if let (Some((_, l)), Some(copy)) = (&self.critic_trunk, &mut ws.critic_copy) {
-            copy.copy_from_slice(&params[l.param_range()]);
-            ws.critic_copy_fresh = true;
-        }
-    }
-
-    /// The parameters changed since [`AgentNet::prepare_rollout`]: the
-    /// recorded steps read them directly until the next `prepare_rollout`.
+    /// The parameters changed: the LSTMs' step copies (see
+    /// [`StepWeights`]) refresh before their next step. Every change of an
+    /// agent's parameters must be followed by this call.
     pub fn params_changed<T>(&self, ws: &mut Workspace<T>) {
-        ws.critic_copy_fresh = false;
+        ws.actor.sw.invalidate();
+        if let Some(cw) = &mut ws.critic {
+            cw.sw.invalidate();
+        }
+    }
+
+    /// Refresh the step copies now, while `params` are in cache (right
+    /// after an update) rather than at the next step, by which time the
+    /// other agents' updates have evicted them.
+    pub fn prepare_steps<T: Scalar>(&self, params: &[T], ws: &mut Workspace<T>) {
+        self.lstm.ensure_step_weights(params, &mut ws.actor.sw);
+        if let (Some((_, l)), Some(cw)) = (&self.critic_trunk, &mut ws.critic) {
+            l.ensure_step_weights(params, &mut cw.sw);
+        }
     }
 
     /// Rollout actor step: advance the actor (or shared) trunk on input `x`
@@ -398,6 +374,7 @@ impl AgentNet {
         self.enc.forward_row(params, x, &mut ws.row_enc[..ne]);
         self.lstm.step(
             params,
+            &mut ws.actor.sw,
             &ws.row_enc[..ne],
             &mut st.h,
             &mut st.c,
@@ -419,12 +396,13 @@ impl AgentNet {
         st: &mut RecState<T>,
         ws: &mut Workspace<T>,
     ) -> T {
-        let h: &[T] = match &self.critic_trunk {
-            Some((e, l)) => {
+        let h: &[T] = match (&self.critic_trunk, &mut ws.critic) {
+            (Some((e, l)), Some(cw)) => {
                 let ne = e.n_out();
                 e.forward_row(params, x, &mut ws.row_enc[..ne]);
                 l.step(
                     params,
+                    &mut cw.sw,
                     &ws.row_enc[..ne],
                     &mut st.h_c,
                     &mut st.c_c,
@@ -432,7 +410,7 @@ impl AgentNet {
                 );
                 &st.h_c
             }
-            None => &st.h,
+            _ => &st.h,
         };
         self.critic_input(h, nbr_actions, &mut ws.row_critic);
         let mut v = [T::zero()];
@@ -651,8 +629,12 @@ impl AgentNet {
         let t = ws.actor.lstm.steps();
         Self::encode_row_cached(&self.enc, self.shape.n_fp, params, x, t, &mut ws.actor);
         let tw = &mut ws.actor;
-        self.lstm
-            .forward_step_cached(params, &mut tw.lstm, &tw.enc[t * ne..(t + 1) * ne]);
+        self.lstm.forward_step_cached(
+            params,
+            &mut tw.sw,
+            &mut tw.lstm,
+            &tw.enc[t * ne..(t + 1) * ne],
+        );
         let logits = &mut ws.logits[t * na..(t + 1) * na];
         self.actor_head
             .forward_row(params, ws.actor.lstm.final_h(), logits);
@@ -683,14 +665,7 @@ impl AgentNet {
             let ne = e.n_out();
             Self::encode_row_cached(e, 0, params, x, t, cw);
             let enc = &cw.enc[t * ne..(t + 1) * ne];
-            match (&self.critic_copy_cell, &ws.critic_copy) {
-                (Some(cl), Some(copy)) if ws.critic_copy_fresh => {
-                    cl.forward_step_cached(copy, &mut cw.lstm, enc);
-                }
-                _ => {
-                    l.forward_step_cached(params, &mut cw.lstm, enc);
-                }
-            }
+            l.forward_step_cached(params, &mut cw.sw, &mut cw.lstm, enc);
         }
     }
 

@@ -13,7 +13,7 @@ use std::time::Instant;
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use super::lstm::{LstmCell, LstmWorkspace};
+use super::lstm::{LstmCell, LstmWorkspace, StepWeights};
 use super::params::ParamLayout;
 
 /// Median (or minimum, with `BENCH_MIN`) over `runs` of the time per call
@@ -52,8 +52,16 @@ fn bench_nn() {
     cell.init(&mut p, &mut rng);
     let x: Vec<f32> = (0..64).map(|_| rng.random_range(-1.0..1.0)).collect();
     let (mut h, mut c, mut gates) = (vec![0.0f32; 64], vec![0.0f32; 64], vec![0.0f32; 256]);
+    let mut sw = StepWeights::new(&cell);
     let lstm_step = median_ns(runs, 200_000, || {
-        cell.step(black_box(&p), black_box(&x), &mut h, &mut c, &mut gates);
+        cell.step(
+            black_box(&p),
+            &mut sw,
+            black_box(&x),
+            &mut h,
+            &mut c,
+            &mut gates,
+        );
     });
 
     // LSTM sequence forward + backward alone, 60 steps.
@@ -203,11 +211,64 @@ fn bench_lstm_step_many_agents() {
             .collect();
         let x: Vec<f32> = (0..64).map(|_| rng.random_range(-1.0..1.0)).collect();
         let (mut h, mut c, mut gates) = (vec![0.0f32; 64], vec![0.0f32; 64], vec![0.0f32; 256]);
+        let mut sws: Vec<StepWeights<f32>> = ps.iter().map(|_| StepWeights::new(&cell)).collect();
         let t = median_ns(9, 20_000, || {
-            for p in &ps {
-                cell.step(black_box(p), black_box(&x), &mut h, &mut c, &mut gates);
+            for (p, sw) in ps.iter().zip(&mut sws) {
+                cell.step(black_box(p), sw, black_box(&x), &mut h, &mut c, &mut gates);
             }
         }) / agents as f64;
         eprintln!("  LSTM step 64->64, {agents} agents round-robin: {t:.0} ns per step");
     }
+}
+
+#[test]
+#[ignore = "benchmark; run explicitly with --ignored --nocapture in release mode"]
+fn bench_cols_kernel() {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
+    for zero_frac in [0.0f32, 0.5] {
+        let agents = 8;
+        let ws: Vec<Vec<f32>> = (0..agents)
+            .map(|_| {
+                (0..256 * 128)
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect()
+            })
+            .collect();
+        let x: Vec<f32> = (0..128)
+            .map(|j| {
+                if j < 64 && rng.random::<f32>() < zero_frac {
+                    0.0
+                } else {
+                    rng.random_range(-1.0..1.0)
+                }
+            })
+            .collect();
+        let mut y = vec![0.0f32; 256];
+        let rows = median_ns(9, 20_000, || {
+            for w in &ws {
+                super::kernels::matvec_acc(black_box(&w[..]), black_box(&x), &mut y);
+            }
+        }) / agents as f64;
+        let cols = median_ns(9, 20_000, || {
+            for w in &ws {
+                unsafe { super::simd::matvec_cols_acc(black_box(&w[..]), black_box(&x), &mut y) };
+            }
+        }) / agents as f64;
+        eprintln!("  256x128, zero {zero_frac}: rows {rows:.0} ns, cols {cols:.0} ns");
+    }
+}
+
+#[test]
+#[ignore = "benchmark; run explicitly with --ignored --nocapture in release mode"]
+fn bench_step_weights_refresh() {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(8);
+    let mut layout = ParamLayout::new();
+    let cell = LstmCell::new(&mut layout, "lstm", 64, 64);
+    let mut p = layout.zeros::<f32>();
+    cell.init(&mut p, &mut rng);
+    let mut sw = StepWeights::new(&cell);
+    let t = median_ns(9, 2_000, || {
+        cell.refresh_step_weights(black_box(&p), &mut sw)
+    });
+    eprintln!("  refresh 64->64 step weights: {t:.0} ns");
 }

@@ -52,6 +52,17 @@ pub(crate) fn matvec_t_acc<T: Scalar>(w: &[T], v: &[T], y: &mut [T]) {
     T::matvec_t_acc(w, v, y);
 }
 
+/// `y += W x` from the transposed weights `wt` (`[x.len(), y.len()]`
+/// row-major: row j is column j of W), skipping zero inputs. Every `y[r]`
+/// is summed in the order of j, so skipping a zero term changes nothing
+/// (dispatches to SIMD kernels for f32; see [`simd::matvec_cols_acc`]).
+///
+/// [`simd::matvec_cols_acc`]: super::simd
+#[inline(always)]
+pub(crate) fn matvec_cols_acc<T: Scalar>(wt: &[T], x: &[T], y: &mut [T]) {
+    T::matvec_cols_acc(wt, x, y);
+}
+
 /// `x[i] = sigmoid(x[i])` over a slice.
 #[inline(always)]
 pub(crate) fn sigmoid_slice<T: Scalar>(x: &mut [T]) {
@@ -103,6 +114,46 @@ pub(crate) fn matvec_t_acc_portable<T: Scalar>(w: &[T], v: &[T], y: &mut [T]) {
     for (&vr, wr) in vc.remainder().iter().zip(wc.remainder().chunks_exact(cols)) {
         for (yv, &wv) in y.iter_mut().zip(wr) {
             *yv = *yv + vr * wv;
+        }
+    }
+}
+
+/// Portable [`matvec_cols_acc`] (unfused multiply-add, so its rounding
+/// differs from the SIMD kernels' FMA).
+#[inline]
+pub(crate) fn matvec_cols_acc_portable<T: Scalar>(wt: &[T], x: &[T], y: &mut [T]) {
+    let ny = y.len();
+    assert!(
+        wt.len() >= x.len() * ny,
+        "matvec_cols_acc: weights too small"
+    );
+    if ny == 0 {
+        return;
+    }
+    for (&xj, row) in x.iter().zip(wt.chunks_exact(ny)) {
+        if xj != T::zero() {
+            for (yv, &w) in y.iter_mut().zip(row) {
+                *yv = *yv + xj * w;
+            }
+        }
+    }
+}
+
+/// `dst[j * ld + r] = src[r * cols + j]` (row-major `src` `[rows, cols]`).
+pub(crate) fn transpose_into_portable<T: Copy>(
+    src: &[T],
+    rows: usize,
+    cols: usize,
+    dst: &mut [T],
+    ld: usize,
+) {
+    // 16 rows at a time, so each written run is about one cache line.
+    for r0 in (0..rows).step_by(16) {
+        let n = (rows - r0).min(16);
+        for j in 0..cols {
+            for (k, d) in dst[j * ld + r0..][..n].iter_mut().enumerate() {
+                *d = src[(r0 + k) * cols + j];
+            }
         }
     }
 }

@@ -7,6 +7,10 @@
 //!
 //! Three ways to run it, for the three uses in SPEC section 5:
 //! - [`LstmCell::step`]: one rollout step, nothing cached, no allocation.
+//!   Single steps read the weights through [`StepWeights`], a transposed
+//!   copy in which the step is a sum of scaled weight rows: no horizontal
+//!   sums, and the zero entries of a ReLU encoding (about half of them)
+//!   skip their row of `W_ih` entirely.
 //! - [`LstmCell::forward_seq`] / [`LstmCell::backward_seq`]: the training
 //!   re-run over a batch from the state it had at the batch start, with the
 //!   input projection, weight gradients and input gradients as single gemms.
@@ -20,8 +24,10 @@ use std::ops::Range;
 
 use rand::Rng;
 
-use super::kernels::{add_assign, matvec_acc, matvec_t_acc, sigmoid_slice, tanh_slice};
-use super::params::ParamLayout;
+use super::kernels::{
+    add_assign, matvec_acc, matvec_cols_acc, matvec_t_acc, sigmoid_slice, tanh_slice,
+};
+use super::params::{AlignedVec, ParamLayout};
 use super::{Scalar, init, simd};
 
 /// Descriptor of an LSTMCell inside a flat parameter vector. The four tensors
@@ -72,6 +78,36 @@ pub struct LstmWorkspace<T> {
     dh_tmp: Vec<T>,
     /// Scratch `[H]`.
     dc_tmp: Vec<T>,
+}
+
+/// The cell's weights laid out for single steps: `[W_ih | W_hh]^T`
+/// row-major (`[in + H, 4H]`: row j holds input j's weight in every gate)
+/// and `b_ih + b_hh`. A copy of the parameters: whoever changes them calls
+/// [`StepWeights::invalidate`], and the next step refreshes the copy.
+#[derive(Clone, Debug)]
+pub struct StepWeights<T> {
+    wt: AlignedVec<T>,
+    bias: Vec<T>,
+    fresh: bool,
+}
+
+impl<T: Scalar> StepWeights<T> {
+    /// An empty copy for `cell` (filled by the first step).
+    pub fn new(cell: &LstmCell) -> Self {
+        let g = 4 * cell.hidden;
+        Self {
+            wt: AlignedVec::from_slice(&vec![T::zero(); (cell.n_in + cell.hidden) * g]),
+            bias: vec![T::zero(); g],
+            fresh: false,
+        }
+    }
+}
+
+impl<T> StepWeights<T> {
+    /// The parameters changed: refresh before the next step.
+    pub fn invalidate(&mut self) {
+        self.fresh = false;
+    }
 }
 
 impl<T: Scalar> LstmWorkspace<T> {
@@ -229,6 +265,7 @@ impl LstmCell {
     pub fn step<T: Scalar>(
         &self,
         params: &[T],
+        sw: &mut StepWeights<T>,
         x: &[T],
         h: &mut [T],
         c: &mut [T],
@@ -239,14 +276,52 @@ impl LstmCell {
         debug_assert_eq!(h.len(), hs);
         debug_assert_eq!(c.len(), hs);
         debug_assert_eq!(gates.len(), 4 * hs);
-        self.bias_into(params, gates);
-        matvec_acc(self.w_ih(params), x, gates);
-        matvec_acc(self.w_hh(params), h, gates);
+        self.pre_activations(params, sw, x, h, gates);
         self.activate(gates);
         simd::dispatch(
             #[inline(always)]
             || cell_update_inplace(hs, gates, c, h),
         );
+    }
+
+    /// Fill `sw` from `params` (see [`StepWeights`]).
+    pub fn refresh_step_weights<T: Scalar>(&self, params: &[T], sw: &mut StepWeights<T>) {
+        let (g, ni) = (4 * self.hidden, self.n_in);
+        debug_assert_eq!(sw.wt.len(), (ni + self.hidden) * g);
+        for (w, cols, row0) in [
+            (self.w_ih(params), ni, 0),
+            (self.w_hh(params), self.hidden, ni),
+        ] {
+            T::transpose_into(w, g, cols, &mut sw.wt[row0 * g..], g);
+        }
+        self.bias_into(params, &mut sw.bias);
+        sw.fresh = true;
+    }
+
+    /// Refresh `sw` if the parameters changed since it was filled.
+    pub fn ensure_step_weights<T: Scalar>(&self, params: &[T], sw: &mut StepWeights<T>) {
+        if !sw.fresh {
+            self.refresh_step_weights(params, sw);
+        }
+    }
+
+    /// `gates = (b_ih + b_hh) + W_ih x + W_hh h` from the step copy
+    /// (refreshed first if the parameters changed).
+    #[inline]
+    fn pre_activations<T: Scalar>(
+        &self,
+        params: &[T],
+        sw: &mut StepWeights<T>,
+        x: &[T],
+        h: &[T],
+        gates: &mut [T],
+    ) {
+        self.ensure_step_weights(params, sw);
+        let split = self.n_in * 4 * self.hidden;
+        let (wi, wh) = sw.wt.split_at(split);
+        gates.copy_from_slice(&sw.bias);
+        matvec_cols_acc(wi, x, gates);
+        matvec_cols_acc(wh, h, gates);
     }
 
     /// Starts a cached sequence from the initial state `(h0, c0)`.
@@ -268,11 +343,18 @@ impl LstmCell {
         let hs = self.hidden;
         let g4 = 4 * hs;
         let gates = &mut ws.gates[t * g4..(t + 1) * g4];
-        let (h_prev, h_next) = ws.h.split_at_mut((t + 1) * hs);
-        let h_prev = &h_prev[t * hs..];
-        let h_next = &mut h_next[..hs];
-        matvec_acc(self.w_hh(params), h_prev, gates);
+        matvec_acc(self.w_hh(params), &ws.h[t * hs..(t + 1) * hs], gates);
+        self.finish_step(ws, t);
+    }
+
+    /// Step `t` from its pre-activations in `ws.gates[t]`: nonlinearities,
+    /// then `h_{t+1}`, `c_{t+1}` and `tanh(c_{t+1})`.
+    fn finish_step<T: Scalar>(&self, ws: &mut LstmWorkspace<T>, t: usize) {
+        let hs = self.hidden;
+        let g4 = 4 * hs;
+        let gates = &mut ws.gates[t * g4..(t + 1) * g4];
         self.activate(gates);
+        let h_next = &mut ws.h[(t + 1) * hs..(t + 2) * hs];
         let (c_prev, c_next) = ws.c.split_at_mut((t + 1) * hs);
         let c_prev = &c_prev[t * hs..];
         let c_next = &mut c_next[..hs];
@@ -291,18 +373,18 @@ impl LstmCell {
     pub fn forward_step_cached<T: Scalar>(
         &self,
         params: &[T],
+        sw: &mut StepWeights<T>,
         ws: &mut LstmWorkspace<T>,
         x: &[T],
     ) -> usize {
         let t = ws.steps;
         assert!(t < ws.cap, "LSTM workspace capacity {} exceeded", ws.cap);
-        let (ni, g4) = (self.n_in, 4 * self.hidden);
+        let (ni, hs, g4) = (self.n_in, self.hidden, 4 * self.hidden);
         debug_assert_eq!(x.len(), ni);
         ws.x[t * ni..(t + 1) * ni].copy_from_slice(x);
         let gates = &mut ws.gates[t * g4..(t + 1) * g4];
-        self.bias_into(params, gates);
-        matvec_acc(self.w_ih(params), x, gates);
-        self.recur(params, ws, t);
+        self.pre_activations(params, sw, x, &ws.h[t * hs..(t + 1) * hs], gates);
+        self.finish_step(ws, t);
         ws.steps = t + 1;
         t
     }

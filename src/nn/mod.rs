@@ -180,6 +180,21 @@ pub trait Scalar: Float + Copy + Default + Send + Sync + Debug + 'static + Sum {
         kernels::matvec_t_acc_portable(w, v, y);
     }
 
+    /// Kernel hook: `y += W x` from `W^T` (`[x.len(), y.len()]`), zero
+    /// inputs skipped.
+    #[doc(hidden)]
+    #[inline(always)]
+    fn matvec_cols_acc(wt: &[Self], x: &[Self], y: &mut [Self]) {
+        kernels::matvec_cols_acc_portable(wt, x, y);
+    }
+
+    /// Kernel hook: `dst[j * ld + r] = src[r * cols + j]`.
+    #[doc(hidden)]
+    #[inline(always)]
+    fn transpose_into(src: &[Self], rows: usize, cols: usize, dst: &mut [Self], ld: usize) {
+        kernels::transpose_into_portable(src, rows, cols, dst, ld);
+    }
+
     /// Kernel hook: in-place [`Scalar::sigmoid`] over a slice.
     #[doc(hidden)]
     #[inline(always)]
@@ -293,6 +308,26 @@ impl Scalar for f32 {
             unsafe { simd::matvec_acc(w, x, y) }
         } else {
             kernels::matvec_acc_portable(w, x, y);
+        }
+    }
+
+    #[inline(always)]
+    fn transpose_into(src: &[f32], rows: usize, cols: usize, dst: &mut [f32], ld: usize) {
+        if simd::available() {
+            // SAFETY: the CPU supports AVX2.
+            unsafe { simd::transpose_into(src, rows, cols, dst, ld) }
+        } else {
+            kernels::transpose_into_portable(src, rows, cols, dst, ld);
+        }
+    }
+
+    #[inline(always)]
+    fn matvec_cols_acc(wt: &[f32], x: &[f32], y: &mut [f32]) {
+        if simd::available() {
+            // SAFETY: the CPU supports AVX2 and FMA.
+            unsafe { simd::matvec_cols_acc(wt, x, y) }
+        } else {
+            kernels::matvec_cols_acc_portable(wt, x, y);
         }
     }
 

@@ -288,6 +288,178 @@ mod imp {
         }
     }
 
+    /// Whether the AVX-512F kernels may be called.
+    #[inline(always)]
+    pub(crate) fn available512() -> bool {
+        is_x86_feature_detected!("avx512f") && available()
+    }
+
+    /// `y += W x` from the transposed weights `wt` (`[x.len(), y.len()]`
+    /// row-major: row j is column j of W), skipping zero inputs (ReLU
+    /// outputs): each y[r] is `y[r] + sum_j x[j] W[r, j]` summed in order
+    /// of j, one FMA per term, so skipping a zero term changes no bit.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2 and FMA ([`available`]).
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn matvec_cols_acc(wt: &[f32], x: &[f32], y: &mut [f32]) {
+        let ny = y.len();
+        assert!(wt.len() >= x.len() * ny);
+        if ny.is_multiple_of(256) && available512() {
+            // SAFETY: AVX-512F is available.
+            unsafe { cols_acc_512(wt, x, y) }
+        } else {
+            cols_acc_avx2(wt, x, y)
+        }
+    }
+
+    /// [`matvec_cols_acc`] in 256-bit registers (the same FMAs in the same
+    /// order as [`cols_acc_512`], so the same bits).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn cols_acc_avx2(wt: &[f32], x: &[f32], y: &mut [f32]) {
+        let ny = y.len();
+        assert!(wt.len() >= x.len() * ny);
+        let mut r0 = 0;
+        while r0 + 128 <= ny {
+            cols_tile_avx2::<16>(wt, ny, r0, x, y);
+            r0 += 128;
+        }
+        while r0 + 8 <= ny {
+            cols_tile_avx2::<1>(wt, ny, r0, x, y);
+            r0 += 8;
+        }
+        for r in r0..ny {
+            let mut acc = y[r];
+            for (j, &xj) in x.iter().enumerate() {
+                if xj != 0.0 {
+                    acc = xj.mul_add(wt[j * ny + r], acc);
+                }
+            }
+            y[r] = acc;
+        }
+    }
+
+    /// Rows `r0..r0 + 8K` of [`matvec_cols_acc`] in K registers.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn cols_tile_avx2<const K: usize>(wt: &[f32], ny: usize, r0: usize, x: &[f32], y: &mut [f32]) {
+        assert!(r0 + 8 * K <= ny && wt.len() >= x.len() * ny);
+        let yp = y[r0..].as_mut_ptr();
+        let mut acc = [_mm256_setzero_ps(); K];
+        for (k, a) in acc.iter_mut().enumerate() {
+            // SAFETY: r0 + 8k + 8 <= ny = y.len().
+            *a = unsafe { _mm256_loadu_ps(yp.add(8 * k)) };
+        }
+        for (j, &xj) in x.iter().enumerate() {
+            if xj == 0.0 {
+                continue;
+            }
+            let xb = _mm256_set1_ps(xj);
+            // SAFETY: row j of wt has ny elements; r0 + 8K <= ny.
+            let p = unsafe { wt.as_ptr().add(j * ny + r0) };
+            for (k, a) in acc.iter_mut().enumerate() {
+                // SAFETY: see above, 8k + 8 <= 8K.
+                *a = _mm256_fmadd_ps(xb, unsafe { _mm256_loadu_ps(p.add(8 * k)) }, *a);
+            }
+        }
+        for (k, a) in acc.iter().enumerate() {
+            // SAFETY: r0 + 8k + 8 <= ny.
+            unsafe { _mm256_storeu_ps(yp.add(8 * k), *a) };
+        }
+    }
+
+    /// [`matvec_cols_acc`] with 16 zmm accumulators per 256 rows.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) fn cols_acc_512(wt: &[f32], x: &[f32], y: &mut [f32]) {
+        let ny = y.len();
+        assert!(ny.is_multiple_of(256) && wt.len() >= x.len() * ny);
+        for r0 in (0..ny).step_by(256) {
+            let yp = y[r0..].as_mut_ptr();
+            let mut acc = [_mm512_setzero_ps(); 16];
+            for (k, a) in acc.iter_mut().enumerate() {
+                // SAFETY: r0 + 16k + 16 <= ny.
+                *a = unsafe { _mm512_loadu_ps(yp.add(16 * k)) };
+            }
+            for (j, &xj) in x.iter().enumerate() {
+                if xj == 0.0 {
+                    continue;
+                }
+                let xb = _mm512_set1_ps(xj);
+                // SAFETY: row j of wt has ny elements; r0 + 256 <= ny.
+                let p = unsafe { wt.as_ptr().add(j * ny + r0) };
+                for (k, a) in acc.iter_mut().enumerate() {
+                    // SAFETY: 16k + 16 <= 256.
+                    *a = _mm512_fmadd_ps(xb, unsafe { _mm512_loadu_ps(p.add(16 * k)) }, *a);
+                }
+            }
+            for (k, a) in acc.iter().enumerate() {
+                // SAFETY: r0 + 16k + 16 <= ny.
+                unsafe { _mm512_storeu_ps(yp.add(16 * k), *a) };
+            }
+        }
+    }
+
+    /// `dst[j * ld + r] = src[r * cols + j]` for a row-major `src` of shape
+    /// `[rows, cols]`: 8x8 blocks transposed in registers, edges scalar.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2 ([`available`]).
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn transpose_into(
+        src: &[f32],
+        rows: usize,
+        cols: usize,
+        dst: &mut [f32],
+        ld: usize,
+    ) {
+        assert!(src.len() >= rows * cols && ld >= rows);
+        assert!(cols == 0 || dst.len() >= (cols - 1) * ld + rows);
+        let (r8, c8) = (rows / 8 * 8, cols / 8 * 8);
+        let (sp, dp) = (src.as_ptr(), dst.as_mut_ptr());
+        // Column blocks outside: each pass writes 8 destination rows
+        // sequentially (row blocks outside would scatter the stores over
+        // rows 4 KB apart, which share L1 sets).
+        for c0 in (0..c8).step_by(8) {
+            for r0 in (0..r8).step_by(8) {
+                // SAFETY: rows r0..r0+8 <= rows and columns c0..c0+8 <= cols
+                // of src; rows c0..c0+8 of dst hold r0 + 8 <= rows <= ld
+                // elements each (asserted above).
+                unsafe {
+                    let l = |k: usize| _mm256_loadu_ps(sp.add((r0 + k) * cols + c0));
+                    let (a0, a1, a2, a3) = (l(0), l(1), l(2), l(3));
+                    let (a4, a5, a6, a7) = (l(4), l(5), l(6), l(7));
+                    let (t0, t1) = (_mm256_unpacklo_ps(a0, a1), _mm256_unpackhi_ps(a0, a1));
+                    let (t2, t3) = (_mm256_unpacklo_ps(a2, a3), _mm256_unpackhi_ps(a2, a3));
+                    let (t4, t5) = (_mm256_unpacklo_ps(a4, a5), _mm256_unpackhi_ps(a4, a5));
+                    let (t6, t7) = (_mm256_unpacklo_ps(a6, a7), _mm256_unpackhi_ps(a6, a7));
+                    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+                    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+                    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+                    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+                    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+                    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+                    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+                    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+                    let s = |k: usize, v: __m256| _mm256_storeu_ps(dp.add((c0 + k) * ld + r0), v);
+                    s(0, _mm256_permute2f128_ps::<0x20>(u0, u4));
+                    s(1, _mm256_permute2f128_ps::<0x20>(u1, u5));
+                    s(2, _mm256_permute2f128_ps::<0x20>(u2, u6));
+                    s(3, _mm256_permute2f128_ps::<0x20>(u3, u7));
+                    s(4, _mm256_permute2f128_ps::<0x31>(u0, u4));
+                    s(5, _mm256_permute2f128_ps::<0x31>(u1, u5));
+                    s(6, _mm256_permute2f128_ps::<0x31>(u2, u6));
+                    s(7, _mm256_permute2f128_ps::<0x31>(u3, u7));
+                }
+            }
+        }
+        for r in 0..rows {
+            let cs = if r < r8 { c8 } else { 0 };
+            for j in cs..cols {
+                dst[j * ld + r] = src[r * cols + j];
+            }
+        }
+    }
+
     /// In-place sigmoid, auto-vectorised 8-wide.
     ///
     /// # Safety
@@ -328,6 +500,18 @@ mod imp {
     }
     pub(crate) unsafe fn matvec_t_acc(w: &[f32], v: &[f32], y: &mut [f32]) {
         crate::nn::kernels::matvec_t_acc_portable(w, v, y)
+    }
+    pub(crate) unsafe fn matvec_cols_acc(wt: &[f32], x: &[f32], y: &mut [f32]) {
+        crate::nn::kernels::matvec_cols_acc_portable(wt, x, y)
+    }
+    pub(crate) unsafe fn transpose_into(
+        src: &[f32],
+        rows: usize,
+        cols: usize,
+        dst: &mut [f32],
+        ld: usize,
+    ) {
+        crate::nn::kernels::transpose_into_portable(src, rows, cols, dst, ld)
     }
     pub(crate) unsafe fn sigmoid_slice(x: &mut [f32]) {
         crate::nn::kernels::sigmoid_slice_portable(x)
@@ -396,5 +580,124 @@ mod tests {
         kernels::tanh_slice_portable(&mut d);
         assert_eq!(a, b);
         assert_eq!(c, d);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    /// `y[r] + sum_j x[j] W[r, j]` in order of j, one rounding per term
+    /// (what the column kernels promise), zero inputs skipped.
+    fn cols_reference(wt: &[f32], x: &[f32], y: &mut [f32]) {
+        let ny = y.len();
+        for (r, yv) in y.iter_mut().enumerate() {
+            for (j, &xj) in x.iter().enumerate() {
+                if xj != 0.0 {
+                    *yv = xj.mul_add(wt[j * ny + r], *yv);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn transpose_is_exact() {
+        if !available() {
+            return;
+        }
+        for &(rows, cols, ld) in &[
+            (256usize, 64usize, 256usize),
+            (256, 15, 260),
+            (13, 9, 13),
+            (8, 8, 8),
+            (17, 24, 20),
+            (0, 3, 0),
+            (5, 0, 5),
+        ] {
+            let src: Vec<f32> = (0..rows * cols).map(|i| i as f32 * 0.5 - 3.0).collect();
+            let mut dst = vec![f32::NAN; cols * ld];
+            // SAFETY: `available()` checked above.
+            unsafe { transpose_into(&src, rows, cols, &mut dst, ld) };
+            for r in 0..rows {
+                for j in 0..cols {
+                    assert_eq!(
+                        dst[j * ld + r],
+                        src[r * cols + j],
+                        "{rows}x{cols} ({r}, {j})"
+                    );
+                }
+            }
+            // Padding beyond `rows` in each dst row is untouched.
+            for j in 0..cols {
+                assert!(dst[j * ld + rows..(j + 1) * ld].iter().all(|v| v.is_nan()));
+            }
+            let mut p = vec![f32::NAN; cols * ld];
+            kernels::transpose_into_portable(&src, rows, cols, &mut p, ld);
+            assert_eq!(
+                p.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                dst.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            );
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn column_kernels_are_ordered_fmas() {
+        if !available() {
+            return;
+        }
+        for &(ny, nx) in &[
+            (256usize, 128usize),
+            (512, 64),
+            (256, 7),
+            (128, 64),
+            (136, 5),
+            (13, 9),
+            (1, 3),
+            (0, 4),
+            (256, 0),
+        ] {
+            let wt: Vec<f32> = (0..nx * ny)
+                .map(|i| ((i * 37 % 101) as f32) * 0.013 - 0.6)
+                .collect();
+            // Every third input is zero (a ReLU encoding), one is -0.0.
+            let x: Vec<f32> = (0..nx)
+                .map(|j| match j % 3 {
+                    0 => 0.0,
+                    _ if j == 4 => -0.0,
+                    _ => (j as f32) * 0.07 - 1.1,
+                })
+                .collect();
+            let y0: Vec<f32> = (0..ny).map(|r| 0.25 - r as f32 * 0.003).collect();
+            let mut want = y0.clone();
+            cols_reference(&wt, &x, &mut want);
+            let mut got = y0.clone();
+            // SAFETY: `available()` checked above.
+            unsafe { matvec_cols_acc(&wt, &x, &mut got) };
+            assert_eq!(got, want, "dispatch {ny}x{nx}");
+            let mut got2 = y0.clone();
+            // SAFETY: as above.
+            unsafe { imp::cols_acc_avx2(&wt, &x, &mut got2) };
+            assert_eq!(got2, want, "avx2 {ny}x{nx}");
+            if ny.is_multiple_of(256) && imp::available512() {
+                let mut got3 = y0.clone();
+                // SAFETY: AVX-512F checked.
+                unsafe { imp::cols_acc_512(&wt, &x, &mut got3) };
+                assert_eq!(got3, want, "avx512 {ny}x{nx}");
+            }
+            // And it is W x: against an f64 sum.
+            let mut p = y0.clone();
+            kernels::matvec_cols_acc_portable(&wt, &x, &mut p);
+            for r in 0..ny {
+                let exact: f64 = f64::from(y0[r])
+                    + (0..nx)
+                        .map(|j| f64::from(x[j]) * f64::from(wt[j * ny + r]))
+                        .sum::<f64>();
+                assert!(
+                    (f64::from(got[r]) - exact).abs() < 1e-4,
+                    "{ny}x{nx} row {r}"
+                );
+                assert!(
+                    (f64::from(p[r]) - exact).abs() < 1e-4,
+                    "portable {ny}x{nx} row {r}"
+                );
+            }
+        }
     }
 }

@@ -6,7 +6,7 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::categorical::{self, pg_entropy_grad};
 use super::linear::{Linear, relu_backward};
-use super::lstm::{LstmCell, LstmWorkspace};
+use super::lstm::{LstmCell, LstmWorkspace, StepWeights};
 use super::params::ParamLayout;
 
 type Rng = Xoshiro256PlusPlus;
@@ -349,11 +349,12 @@ fn lstm_stepwise_matches_sequence() {
     c.cell
         .forward_seq(&c.params, &c.x, c.steps, &c.h0, &c.c0, &mut ws_seq);
     let mut ws = LstmWorkspace::new(&c.cell, c.steps);
+    let mut sw = StepWeights::new(&c.cell);
     c.cell.begin(&mut ws, &c.h0, &c.c0);
     for t in 0..c.steps {
         assert_eq!(
             c.cell
-                .forward_step_cached(&c.params, &mut ws, &c.x[t * ni..(t + 1) * ni]),
+                .forward_step_cached(&c.params, &mut sw, &mut ws, &c.x[t * ni..(t + 1) * ni]),
             t
         );
     }
@@ -366,6 +367,7 @@ fn lstm_stepwise_matches_sequence() {
     for t in 0..c.steps {
         c.cell.step(
             &c.params,
+            &mut sw,
             &c.x[t * ni..(t + 1) * ni],
             &mut h,
             &mut cc,

@@ -36,6 +36,35 @@ fn same_state(a: &Trainer<CaccEnv>, b: &Trainer<CaccEnv>) {
     }
 }
 
+/// Tests queued behind training (several in flight, on any thread) give
+/// the curve of strictly alternating training and test episodes, and every
+/// row is returned once, in episode order.
+#[test]
+fn pipelined_tests_give_the_alternating_curve() {
+    for alg in [Algorithm::Ia2c, Algorithm::Neurcomm] {
+        let cfg = small(alg, 3, 100_000);
+        let mut a = trainer(&cfg);
+        run(&mut a, 7);
+        for threads in [1, 2, 3] {
+            let mut b = trainer(&cfg);
+            let returned = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| {
+                    let mut got = Vec::new();
+                    for _ in 0..7 {
+                        got.extend(b.advance().unwrap());
+                    }
+                    got.extend(b.flush().unwrap());
+                    got
+                });
+            same_state(&a, &b);
+            assert_eq!(returned, a.rows(), "{alg}, {threads} threads");
+        }
+    }
+}
+
 #[test]
 fn same_seed_same_run_whatever_the_thread_count() {
     for alg in Algorithm::ALL {

@@ -119,6 +119,8 @@ fn setup(kind: MsgKind, n: usize, seed: u64) -> (Vec<Member>, Fixed) {
 fn forward(members: &mut [Member], f: &Fixed) {
     let n = members.len();
     for (m, (h, c)) in members.iter_mut().zip(f.h0.iter().zip(&f.c0)) {
+        // The finite differences move the parameters between passes.
+        m.net.params_changed(&mut m.ws);
         m.net.begin(&mut m.ws, h, c);
     }
     let mut probs = vec![0.0; N_A];

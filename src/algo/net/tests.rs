@@ -293,51 +293,41 @@ fn f32_agrees_with_f64() {
     }
 }
 
-/// The aligned copy of a misaligned critic LSTM gives the same bits as the
-/// parameters themselves, and a change announced by `params_changed` is
-/// seen before the next `prepare_rollout`.
+/// The recorded steps read the LSTMs through their step copies: after
+/// `params_changed` the next batch sees the new parameters (its values are
+/// the re-run's with them), and without it the copies are stale.
 #[test]
-fn critic_copy_is_exact_and_follows_changes() {
-    let c = case(false, true, 31);
-    assert!(
-        c.net.critic_copy_cell.is_some(),
-        "test shape must be misaligned"
-    );
-    let s = *c.net.shape();
-    let record = |params: &[f64], prepare: bool, change: Option<&[f64]>| {
+fn step_copies_follow_announced_changes() {
+    for (fp, sep) in [(false, false), (false, true)] {
+        let c = case(fp, sep, 31);
+        let s = *c.net.shape();
+        let mut q = c.params.clone();
+        q.iter_mut().for_each(|w| *w *= 0.5);
+        let rerun = |p: &[f64]| {
+            let mut ws = c.net.workspace::<f64>(16);
+            c.net
+                .forward_loss(p, &batch(&c), A2cCoefs::default(), &mut ws);
+            ws.values[..c.actions.len()].to_vec()
+        };
+        let (want_p, want_q) = (rerun(&c.params), rerun(&q));
         let mut ws = c.net.workspace::<f64>(16);
         let mut probs = vec![0.0; s.n_a];
-        c.net.begin_batch(&c.start, &mut ws);
-        if prepare {
-            c.net.prepare_rollout(params, &mut ws);
-        }
-        let mut p = params;
-        let mut values = Vec::new();
-        for t in 0..c.actions.len() {
-            if t == 3
-                && let Some(q) = change
-            {
-                c.net.params_changed(&mut ws);
-                p = q;
-            }
-            let x = &c.obs[t * s.n_in..(t + 1) * s.n_in];
-            c.net.act_recorded(p, x, &mut ws, &mut probs);
-            let v = c
-                .net
-                .value_recorded(p, x, &c.nbr[t * 2..t * 2 + 2], &mut ws);
-            values.push(v.to_bits());
-        }
-        values
-    };
-    assert_eq!(
-        record(&c.params, true, None),
-        record(&c.params, false, None)
-    );
-    let mut q = c.params.clone();
-    let r = c.net.critic_lstm_range();
-    q[r].iter_mut().for_each(|w| *w *= 0.5);
-    assert_eq!(
-        record(&c.params, true, Some(&q)),
-        record(&c.params, false, Some(&q))
-    );
+        let mut batch_values = |p: &[f64], ws: &mut Workspace<f64>| {
+            c.net.begin_batch(&c.start, ws);
+            (0..c.actions.len())
+                .map(|t| {
+                    let x = &c.obs[t * s.n_in..(t + 1) * s.n_in];
+                    c.net.act_recorded(p, x, ws, &mut probs);
+                    c.net.value_recorded(p, x, &c.nbr[t * 2..t * 2 + 2], ws)
+                })
+                .collect::<Vec<f64>>()
+        };
+        let near = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
+        assert!(!near(&want_p, &want_q));
+        assert!(near(&batch_values(&c.params, &mut ws), &want_p));
+        // Not announced: the LSTMs' copies still hold the old parameters.
+        assert!(!near(&batch_values(&q, &mut ws), &want_q));
+        c.net.params_changed(&mut ws);
+        assert!(near(&batch_values(&q, &mut ws), &want_q));
+    }
 }
