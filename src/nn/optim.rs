@@ -93,6 +93,7 @@ impl<T: Scalar> RmsProp<T> {
         let one_m_a = T::from_f64(1.0 - self.cfg.alpha);
         let neg_lr = T::from_f64(-self.cfg.lr);
         let eps = T::from_f64(self.cfg.eps);
+        let tiny = T::min_positive_value();
         let sq = &mut self.square_avg;
         // Inside an AVX2 function this loop is vectorised 8-wide; sqrt and
         // division are correctly rounded either way, so the bits match.
@@ -100,7 +101,7 @@ impl<T: Scalar> RmsProp<T> {
             #[inline(always)]
             || {
                 for ((s, &g), d) in sq.iter_mut().zip(grads).zip(delta.iter_mut()) {
-                    *s = a * *s + one_m_a * g * g;
+                    *s = flush_subnormal(a * *s + one_m_a * g * g, tiny);
                     *d = neg_lr * (g / (s.sqrt() + eps));
                 }
             },
@@ -123,18 +124,33 @@ impl<T: Scalar> RmsProp<T> {
         let one_m_a = T::from_f64(1.0 - self.cfg.alpha);
         let neg_lr = T::from_f64(-self.cfg.lr);
         let eps = T::from_f64(self.cfg.eps);
+        let tiny = T::min_positive_value();
         let sq = &mut self.square_avg;
         simd::dispatch(
             #[inline(always)]
             || {
                 for ((s, &g), p) in sq.iter_mut().zip(grads).zip(params.iter_mut()) {
-                    *s = a * *s + one_m_a * g * g;
+                    *s = flush_subnormal(a * *s + one_m_a * g * g, tiny);
                     *p = *p + neg_lr * (g / (s.sqrt() + eps));
                 }
             },
         );
         self.steps += 1;
     }
+}
+
+/// A square average below the smallest normal float becomes 0. Why: the
+/// average of a weight whose gradient stays 0 (a dead ReLU unit) decays
+/// geometrically into the subnormal range, where every multiply takes a
+/// microcode assist of about 100 cycles; measured on NeurComm after 1M
+/// steps, 8% of the averages were subnormal and RMSprop took 22% of the
+/// run. The step is unchanged for any `eps >= 1e-11` (the reference's is
+/// 1e-5): `sqrt(s) < 1.1e-19` is below half an ulp of `eps`, so
+/// `sqrt(s) + eps` rounds to the same value either way; only the stored
+/// state differs from PyTorch's, by less than the smallest normal float.
+#[inline(always)]
+fn flush_subnormal<T: Scalar>(s: T, tiny: T) -> T {
+    if s < tiny { T::zero() } else { s }
 }
 
 /// Scales `grads` so that its L2 norm is at most `max_norm`, like PyTorch's
@@ -231,6 +247,33 @@ mod tests {
         assert_eq!(a.square_avg(), b.square_avg());
         let restored = RmsProp::from_state(*a.config(), a.square_avg().to_vec(), a.steps());
         assert_eq!(restored, a);
+    }
+
+    /// A weight whose gradient stops: its average decays to 0 without ever
+    /// being subnormal, and every step (before, during and after the
+    /// silence) has the bits of the unflushed PyTorch rule.
+    #[test]
+    fn subnormal_averages_flush_without_changing_steps() {
+        let cfg = RmsPropConfig::default();
+        let mut opt = RmsProp::<f32>::new(1, cfg);
+        let (a, lr, eps) = (cfg.alpha as f32, cfg.lr as f32, cfg.eps as f32);
+        let one_m_a = (1.0 - cfg.alpha) as f32;
+        let (mut p, mut p_ref, mut s_ref) = ([0.25f32], 0.25f32, 0.0f32);
+        let grads = std::iter::once(0.7f32)
+            .chain(std::iter::repeat_n(0.0, 12_000))
+            .chain([0.3, -0.2]);
+        let mut saw_subnormal = false;
+        for g in grads {
+            opt.step(&mut p, &[g]);
+            s_ref = a * s_ref + one_m_a * g * g;
+            p_ref = p_ref + -lr * (g / (s_ref.sqrt() + eps));
+            saw_subnormal |= s_ref != 0.0 && !s_ref.is_normal();
+            let s = opt.square_avg()[0];
+            assert!(s == 0.0 || s.is_normal(), "subnormal average {s:e}");
+            assert_eq!(p[0].to_bits(), p_ref.to_bits());
+        }
+        // The unflushed rule did pass through the subnormal range.
+        assert!(saw_subnormal);
     }
 
     #[test]
