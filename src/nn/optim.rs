@@ -266,7 +266,7 @@ mod tests {
         for g in grads {
             opt.step(&mut p, &[g]);
             s_ref = a * s_ref + one_m_a * g * g;
-            p_ref = p_ref + -lr * (g / (s_ref.sqrt() + eps));
+            p_ref += -lr * (g / (s_ref.sqrt() + eps));
             saw_subnormal |= s_ref != 0.0 && !s_ref.is_normal();
             let s = opt.square_avg()[0];
             assert!(s == 0.0 || s.is_normal(), "subnormal average {s:e}");
