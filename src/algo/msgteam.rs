@@ -25,7 +25,7 @@ use super::team::neighbour_actions;
 use crate::comm::StepTraffic;
 use crate::env::MultiAgentEnv;
 use crate::nn::categorical::{argmax, sample};
-use crate::nn::{AlignedParams, RmsProp, RmsPropConfig};
+use crate::nn::{AlignedParams, RmsProp, RmsPropConfig, sum_squares};
 
 /// Every agent's network of a message-passing team.
 pub fn msg_nets(kind: MsgKind, env: &impl MultiAgentEnv, n_fc: usize, n_h: usize) -> Vec<MsgNet> {
@@ -455,17 +455,14 @@ impl MsgTeam {
             &mut self.inbox,
             &mut |from, to, floats| traffic.gradient(from, to, floats),
         );
-        // One norm over every agent's gradient (the reference's clip).
-        let sq: f64 = self
+        // One norm over every agent's gradient (the reference's clip): the
+        // agents' sums in parallel, added in agent order.
+        let per_agent: Vec<f64> = self
             .agents
-            .iter()
-            .map(|a| {
-                a.grads
-                    .iter()
-                    .map(|&g| (g as f64) * (g as f64))
-                    .sum::<f64>()
-            })
-            .sum();
+            .par_iter()
+            .map(|a| sum_squares(&a.grads))
+            .collect();
+        let sq: f64 = per_agent.iter().sum();
         let norm = sq.sqrt();
         if !norm.is_finite() {
             return Err(NonFinite {

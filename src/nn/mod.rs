@@ -52,7 +52,7 @@ pub use init::orthogonal;
 pub use kernels::matvec_t_acc_cols;
 pub use linear::Linear;
 pub use lstm::{LstmCell, LstmWorkspace};
-pub use optim::{RmsProp, RmsPropConfig, clip_grad_norm};
+pub use optim::{RmsProp, RmsPropConfig, clip_grad_norm, sum_squares};
 pub use params::{AlignedParams, AlignedVec, ParamLayout, TensorSpec};
 
 /// Floating-point element type of the networks: f32 for training, f64 for

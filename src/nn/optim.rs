@@ -169,8 +169,21 @@ pub fn clip_grad_norm<T: Scalar>(grads: &mut [T], max_norm: T) -> T {
 
 #[inline(always)]
 fn clip_grad_norm_body<T: Scalar>(grads: &mut [T], max_norm: T) -> T {
+    let norm = sum_squares_body(grads).sqrt();
+    let coef = max_norm.to_f64() / (norm + 1e-6);
+    if coef < 1.0 {
+        let c = T::from_f64(coef);
+        for g in grads.iter_mut() {
+            *g = *g * c;
+        }
+    }
+    T::from_f64(norm)
+}
+
+#[inline(always)]
+fn sum_squares_body<T: Scalar>(g: &[T]) -> f64 {
     let mut acc = [0.0f64; 4];
-    let mut chunks = grads.chunks_exact(4);
+    let mut chunks = g.chunks_exact(4);
     for c in &mut chunks {
         for l in 0..4 {
             let v = c[l].to_f64();
@@ -181,15 +194,16 @@ fn clip_grad_norm_body<T: Scalar>(grads: &mut [T], max_norm: T) -> T {
     for &v in chunks.remainder() {
         sq += v.to_f64() * v.to_f64();
     }
-    let norm = sq.sqrt();
-    let coef = max_norm.to_f64() / (norm + 1e-6);
-    if coef < 1.0 {
-        let c = T::from_f64(coef);
-        for g in grads.iter_mut() {
-            *g = *g * c;
-        }
-    }
-    T::from_f64(norm)
+    sq
+}
+
+/// `sum_k g[k]^2` in f64, in the lanes of [`clip_grad_norm`] (so the bits
+/// do not depend on the CPU); for one norm over several vectors.
+pub fn sum_squares<T: Scalar>(g: &[T]) -> f64 {
+    simd::dispatch(
+        #[inline(always)]
+        || sum_squares_body(g),
+    )
 }
 
 #[cfg(test)]
@@ -274,6 +288,14 @@ mod tests {
         }
         // The unflushed rule did pass through the subnormal range.
         assert!(saw_subnormal);
+    }
+
+    #[test]
+    fn sum_squares_by_hand() {
+        // 9 lanes: two full chunks of 4 and a remainder.
+        let g = [3.0f32, 4.0, 12.0, 0.0, 1.0, -2.0, 2.0, 0.5, -0.5];
+        assert_eq!(sum_squares(&g), 9.0 + 16.0 + 144.0 + 1.0 + 4.0 + 4.0 + 0.25 + 0.25);
+        assert_eq!(sum_squares::<f64>(&[]), 0.0);
     }
 
     #[test]
