@@ -775,7 +775,7 @@ impl<E: MultiAgentEnv + Clone + Send + 'static> Trainer<E> {
 
     /// Train one episode, queue its greedy test, and return the test rows
     /// completed since the last call, in episode order (tests run on
-    /// whichever thread is free; see [`tester`]).
+    /// whichever thread is free; see `train/tester.rs`).
     pub fn advance(&mut self) -> Result<Vec<EpisodeRow>> {
         let seed = training_seed(self.cfg.train.seed, self.episode);
         let (learn, step0) = (&mut self.learn, self.step);

@@ -294,7 +294,10 @@ mod tests {
     fn sum_squares_by_hand() {
         // 9 lanes: two full chunks of 4 and a remainder.
         let g = [3.0f32, 4.0, 12.0, 0.0, 1.0, -2.0, 2.0, 0.5, -0.5];
-        assert_eq!(sum_squares(&g), 9.0 + 16.0 + 144.0 + 1.0 + 4.0 + 4.0 + 0.25 + 0.25);
+        assert_eq!(
+            sum_squares(&g),
+            9.0 + 16.0 + 144.0 + 1.0 + 4.0 + 4.0 + 0.25 + 0.25
+        );
         assert_eq!(sum_squares::<f64>(&[]), 0.0);
     }
 

@@ -296,7 +296,7 @@ mod imp {
 
     /// `y += W x` from the transposed weights `wt` (`[x.len(), y.len()]`
     /// row-major: row j is column j of W), skipping zero inputs (ReLU
-    /// outputs): each y[r] is `y[r] + sum_j x[j] W[r, j]` summed in order
+    /// outputs): each `y[r]` is `y[r] + sum_j x[j] W[r, j]` summed in order
     /// of j, one FMA per term, so skipping a zero term changes no bit.
     ///
     /// # Safety
