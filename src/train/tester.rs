@@ -29,7 +29,7 @@ pub(super) struct Tester<E> {
 }
 
 impl<E: MultiAgentEnv> Tester<E> {
-    /// The greedy test of trained episode `ep` with the policies `params`.
+    /// The greedy test of `job`: its trained episode's seed, its snapshot.
     fn test(&mut self, job: &Job) -> EpisodeRow {
         let params: Vec<&[f32]> = job.params.iter().map(Vec::as_slice).collect();
         self.team.set_params(&params);
