@@ -546,11 +546,7 @@ impl MsgNet {
         let nm = fc_m.n_in;
         let w = fc_m.weight(params);
         ws.dm.fill(T::zero());
-        for (r, &d) in dem.iter().enumerate() {
-            for (g, &wv) in ws.dm.iter_mut().zip(&w[r * nm..(r + 1) * nm]) {
-                *g = *g + d * wv;
-            }
-        }
+        matvec_t_acc_cols(w, nm, 0, dem, &mut ws.dm);
         if self.kind == MsgKind::CommNet {
             // m is the mean of the neighbours' states.
             let inv = T::one() / T::from_f64(self.shape.n_nbr as f64);

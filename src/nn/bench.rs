@@ -121,6 +121,20 @@ fn bench_kernels() {
         });
         eprintln!("  {rows}x64 weights: W x {t:.0} ns, W^T v {tt:.0} ns");
     }
+    // NeurComm's per-step message gradient: the last 64 of 192 columns of
+    // W_ih (256 rows), and W_m^T (64 x 128).
+    let w_ih: Vec<f32> = (0..256 * 192).map(|i| ((i % 17) as f32) * 0.01).collect();
+    let dg: Vec<f32> = (0..256).map(|i| (i % 5) as f32 * 0.1).collect();
+    let mut ds = vec![0.0f32; 64];
+    let tc = median_ns(9, 100_000, || {
+        super::matvec_t_acc_cols(black_box(&w_ih), 192, 128, black_box(&dg), &mut ds)
+    });
+    let w_m: Vec<f32> = (0..64 * 128).map(|i| ((i % 13) as f32) * 0.01).collect();
+    let mut dm = vec![0.0f32; 128];
+    let tm = median_ns(9, 100_000, || {
+        super::matvec_t_acc_cols(black_box(&w_m), 128, 0, black_box(&dg[..64]), &mut dm)
+    });
+    eprintln!("  W_ih[:, 128..192]^T v {tc:.0} ns, W_m^T v (64x128) {tm:.0} ns");
     let mut g = vec![0.5f32; 256];
     let sg = median_ns(9, 100_000, || sigmoid_slice(black_box(&mut g)));
     let th = median_ns(9, 100_000, || tanh_slice(black_box(&mut g)));

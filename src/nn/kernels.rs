@@ -49,7 +49,14 @@ pub(crate) fn matvec_acc<T: Scalar>(w: &[T], x: &[T], y: &mut [T]) {
 /// shape `[v.len(), y.len()]` (dispatches to SIMD kernels for f32).
 #[inline(always)]
 pub(crate) fn matvec_t_acc<T: Scalar>(w: &[T], v: &[T], y: &mut [T]) {
-    T::matvec_t_acc(w, v, y);
+    T::matvec_t_acc_ld(w, y.len(), v, y);
+}
+
+/// [`matvec_t_acc`] with row r of `w` at `w[r * ld..r * ld + y.len()]`
+/// (`ld >= y.len()`): the product with a column block of a wider matrix.
+#[inline(always)]
+pub(crate) fn matvec_t_acc_ld<T: Scalar>(w: &[T], ld: usize, v: &[T], y: &mut [T]) {
+    T::matvec_t_acc_ld(w, ld, v, y);
 }
 
 /// `y += W x` from the transposed weights `wt` (`[x.len(), y.len()]`
@@ -89,30 +96,29 @@ pub(crate) fn matvec_acc_portable<T: Scalar>(w: &[T], x: &[T], y: &mut [T]) {
     }
 }
 
-/// Portable [`matvec_t_acc`].
+/// Portable [`matvec_t_acc_ld`]: rows are added in order, one product
+/// then one add per term (no fused multiply-add).
 #[inline]
-pub(crate) fn matvec_t_acc_portable<T: Scalar>(w: &[T], v: &[T], y: &mut [T]) {
+pub(crate) fn matvec_t_acc_portable<T: Scalar>(w: &[T], ld: usize, v: &[T], y: &mut [T]) {
     let cols = y.len();
     let rows = v.len();
-    debug_assert!(w.len() >= rows * cols);
+    debug_assert!(cols <= ld && (rows == 0 || w.len() >= (rows - 1) * ld + cols));
     if cols == 0 {
         return;
     }
-    let w = &w[..rows * cols];
-    let mut vc = v.chunks_exact(4);
-    let mut wc = w.chunks_exact(4 * cols);
-    for (vb, wb) in (&mut vc).zip(&mut wc) {
-        let (w0, rest) = wb.split_at(cols);
-        let (w1, rest) = rest.split_at(cols);
-        let (w2, w3) = rest.split_at(cols);
-        let (v0, v1, v2, v3) = (vb[0], vb[1], vb[2], vb[3]);
-        let (w0, w1, w2, w3) = (&w0[..cols], &w1[..cols], &w2[..cols], &w3[..cols]);
+    let row = |r: usize| &w[r * ld..r * ld + cols];
+    let mut r = 0;
+    // Four rows per pass over y: a quarter of the loads and stores of y.
+    while r + 4 <= rows {
+        let (w0, w1, w2, w3) = (row(r), row(r + 1), row(r + 2), row(r + 3));
+        let (v0, v1, v2, v3) = (v[r], v[r + 1], v[r + 2], v[r + 3]);
         for j in 0..cols {
             y[j] = y[j] + v0 * w0[j] + v1 * w1[j] + v2 * w2[j] + v3 * w3[j];
         }
+        r += 4;
     }
-    for (&vr, wr) in vc.remainder().iter().zip(wc.remainder().chunks_exact(cols)) {
-        for (yv, &wv) in y.iter_mut().zip(wr) {
+    for (&vr, r) in v[r..].iter().zip(r..) {
+        for (yv, &wv) in y.iter_mut().zip(row(r)) {
             *yv = *yv + vr * wv;
         }
     }
@@ -236,17 +242,7 @@ pub(crate) fn add_assign<T: Scalar>(y: &mut [T], x: &[T]) {
 pub fn matvec_t_acc_cols<T: Scalar>(w: &[T], ld: usize, col0: usize, v: &[T], y: &mut [T]) {
     let n = y.len();
     assert!(col0 + n <= ld && w.len() >= v.len() * ld);
-    super::simd::dispatch(
-        #[inline(always)]
-        || {
-            for (r, &vr) in v.iter().enumerate() {
-                let row = &w[r * ld + col0..r * ld + col0 + n];
-                for (a, &b) in y.iter_mut().zip(row) {
-                    *a = *a + vr * b;
-                }
-            }
-        },
-    )
+    matvec_t_acc_ld(&w[col0..], ld, v, y);
 }
 
 #[cfg(test)]
@@ -296,7 +292,7 @@ mod tests {
                 assert!((y[r] - e).abs() < 1e-9);
             }
             let mut z = vec![-1.0; cols];
-            matvec_t_acc_portable(&w, &v, &mut z);
+            matvec_t_acc_portable(&w, cols, &v, &mut z);
             for j in 0..cols {
                 let e: f64 = -1.0 + (0..rows).map(|r| w[r * cols + j] * v[r]).sum::<f64>();
                 assert!((z[j] - e).abs() < 1e-9);

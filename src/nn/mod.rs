@@ -173,11 +173,12 @@ pub trait Scalar: Float + Copy + Default + Send + Sync + Debug + 'static + Sum {
         kernels::matvec_acc_portable(w, x, y);
     }
 
-    /// Kernel hook: `y += W^T v` (W row-major `[v.len(), y.len()]`).
+    /// Kernel hook: `y += W^T v` (row r of W at `w[r * ld..]`, `v.len()`
+    /// rows of which the first `y.len()` columns are used).
     #[doc(hidden)]
     #[inline(always)]
-    fn matvec_t_acc(w: &[Self], v: &[Self], y: &mut [Self]) {
-        kernels::matvec_t_acc_portable(w, v, y);
+    fn matvec_t_acc_ld(w: &[Self], ld: usize, v: &[Self], y: &mut [Self]) {
+        kernels::matvec_t_acc_portable(w, ld, v, y);
     }
 
     /// Kernel hook: `y += W x` from `W^T` (`[x.len(), y.len()]`), zero
@@ -332,12 +333,12 @@ impl Scalar for f32 {
     }
 
     #[inline(always)]
-    fn matvec_t_acc(w: &[f32], v: &[f32], y: &mut [f32]) {
+    fn matvec_t_acc_ld(w: &[f32], ld: usize, v: &[f32], y: &mut [f32]) {
         if simd::available() {
             // SAFETY: the CPU supports AVX2 and FMA.
-            unsafe { simd::matvec_t_acc(w, v, y) }
+            unsafe { simd::matvec_t_acc_ld(w, ld, v, y) }
         } else {
-            kernels::matvec_t_acc_portable(w, v, y);
+            kernels::matvec_t_acc_portable(w, ld, v, y);
         }
     }
 

@@ -191,26 +191,30 @@ mod imp {
         }
     }
 
-    /// `y[j] += sum_r v[r] w[r, j]`, w row-major `[v.len(), y.len()]`.
+    /// `y[j] += sum_r v[r] w[r, j]` with row r of w at `w[r * ld..]`
+    /// (`ld >= y.len()`; `ld = y.len()` is a plain row-major `[v.len(),
+    /// y.len()]` matrix, a larger `ld` a column block of a wider one).
     ///
     /// # Safety
     /// The CPU must support AVX2 and FMA ([`available`]).
     #[target_feature(enable = "avx2,fma")]
-    pub(crate) unsafe fn matvec_t_acc(w: &[f32], v: &[f32], y: &mut [f32]) {
-        if y.len() == 64 {
-            matvec_t_acc_64(w, v, y)
+    pub(crate) unsafe fn matvec_t_acc_ld(w: &[f32], ld: usize, v: &[f32], y: &mut [f32]) {
+        let (rows, cols) = (v.len(), y.len());
+        assert!(cols <= ld && (rows == 0 || w.len() >= (rows - 1) * ld + cols));
+        if cols == 64 {
+            matvec_t_acc_64(w, ld, v, y)
         } else {
-            matvec_t_acc_any(w, v, y)
+            matvec_t_acc_any(w, ld, v, y)
         }
     }
 
-    /// [`matvec_t_acc`] for width 64: y lives in eight registers while the
+    /// [`matvec_t_acc_ld`] for width 64: y lives in eight registers while the
     /// rows stream past (eight independent FMA chains).
     #[target_feature(enable = "avx2,fma")]
-    fn matvec_t_acc_64(w: &[f32], v: &[f32], y: &mut [f32]) {
+    fn matvec_t_acc_64(w: &[f32], ld: usize, v: &[f32], y: &mut [f32]) {
         const C: usize = 64;
         let rows = v.len();
-        assert!(w.len() >= rows * C && y.len() == C);
+        assert!(y.len() == C && ld >= C && (rows == 0 || w.len() >= (rows - 1) * ld + C));
         let yp = y.as_mut_ptr();
         let mut acc = [_mm256_setzero_ps(); 8];
         for (k, a) in acc.iter_mut().enumerate() {
@@ -220,15 +224,16 @@ mod imp {
         let mut p = w.as_ptr();
         for &vr in v {
             let vb = _mm256_set1_ps(vr);
-            // SAFETY: p points at a row of w (rows * C elements), and the
-            // loads cover exactly that row; `add(C)` moves to the next row or
-            // one past the end.
+            // SAFETY: p points at the start of a row (at most (rows - 1) ld
+            // into w, which then has C more elements); the loads cover its
+            // first C elements. The last `add(ld)` is never dereferenced and
+            // is computed with `wrapping_add`, as it may pass w's end.
             unsafe {
                 for (k, a) in acc.iter_mut().enumerate() {
                     *a = _mm256_fmadd_ps(vb, _mm256_loadu_ps(p.add(8 * k)), *a);
                 }
-                p = p.add(C);
             }
+            p = p.wrapping_add(ld);
         }
         for (k, a) in acc.iter().enumerate() {
             // SAFETY: 8k + 8 <= 64 = y.len().
@@ -236,12 +241,12 @@ mod imp {
         }
     }
 
-    /// [`matvec_t_acc`] for any width, 8 rows per pass, with a masked
+    /// [`matvec_t_acc_ld`] for any width, 8 rows per pass, with a masked
     /// load/store for the last partial chunk of columns.
     #[target_feature(enable = "avx2,fma")]
-    fn matvec_t_acc_any(w: &[f32], v: &[f32], y: &mut [f32]) {
+    fn matvec_t_acc_any(w: &[f32], ld: usize, v: &[f32], y: &mut [f32]) {
         let (rows, cols) = (v.len(), y.len());
-        assert!(w.len() >= rows * cols);
+        assert!(cols <= ld && (rows == 0 || w.len() >= (rows - 1) * ld + cols));
         if cols == 0 {
             return;
         }
@@ -257,7 +262,7 @@ mod imp {
             for k in 0..n {
                 vb[k] = _mm256_set1_ps(v[r + k]);
                 // SAFETY: row r + k < rows exists.
-                rp[k] = unsafe { wp.add((r + k) * cols) };
+                rp[k] = unsafe { wp.add((r + k) * ld) };
             }
             // SAFETY (all accesses below): chunk c covers columns 8c..8c+8 <=
             // cols of y and of the n existing rows; the tail chunk is masked
@@ -498,8 +503,8 @@ mod imp {
     pub(crate) unsafe fn matvec_acc(w: &[f32], x: &[f32], y: &mut [f32]) {
         crate::nn::kernels::matvec_acc_portable(w, x, y)
     }
-    pub(crate) unsafe fn matvec_t_acc(w: &[f32], v: &[f32], y: &mut [f32]) {
-        crate::nn::kernels::matvec_t_acc_portable(w, v, y)
+    pub(crate) unsafe fn matvec_t_acc_ld(w: &[f32], ld: usize, v: &[f32], y: &mut [f32]) {
+        crate::nn::kernels::matvec_t_acc_portable(w, ld, v, y)
     }
     pub(crate) unsafe fn matvec_cols_acc(wt: &[f32], x: &[f32], y: &mut [f32]) {
         crate::nn::kernels::matvec_cols_acc_portable(wt, x, y)
@@ -560,11 +565,35 @@ mod tests {
             );
             let (mut z1, mut z2) = (vec![-0.5f32; cols], vec![-0.5f32; cols]);
             // SAFETY: `available()` checked above.
-            unsafe { matvec_t_acc(&w, &v, &mut z1) };
-            kernels::matvec_t_acc_portable(&w, &v, &mut z2);
+            unsafe { matvec_t_acc_ld(&w, cols, &v, &mut z1) };
+            kernels::matvec_t_acc_portable(&w, cols, &v, &mut z2);
             assert!(
                 z1.iter().zip(&z2).all(|(a, b)| (a - b).abs() < 1e-4),
                 "T {rows}x{cols}"
+            );
+            // The same block embedded at column 3 of a wider matrix (NaN
+            // elsewhere, so reading outside the block would show): the same
+            // bits as the dense product.
+            let ld = cols + 7;
+            let mut wide = vec![f32::NAN; rows * ld];
+            for r in 0..rows {
+                wide[r * ld + 3..r * ld + 3 + cols].copy_from_slice(&w[r * cols..(r + 1) * cols]);
+            }
+            let mut z3 = vec![-0.5f32; cols];
+            // SAFETY: `available()` checked above; the slice from column 3
+            // holds (rows - 1) ld + cols elements and more.
+            unsafe { matvec_t_acc_ld(&wide[3..], ld, &v, &mut z3) };
+            assert_eq!(
+                z1.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                z3.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                "strided T {rows}x{cols}"
+            );
+            let mut z4 = vec![-0.5f32; cols];
+            kernels::matvec_t_acc_portable(&wide[3..], ld, &v, &mut z4);
+            assert_eq!(
+                z2.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                z4.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                "portable strided T {rows}x{cols}"
             );
         }
         let mut a: Vec<f32> = (0..37).map(|i| i as f32 * 0.4 - 7.0).collect();
