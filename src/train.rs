@@ -337,8 +337,13 @@ impl Consensus {
             .map(|a| a.consensus_message(round, &settings).map(|_| ()))
             .collect::<Result<Vec<()>, _>>()?;
         self.network.clear();
-        for a in agents.iter() {
-            self.network.broadcast(a.id(), a.last_message())?;
+        // The encoded bytes move into the network (no copy of the ~200 KB
+        // full-precision blocks on this sequential path).
+        for a in agents.iter_mut() {
+            let id = a.id();
+            if let Some(buf) = a.outbox() {
+                self.network.broadcast_take(id, buf)?;
+            }
         }
         self.round += 1;
         Ok(())

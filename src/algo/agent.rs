@@ -118,9 +118,10 @@ impl Agent {
         port.encode(&self.params[block], round, s, &mut self.rng)
     }
 
-    /// The bytes of the last [`Agent::consensus_message`].
-    pub fn last_message(&self) -> &[u8] {
-        self.port.as_ref().map_or(&[], Port::last_message)
+    /// The buffer holding the last [`Agent::consensus_message`] (`None`
+    /// before the first), for the network to take.
+    pub fn outbox(&mut self) -> Option<&mut Vec<u8>> {
+        self.port.as_mut().map(Port::outbox)
     }
 
     /// Move the agent's critic recurrent layer by the messages that arrived

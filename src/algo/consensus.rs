@@ -179,9 +179,11 @@ impl Port {
         Ok(&self.out)
     }
 
-    /// The bytes of the last [`Port::encode`].
-    pub fn last_message(&self) -> &[u8] {
-        &self.out
+    /// The bytes of the last [`Port::encode`], to be handed to the
+    /// network ([`crate::comm::Network::broadcast_take`]), which leaves
+    /// the buffer empty.
+    pub fn outbox(&mut self) -> &mut Vec<u8> {
+        &mut self.out
     }
 
     /// Decode one delivery and check it fits the block (nothing is

@@ -500,6 +500,25 @@ impl Network {
         Ok(receivers.len())
     }
 
+    /// [`Network::broadcast`] of the bytes in `buf`, handed over instead
+    /// of copied: the network keeps them and `buf` comes back empty (with
+    /// the capacity of the sender's previous broadcast, for the next
+    /// encode). On error nothing changes.
+    pub fn broadcast_take(&mut self, from: usize, buf: &mut Vec<u8>) -> Result<usize, LinkError> {
+        let params = self.admit(from, buf)?;
+        let receivers = &self.graph.receivers[from];
+        let nbytes = buf.len() as u64;
+        if !receivers.is_empty() {
+            std::mem::swap(&mut self.sent[from], buf);
+        }
+        buf.clear();
+        for &(to, slot) in receivers {
+            self.inbox[to][slot].held = Held::Broadcast;
+            self.stats.record_counts(from, to, nbytes, params);
+        }
+        Ok(receivers.len())
+    }
+
     /// Unread messages of agent `to`, in `N_to` order.
     pub fn inbox(&self, to: usize) -> Result<impl Iterator<Item = Delivery<'_>>, LinkError> {
         self.check_agent(to)?;
@@ -653,6 +672,35 @@ mod tests {
         net.reset_stats();
         assert_eq!(net.stats().messages(), 0);
         assert_eq!(net.stats().links().len(), 4);
+    }
+
+    #[test]
+    fn handed_over_broadcasts_deliver_what_copies_do() {
+        let (mut copied, mut taken) = (Network::chain(3), Network::chain(3));
+        for round in 0..3 {
+            for from in 0..3u32 {
+                let bytes = small_msg(from, round);
+                copied.broadcast(from as usize, &bytes).unwrap();
+                let mut buf = bytes.clone();
+                let n = taken.broadcast_take(from as usize, &mut buf).unwrap();
+                assert_eq!(n, if from == 1 { 2 } else { 1 });
+                assert!(buf.is_empty());
+            }
+            for to in 0..3 {
+                let a: Vec<_> = copied.inbox(to).unwrap().map(|d| (d.from, d.bytes.to_vec())).collect();
+                let b: Vec<_> = taken.inbox(to).unwrap().map(|d| (d.from, d.bytes.to_vec())).collect();
+                assert_eq!(a, b);
+                assert!(!a.is_empty());
+            }
+        }
+        assert_eq!(copied.stats().total_bytes(), taken.stats().total_bytes());
+        assert_eq!(copied.stats().messages(), 12);
+        assert_eq!(taken.stats().messages(), 12);
+        // A rejected handover keeps the bytes with the caller.
+        let mut wrong = small_msg(0, 9);
+        assert!(taken.broadcast_take(1, &mut wrong).is_err());
+        assert_eq!(wrong, small_msg(0, 9));
+        assert_eq!(taken.stats().messages(), 12);
     }
 
     #[test]
