@@ -687,8 +687,16 @@ mod tests {
                 assert!(buf.is_empty());
             }
             for to in 0..3 {
-                let a: Vec<_> = copied.inbox(to).unwrap().map(|d| (d.from, d.bytes.to_vec())).collect();
-                let b: Vec<_> = taken.inbox(to).unwrap().map(|d| (d.from, d.bytes.to_vec())).collect();
+                let a: Vec<_> = copied
+                    .inbox(to)
+                    .unwrap()
+                    .map(|d| (d.from, d.bytes.to_vec()))
+                    .collect();
+                let b: Vec<_> = taken
+                    .inbox(to)
+                    .unwrap()
+                    .map(|d| (d.from, d.bytes.to_vec()))
+                    .collect();
                 assert_eq!(a, b);
                 assert!(!a.is_empty());
             }

@@ -202,7 +202,7 @@ mod imp {
         let (rows, cols) = (v.len(), y.len());
         assert!(cols <= ld && (rows == 0 || w.len() >= (rows - 1) * ld + cols));
         if cols == 64 {
-            matvec_t_acc_64(w, ld, v, y)
+            matvec_t_acc_64_avx2(w, ld, v, y)
         } else {
             matvec_t_acc_any(w, ld, v, y)
         }
@@ -211,7 +211,7 @@ mod imp {
     /// [`matvec_t_acc_ld`] for width 64: y lives in eight registers while the
     /// rows stream past (eight independent FMA chains).
     #[target_feature(enable = "avx2,fma")]
-    fn matvec_t_acc_64(w: &[f32], ld: usize, v: &[f32], y: &mut [f32]) {
+    pub(super) fn matvec_t_acc_64_avx2(w: &[f32], ld: usize, v: &[f32], y: &mut [f32]) {
         const C: usize = 64;
         let rows = v.len();
         assert!(y.len() == C && ld >= C && (rows == 0 || w.len() >= (rows - 1) * ld + C));
@@ -727,6 +727,38 @@ mod tests {
                     "portable {ny}x{nx} row {r}"
                 );
             }
+        }
+    }
+
+    /// `y += W^T v` at width 64 is, per output, the FMAs of the rows in
+    /// order: the same bits as a scalar `mul_add` loop, with or without a
+    /// row stride (an AVX-512 variant of the kernel measured no faster:
+    /// it streams the same 64 KB from L2).
+    #[test]
+    fn transposed_64_kernels_are_ordered_fmas() {
+        if !available() {
+            return;
+        }
+        for &(rows, ld) in &[(256usize, 64usize), (256, 192), (13, 70), (1, 64), (0, 64)] {
+            let w: Vec<f32> = (0..rows * ld)
+                .map(|i| ((i * 31 % 97) as f32) * 0.017 - 0.8)
+                .collect();
+            let v: Vec<f32> = (0..rows).map(|r| 0.6 - r as f32 * 0.011).collect();
+            let y0: Vec<f32> = (0..64).map(|j| j as f32 * 0.01 - 0.3).collect();
+            let mut want = y0.clone();
+            for (r, &vr) in v.iter().enumerate() {
+                for (j, y) in want.iter_mut().enumerate() {
+                    *y = vr.mul_add(w[r * ld + j], *y);
+                }
+            }
+            let mut a = y0.clone();
+            // SAFETY: `available()` checked above.
+            unsafe { matvec_t_acc_ld(&w, ld, &v, &mut a) };
+            assert_eq!(a, want, "dispatch {rows}x{ld}");
+            let mut b = y0.clone();
+            // SAFETY: as above.
+            unsafe { imp::matvec_t_acc_64_avx2(&w, ld, &v, &mut b) };
+            assert_eq!(b, want, "avx2 {rows}x{ld}");
         }
     }
 }
