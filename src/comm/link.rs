@@ -486,18 +486,23 @@ impl Network {
     /// of deliveries.
     pub fn broadcast(&mut self, from: usize, bytes: &[u8]) -> Result<usize, LinkError> {
         let params = self.admit(from, bytes)?;
-        let receivers = &self.graph.receivers[from];
-        if !receivers.is_empty() {
+        if !self.graph.receivers[from].is_empty() {
             let buf = &mut self.sent[from];
             buf.clear();
             buf.extend_from_slice(bytes);
         }
+        Ok(self.mark_broadcast(from, bytes.len() as u64, params))
+    }
+
+    /// Point every receiver of `from` at its stored broadcast and count
+    /// the deliveries; returns the number of receivers.
+    fn mark_broadcast(&mut self, from: usize, nbytes: u64, params: u64) -> usize {
+        let receivers = &self.graph.receivers[from];
         for &(to, slot) in receivers {
             self.inbox[to][slot].held = Held::Broadcast;
-            self.stats
-                .record_counts(from, to, bytes.len() as u64, params);
+            self.stats.record_counts(from, to, nbytes, params);
         }
-        Ok(receivers.len())
+        receivers.len()
     }
 
     /// [`Network::broadcast`] of the bytes in `buf`, handed over instead
@@ -506,17 +511,12 @@ impl Network {
     /// encode). On error nothing changes.
     pub fn broadcast_take(&mut self, from: usize, buf: &mut Vec<u8>) -> Result<usize, LinkError> {
         let params = self.admit(from, buf)?;
-        let receivers = &self.graph.receivers[from];
         let nbytes = buf.len() as u64;
-        if !receivers.is_empty() {
+        if !self.graph.receivers[from].is_empty() {
             std::mem::swap(&mut self.sent[from], buf);
         }
         buf.clear();
-        for &(to, slot) in receivers {
-            self.inbox[to][slot].held = Held::Broadcast;
-            self.stats.record_counts(from, to, nbytes, params);
-        }
-        Ok(receivers.len())
+        Ok(self.mark_broadcast(from, nbytes, params))
     }
 
     /// Unread messages of agent `to`, in `N_to` order.
