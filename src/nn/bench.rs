@@ -139,72 +139,97 @@ fn bench_kernels() {
     let sg = median_ns(9, 100_000, || sigmoid_slice(black_box(&mut g)));
     let th = median_ns(9, 100_000, || tanh_slice(black_box(&mut g)));
     eprintln!("  sigmoid x256 {sg:.0} ns, tanh x256 {th:.0} ns");
-    // The LSTM's three [60 x 64 x 256]-sized gemms (C is overwritten, beta 0).
+    // The LSTM's three [60 x 64 x 256]-sized gemms, accumulating into C
+    // (beta 1) as training does: the dispatched f32 gemm (the no-pack
+    // AVX-512 kernel where it applies), then matrixmultiply itself.
     let a: Vec<f32> = (0..60 * 64).map(|i| (i % 7) as f32 * 0.1).collect();
     let w: Vec<f32> = (0..256 * 64).map(|i| ((i % 17) as f32) * 0.01).collect();
     let mut c = vec![0.0f32; 60 * 256];
-    let g1 = median_ns(9, 2_000, || {
-        f32::gemm(
-            60,
-            64,
-            256,
-            1.0,
-            black_box(&a),
-            64,
-            1,
-            &w,
-            1,
-            64,
-            0.0,
-            &mut c,
-            256,
-            1,
-        )
-    });
     let mut dw = vec![0.0f32; 256 * 64];
-    let g2 = median_ns(9, 2_000, || {
-        f32::gemm(
-            256,
-            60,
-            64,
-            1.0,
-            black_box(&c),
-            1,
-            256,
-            &a,
-            64,
-            1,
-            0.0,
-            &mut dw,
-            64,
-            1,
-        )
-    });
     let mut dx = vec![0.0f32; 60 * 64];
-    let g3 = median_ns(9, 2_000, || {
-        f32::gemm(
-            60,
-            256,
-            64,
-            1.0,
-            black_box(&c),
-            256,
-            1,
-            &w,
-            64,
-            1,
-            0.0,
-            &mut dx,
-            64,
-            1,
-        )
-    });
-    eprintln!(
-        "  gemm X W^T {:.1} us, dG^T X {:.1} us, dG W {:.1} us",
-        g1 / 1e3,
-        g2 / 1e3,
-        g3 / 1e3
+    type Gemm = unsafe fn(
+        usize,
+        usize,
+        usize,
+        f32,
+        *const f32,
+        isize,
+        isize,
+        *const f32,
+        isize,
+        isize,
+        f32,
+        *mut f32,
+        isize,
+        isize,
     );
+    let paths: [(&str, Gemm); 2] = [
+        ("dispatched", <f32 as Scalar>::gemm_unchecked),
+        ("matrixmultiply", matrixmultiply::sgemm),
+    ];
+    for (name, gemm) in paths {
+        // SAFETY (all three): the shapes and strides fit the buffers.
+        let g1 = median_ns(9, 2_000, || unsafe {
+            gemm(
+                60,
+                64,
+                256,
+                1.0,
+                black_box(a.as_ptr()),
+                64,
+                1,
+                w.as_ptr(),
+                1,
+                64,
+                1.0,
+                c.as_mut_ptr(),
+                256,
+                1,
+            )
+        });
+        let g2 = median_ns(9, 2_000, || unsafe {
+            gemm(
+                256,
+                60,
+                64,
+                1.0,
+                black_box(c.as_ptr()),
+                1,
+                256,
+                a.as_ptr(),
+                64,
+                1,
+                1.0,
+                dw.as_mut_ptr(),
+                64,
+                1,
+            )
+        });
+        let g3 = median_ns(9, 2_000, || unsafe {
+            gemm(
+                60,
+                256,
+                64,
+                1.0,
+                black_box(c.as_ptr()),
+                256,
+                1,
+                w.as_ptr(),
+                64,
+                1,
+                1.0,
+                dx.as_mut_ptr(),
+                64,
+                1,
+            )
+        });
+        eprintln!(
+            "  {name}: gemm X W^T {:.1} us, dG^T X {:.1} us, dG W {:.1} us",
+            g1 / 1e3,
+            g2 / 1e3,
+            g3 / 1e3
+        );
+    }
 }
 
 #[test]

@@ -24,8 +24,8 @@
 //!
 //! Speed (the rollout and training hot loop of SPEC section 5): all buffers
 //! live in caller-owned workspaces sized once, so the passes allocate nothing
-//! themselves (only `matrixmultiply` allocates its packing buffer inside each
-//! batched gemm call). Single-row passes use matrix-vector kernels; for f32
+//! themselves (only `matrixmultiply` allocates its packing buffer inside the
+//! batched gemm calls that the no-pack AVX-512 kernel does not take). Single-row passes use matrix-vector kernels; for f32
 //! they dispatch at run time to AVX2 + FMA versions (`simd`), otherwise to
 //! portable loops.
 
@@ -276,6 +276,12 @@ impl Scalar for f32 {
         rsc: isize,
         csc: isize,
     ) {
+        if simd::gemm_acc_512_applies(k, n, alpha, beta, csb, csc) {
+            // SAFETY: AVX-512F is available and the call's shape is one the
+            // kernel handles; bounds and aliasing are this function's contract.
+            unsafe { simd::gemm_acc_512(m, k, n, a, rsa, csa, b, rsb, c, rsc) };
+            return;
+        }
         // SAFETY: forwarded contract of `gemm_unchecked`.
         unsafe {
             matrixmultiply::sgemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc);

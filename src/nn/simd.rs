@@ -5,6 +5,12 @@
 //! per environment step (SPEC section 5: 8M agent-steps per run); the
 //! portable loops reach only a fraction of the machine's FMA throughput.
 //! Results differ from the portable path only by floating-point rounding.
+//!
+//! Where the CPU has AVX-512F, elementwise loops (`dispatch`) and the
+//! activations compile 16-wide, and the backward pass's small gemms run a
+//! no-pack kernel (`gemm_acc_512`). Both perform the same operations in the
+//! same order per element as the 8-wide code and `matrixmultiply`, so the
+//! bits do not depend on which of the two the CPU has.
 
 #[cfg(target_arch = "x86_64")]
 mod imp {
@@ -19,17 +25,25 @@ mod imp {
         is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
     }
 
-    /// Runs `f` inside a function compiled with AVX2 + FMA enabled when the
-    /// CPU has them, so that plain elementwise loops inlined into it are
-    /// auto-vectorised 8-wide (no FMA contraction happens: Rust does not
-    /// fuse `a * b + c`, so both paths round identically).
+    /// Runs `f` inside a function compiled with AVX-512F (else AVX2 + FMA)
+    /// enabled when the CPU has it, so that plain elementwise loops inlined
+    /// into it are auto-vectorised 16- (8-) wide. No FMA contraction
+    /// happens (Rust does not fuse `a * b + c`), so every path rounds
+    /// identically.
     #[inline(always)]
     pub(crate) fn dispatch<R>(f: impl FnOnce() -> R) -> R {
         #[target_feature(enable = "avx2,fma")]
         fn avx2<R>(f: impl FnOnce() -> R) -> R {
             f()
         }
-        if available() {
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        fn avx512<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if available512() {
+            // SAFETY: the CPU supports AVX-512F, AVX2 and FMA.
+            unsafe { avx512(f) }
+        } else if available() {
             // SAFETY: the CPU supports AVX2 and FMA.
             unsafe { avx2(f) }
         } else {
@@ -404,6 +418,158 @@ mod imp {
         }
     }
 
+    /// Whether [`gemm_acc_512`] computes `C += A B` for this call: AVX-512F,
+    /// `alpha = beta = 1`, B and C rows contiguous, whole 16-wide columns.
+    #[inline(always)]
+    pub(crate) fn gemm_acc_512_applies(
+        k: usize,
+        n: usize,
+        alpha: f32,
+        beta: f32,
+        csb: isize,
+        csc: isize,
+    ) -> bool {
+        alpha == 1.0
+            && beta == 1.0
+            && csb == 1
+            && csc == 1
+            && k > 0
+            && n.is_multiple_of(16)
+            && available512()
+    }
+
+    /// `C += A B` without packing, for the small products of the backward
+    /// pass (K is a batch of 60 steps or a 4H = 256 gate axis), where
+    /// `matrixmultiply` spends a fifth of its time copying A and B into
+    /// panels.
+    ///
+    /// Bits: `matrixmultiply`'s AVX-512 path with `alpha = beta = 1`
+    /// computes each element as `c + sum_k a_ik b_kj`, the sum an FMA chain
+    /// in k order from +0 over chunks of 256 (its `kc`), each chunk added to
+    /// C in turn. This kernel performs the same operations in the same order
+    /// per element, so it returns the same bits (tested against it).
+    ///
+    /// # Safety
+    /// The CPU must support AVX-512F ([`available512`]); `n` is a multiple
+    /// of 16; every addressed element of A (`a + i*rsa + k*csa`), B
+    /// (`b + k*rsb + j`) and C (`c + i*rsc + j`) is in bounds, and C does
+    /// not overlap A or B.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) unsafe fn gemm_acc_512(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: *const f32,
+        rsa: isize,
+        csa: isize,
+        b: *const f32,
+        rsb: isize,
+        c: *mut f32,
+        rsc: isize,
+    ) {
+        let mut j0 = 0;
+        while j0 < n {
+            let nv = ((n - j0) / 16).min(4);
+            // SAFETY: columns j0..j0 + 16 nv of B and C are in bounds.
+            let (bj, cj) = unsafe { (b.add(j0), c.add(j0)) };
+            // SAFETY: forwarded; AVX-512F is enabled here.
+            unsafe {
+                match nv {
+                    4 => gemm_cols_512::<4>(m, k, a, rsa, csa, bj, rsb, cj, rsc),
+                    3 => gemm_cols_512::<3>(m, k, a, rsa, csa, bj, rsb, cj, rsc),
+                    2 => gemm_cols_512::<2>(m, k, a, rsa, csa, bj, rsb, cj, rsc),
+                    _ => gemm_cols_512::<1>(m, k, a, rsa, csa, bj, rsb, cj, rsc),
+                }
+            }
+            j0 += 16 * nv;
+        }
+    }
+
+    /// Every row of one `16 NV`-column strip of [`gemm_acc_512`], six rows
+    /// per tile.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn gemm_cols_512<const NV: usize>(
+        m: usize,
+        k: usize,
+        a: *const f32,
+        rsa: isize,
+        csa: isize,
+        b: *const f32,
+        rsb: isize,
+        c: *mut f32,
+        rsc: isize,
+    ) {
+        let mut i0 = 0;
+        while i0 < m {
+            let mr = (m - i0).min(6);
+            let off = i0 as isize;
+            // SAFETY: rows i0..i0 + mr of A and C are in bounds (caller).
+            let (ai, ci) = unsafe { (a.offset(off * rsa), c.offset(off * rsc)) };
+            // SAFETY: forwarded.
+            unsafe {
+                match mr {
+                    6 => gemm_tile_512::<6, NV>(k, ai, rsa, csa, b, rsb, ci, rsc),
+                    5 => gemm_tile_512::<5, NV>(k, ai, rsa, csa, b, rsb, ci, rsc),
+                    4 => gemm_tile_512::<4, NV>(k, ai, rsa, csa, b, rsb, ci, rsc),
+                    3 => gemm_tile_512::<3, NV>(k, ai, rsa, csa, b, rsb, ci, rsc),
+                    2 => gemm_tile_512::<2, NV>(k, ai, rsa, csa, b, rsb, ci, rsc),
+                    _ => gemm_tile_512::<1, NV>(k, ai, rsa, csa, b, rsb, ci, rsc),
+                }
+            }
+            i0 += mr;
+        }
+    }
+
+    /// An `MR x 16 NV` tile of C: `MR * NV` accumulators (at most 24, plus
+    /// NV rows of B and one broadcast, within the 32 registers).
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn gemm_tile_512<const MR: usize, const NV: usize>(
+        k: usize,
+        a: *const f32,
+        rsa: isize,
+        csa: isize,
+        b: *const f32,
+        rsb: isize,
+        c: *mut f32,
+        rsc: isize,
+    ) {
+        const KC: usize = 256;
+        let mut k0 = 0;
+        while k0 < k {
+            let kc = (k - k0).min(KC);
+            let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+            for kk in k0..k0 + kc {
+                let kk = kk as isize;
+                let mut bv = [_mm512_setzero_ps(); NV];
+                for (v, x) in bv.iter_mut().enumerate() {
+                    // SAFETY: row kk of B, columns 16v..16v + 16 (caller).
+                    *x = unsafe { _mm512_loadu_ps(b.offset(kk * rsb).add(16 * v)) };
+                }
+                for (r, row) in acc.iter_mut().enumerate() {
+                    // SAFETY: element (r, kk) of A (caller).
+                    let av = _mm512_set1_ps(unsafe { *a.offset(r as isize * rsa + kk * csa) });
+                    for (x, &bw) in row.iter_mut().zip(&bv) {
+                        *x = _mm512_fmadd_ps(av, bw, *x);
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                for (v, x) in row.iter().enumerate() {
+                    // SAFETY: element (r, 16v..16v + 16) of C (caller).
+                    unsafe {
+                        let p = c.offset(r as isize * rsc).add(16 * v);
+                        _mm512_storeu_ps(p, _mm512_add_ps(_mm512_loadu_ps(p), *x));
+                    }
+                }
+            }
+            k0 += kc;
+        }
+    }
+
     /// `dst[j * ld + r] = src[r * cols + j]` for a row-major `src` of shape
     /// `[rows, cols]`: 8x8 blocks transposed in registers, edges scalar.
     ///
@@ -471,8 +637,19 @@ mod imp {
     /// The CPU must support AVX2 and FMA ([`available`]).
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn sigmoid_slice(x: &mut [f32]) {
-        for v in x.iter_mut() {
-            *v = sigmoid_f32(*v);
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        fn wide(x: &mut [f32]) {
+            for v in x.iter_mut() {
+                *v = sigmoid_f32(*v);
+            }
+        }
+        if available512() {
+            // SAFETY: the CPU supports AVX-512F.
+            unsafe { wide(x) }
+        } else {
+            for v in x.iter_mut() {
+                *v = sigmoid_f32(*v);
+            }
         }
     }
 
@@ -482,8 +659,19 @@ mod imp {
     /// The CPU must support AVX2 and FMA ([`available`]).
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn tanh_slice(x: &mut [f32]) {
-        for v in x.iter_mut() {
-            *v = tanh_f32(*v);
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        fn wide(x: &mut [f32]) {
+            for v in x.iter_mut() {
+                *v = tanh_f32(*v);
+            }
+        }
+        if available512() {
+            // SAFETY: the CPU supports AVX-512F.
+            unsafe { wide(x) }
+        } else {
+            for v in x.iter_mut() {
+                *v = tanh_f32(*v);
+            }
         }
     }
 }
@@ -517,6 +705,33 @@ mod imp {
         ld: usize,
     ) {
         crate::nn::kernels::transpose_into_portable(src, rows, cols, dst, ld)
+    }
+    /// No AVX-512 gemm on this architecture.
+    #[inline(always)]
+    pub(crate) fn gemm_acc_512_applies(
+        _k: usize,
+        _n: usize,
+        _alpha: f32,
+        _beta: f32,
+        _csb: isize,
+        _csc: isize,
+    ) -> bool {
+        false
+    }
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) unsafe fn gemm_acc_512(
+        _m: usize,
+        _k: usize,
+        _n: usize,
+        _a: *const f32,
+        _rsa: isize,
+        _csa: isize,
+        _b: *const f32,
+        _rsb: isize,
+        _c: *mut f32,
+        _rsc: isize,
+    ) {
+        unreachable!("gemm_acc_512_applies is false here")
     }
     pub(crate) unsafe fn sigmoid_slice(x: &mut [f32]) {
         crate::nn::kernels::sigmoid_slice_portable(x)
@@ -760,5 +975,112 @@ mod tests {
             unsafe { imp::matvec_t_acc_64_avx2(&w, ld, &v, &mut b) };
             assert_eq!(b, want, "avx2 {rows}x{ld}");
         }
+    }
+
+    /// The no-pack AVX-512 gemm returns `matrixmultiply`'s bits on the
+    /// shapes and strides the backward pass uses (and ragged ones: row and
+    /// column remainders, K over one 256 chunk), on data where a different
+    /// summation order shows (checked: an FMA chain into C differs).
+    #[test]
+    fn avx512_gemm_is_matrixmultiply_bit_for_bit() {
+        use rand::{RngExt, SeedableRng};
+        if !available512() {
+            return;
+        }
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(7);
+        let mut draw = |len: usize| -> Vec<f32> {
+            (0..len)
+                .map(|i| match i % 11 {
+                    0 => 0.0,
+                    1 => -0.0,
+                    _ => {
+                        let e: i32 = rng.random_range(-8..8);
+                        (rng.random::<f32>() - 0.5) * 2f32.powi(e)
+                    }
+                })
+                .collect()
+        };
+        let mut reordered_differs = false;
+        // (m, k, n, A transposed, padding of B and C rows)
+        for &(m, k, n, at, pad) in &[
+            (256usize, 60usize, 64usize, true, 0usize),
+            (256, 60, 64, true, 0),
+            (60, 256, 64, false, 0),
+            (60, 4, 64, false, 0),
+            (256, 37, 64, true, 3),
+            (7, 300, 32, false, 5),
+            (13, 513, 48, true, 16),
+            (1, 1, 16, false, 0),
+            (6, 5, 80, true, 1),
+            (11, 60, 144, false, 7),
+        ] {
+            let a = draw(m * k);
+            let (rsa, csa) = if at { (1, m) } else { (k, 1) };
+            let (rsb, rsc) = (n + pad, n + pad);
+            let b = draw(k * rsb);
+            let c0 = draw(m * rsc);
+            let mut want = c0.clone();
+            let mut got = c0.clone();
+            let s = |x: usize| x as isize;
+            // SAFETY: every matrix fits its slice; AVX-512F checked above.
+            unsafe {
+                matrixmultiply::sgemm(
+                    m,
+                    k,
+                    n,
+                    1.0,
+                    a.as_ptr(),
+                    s(rsa),
+                    s(csa),
+                    b.as_ptr(),
+                    s(rsb),
+                    1,
+                    1.0,
+                    want.as_mut_ptr(),
+                    s(rsc),
+                    1,
+                );
+                gemm_acc_512(
+                    m,
+                    k,
+                    n,
+                    a.as_ptr(),
+                    s(rsa),
+                    s(csa),
+                    b.as_ptr(),
+                    s(rsb),
+                    got.as_mut_ptr(),
+                    s(rsc),
+                );
+            }
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+            assert_eq!(bits(&got), bits(&want), "{m}x{k}x{n}");
+            // The dispatched f32 gemm takes the same path.
+            let mut via = c0.clone();
+            <f32 as crate::nn::Scalar>::gemm(
+                m, k, n, 1.0, &a, rsa, csa, &b, rsb, 1, 1.0, &mut via, rsc, 1,
+            );
+            assert_eq!(bits(&via), bits(&want), "dispatched {m}x{k}x{n}");
+            // Sensitivity: accumulating straight into C rounds differently.
+            for i in 0..m {
+                for j in 0..n {
+                    let mut x = c0[i * rsc + j];
+                    for kk in 0..k {
+                        x = a[i * rsa + kk * csa].mul_add(b[kk * rsb + j], x);
+                    }
+                    reordered_differs |= x.to_bits() != want[i * rsc + j].to_bits();
+                }
+            }
+            // Padding between rows is left alone.
+            for i in 0..m {
+                for j in n..rsc {
+                    assert_eq!(got[i * rsc + j].to_bits(), c0[i * rsc + j].to_bits());
+                }
+            }
+        }
+        assert!(
+            reordered_differs,
+            "the data cannot tell summation orders apart"
+        );
     }
 }
