@@ -17,7 +17,6 @@ use crate::algo::agent::{Agent, AgentCheckpoint, UpdateConfig};
 use crate::algo::consensus::Settings;
 use crate::algo::msgteam::{MsgTeam, msg_nets};
 use crate::algo::net::A2cCoefs;
-use crate::algo::net::AgentNet;
 use crate::algo::team::{GreedyTeam, JointInputs, neighbour_actions};
 use crate::algo::{Algorithm, TeamNets, agent_nets, greedy_team};
 use crate::comm::{CommGraph, CommReport, Network, Quantizer, RangeMode, StepTraffic};
@@ -134,10 +133,7 @@ struct Learners<E> {
     actions: Vec<usize>,
     rewards: Vec<f64>,
     mixed: Vec<f64>,
-    values: Vec<f32>,
     consensus: Option<Consensus>,
-    /// Whether the agents have a separate critic trunk (MACACC).
-    separate_critic: bool,
     /// What each agent shares with each neighbour every step (its state
     /// and fingerprint when the neighbours' inputs hold them, its action
     /// for their critics).
@@ -432,29 +428,16 @@ impl<E: MultiAgentEnv> Learners<E> {
             let mut done = false;
             for _ in 0..self.n_step {
                 self.inputs.observe(&self.env);
-                // Agents act in parallel: each touches only its own state. A
-                // separate critic trunk steps in the same phase (it does not
-                // need the others' actions); the critic heads, which do,
-                // are cheap and run afterwards.
+                // Agents act in parallel: each touches only its own state.
+                // The critics run over the whole batch in the update (no
+                // step of the rollout reads a value).
                 let inputs = &self.inputs;
-                let separate = self.separate_critic;
                 self.agents
                     .par_iter_mut()
                     .zip(self.actions.par_iter_mut())
-                    .for_each(|(agent, a)| {
-                        *a = agent.act(inputs.row(agent.id()));
-                        if separate {
-                            agent.critic_step();
-                        }
-                    });
-                for ((agent, nb), v) in self
-                    .agents
-                    .iter_mut()
-                    .zip(self.nbr_actions.iter_mut())
-                    .zip(self.values.iter_mut())
-                {
-                    neighbour_actions(&self.neighbors[agent.id()], &self.actions, nb);
-                    *v = agent.critic_value(nb);
+                    .for_each(|(agent, a)| *a = agent.act(inputs.row(agent.id())));
+                for (nbrs, nb) in self.neighbors.iter().zip(self.nbr_actions.iter_mut()) {
+                    neighbour_actions(nbrs, &self.actions, nb);
                 }
                 for agent in &self.agents {
                     self.inputs.set_fingerprint(agent.id(), agent.probs());
@@ -468,7 +451,6 @@ impl<E: MultiAgentEnv> Learners<E> {
                         self.actions[i],
                         &self.nbr_actions[i],
                         self.mixed[i] as f32,
-                        self.values[i],
                         done,
                     );
                 }
@@ -476,27 +458,17 @@ impl<E: MultiAgentEnv> Learners<E> {
                     break;
                 }
             }
-            // Bootstrap from the next observation unless the episode ended.
-            if done {
-                self.values.fill(0.0);
-            } else {
+            // Bootstrap from the next observation unless the episode ended:
+            // actions sampled for it here, values in the update.
+            if !done {
                 self.inputs.observe(&self.env);
                 let inputs = &self.inputs;
                 self.agents
                     .par_iter_mut()
                     .zip(self.actions.par_iter_mut())
                     .for_each(|(agent, a)| *a = agent.peek_act(inputs.row(agent.id())));
-                let (actions, neighbors) = (&self.actions, &self.neighbors);
-                self.agents
-                    .par_iter_mut()
-                    .zip(self.nbr_actions.par_iter_mut())
-                    .zip(self.values.par_iter_mut())
-                    .for_each(|((agent, nb), v)| {
-                        neighbour_actions(&neighbors[agent.id()], actions, nb);
-                        *v = agent.peek_value(nb);
-                    });
             }
-            self.update_all()
+            self.update_all(done)
                 .with_context(|| format!("training stopped at step {}", step0 + steps))?;
             if done {
                 break;
@@ -517,18 +489,25 @@ impl<E> Learners<E> {
     /// MACACC (messages of the pre-update blocks, eq. 8) or ConseNet
     /// (messages of the post-update blocks). Each agent changes only
     /// itself, so the order (and the thread count) cannot change the result.
-    fn update_all(&mut self) -> Result<()> {
+    fn update_all(&mut self, done: bool) -> Result<()> {
         let update = self.update;
-        let values = &self.values;
-        let local = |a: &mut Agent| a.update(values[a.id()], &update).map(|_| ());
+        let (actions, neighbors) = (&self.actions, &self.neighbors);
+        // The bootstrap reads the neighbours' actions sampled for the next
+        // observation (`nb`: the agent's own buffer, free after the rollout).
+        let local = |a: &mut Agent, nb: &mut Vec<usize>| {
+            neighbour_actions(&neighbors[a.id()], actions, nb);
+            a.update((!done).then_some(nb.as_slice()), &update)
+                .map(|_| ())
+        };
         // Each agent's step copies refresh on its own thread right after
         // its last change, while its parameters are in that core's cache.
-        let done = |a: &mut Agent| a.prepare_steps();
+        let refresh = |a: &mut Agent| a.prepare_steps();
         match &mut self.consensus {
             None => {
                 self.agents
                     .par_iter_mut()
-                    .map(|a| local(a).map(|_| done(a)))
+                    .zip(self.nbr_actions.par_iter_mut())
+                    .map(|(a, nb)| local(a, nb).map(|_| refresh(a)))
                     .collect::<Result<Vec<()>, _>>()?;
             }
             Some(c) if c.settings.rule.sends_before_update() => {
@@ -536,10 +515,11 @@ impl<E> Learners<E> {
                 let c = &*c;
                 self.agents
                     .par_iter_mut()
-                    .map(|a| {
-                        local(a)?;
+                    .zip(self.nbr_actions.par_iter_mut())
+                    .map(|(a, nb)| {
+                        local(a, nb)?;
                         c.absorb(a)?;
-                        done(a);
+                        refresh(a);
                         Ok(())
                     })
                     .collect::<Result<Vec<()>>>()?;
@@ -547,7 +527,8 @@ impl<E> Learners<E> {
             Some(c) => {
                 self.agents
                     .par_iter_mut()
-                    .map(local)
+                    .zip(self.nbr_actions.par_iter_mut())
+                    .map(|(a, nb)| local(a, nb))
                     .collect::<Result<Vec<()>, _>>()?;
                 c.exchange(&mut self.agents)?;
                 let c = &*c;
@@ -555,7 +536,7 @@ impl<E> Learners<E> {
                     .par_iter_mut()
                     .map(|a| {
                         c.absorb(a)?;
-                        done(a);
+                        refresh(a);
                         Ok(())
                     })
                     .collect::<Result<Vec<()>>>()?;
@@ -697,9 +678,7 @@ impl<E: MultiAgentEnv + Clone + Send + 'static> Trainer<E> {
             actions: vec![0; n],
             rewards: vec![0.0; n],
             mixed: vec![0.0; n],
-            values: vec![0.0; n],
             consensus: consensus_stage(&cfg, n)?,
-            separate_critic: nets.iter().any(AgentNet::has_separate_critic),
             env: env.clone(),
         };
         Ok(Self::assemble(

@@ -226,43 +226,13 @@ impl Agent {
         sample(&self.probs, u)
     }
 
-    /// Critic value of the input of the last [`Agent::act`] given the
-    /// neighbours' sampled actions.
-    pub fn value(&mut self, nbr_actions: &[usize]) -> f32 {
-        self.net
-            .value_recorded(&self.params[..], &self.x, nbr_actions, &mut self.ws)
-    }
-
-    /// The first half of [`Agent::value`], which does not need the
-    /// neighbours' actions (a separate critic trunk steps on the input of
-    /// the last [`Agent::act`]; nothing for a shared trunk).
-    pub fn critic_step(&mut self) {
-        self.net
-            .critic_step_recorded(&self.params[..], &self.x, &mut self.ws);
-    }
-
-    /// The second half of [`Agent::value`], after [`Agent::critic_step`]:
-    /// the critic head given the neighbours' sampled actions.
-    pub fn critic_value(&mut self, nbr_actions: &[usize]) -> f32 {
-        self.net
-            .critic_head_recorded(&self.params[..], nbr_actions, &mut self.ws)
-    }
-
     /// Store one transition of the current batch.
-    pub fn record(
-        &mut self,
-        action: usize,
-        nbr_actions: &[usize],
-        reward: f32,
-        value: f32,
-        done: bool,
-    ) {
+    pub fn record(&mut self, action: usize, nbr_actions: &[usize], reward: f32, done: bool) {
         let (t, s) = (self.len, *self.net.shape());
         self.obs[t * s.n_in..(t + 1) * s.n_in].copy_from_slice(&self.x);
         self.actions[t] = action;
         self.nbr_actions[t * s.n_nbr..(t + 1) * s.n_nbr].copy_from_slice(nbr_actions);
         self.rewards[t] = reward;
-        self.values[t] = value;
         self.dones[t] = done;
         self.len += 1;
     }
@@ -283,9 +253,11 @@ impl Agent {
         self.sample()
     }
 
-    /// Bootstrap, second half: the critic value of that observation with the
-    /// neighbours' freshly sampled actions.
-    pub fn peek_value(&mut self, nbr_actions: &[usize]) -> f32 {
+    /// Bootstrap, second half (after the batch's critic pass): the critic
+    /// value of that observation with the neighbours' freshly sampled
+    /// actions.
+    fn peek_value(&mut self, nbr_actions: &[usize]) -> f32 {
+        self.net.recorded_critic_state(&self.ws, &mut self.peek);
         self.net.value(
             &self.params[..],
             &self.x,
@@ -295,16 +267,27 @@ impl Agent {
         )
     }
 
-    /// The A2C update of the recorded batch (SPEC section 5): returns and
-    /// advantages from `bootstrap`, loss backward from the batch-start state,
+    /// The A2C update of the recorded batch (SPEC section 5): the critic's
+    /// values over the batch, the bootstrap value (of the observation
+    /// [`Agent::peek_act`] saw, given the neighbours' actions sampled for it
+    /// in `next`; zero when the episode ended, `next = None`), returns and
+    /// advantages, loss backward from the batch-start state,
     /// this agent's own gradient-norm clip, one RMSprop step.
     pub fn update(
         &mut self,
-        bootstrap: f32,
+        next: Option<&[usize]>,
         cfg: &UpdateConfig,
     ) -> Result<LossStats<f32>, NonFinite> {
         let b = self.len;
         let s = *self.net.shape();
+        self.net.critic_pass_recorded(
+            &self.params[..],
+            &self.obs[..b * s.n_in],
+            &self.nbr_actions[..b * s.n_nbr],
+            &mut self.ws,
+        );
+        self.values[..b].copy_from_slice(self.net.recorded_values(&self.ws));
+        let bootstrap = next.map_or(0.0, |nb| self.peek_value(nb));
         discounted_returns(
             &self.rewards[..b],
             &self.values[..b],

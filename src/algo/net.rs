@@ -641,56 +641,67 @@ impl AgentNet {
         softmax(logits, probs);
     }
 
-    /// Recorded value of the input of the last [`AgentNet::act_recorded`]:
-    /// [`AgentNet::critic_step_recorded`] then
-    /// [`AgentNet::critic_head_recorded`].
-    pub fn value_recorded<T: Scalar>(
+    /// The critic over the recorded batch, after its actor steps: a
+    /// separate critic trunk runs over the recorded inputs from the batch
+    /// start, then the critic head reads each step's trunk output and the
+    /// neighbours' actions `nbr_actions [B, n_nbr]`. The values land in the
+    /// workspace (see [`AgentNet::recorded_values`]) with everything the
+    /// backward pass needs.
+    ///
+    /// Why after the rollout rather than step by step: nothing in the
+    /// rollout reads a value (SPEC section 5 uses them only in the update),
+    /// and the weights do not change within a batch, so this is the same
+    /// arithmetic as stepping the critic with the actor (the same kernels in
+    /// the same order: the same bits), moved out of the per-step phase that
+    /// every agent must finish before the environment steps.
+    pub fn critic_pass_recorded<T: Scalar>(
         &self,
         params: &[T],
-        x: &[T],
+        obs: &[T],
         nbr_actions: &[usize],
         ws: &mut Workspace<T>,
-    ) -> T {
-        self.critic_step_recorded(params, x, ws);
-        self.critic_head_recorded(params, nbr_actions, ws)
-    }
-
-    /// The part of [`AgentNet::value_recorded`] that does not depend on the
-    /// neighbours' actions: a separate critic trunk advances on `x` (the
-    /// input of the last [`AgentNet::act_recorded`]); a shared trunk has
-    /// nothing to do. So it can run in the same parallel phase as acting.
-    pub fn critic_step_recorded<T: Scalar>(&self, params: &[T], x: &[T], ws: &mut Workspace<T>) {
-        let t = ws.actor.lstm.steps() - 1;
+    ) {
+        let b = ws.actor.lstm.steps();
+        let (hs, ci, nn) = (self.shape.n_lstm, self.critic_head.n_in, self.shape.n_nbr);
+        debug_assert_eq!(obs.len(), b * self.shape.n_in);
+        debug_assert_eq!(nbr_actions.len(), b * nn);
         if let (Some((e, l)), Some(cw)) = (&self.critic_trunk, &mut ws.critic) {
-            let ne = e.n_out();
-            Self::encode_row_cached(e, 0, params, x, t, cw);
-            let enc = &cw.enc[t * ne..(t + 1) * ne];
-            l.forward_step_cached(params, &mut cw.sw, &mut cw.lstm, enc);
+            let (ne, ni) = (e.n_out(), self.shape.n_in);
+            for (t, x) in obs.chunks_exact(ni).enumerate() {
+                Self::encode_row_cached(e, 0, params, x, t, cw);
+            }
+            l.forward_cached_batch(params, &mut cw.sw, &mut cw.lstm, &cw.enc[..b * ne], b);
+        }
+        let hseq = match &ws.critic {
+            Some(cw) => cw.lstm.outputs(),
+            None => ws.actor.lstm.outputs(),
+        };
+        for t in 0..b {
+            let x = &mut ws.critic_x[t * ci..(t + 1) * ci];
+            self.critic_input(
+                &hseq[t * hs..(t + 1) * hs],
+                &nbr_actions[t * nn..(t + 1) * nn],
+                x,
+            );
+            let mut v = [T::zero()];
+            self.critic_head.forward_row(params, x, &mut v);
+            ws.values[t] = v[0];
         }
     }
 
-    /// The rest of [`AgentNet::value_recorded`], after
-    /// [`AgentNet::critic_step_recorded`]: the critic head on the trunk
-    /// output and the neighbours' actions.
-    pub fn critic_head_recorded<T: Scalar>(
-        &self,
-        params: &[T],
-        nbr_actions: &[usize],
-        ws: &mut Workspace<T>,
-    ) -> T {
-        let t = ws.actor.lstm.steps() - 1;
-        let ci = self.critic_head.n_in;
-        let h = match &ws.critic {
-            Some(cw) => cw.lstm.final_h(),
-            None => ws.actor.lstm.final_h(),
-        };
-        debug_assert!(ws.critic.as_ref().is_none_or(|cw| cw.lstm.steps() == t + 1));
-        self.critic_input(h, nbr_actions, &mut ws.critic_x[t * ci..(t + 1) * ci]);
-        let mut v = [T::zero()];
-        self.critic_head
-            .forward_row(params, &ws.critic_x[t * ci..(t + 1) * ci], &mut v);
-        ws.values[t] = v[0];
-        v[0]
+    /// The values of the last [`AgentNet::critic_pass_recorded`].
+    pub fn recorded_values<'a, T: Scalar>(&self, ws: &'a Workspace<T>) -> &'a [T] {
+        &ws.values[..ws.actor.lstm.steps()]
+    }
+
+    /// The separate critic trunk's state after the recorded batch (after
+    /// [`AgentNet::critic_pass_recorded`]) into `st`; nothing for a shared
+    /// trunk.
+    pub fn recorded_critic_state<T: Scalar>(&self, ws: &Workspace<T>, st: &mut RecState<T>) {
+        if let Some(cw) = &ws.critic {
+            st.h_c.copy_from_slice(cw.lstm.final_h());
+            st.c_c.copy_from_slice(cw.lstm.final_c());
+        }
     }
 
     /// The recurrent state after the recorded steps, into `st`.

@@ -389,6 +389,45 @@ impl LstmCell {
         t
     }
 
+    /// `steps` cached steps with inputs `x [steps, in]` from the state
+    /// given to [`LstmCell::begin`] (replacing any steps cached since): the
+    /// same arithmetic, in the same order, as that many
+    /// [`LstmCell::forward_step_cached`] calls, with every step's input
+    /// projection done first (it does not depend on the recurrence).
+    ///
+    /// # Panics
+    /// If `steps` exceeds the workspace capacity.
+    pub fn forward_cached_batch<T: Scalar>(
+        &self,
+        params: &[T],
+        sw: &mut StepWeights<T>,
+        ws: &mut LstmWorkspace<T>,
+        x: &[T],
+        steps: usize,
+    ) {
+        assert!(
+            steps <= ws.cap,
+            "LSTM workspace capacity {} exceeded",
+            ws.cap
+        );
+        let (ni, hs, g4) = (self.n_in, self.hidden, 4 * self.hidden);
+        debug_assert_eq!(x.len(), steps * ni);
+        self.ensure_step_weights(params, sw);
+        ws.x[..steps * ni].copy_from_slice(x);
+        let (wi, wh) = sw.wt.split_at(ni * g4);
+        for t in 0..steps {
+            let gates = &mut ws.gates[t * g4..(t + 1) * g4];
+            gates.copy_from_slice(&sw.bias);
+            matvec_cols_acc(wi, &ws.x[t * ni..(t + 1) * ni], gates);
+        }
+        for t in 0..steps {
+            let gates = &mut ws.gates[t * g4..(t + 1) * g4];
+            matvec_cols_acc(wh, &ws.h[t * hs..(t + 1) * hs], gates);
+            self.finish_step(ws, t);
+        }
+        ws.steps = steps;
+    }
+
     /// Sequence forward over `steps` inputs `x [steps, in]` from `(h0, c0)`,
     /// caching everything the backward pass needs in `ws`. The input
     /// projection of all steps is one gemm; the recurrence runs step by step.

@@ -215,9 +215,10 @@ fn recorded_rollout_matches_the_rerun() {
         for t in 0..c.actions.len() {
             let x = &c.obs[t * s.n_in..(t + 1) * s.n_in];
             c.net.act_recorded(&c.params, x, &mut wr, &mut probs);
-            c.net
-                .value_recorded(&c.params, x, &c.nbr[t * 2..t * 2 + 2], &mut wr);
         }
+        c.net
+            .critic_pass_recorded(&c.params, &c.obs, &c.nbr, &mut wr);
+        let rec_values = c.net.recorded_values(&wr).to_vec();
         let mut g_rec = vec![0.0; c.params.len()];
         let l_rec = c
             .net
@@ -233,17 +234,20 @@ fn recorded_rollout_matches_the_rerun() {
         c.net.recorded_state(&wr, &mut st);
         let mut st_rollout = c.start.clone();
         let mut w1 = c.net.workspace::<f64>(1);
-        for t in 0..c.actions.len() {
+        for (t, &want) in rec_values.iter().enumerate() {
             let x = &c.obs[t * s.n_in..(t + 1) * s.n_in];
             c.net
                 .act(&c.params, x, &mut st_rollout, &mut w1, &mut probs);
-            c.net.value(
+            let v = c.net.value(
                 &c.params,
                 x,
                 &c.nbr[t * 2..t * 2 + 2],
                 &mut st_rollout,
                 &mut w1,
             );
+            // The batch critic pass is the step-by-step critic: same kernels,
+            // same order, same bits.
+            assert_eq!(want.to_bits(), v.to_bits(), "step {t}");
         }
         for (a, b) in st.h.iter().chain(&st.c).chain(&st.h_c).zip(
             st_rollout
@@ -314,13 +318,12 @@ fn step_copies_follow_announced_changes() {
         let mut probs = vec![0.0; s.n_a];
         let mut batch_values = |p: &[f64], ws: &mut Workspace<f64>| {
             c.net.begin_batch(&c.start, ws);
-            (0..c.actions.len())
-                .map(|t| {
-                    let x = &c.obs[t * s.n_in..(t + 1) * s.n_in];
-                    c.net.act_recorded(p, x, ws, &mut probs);
-                    c.net.value_recorded(p, x, &c.nbr[t * 2..t * 2 + 2], ws)
-                })
-                .collect::<Vec<f64>>()
+            for t in 0..c.actions.len() {
+                let x = &c.obs[t * s.n_in..(t + 1) * s.n_in];
+                c.net.act_recorded(p, x, ws, &mut probs);
+            }
+            c.net.critic_pass_recorded(p, &c.obs, &c.nbr, ws);
+            c.net.recorded_values(ws).to_vec()
         };
         let near = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
         assert!(!near(&want_p, &want_q));
