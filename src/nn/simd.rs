@@ -631,48 +631,28 @@ mod imp {
         }
     }
 
-    /// In-place sigmoid, auto-vectorised 8-wide.
+    /// In-place sigmoid, auto-vectorised through [`dispatch`] (16-wide with
+    /// AVX-512F, else 8-wide).
     ///
     /// # Safety
-    /// The CPU must support AVX2 and FMA ([`available`]).
-    #[target_feature(enable = "avx2,fma")]
+    /// None beyond the other kernels' contract: [`dispatch`] checks the CPU.
     pub(crate) unsafe fn sigmoid_slice(x: &mut [f32]) {
-        #[target_feature(enable = "avx512f,avx2,fma")]
-        fn wide(x: &mut [f32]) {
-            for v in x.iter_mut() {
-                *v = sigmoid_f32(*v);
-            }
-        }
-        if available512() {
-            // SAFETY: the CPU supports AVX-512F.
-            unsafe { wide(x) }
-        } else {
-            for v in x.iter_mut() {
-                *v = sigmoid_f32(*v);
-            }
-        }
+        dispatch(
+            #[inline(always)]
+            || x.iter_mut().for_each(|v| *v = sigmoid_f32(*v)),
+        );
     }
 
-    /// In-place tanh, auto-vectorised 8-wide.
+    /// In-place tanh, auto-vectorised through [`dispatch`] (16-wide with
+    /// AVX-512F, else 8-wide).
     ///
     /// # Safety
-    /// The CPU must support AVX2 and FMA ([`available`]).
-    #[target_feature(enable = "avx2,fma")]
+    /// None beyond the other kernels' contract: [`dispatch`] checks the CPU.
     pub(crate) unsafe fn tanh_slice(x: &mut [f32]) {
-        #[target_feature(enable = "avx512f,avx2,fma")]
-        fn wide(x: &mut [f32]) {
-            for v in x.iter_mut() {
-                *v = tanh_f32(*v);
-            }
-        }
-        if available512() {
-            // SAFETY: the CPU supports AVX-512F.
-            unsafe { wide(x) }
-        } else {
-            for v in x.iter_mut() {
-                *v = tanh_f32(*v);
-            }
-        }
+        dispatch(
+            #[inline(always)]
+            || x.iter_mut().for_each(|v| *v = tanh_f32(*v)),
+        );
     }
 }
 
