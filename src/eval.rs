@@ -6,8 +6,8 @@
 use serde::Serialize;
 
 use crate::algo::team::{GreedyTeam, greedy_episode};
-use crate::env::MultiAgentEnv;
 use crate::env::cacc::CaccEnv;
+use crate::env::{EnvError, MultiAgentEnv};
 
 /// The reference's evaluation seeds: 2000, 2010, ..., 50 of them by default.
 pub fn default_seeds(episodes: usize) -> Vec<u64> {
@@ -48,7 +48,11 @@ pub struct Report {
 }
 
 /// Run one greedy episode per seed.
-pub fn evaluate(env: &mut CaccEnv, team: &mut GreedyTeam, seeds: &[u64]) -> Report {
+pub fn evaluate(
+    env: &mut CaccEnv,
+    team: &mut GreedyTeam,
+    seeds: &[u64],
+) -> Result<Report, EnvError> {
     let n = env.n_agents();
     let mut episodes = Vec::with_capacity(seeds.len());
     for &seed in seeds {
@@ -57,7 +61,7 @@ pub fn evaluate(env: &mut CaccEnv, team: &mut GreedyTeam, seeds: &[u64]) -> Repo
             h_sum += e.headways()[1..].iter().sum::<f64>();
             v_sum += e.speeds().iter().sum::<f64>();
             rows += 1;
-        });
+        })?;
         episodes.push(EpisodeResult {
             seed,
             init_factor: env.init_factor(),
@@ -68,10 +72,10 @@ pub fn evaluate(env: &mut CaccEnv, team: &mut GreedyTeam, seeds: &[u64]) -> Repo
             avg_velocity: v_sum / (rows * n) as f64,
         });
     }
-    Report {
+    Ok(Report {
         summary: summarise(&episodes),
         episodes,
-    }
+    })
 }
 
 /// The summary of a set of episodes.

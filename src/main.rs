@@ -333,7 +333,7 @@ fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
     }
     let mut env = CaccEnv::new(&cfg.env);
     let mut team = load_team(&run, &env)?;
-    let report = eval::evaluate(&mut env, &mut team, &seeds);
+    let report = eval::evaluate(&mut env, &mut team, &seeds)?;
     let s = &report.summary;
     let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
     println!(

@@ -63,10 +63,10 @@ pub fn load_team(run: &RunDir, env: &impl MultiAgentEnv) -> Result<GreedyTeam> {
         );
     }
     let alg = cfg.train.algorithm;
-    if alg == crate::algo::Algorithm::Dial && cfg.train.n_fc < env.n_actions() {
+    if alg == crate::algo::Algorithm::Dial && cfg.train.n_fc < env.n_actions(0) {
         bail!(
             "DIAL needs n_fc >= the {} actions (its encoding holds the previous action as a one-hot); {} has n_fc = {}",
-            env.n_actions(),
+            env.n_actions(0),
             run.dir.display(),
             cfg.train.n_fc
         );

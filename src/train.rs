@@ -147,9 +147,9 @@ struct Learners<E> {
 fn shared_floats(env: &impl MultiAgentEnv, kind: InputKind) -> (usize, &'static str) {
     match kind {
         InputKind::Own => (1, "action"),
-        InputKind::WithNeighbours => (env.obs_dim() + 1, "state, action"),
+        InputKind::WithNeighbours => (env.obs_dim(0) + 1, "state, action"),
         InputKind::WithFingerprints => (
-            env.obs_dim() + env.n_actions() + 1,
+            env.obs_dim(0) + env.n_actions(0) + 1,
             "state, fingerprint, action",
         ),
     }
@@ -173,7 +173,7 @@ impl<E: MultiAgentEnv> MsgLearners<E> {
     /// One training episode (SPEC section 5 with the step messages).
     fn train_episode(&mut self, seed: u64, step0: u64) -> Result<TrainedEpisode> {
         self.env.set_train_mode(true);
-        self.env.reset(seed);
+        self.env.reset(seed)?;
         self.team.begin_episode();
         let (mut total, mut steps) = (0.0, 0u64);
         loop {
@@ -419,7 +419,7 @@ impl<E: MultiAgentEnv> Learners<E> {
     /// `step0` is the global step count before it (for error messages).
     fn train_episode(&mut self, seed: u64, step0: u64) -> Result<TrainedEpisode> {
         self.env.set_train_mode(true);
-        self.env.reset(seed);
+        self.env.reset(seed)?;
         self.agents.iter_mut().for_each(Agent::begin_episode);
         self.inputs.reset_fingerprints();
         let (mut total, mut steps) = (0.0, 0u64);
@@ -630,11 +630,11 @@ impl<E: MultiAgentEnv + Clone + Send + 'static> Trainer<E> {
             max_grad_norm: t.max_grad_norm as f32,
         };
         if let Some(kind) = algorithm.msg_kind() {
-            if kind == crate::algo::msgnet::MsgKind::Dial && t.n_fc < env.n_actions() {
+            if kind == crate::algo::msgnet::MsgKind::Dial && t.n_fc < env.n_actions(0) {
                 bail!(
                     "DIAL adds the previous action as a one-hot to the {}-wide encoding: n_fc must be at least the {} actions",
                     t.n_fc,
-                    env.n_actions()
+                    env.n_actions(0)
                 );
             }
             let nets = msg_nets(kind, &env, t.n_fc, t.n_lstm);

@@ -30,6 +30,7 @@ fn learns(algorithm: Algorithm) {
         let mut t = Trainer::new(cfg.clone(), CaccEnv::new(&cfg.env)).unwrap();
         before.push(
             evaluate(&mut env, &mut t.greedy_team(), &seeds)
+                .unwrap()
                 .summary
                 .reward,
         );
@@ -39,6 +40,7 @@ fn learns(algorithm: Algorithm) {
         t.flush().unwrap();
         after.push(
             evaluate(&mut env, &mut t.greedy_team(), &seeds)
+                .unwrap()
                 .summary
                 .reward,
         );

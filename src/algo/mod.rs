@@ -165,7 +165,7 @@ pub fn agent_net(
     n_lstm: usize,
 ) -> AgentNet {
     let n_nbr = env.neighbors(i).len();
-    let n_a = env.n_actions();
+    let n_a = env.n_actions(i);
     let kind = algorithm.input_kind();
     let (names, n_fp) = match algorithm {
         Algorithm::Ia2c => (ia2c::layer_names(i), 0),

@@ -32,9 +32,9 @@ pub fn msg_nets(kind: MsgKind, env: &impl MultiAgentEnv, n_fc: usize, n_h: usize
     (0..env.n_agents())
         .map(|i| {
             let shape = MsgShape {
-                n_s: env.obs_dim(),
+                n_s: env.obs_dim(i),
                 n_nbr: env.neighbors(i).len(),
-                n_a: env.n_actions(),
+                n_a: env.n_actions(i),
                 n_fc,
                 n_h,
             };
@@ -311,7 +311,13 @@ impl MsgTeam {
             agents,
             outboxes: vec![Vec::new(); nbrs.len()],
             inbox: vec![0.0; nbrs.len() * n_h],
-            obs: vec![0.0; env.obs_dim()],
+            obs: vec![
+                0.0;
+                (0..env.n_agents())
+                    .map(|i| env.obs_dim(i))
+                    .max()
+                    .unwrap_or(0)
+            ],
             nbrs,
             traffic,
         }
@@ -558,7 +564,13 @@ impl MsgGreedy {
                 .iter()
                 .map(|p| AlignedParams::from_slice(p))
                 .collect(),
-            obs: vec![0.0; env.obs_dim()],
+            obs: vec![
+                0.0;
+                (0..env.n_agents())
+                    .map(|i| env.obs_dim(i))
+                    .max()
+                    .unwrap_or(0)
+            ],
         }
     }
 

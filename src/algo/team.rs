@@ -5,29 +5,26 @@
 use super::agent::GreedyAgent;
 use super::msgteam::MsgGreedy;
 use super::net::AgentNet;
-use crate::env::MultiAgentEnv;
 use crate::env::obs::{InputKind, input_dim, write_input};
+use crate::env::{EnvError, MultiAgentEnv};
 
 /// Every agent's input row at the current step.
 #[derive(Debug, Clone)]
 pub struct JointInputs {
     kind: InputKind,
-    n_a: usize,
     rows: Vec<Vec<f64>>,
-    /// Each agent's action probabilities of the previous step, `n_a` each.
-    fingerprints: Vec<f64>,
+    /// Each agent's action probabilities of the previous step.
+    fingerprints: Vec<Vec<f64>>,
 }
 
 impl JointInputs {
     /// Buffers for `env`'s agents.
     pub fn new(env: &impl MultiAgentEnv, kind: InputKind) -> Self {
         let n = env.n_agents();
-        let n_a = env.n_actions();
         let mut s = JointInputs {
             kind,
-            n_a,
             rows: (0..n).map(|i| vec![0.0; input_dim(env, i, kind)]).collect(),
-            fingerprints: vec![0.0; n * n_a],
+            fingerprints: (0..n).map(|i| vec![0.0; env.n_actions(i)]).collect(),
         };
         s.reset_fingerprints();
         s
@@ -35,7 +32,10 @@ impl JointInputs {
 
     /// Episode start: fingerprints are uniform (SPEC section 2).
     pub fn reset_fingerprints(&mut self) {
-        self.fingerprints.fill(1.0 / self.n_a as f64);
+        for f in &mut self.fingerprints {
+            let uniform = 1.0 / f.len() as f64;
+            f.fill(uniform);
+        }
     }
 
     /// Build every agent's input from the environment's current step.
@@ -52,10 +52,7 @@ impl JointInputs {
 
     /// Agent `i`'s fingerprint for the next step.
     pub fn set_fingerprint(&mut self, i: usize, probs: &[f32]) {
-        for (f, &p) in self.fingerprints[i * self.n_a..(i + 1) * self.n_a]
-            .iter_mut()
-            .zip(probs)
-        {
+        for (f, &p) in self.fingerprints[i].iter_mut().zip(probs) {
             *f = p as f64;
         }
     }
@@ -168,9 +165,9 @@ pub fn greedy_episode<E: MultiAgentEnv>(
     team: &mut GreedyTeam,
     seed: u64,
     mut on_step: impl FnMut(&E),
-) -> EpisodeOutcome {
+) -> Result<EpisodeOutcome, EnvError> {
     env.set_train_mode(false);
-    env.reset(seed);
+    env.reset(seed)?;
     team.reset();
     on_step(env);
     let n = env.n_agents();
@@ -179,8 +176,7 @@ pub fn greedy_episode<E: MultiAgentEnv>(
     let (mut total, mut steps) = (0.0, 0);
     loop {
         team.choose(env, &mut actions);
-        // The team's actions are in range by construction.
-        let done = env.step(&actions, &mut rewards).unwrap_or(true);
+        let done = env.step(&actions, &mut rewards)?;
         total += rewards.iter().sum::<f64>();
         steps += 1;
         on_step(env);
@@ -188,9 +184,9 @@ pub fn greedy_episode<E: MultiAgentEnv>(
             break;
         }
     }
-    EpisodeOutcome {
+    Ok(EpisodeOutcome {
         reward: total / steps as f64,
         steps,
         collided: env.collided(),
-    }
+    })
 }

@@ -228,10 +228,10 @@ impl MultiAgentEnv for CaccEnv {
     fn n_agents(&self) -> usize {
         self.n
     }
-    fn n_actions(&self) -> usize {
+    fn n_actions(&self, _: usize) -> usize {
         N_ACTIONS
     }
-    fn obs_dim(&self) -> usize {
+    fn obs_dim(&self, _: usize) -> usize {
         OBS_DIM
     }
     fn neighbors(&self, i: usize) -> &[usize] {
@@ -247,9 +247,10 @@ impl MultiAgentEnv for CaccEnv {
         self.t
     }
 
-    fn reset(&mut self, seed: u64) {
+    fn reset(&mut self, seed: u64) -> Result<(), EnvError> {
         let f = self.draw_init_factor(seed);
         self.reset_with_factor(f);
+        Ok(())
     }
 
     fn set_train_mode(&mut self, train: bool) {

@@ -13,7 +13,7 @@ pub mod reward;
 use thiserror::Error;
 
 /// Errors an environment reports to its caller.
-#[derive(Debug, Error, PartialEq)]
+#[derive(Debug, Error)]
 pub enum EnvError {
     #[error("expected {expected} actions (one per agent), got {got}")]
     ActionCount { expected: usize, got: usize },
@@ -25,6 +25,10 @@ pub enum EnvError {
     },
     #[error("the episode has ended; reset the environment before stepping")]
     EpisodeOver,
+    /// The simulator behind the environment failed (e.g. SUMO exited or
+    /// its TraCI link broke); the message says what and how to fix it.
+    #[error("{0}")]
+    Simulator(Box<dyn std::error::Error + Send + Sync>),
 }
 
 /// A cooperative multi-agent environment with one discrete action per agent
@@ -32,10 +36,10 @@ pub enum EnvError {
 pub trait MultiAgentEnv {
     /// Number of agents.
     fn n_agents(&self) -> usize;
-    /// Number of discrete actions of every agent.
-    fn n_actions(&self) -> usize;
-    /// Length of one agent's own observation.
-    fn obs_dim(&self) -> usize;
+    /// Number of discrete actions of agent `i` (agents may differ).
+    fn n_actions(&self, i: usize) -> usize;
+    /// Length of agent `i`'s own observation (agents may differ).
+    fn obs_dim(&self, i: usize) -> usize;
     /// Agent `i`'s neighbours, in increasing index order.
     fn neighbors(&self, i: usize) -> &[usize];
     /// Graph distance between agents `i` and `j` (0 for `i == j`).
@@ -46,14 +50,14 @@ pub trait MultiAgentEnv {
     fn t(&self) -> usize;
     /// Start a new episode whose initial condition is drawn from an RNG
     /// seeded with `seed` (the same seed gives the same episode).
-    fn reset(&mut self, seed: u64);
+    fn reset(&mut self, seed: u64) -> Result<(), EnvError>;
     /// Training mode (with shaping terms) or test mode (the reported reward).
     fn set_train_mode(&mut self, train: bool);
     /// Apply one joint action; writes one reward per agent into `rewards`
     /// and returns whether the episode has ended.
     fn step(&mut self, actions: &[usize], rewards: &mut [f64]) -> Result<bool, EnvError>;
     /// Agent `i`'s own observation at the current step, into `out`
-    /// (`out.len() == obs_dim()`).
+    /// (`out.len() == obs_dim(i)`).
     fn observe(&self, i: usize, out: &mut [f64]);
     /// Whether the episode has failed (a collision); false where the
     /// environment has no such notion.
@@ -63,16 +67,26 @@ pub trait MultiAgentEnv {
 }
 
 /// Check a joint action against the environment's action space.
-pub fn check_actions(env: &impl MultiAgentEnv, actions: &[usize]) -> Result<(), EnvError> {
+pub fn check_actions<E: MultiAgentEnv + ?Sized>(
+    env: &E,
+    actions: &[usize],
+) -> Result<(), EnvError> {
     if actions.len() != env.n_agents() {
         return Err(EnvError::ActionCount {
             expected: env.n_agents(),
             got: actions.len(),
         });
     }
-    let max = env.n_actions() - 1;
-    match actions.iter().enumerate().find(|&(_, &a)| a > max) {
-        Some((agent, &action)) => Err(EnvError::ActionRange { agent, action, max }),
+    match actions
+        .iter()
+        .enumerate()
+        .find(|&(i, &a)| a >= env.n_actions(i))
+    {
+        Some((agent, &action)) => Err(EnvError::ActionRange {
+            agent,
+            action,
+            max: env.n_actions(agent).saturating_sub(1),
+        }),
         None => Ok(()),
     }
 }

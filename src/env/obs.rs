@@ -18,39 +18,43 @@ pub enum InputKind {
 
 /// Length of agent `i`'s input of the given kind.
 pub fn input_dim(env: &impl MultiAgentEnv, i: usize, kind: InputKind) -> usize {
-    let nb = env.neighbors(i).len();
+    let nbrs = env.neighbors(i);
+    let states = env.obs_dim(i) + nbrs.iter().map(|&j| env.obs_dim(j)).sum::<usize>();
     match kind {
-        InputKind::Own => env.obs_dim(),
-        InputKind::WithNeighbours => (1 + nb) * env.obs_dim(),
-        InputKind::WithFingerprints => (1 + nb) * env.obs_dim() + nb * env.n_actions(),
+        InputKind::Own => env.obs_dim(i),
+        InputKind::WithNeighbours => states,
+        InputKind::WithFingerprints => {
+            states + nbrs.iter().map(|&j| env.n_actions(j)).sum::<usize>()
+        }
     }
 }
 
 /// Write agent `i`'s input into `out` (length [`input_dim`]).
-/// `fingerprints` holds every agent's previous action probabilities,
-/// `n_actions` per agent; it is read only for [`InputKind::WithFingerprints`].
+/// `fingerprints[j]` holds agent j's previous action probabilities; it is
+/// read only for [`InputKind::WithFingerprints`].
 pub fn write_input(
     env: &impl MultiAgentEnv,
     i: usize,
     kind: InputKind,
-    fingerprints: &[f64],
+    fingerprints: &[Vec<f64>],
     out: &mut [f64],
 ) {
-    let d = env.obs_dim();
-    env.observe(i, &mut out[..d]);
+    let mut at = env.obs_dim(i);
+    env.observe(i, &mut out[..at]);
     if kind == InputKind::Own {
         return;
     }
     let nbrs = env.neighbors(i);
-    for (k, &j) in nbrs.iter().enumerate() {
-        env.observe(j, &mut out[(k + 1) * d..(k + 2) * d]);
+    for &j in nbrs {
+        let d = env.obs_dim(j);
+        env.observe(j, &mut out[at..at + d]);
+        at += d;
     }
     if kind == InputKind::WithFingerprints {
-        let na = env.n_actions();
-        let base = (1 + nbrs.len()) * d;
-        for (k, &j) in nbrs.iter().enumerate() {
-            out[base + k * na..base + (k + 1) * na]
-                .copy_from_slice(&fingerprints[j * na..(j + 1) * na]);
+        for &j in nbrs {
+            let fp = &fingerprints[j];
+            out[at..at + fp.len()].copy_from_slice(fp);
+            at += fp.len();
         }
     }
 }

@@ -30,12 +30,12 @@ pub(super) struct Tester<E> {
 
 impl<E: MultiAgentEnv> Tester<E> {
     /// The greedy test of `job`: its trained episode's seed, its snapshot.
-    fn test(&mut self, job: &Job) -> EpisodeRow {
+    fn test(&mut self, job: &Job) -> Result<EpisodeRow, crate::env::EnvError> {
         let params: Vec<&[f32]> = job.params.iter().map(Vec::as_slice).collect();
         self.team.set_params(&params);
         let ep = &job.ep;
-        let test = greedy_episode(&mut self.env, &mut self.team, ep.seed, |_| {});
-        EpisodeRow {
+        let test = greedy_episode(&mut self.env, &mut self.team, ep.seed, |_| {})?;
+        Ok(EpisodeRow {
             step: job.step,
             episode: job.episode,
             seed: ep.seed,
@@ -43,7 +43,7 @@ impl<E: MultiAgentEnv> Tester<E> {
             test_collided: test.collided,
             train_reward: ep.mean_reward,
             train_collided: ep.collided,
-        }
+        })
     }
 }
 
@@ -211,7 +211,8 @@ fn run_one<E: MultiAgentEnv>(shared: &Shared<E>, mut st: MutexGuard<'_, State<E>
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| tester.test(&job)));
     let mut st = shared.lock();
     match result {
-        Ok(row) => st.done.push(row),
+        Ok(Ok(row)) => st.done.push(row),
+        Ok(Err(e)) => st.failed = Some(format!("episode {}: {e}", job.episode)),
         Err(p) => {
             let msg = p
                 .downcast_ref::<&str>()

@@ -90,7 +90,7 @@ fn init_factor_is_seeded_and_in_range() {
     // An unseen range is honoured, and reset() applies the drawn factor.
     c.init_range = [2.5, 3.5];
     let mut env = CaccEnv::new(&c);
-    env.reset(3);
+    env.reset(3).unwrap();
     let a = env.init_factor();
     assert!((2.5..3.5).contains(&a));
     assert_eq!(env.headways()[0], 20.0 * a);
@@ -207,7 +207,10 @@ fn collision_freezes_and_ends_at_batch_boundary() {
         assert_eq!(env.accelerations(), &u[..]);
         assert_eq!(done, t == 60, "t = {t}");
     }
-    assert_eq!(env.step(&[0, 0], &mut r), Err(EnvError::EpisodeOver));
+    assert!(matches!(
+        env.step(&[0, 0], &mut r),
+        Err(EnvError::EpisodeOver)
+    ));
 }
 
 #[test]
@@ -242,21 +245,21 @@ fn episode_ends_at_t() {
 fn bad_actions_are_rejected() {
     let mut env = CaccEnv::new(&cfg(Scenario::Catchup, 2));
     let mut r = [0.0; 2];
-    assert_eq!(
+    assert!(matches!(
         env.step(&[0], &mut r),
         Err(EnvError::ActionCount {
             expected: 2,
             got: 1
         })
-    );
-    assert_eq!(
+    ));
+    assert!(matches!(
         env.step(&[0, 4], &mut r),
         Err(EnvError::ActionRange {
             agent: 1,
             action: 4,
             max: 3
         })
-    );
+    ));
 }
 
 #[test]
@@ -318,7 +321,9 @@ fn agent_inputs_per_algorithm() {
     assert_eq!(input_dim(&env, 1, InputKind::WithNeighbours), 15);
     assert_eq!(input_dim(&env, 0, InputKind::WithFingerprints), 14);
     assert_eq!(input_dim(&env, 1, InputKind::WithFingerprints), 23);
-    let fp: Vec<f64> = (0..12).map(|k| k as f64 / 100.0).collect();
+    let fp: Vec<Vec<f64>> = (0..3)
+        .map(|j| (0..4).map(|k| (4 * j + k) as f64 / 100.0).collect())
+        .collect();
     let mut x = vec![0.0; 23];
     write_input(&env, 1, InputKind::WithFingerprints, &fp, &mut x);
     assert_eq!(&x[0..5], &obs(&env, 1));
