@@ -10,7 +10,8 @@ use std::path::Path;
 use thiserror::Error;
 
 use crate::algo::Algorithm;
-use crate::env::cacc::Scenario;
+use crate::check::{RangeError, at_least_one, non_negative, positive, range_err, unit_interval};
+use crate::env::cacc::{CaccConfig, Scenario};
 
 /// A configuration error: which key, what was wrong, what is allowed.
 #[derive(Debug, Error)]
@@ -22,19 +23,17 @@ pub enum ConfigError {
     },
     #[error("invalid config {origin}: {message}")]
     Parse { origin: String, message: String },
-    #[error("config key `{key}` = {value} is out of range: allowed {allowed}")]
-    Range {
-        key: &'static str,
-        value: String,
-        allowed: &'static str,
-    },
+    #[error(transparent)]
+    Range(#[from] RangeError),
 }
 
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
-    pub env: EnvConfig,
+    /// The platoon (SPEC section 1); the TOML table keeps its historical
+    /// name `[env]`, so run directories of earlier versions still load.
+    pub env: CaccConfig,
     pub train: TrainConfig,
     pub consensus: ConsensusConfig,
 }
@@ -49,14 +48,16 @@ pub enum GraphKind {
     Ring,
     /// Everyone talks to everyone.
     Complete,
+    /// The environment's own neighbour graph (the chain, on the platoon).
+    Neighbours,
 }
 
 /// Critic consensus of MACACC / QMACACC(n) and ConseNet (SPEC section 6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ConsensusConfig {
-    /// Consensus step size eps_c of MACACC; absent = 1e-3 on catchup,
-    /// 1e-4 on slowdown (the paper's).
+    /// Consensus step size eps_c of MACACC; absent = the paper's (1e-3 on
+    /// catchup, 1e-4 on slowdown), which [`Config::resolved`] records.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub eps_c: Option<f64>,
     /// QMACACC(n): quantizer levels n; 0 sends full-precision f32.
@@ -92,82 +93,12 @@ impl ConsensusConfig {
             non_negative("consensus.eps_c", e)?;
         }
         if self.quantize > crate::comm::quant::MAX_LEVELS {
-            return Err(range_err(
-                "consensus.quantize",
-                self.quantize,
-                "an integer in 0..=65536",
-            ));
+            return Err(range_err("consensus.quantize", self.quantize, "an integer in 0..=65536").into());
         }
         if let Some(r) = self.fixed_range {
             positive("consensus.fixed_range", r)?;
         }
-        positive("consensus.weight", self.weight)
-    }
-}
-
-/// Environment constants of SPEC section 1 (defaults are SPEC's table).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct EnvConfig {
-    /// `catchup` or `slowdown`.
-    pub scenario: Scenario,
-    /// Number of vehicles N (agents); vehicle 1 is the platoon leader.
-    pub vehicles: usize,
-    /// Control interval dt [s].
-    pub dt: f64,
-    /// Episode length T [steps].
-    pub episode_steps: usize,
-    /// Batch length n_step; a collision ends the episode at the next multiple.
-    pub n_step: usize,
-    /// Collision headway h_min [m].
-    pub h_min: f64,
-    /// OVM stop headway h_st [m].
-    pub h_st: f64,
-    /// OVM full-speed headway h_go [m].
-    pub h_go: f64,
-    /// Maximum speed v_max [m/s].
-    pub v_max: f64,
-    /// Acceleration limits [m/s^2].
-    pub u_min: f64,
-    pub u_max: f64,
-    /// Target headway h* [m] and speed v* [m/s].
-    pub h_star: f64,
-    pub v_star: f64,
-    /// Reward weights of the speed error, the acceleration and the safety term.
-    pub w_v: f64,
-    pub w_u: f64,
-    pub w_c: f64,
-    /// Headway below which the safety term is active, h_c [m].
-    pub h_c: f64,
-    /// Collision penalty G per agent per step.
-    pub collision_penalty: f64,
-    /// Range [lo, hi) of the initial-condition factor (catchup a, slowdown b).
-    pub init_range: [f64; 2],
-}
-
-impl Default for EnvConfig {
-    fn default() -> Self {
-        Self {
-            scenario: Scenario::Catchup,
-            vehicles: 8,
-            dt: 0.1,
-            episode_steps: 600,
-            n_step: 60,
-            h_min: 1.0,
-            h_st: 5.0,
-            h_go: 35.0,
-            v_max: 30.0,
-            u_min: -2.5,
-            u_max: 2.5,
-            h_star: 20.0,
-            v_star: 15.0,
-            w_v: 1.0,
-            w_u: 0.1,
-            w_c: 5.0,
-            h_c: 10.0,
-            collision_penalty: 1000.0,
-            init_range: [1.5, 2.5],
-        }
+        Ok(positive("consensus.weight", self.weight)?)
     }
 }
 
@@ -229,139 +160,69 @@ impl Default for TrainConfig {
     }
 }
 
-fn range_err(
-    key: &'static str,
-    value: impl std::fmt::Display,
-    allowed: &'static str,
-) -> ConfigError {
-    ConfigError::Range {
-        key,
-        value: value.to_string(),
-        allowed,
-    }
-}
-
-fn positive(key: &'static str, x: f64) -> Result<(), ConfigError> {
-    if x.is_finite() && x > 0.0 {
-        Ok(())
-    } else {
-        Err(range_err(key, x, "a finite number > 0"))
-    }
-}
-
-fn finite(key: &'static str, x: f64) -> Result<(), ConfigError> {
-    if x.is_finite() {
-        Ok(())
-    } else {
-        Err(range_err(key, x, "a finite number"))
-    }
-}
-
-fn non_negative(key: &'static str, x: f64) -> Result<(), ConfigError> {
-    if x.is_finite() && x >= 0.0 {
-        Ok(())
-    } else {
-        Err(range_err(key, x, "a finite number >= 0"))
-    }
-}
-
-fn unit_interval(key: &'static str, x: f64) -> Result<(), ConfigError> {
-    if (0.0..=1.0).contains(&x) {
-        Ok(())
-    } else {
-        Err(range_err(key, x, "a number in [0, 1]"))
-    }
-}
-
-/// Check an initial-condition range: finite, 0 < lo <= hi.
-pub fn validate_init_range(key: &'static str, r: [f64; 2]) -> Result<(), ConfigError> {
-    let [lo, hi] = r;
-    if lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi {
-        Ok(())
-    } else {
-        Err(range_err(
-            key,
-            format!("[{lo}, {hi}]"),
-            "[lo, hi] with 0 < lo <= hi < inf",
-        ))
-    }
-}
-
-impl EnvConfig {
-    /// Reject out-of-range values, naming the key.
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.vehicles == 0 {
-            return Err(range_err("env.vehicles", 0, "an integer >= 1"));
-        }
-        positive("env.dt", self.dt)?;
-        if self.episode_steps == 0 {
-            return Err(range_err("env.episode_steps", 0, "an integer >= 1"));
-        }
-        if self.n_step == 0 {
-            return Err(range_err("env.n_step", 0, "an integer >= 1"));
-        }
-        non_negative("env.h_min", self.h_min)?;
-        non_negative("env.h_st", self.h_st)?;
-        finite("env.h_go", self.h_go)?;
-        if self.h_go <= self.h_st {
-            return Err(range_err("env.h_go", self.h_go, "a number > env.h_st"));
-        }
-        positive("env.v_max", self.v_max)?;
-        finite("env.u_min", self.u_min)?;
-        finite("env.u_max", self.u_max)?;
-        if self.u_min >= self.u_max {
-            return Err(range_err("env.u_min", self.u_min, "a number < env.u_max"));
-        }
-        if self.u_max <= 0.0 {
-            // u_max normalises the acceleration observation.
-            return Err(range_err("env.u_max", self.u_max, "a number > 0"));
-        }
-        positive("env.h_star", self.h_star)?;
-        positive("env.v_star", self.v_star)?;
-        non_negative("env.w_v", self.w_v)?;
-        non_negative("env.w_u", self.w_u)?;
-        non_negative("env.w_c", self.w_c)?;
-        finite("env.h_c", self.h_c)?;
-        non_negative("env.collision_penalty", self.collision_penalty)?;
-        validate_init_range("env.init_range", self.init_range)
-    }
-}
-
 impl TrainConfig {
     /// Reject out-of-range values, naming the key.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.steps == 0 {
-            return Err(range_err("train.steps", 0, "an integer >= 1"));
-        }
+        at_least_one("train.steps", self.steps)?;
         unit_interval("train.gamma", self.gamma)?;
         positive("train.lr", self.lr)?;
         if !(0.0..1.0).contains(&self.rmsprop_alpha) {
-            return Err(range_err(
-                "train.rmsprop_alpha",
-                self.rmsprop_alpha,
-                "a number in [0, 1)",
-            ));
+            return Err(range_err("train.rmsprop_alpha", self.rmsprop_alpha, "a number in [0, 1)").into());
         }
         positive("train.rmsprop_eps", self.rmsprop_eps)?;
         non_negative("train.entropy_coef", self.entropy_coef)?;
         non_negative("train.value_coef", self.value_coef)?;
         positive("train.max_grad_norm", self.max_grad_norm)?;
-        if self.n_fc == 0 {
-            return Err(range_err("train.n_fc", 0, "an integer >= 1"));
-        }
-        if self.n_lstm == 0 {
-            return Err(range_err("train.n_lstm", 0, "an integer >= 1"));
-        }
+        at_least_one("train.n_fc", self.n_fc as u64)?;
+        at_least_one("train.n_lstm", self.n_lstm as u64)?;
         if let Some(g) = self.coop_gamma {
             unit_interval("train.coop_gamma", g)?;
         }
         if let Some(n) = self.reward_norm {
             positive("train.reward_norm", n)?;
         }
-        if self.checkpoint_every == 0 {
-            return Err(range_err("train.checkpoint_every", 0, "an integer >= 1"));
-        }
+        at_least_one("train.checkpoint_every", self.checkpoint_every)?;
         Ok(())
+    }
+}
+
+/// The reference code's settings of one algorithm on the platoon (SPEC
+/// sections 3 and 6): what a run uses where its configuration is silent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reference {
+    /// Spatial reward discount gamma_c.
+    pub coop_gamma: f64,
+    /// Reward normalisation.
+    pub reward_norm: f64,
+    /// MACACC's consensus step size (None: the algorithm has no eps_c).
+    pub eps_c: Option<f64>,
+}
+
+impl Reference {
+    /// SPEC section 3's table and section 6's eps_c.
+    pub fn of(algorithm: Algorithm, scenario: Scenario) -> Self {
+        use Algorithm::*;
+        use Scenario::*;
+        let coop_gamma = match (algorithm, scenario) {
+            (Ia2c, Catchup) | (Fprint, Catchup) => 1.0,
+            (Ia2c, Slowdown) => 0.0,
+            (Fprint, Slowdown) => 0.9,
+            (Macacc | Consensus, _) => 0.0,
+            (Neurcomm | Commnet | Dial, _) => 1.0,
+        };
+        let reward_norm = match algorithm {
+            Neurcomm | Commnet | Dial => 5000.0,
+            Ia2c | Fprint | Macacc | Consensus => 800.0,
+        };
+        let eps_c = (algorithm == Macacc).then_some(match scenario {
+            Catchup => 1e-3,
+            Slowdown => 1e-4,
+        });
+        Reference {
+            coop_gamma,
+            reward_norm,
+            eps_c,
+        }
     }
 }
 
@@ -392,17 +253,21 @@ impl Config {
         self.consensus.validate()
     }
 
-    /// The algorithm's reference gamma_c and reward_norm (SPEC section 3)
-    /// where the file left them out, so the run records what it used.
+    /// The rollout (batch) length of the configured environment.
+    pub fn n_step(&self) -> usize {
+        self.env.n_step
+    }
+
+    /// The algorithm's reference settings (gamma_c and reward_norm of SPEC
+    /// section 3, MACACC's eps_c of section 6) where the file left them
+    /// out, so the run's `config.toml` records every value it used.
     pub fn resolved(mut self) -> Self {
-        let a = self.train.algorithm;
-        let scenario = self.env.scenario;
-        self.train
-            .coop_gamma
-            .get_or_insert(a.reference_coop_gamma(scenario));
-        self.train
-            .reward_norm
-            .get_or_insert(a.reference_reward_norm());
+        let r = Reference::of(self.train.algorithm, self.env.scenario);
+        self.train.coop_gamma.get_or_insert(r.coop_gamma);
+        self.train.reward_norm.get_or_insert(r.reward_norm);
+        if let Some(e) = r.eps_c {
+            self.consensus.eps_c.get_or_insert(e);
+        }
         self
     }
 

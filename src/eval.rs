@@ -5,7 +5,7 @@
 
 use serde::Serialize;
 
-use crate::algo::team::{GreedyTeam, greedy_episode};
+use crate::algo::team::{Policy, greedy_episode};
 use crate::env::cacc::CaccEnv;
 use crate::env::{EnvError, MultiAgentEnv};
 
@@ -50,7 +50,7 @@ pub struct Report {
 /// Run one greedy episode per seed.
 pub fn evaluate(
     env: &mut CaccEnv,
-    team: &mut GreedyTeam,
+    team: &mut dyn Policy,
     seeds: &[u64],
 ) -> Result<Report, EnvError> {
     let n = env.n_agents();

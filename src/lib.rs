@@ -6,6 +6,7 @@
 //! actions, [`io`] atomic file writes.
 
 pub mod algo;
+pub mod check;
 pub mod comm;
 pub mod config;
 pub mod env;

@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use macacc::algo::Algorithm;
-use macacc::config::{Config, validate_init_range};
+use macacc::config::Config;
+use macacc::env::cacc::validate_init_range;
 use macacc::env::cacc::{CaccEnv, Scenario};
 use macacc::eval;
 use macacc::io::write_atomic;
@@ -333,7 +334,7 @@ fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
     }
     let mut env = CaccEnv::new(&cfg.env);
     let mut team = load_team(&run, &env)?;
-    let report = eval::evaluate(&mut env, &mut team, &seeds)?;
+    let report = eval::evaluate(&mut env, &mut *team, &seeds)?;
     let s = &report.summary;
     let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
     println!(

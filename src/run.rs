@@ -4,12 +4,11 @@
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 
-use crate::algo::team::GreedyTeam;
-use crate::algo::{greedy_team, team_nets};
+use crate::algo::team::Policy;
 use crate::config::Config;
 use crate::env::MultiAgentEnv;
 use crate::model::load_model;
-use crate::train::{CONFIG_FILE, CURVE_FILE, MODEL_FILE, training_seed};
+use crate::train::{CONFIG_FILE, CURVE_FILE, MODEL_FILE, new_team, training_seed};
 
 /// A run directory: its configuration and where its model is.
 #[derive(Debug, Clone)]
@@ -51,8 +50,8 @@ impl RunDir {
     }
 }
 
-/// The greedy team of a run, for `env` (whose platoon must match the run's).
-pub fn load_team(run: &RunDir, env: &impl MultiAgentEnv) -> Result<GreedyTeam> {
+/// The greedy policy of a run, for `env` (whose agents must match the run's).
+pub fn load_team(run: &RunDir, env: &dyn MultiAgentEnv) -> Result<Box<dyn Policy>> {
     let cfg = &run.config;
     let path = run.model_path();
     if !path.exists() {
@@ -62,16 +61,10 @@ pub fn load_team(run: &RunDir, env: &impl MultiAgentEnv) -> Result<GreedyTeam> {
             path.display()
         );
     }
-    let alg = cfg.train.algorithm;
-    if alg == crate::algo::Algorithm::Dial && cfg.train.n_fc < env.n_actions(0) {
-        bail!(
-            "DIAL needs n_fc >= the {} actions (its encoding holds the previous action as a one-hot); {} has n_fc = {}",
-            env.n_actions(0),
-            run.dir.display(),
-            cfg.train.n_fc
-        );
-    }
-    let nets = team_nets(alg, env, cfg.train.n_fc, cfg.train.n_lstm);
-    let params = load_model(&path, alg, &nets.layouts())?;
-    Ok(greedy_team(alg, env, nets, params))
+    let team = new_team(cfg, env).with_context(|| format!("cannot load {}", run.dir.display()))?;
+    let params = load_model(&path, cfg.train.algorithm, &team.layouts())?;
+    let mut policy = team.greedy();
+    let refs: Vec<&[f32]> = params.iter().map(Vec::as_slice).collect();
+    policy.set_params(&refs);
+    Ok(policy)
 }

@@ -200,7 +200,7 @@ pub fn run_actions(env: &mut CaccEnv, actions: &[Vec<usize>]) -> Result<Trajecto
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::EnvConfig;
+    use crate::env::cacc::CaccConfig;
     use crate::env::cacc::Scenario;
 
     #[test]
@@ -221,9 +221,9 @@ mod tests {
 
     #[test]
     fn trajectory_rows_and_columns() {
-        let cfg = EnvConfig {
+        let cfg = CaccConfig {
             vehicles: 2,
-            ..EnvConfig::default()
+            ..CaccConfig::default()
         };
         let mut env = CaccEnv::new(&cfg);
         env.reset_with_factor(2.0);
@@ -276,11 +276,11 @@ mod tests {
 
     #[test]
     fn stops_at_episode_end() {
-        let cfg = EnvConfig {
+        let cfg = CaccConfig {
             vehicles: 1,
             episode_steps: 3,
             scenario: Scenario::Slowdown,
-            ..EnvConfig::default()
+            ..CaccConfig::default()
         };
         let mut env = CaccEnv::new(&cfg);
         env.reset_with_factor(1.5);

@@ -6,39 +6,14 @@
 
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
-use serde::{Deserialize, Serialize};
-use thiserror::Error;
 
+use super::a2c::{AgentCheckpoint, LossStats, Rollout, UpdateConfig};
 use super::consensus::{ConsensusError, Port, Rule, Settings};
-use super::net::{A2cCoefs, LossStats};
 use super::net::{AgentNet, Batch, RecState, Workspace};
-use super::returns::discounted_returns;
+use super::team::TeamError;
 use crate::comm::Delivery;
 use crate::nn::categorical::{argmax, sample};
 use crate::nn::{AlignedParams, RmsProp, RmsPropConfig, clip_grad_norm};
-
-/// Hyperparameters of one agent's update.
-#[derive(Debug, Clone, Copy)]
-pub struct UpdateConfig {
-    pub gamma: f32,
-    pub coefs: A2cCoefs,
-    pub max_grad_norm: f32,
-}
-
-/// A batch produced a non-finite loss or gradient.
-#[derive(Debug, Error)]
-#[error("agent {agent}: non-finite {what} in the update")]
-pub struct NonFinite {
-    pub agent: usize,
-    pub what: &'static str,
-}
-
-/// What a checkpoint keeps of an agent besides its parameters.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct AgentCheckpoint {
-    pub rng: Xoshiro256PlusPlus,
-    pub optimizer_steps: u64,
-}
 
 /// One learning agent.
 #[derive(Debug, Clone)]
@@ -57,16 +32,9 @@ pub struct Agent {
     /// Current input (f32) and action probabilities.
     x: Vec<f32>,
     probs: Vec<f32>,
-    // Rollout buffer of the current batch.
+    // Rollout buffer of the current batch: the inputs, and the A2C core's.
     obs: Vec<f32>,
-    actions: Vec<usize>,
-    nbr_actions: Vec<usize>,
-    rewards: Vec<f32>,
-    values: Vec<f32>,
-    dones: Vec<bool>,
-    len: usize,
-    returns: Vec<f32>,
-    advantages: Vec<f32>,
+    rollout: Rollout,
     /// Message buffers of the critic consensus (MACACC, ConseNet), made on
     /// the first round: the other algorithms never need their ~1 MB.
     port: Option<Port>,
@@ -93,14 +61,7 @@ impl Agent {
             x: vec![0.0; s.n_in],
             probs: vec![0.0; s.n_a],
             obs: vec![0.0; n_step * s.n_in],
-            actions: vec![0; n_step],
-            nbr_actions: vec![0; n_step * s.n_nbr],
-            rewards: vec![0.0; n_step],
-            values: vec![0.0; n_step],
-            dones: vec![false; n_step],
-            len: 0,
-            returns: vec![0.0; n_step],
-            advantages: vec![0.0; n_step],
+            rollout: Rollout::new(n_step, s.n_nbr),
             port: None,
             params: AlignedParams::from_slice(&params),
             net,
@@ -109,7 +70,11 @@ impl Agent {
 
     /// This round's consensus message: the agent's critic recurrent layer,
     /// quantized with its own RNG if the settings say so, encoded as bytes.
-    pub fn consensus_message(&mut self, round: u64, s: &Settings) -> Result<&[u8], ConsensusError> {
+    pub fn consensus_message<R: Rule>(
+        &mut self,
+        round: u64,
+        s: &Settings<R>,
+    ) -> Result<&[u8], ConsensusError> {
         let (id, net) = (self.id, &self.net);
         let port = self
             .port
@@ -126,9 +91,9 @@ impl Agent {
 
     /// Move the agent's critic recurrent layer by the messages that arrived
     /// (after its local update; it has sent its own message this round).
-    pub fn absorb_consensus<'a>(
+    pub fn absorb_consensus<'a, R: Rule>(
         &mut self,
-        rule: Rule,
+        rule: R,
         inbox: impl Iterator<Item = Delivery<'a>>,
     ) -> Result<(), ConsensusError> {
         let (id, net) = (self.id, &self.net);
@@ -193,7 +158,7 @@ impl Agent {
     /// Episode start: zero recurrent state (SPEC section 5).
     pub fn begin_episode(&mut self) {
         self.state.zero();
-        self.len = 0;
+        self.rollout.clear();
     }
 
     /// Batch start: the rollout records its forward pass from the current
@@ -203,7 +168,7 @@ impl Agent {
     pub fn begin_batch(&mut self) {
         self.start.copy_from(&self.state);
         self.net.begin_batch(&self.start, &mut self.ws);
-        self.len = 0;
+        self.rollout.clear();
     }
 
     fn load_input(&mut self, input: &[f64]) {
@@ -228,13 +193,9 @@ impl Agent {
 
     /// Store one transition of the current batch.
     pub fn record(&mut self, action: usize, nbr_actions: &[usize], reward: f32, done: bool) {
-        let (t, s) = (self.len, *self.net.shape());
-        self.obs[t * s.n_in..(t + 1) * s.n_in].copy_from_slice(&self.x);
-        self.actions[t] = action;
-        self.nbr_actions[t * s.n_nbr..(t + 1) * s.n_nbr].copy_from_slice(nbr_actions);
-        self.rewards[t] = reward;
-        self.dones[t] = done;
-        self.len += 1;
+        let (t, n_in) = (self.rollout.len(), self.net.shape().n_in);
+        self.obs[t * n_in..(t + 1) * n_in].copy_from_slice(&self.x);
+        self.rollout.push(action, nbr_actions, reward, done);
     }
 
     /// Bootstrap, first half: sample an action for the observation after the
@@ -277,35 +238,28 @@ impl Agent {
         &mut self,
         next: Option<&[usize]>,
         cfg: &UpdateConfig,
-    ) -> Result<LossStats<f32>, NonFinite> {
-        let b = self.len;
-        let s = *self.net.shape();
+    ) -> Result<LossStats<f32>, TeamError> {
+        let b = self.rollout.len();
+        let n_in = self.net.shape().n_in;
         self.net.critic_pass_recorded(
             &self.params[..],
-            &self.obs[..b * s.n_in],
-            &self.nbr_actions[..b * s.n_nbr],
+            &self.obs[..b * n_in],
+            self.rollout.nbr_actions(),
             &mut self.ws,
         );
-        self.values[..b].copy_from_slice(self.net.recorded_values(&self.ws));
+        self.rollout.values[..b].copy_from_slice(self.net.recorded_values(&self.ws));
         let bootstrap = next.map_or(0.0, |nb| self.peek_value(nb));
-        discounted_returns(
-            &self.rewards[..b],
-            &self.values[..b],
-            &self.dones[..b],
-            bootstrap,
-            cfg.gamma,
-            &mut self.returns[..b],
-            &mut self.advantages[..b],
-        );
+        self.rollout.compute_returns(bootstrap, cfg.gamma);
         // The state the next batch starts from.
         self.net.recorded_state(&self.ws, &mut self.state);
         self.grads.fill(0.0);
+        let r = &self.rollout;
         let batch = Batch {
-            obs: &self.obs[..b * s.n_in],
-            actions: &self.actions[..b],
-            nbr_actions: &self.nbr_actions[..b * s.n_nbr],
-            returns: &self.returns[..b],
-            advantages: &self.advantages[..b],
+            obs: &self.obs[..b * n_in],
+            actions: &r.actions[..b],
+            nbr_actions: r.nbr_actions(),
+            returns: &r.returns[..b],
+            advantages: &r.advantages[..b],
             start: &self.start,
         };
         let stats = self.net.backward_recorded(
@@ -316,21 +270,21 @@ impl Agent {
             &mut self.ws,
         );
         if !stats.loss.is_finite() {
-            return Err(NonFinite {
+            return Err(TeamError::NonFinite {
                 agent: self.id,
                 what: "loss",
             });
         }
         let norm = clip_grad_norm(&mut self.grads, cfg.max_grad_norm);
         if !norm.is_finite() {
-            return Err(NonFinite {
+            return Err(TeamError::NonFinite {
                 agent: self.id,
                 what: "gradient",
             });
         }
         self.net.params_changed(&mut self.ws);
         self.opt.step(&mut self.params[..], &self.grads);
-        self.len = 0;
+        self.rollout.clear();
         Ok(stats)
     }
 }

@@ -1,27 +1,78 @@
-//! CommNet (SPEC section 4): the message is the *mean* of the neighbours'
-//! hidden states of t-1, added (through `fc_m`, without a ReLU) to the state
-//! encoding: `s_i = relu(fc_x([x_i, x_nbrs])) + fc_m(mean(h_nbrs))`, 64 ->
-//! LSTMCell(64 -> 64). No fingerprints. The rest is the A2C core trained
-//! through the messages ([`super::msgnet`]).
+//! CommNet (SPEC section 4): each step agent i sends its neighbours its
+//! state and its hidden state of t-1. The message input is the *mean* of
+//! the neighbours' hidden states, added (through `fc_m`, without a ReLU)
+//! to the state encoding: `s_i = relu(fc_x([x_i, x_nbrs])) +
+//! fc_m(mean(h_nbrs))`, 64 -> LSTMCell(64 -> 64). No fingerprints. In the
+//! update every neighbour gets the same gradient message, `dL/dmean / k`
+//! for k neighbours. The rest is the A2C core trained through the messages
+//! ([`super::msgnet`], [`super::msgteam`]).
 
-use super::msgnet::{MsgNet, StepInput};
+use super::msgnet::{MessageAlgo, MsgNet, StepInput};
 use crate::nn::Scalar;
 
-/// The LSTM input of one step (`em` unused without neighbours).
-pub(super) fn encode<T: Scalar>(
-    net: &MsgNet,
-    params: &[T],
-    inp: &StepInput<'_, T>,
-    ex: &mut [T],
-    em: &mut [T],
-    s: &mut [T],
-) {
-    net.fc_x.forward_row_relu(params, inp.x, ex);
-    s.copy_from_slice(ex);
-    if let Some(fc_m) = &net.fc_m {
-        fc_m.forward_row(params, inp.m, em);
-        for (v, &e) in s.iter_mut().zip(em.iter()) {
-            *v = *v + e;
+/// CommNet.
+#[derive(Debug, Clone, Copy)]
+pub struct CommNet;
+
+impl MessageAlgo for CommNet {
+    const SENDS_FINGERPRINT: bool = false;
+    const MESSAGE_RELU: bool = false;
+
+    fn message_inputs(n_h: usize, _n_nbr: usize) -> usize {
+        n_h
+    }
+
+    fn lstm_inputs(n_fc: usize, _has_nbrs: bool) -> usize {
+        n_fc
+    }
+
+    /// Added to the state encoding.
+    fn message_col(_n_fc: usize) -> usize {
+        0
+    }
+
+    /// The mean of the neighbours' hidden states.
+    fn gather_hidden<'a>(m: &mut [f32], hidden: impl Iterator<Item = &'a [f32]>) {
+        m.fill(0.0);
+        let mut k = 0usize;
+        for h in hidden {
+            m.iter_mut().zip(h).for_each(|(a, &v)| *a += v);
+            k += 1;
         }
+        if k > 0 {
+            let inv = 1.0 / k as f32;
+            m.iter_mut().for_each(|v| *v *= inv);
+        }
+    }
+
+    /// `em` unused without neighbours.
+    fn encode<T: Scalar>(
+        net: &MsgNet<Self>,
+        params: &[T],
+        inp: &StepInput<'_, T>,
+        ex: &mut [T],
+        _ep: &mut [T],
+        em: &mut [T],
+        s: &mut [T],
+    ) {
+        net.fc_x.forward_row_relu(params, inp.x, ex);
+        s.copy_from_slice(ex);
+        if let Some(fc_m) = &net.fc_m {
+            fc_m.forward_row(params, inp.m, em);
+            for (v, &e) in s.iter_mut().zip(em.iter()) {
+                *v = *v + e;
+            }
+        }
+    }
+
+    /// `m` is the mean of the neighbours' states.
+    fn message_grad<T: Scalar>(dm: &mut [T], n_nbr: usize) {
+        let inv = T::one() / T::from_f64(n_nbr as f64);
+        dm.iter_mut().for_each(|g| *g = *g * inv);
+    }
+
+    /// Every neighbour's hidden state entered the mean alike.
+    fn grad_for<T>(dm: &[T], _k: usize, _n_h: usize) -> &[T] {
+        dm
     }
 }

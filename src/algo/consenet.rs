@@ -1,19 +1,64 @@
 //! ConseNet (SPEC sections 4 and 6): every agent sees its own observation
-//! only (`fc_x_layers.{i}` 5 -> 64 -> `lstm_layers.{i}` -> heads, one shared
-//! trunk), and after every batch update its recurrent layer becomes the mean
-//! of its own and its neighbours' ([`super::consensus::Rule::Mean`]), sent
-//! as full-precision messages.
+//! only (`fc_x_layers.{i}` -> `lstm_layers.{i}` -> heads, one shared
+//! trunk), and after every batch update its recurrent layer becomes the
+//! mean of its own (post-update) block and its neighbours', sent as
+//! messages (full precision unless a quantizer is configured).
 
+use super::consensus::{Rule, Settings};
+use super::independent::Independent;
+use super::inputs::InputKind;
 use super::net::LayerNames;
+use super::team::TeamSpec;
 
-/// Agent `i`'s layer names (the reference's multi-agent module prefixes).
-pub fn layer_names(i: usize) -> LayerNames {
-    LayerNames {
-        fc_x: format!("fc_x_layers.{i}"),
-        fc_p: None,
-        lstm: format!("lstm_layers.{i}"),
-        critic_trunk: None,
-        actor_head: format!("actor_heads.{i}"),
-        critic_head: format!("critic_heads.{i}"),
+/// ConseNet.
+#[derive(Debug, Clone, Copy)]
+pub struct ConseNet;
+
+/// The neighbourhood mean: `x = (x_i + sum_j x_j) / (k + 1)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Mean;
+
+impl Rule for Mean {
+    /// The block is sent after the local step.
+    fn sends_before_update(self) -> bool {
+        false
+    }
+    fn term(self, q: f32, _own: f32, _w: f32) -> f32 {
+        q
+    }
+    fn scale(self, k: usize) -> f32 {
+        1.0 / (k + 1) as f32
+    }
+    fn apply(self, x: &mut f32, sum: f32, own: f32, scale: f32) {
+        *x = (own + sum) * scale;
+    }
+}
+
+impl Independent for ConseNet {
+    type Rule = Mean;
+
+    fn input(self) -> InputKind {
+        InputKind::Own
+    }
+
+    /// The reference's multi-agent module prefixes.
+    fn layer_names(self, i: usize, _n_nbr: usize) -> LayerNames {
+        LayerNames {
+            fc_x: format!("fc_x_layers.{i}"),
+            fc_p: None,
+            lstm: format!("lstm_layers.{i}"),
+            critic_trunk: None,
+            actor_head: format!("actor_heads.{i}"),
+            critic_head: format!("critic_heads.{i}"),
+        }
+    }
+
+    fn consensus(self, spec: &TeamSpec) -> Option<Settings<Mean>> {
+        let c = &spec.consensus;
+        Some(Settings {
+            rule: Mean,
+            quantizer: c.quantizer,
+            coding: c.coding,
+        })
     }
 }

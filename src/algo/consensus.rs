@@ -1,5 +1,7 @@
-//! Critic consensus over encoded messages (SPEC section 6), shared by
-//! MACACC / QMACACC(n) and ConseNet.
+//! Parameter consensus over encoded messages (SPEC section 6): the machinery
+//! of the algorithms whose agents agree on part of their parameters. Which
+//! part, and how received blocks move an agent's own, is the algorithm's
+//! [`Rule`] (MACACC's eq. 8 in `macacc.rs`, ConseNet's mean in `consenet.rs`).
 //!
 //! An agent's *consensus block* is its critic recurrent layer (weight_ih,
 //! weight_hh, bias_ih, bias_hh). Each round the agent encodes its block, or
@@ -9,37 +11,37 @@
 //! never sees another agent's parameters, only the bytes they sent.
 
 use rand::Rng;
+use rayon::prelude::*;
 use std::ops::Range;
 
 use crate::comm::wire::{
     self, Coding, Frame, FramePayload, Message, Payload, PayloadRef, TensorMsg,
 };
-use crate::comm::{Delivery, Quantizer};
+use super::team::TeamError;
+use crate::comm::{CommGraph, Delivery, Network, Quantizer};
 use crate::nn::params::ParamLayout;
 
-/// How received blocks move the agent's own block.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Rule {
-    /// MACACC (paper eq. 8): `x_i += step_i + eps_c * sum_j w_ij (Q(x_j) - Q(x_i))`
-    /// with all `Q(x)` taken before the local step.
-    Macacc { eps_c: f32 },
-    /// ConseNet: after the local step, `x_i` becomes the mean of itself and
-    /// its neighbours' blocks.
-    Mean,
-}
-
-impl Rule {
+/// How received blocks move an agent's own block: a consensus algorithm's
+/// difference. The round computes, element by element,
+/// `x = apply(x, sum_j term(q_j, own, w_ij), own, scale(k))` over the `k`
+/// messages that arrived (the sum starting from 0.0).
+pub trait Rule: Copy + Send + Sync + std::fmt::Debug + 'static {
     /// Whether the message carries the block from before the local
-    /// gradient step (MACACC) or after it (ConseNet).
-    pub fn sends_before_update(self) -> bool {
-        matches!(self, Rule::Macacc { .. })
-    }
+    /// gradient step (true) or after it.
+    fn sends_before_update(self) -> bool;
+    /// One neighbour's term, from its value `q`, the agent's own sent value
+    /// `own` and the link weight `w`.
+    fn term(self, q: f32, own: f32, w: f32) -> f32;
+    /// The scale of the finished sum after `k` messages.
+    fn scale(self, k: usize) -> f32;
+    /// Move the block value `x` by the finished `sum`.
+    fn apply(self, x: &mut f32, sum: f32, own: f32, scale: f32);
 }
 
 /// A team's consensus settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Settings {
-    pub rule: Rule,
+pub struct Settings<R> {
+    pub rule: R,
     /// `None`: full-precision f32 messages.
     pub quantizer: Option<Quantizer>,
     pub coding: Coding,
@@ -135,12 +137,12 @@ impl Port {
     /// Encode the agent's block `x` for round `round` (quantized with the
     /// agent's own `rng` when the settings say so). Returns the bytes to
     /// send; remembers what was sent as the agent's own `Q(x_i)`.
-    pub fn encode<R: Rng + ?Sized>(
+    pub fn encode<G: Rng + ?Sized, R: Rule>(
         &mut self,
         x: &[f32],
         round: u64,
-        s: &Settings,
-        rng: &mut R,
+        s: &Settings<R>,
+        rng: &mut G,
     ) -> Result<&[u8], ConsensusError> {
         let agent = self.agent;
         let Some(q) = s.quantizer else {
@@ -226,7 +228,7 @@ impl Port {
     /// correction, element by element as its values decode: `w (Q(x_j) -
     /// Q(x_i))` (MACACC) or `x_j` (mean). The last message of the round
     /// also moves `x` (the block) in the same pass.
-    fn accumulate(&mut self, bytes: &[u8], w: f32, rule: Rule, step: Step, x: &mut [f32]) {
+    fn accumulate<R: Rule>(&mut self, bytes: &[u8], w: f32, rule: R, step: Step, x: &mut [f32]) {
         for ((r, _), t) in self.tensors.iter().zip(self.in_frame.tensors()) {
             let (acc, own) = (&mut self.acc[r.clone()], &self.own[r.clone()]);
             // The caller passes the block (`x.len() == self.block.len()`).
@@ -250,50 +252,38 @@ impl Port {
     }
 
     /// Move the agent's block `x` (after its local step) by what arrived.
-    pub fn absorb<'a>(
+    pub fn absorb<'a, R: Rule>(
         &mut self,
         x: &mut [f32],
-        rule: Rule,
+        rule: R,
         inbox: impl Iterator<Item = Delivery<'a>>,
     ) -> Result<(), ConsensusError> {
         // The result is that of summing into a zeroed `acc` and then
-        // applying it: x += eps_c * acc (MACACC), x = (own + acc) / (k + 1)
-        // (mean); the first term is added to 0.0 explicitly (as the zeroed
-        // sum does) and the last one is applied as it is added.
+        // applying it (e.g. x += eps_c * acc, or x = (own + acc) / (k + 1));
+        // the first term is added to 0.0 explicitly (as the zeroed sum
+        // does) and the last one is applied as it is added.
         let mut inbox = inbox.peekable();
         let mut count = 0usize;
         while let Some(d) = inbox.next() {
             self.receive(&d)?;
             let (first, last) = (count == 0, inbox.peek().is_none());
             count += 1;
-            let step = match (last, rule) {
-                (false, _) => Step::Sum { first },
-                (true, Rule::Macacc { eps_c }) => Step::Last {
+            let step = if last {
+                Step::Last {
                     first,
-                    scale: eps_c,
-                },
-                (true, Rule::Mean) => Step::Last {
-                    first,
-                    scale: 1.0 / (count + 1) as f32,
-                },
+                    scale: rule.scale(count),
+                }
+            } else {
+                Step::Sum { first }
             };
             self.accumulate(d.bytes, d.weight, rule, step, x);
         }
         if count == 0 {
             // Nothing arrived: apply a zero correction.
             self.acc.fill(0.0);
-            match rule {
-                Rule::Macacc { eps_c } => {
-                    for (x, &a) in x.iter_mut().zip(&self.acc) {
-                        *x += eps_c * a;
-                    }
-                }
-                Rule::Mean => {
-                    let inv = 1.0 / (count + 1) as f32;
-                    for ((x, &a), &own) in x.iter_mut().zip(&self.acc).zip(&self.own) {
-                        *x = (own + a) * inv;
-                    }
-                }
+            let scale = rule.scale(0);
+            for ((x, &a), &own) in x.iter_mut().zip(&self.acc).zip(&self.own) {
+                rule.apply(x, a, own, scale);
             }
         }
         Ok(())
@@ -310,69 +300,97 @@ enum Step {
     Last { first: bool, scale: f32 },
 }
 
-/// One neighbour's term of the correction, `w (q - own)` (MACACC,
-/// `sum_j w_ij (Q(x_j) - Q(x_i))`) or `q` (mean), added as `step` says.
+/// One neighbour's term of the correction (`rule.term`), added as `step` says.
 #[inline]
-fn add_into(
+fn add_into<R: Rule>(
     acc: &mut [f32],
     own: &[f32],
     x: &mut [f32],
     values: impl Iterator<Item = f32>,
     w: f32,
-    rule: Rule,
+    rule: R,
     step: Step,
 ) {
-    #[inline(always)]
-    fn each(
-        acc: &mut [f32],
-        own: &[f32],
-        x: &mut [f32],
-        values: impl Iterator<Item = f32>,
-        term: impl Fn(f32, f32) -> f32,
-        step: Step,
-        apply: impl Fn(&mut f32, f32, f32),
-    ) {
-        let it = acc.iter_mut().zip(own).zip(values);
-        match step {
-            Step::Sum { first: true } => it.for_each(|((a, &o), q)| *a = 0.0 + term(q, o)),
-            Step::Sum { first: false } => it.for_each(|((a, &o), q)| *a += term(q, o)),
-            Step::Last { first: true, .. } => it
-                .zip(x)
-                .for_each(|(((_, &o), q), x)| apply(x, 0.0 + term(q, o), o)),
-            Step::Last { first: false, .. } => it
-                .zip(x)
-                .for_each(|(((a, &o), q), x)| apply(x, *a + term(q, o), o)),
+    let it = acc.iter_mut().zip(own).zip(values);
+    match step {
+        Step::Sum { first: true } => it.for_each(|((a, &o), q)| *a = 0.0 + rule.term(q, o, w)),
+        Step::Sum { first: false } => it.for_each(|((a, &o), q)| *a += rule.term(q, o, w)),
+        Step::Last { first: true, scale } => it
+            .zip(x)
+            .for_each(|(((_, &o), q), x)| rule.apply(x, 0.0 + rule.term(q, o, w), o, scale)),
+        Step::Last { first: false, scale } => it
+            .zip(x)
+            .for_each(|(((a, &o), q), x)| rule.apply(x, *a + rule.term(q, o, w), o, scale)),
+    }
+}
+
+/// An agent's side of a consensus round.
+pub trait Member: Send {
+    /// The agent's index.
+    fn id(&self) -> usize;
+    /// Encode this round's message (see [`Port::encode`]).
+    fn send<R: Rule>(&mut self, round: u64, s: &Settings<R>) -> Result<(), ConsensusError>;
+    /// The encoded bytes of the last [`Member::send`], for the network to take.
+    fn outbox(&mut self) -> Option<&mut Vec<u8>>;
+    /// Move the agent's block by what arrived (see [`Port::absorb`]).
+    fn absorb<'a, R: Rule>(
+        &mut self,
+        rule: R,
+        inbox: impl Iterator<Item = Delivery<'a>>,
+    ) -> Result<(), ConsensusError>;
+}
+
+/// The consensus stage of a team: settings, the byte-level network between
+/// the agents, and the round counter.
+#[derive(Debug, Clone)]
+pub struct Consensus<R> {
+    pub settings: Settings<R>,
+    pub network: Network,
+    pub round: u64,
+}
+
+impl<R: Rule> Consensus<R> {
+    /// A stage over `graph`.
+    pub fn new(settings: Settings<R>, graph: CommGraph) -> Self {
+        Consensus {
+            settings,
+            network: Network::new(graph),
+            round: 0,
         }
     }
-    let scale = match step {
-        Step::Last { scale, .. } => scale,
-        Step::Sum { .. } => 0.0,
-    };
-    match rule {
-        Rule::Macacc { .. } => each(
-            acc,
-            own,
-            x,
-            values,
-            |q, o| w * (q - o),
-            step,
-            |x, a, _| *x += scale * a,
-        ),
-        Rule::Mean => each(
-            acc,
-            own,
-            x,
-            values,
-            |q, _| q,
-            step,
-            |x, a, o| *x = (o + a) * scale,
-        ),
+
+    /// Every agent encodes its block; the network carries the bytes.
+    pub fn exchange<M: Member>(&mut self, agents: &mut [M]) -> Result<(), TeamError> {
+        let (round, settings) = (self.round, self.settings);
+        agents
+            .par_iter_mut()
+            .map(|a| a.send(round, &settings))
+            .collect::<Result<Vec<()>, _>>()?;
+        self.network.clear();
+        // The encoded bytes move into the network (no copy of the ~200 KB
+        // full-precision blocks on this sequential path).
+        for a in agents.iter_mut() {
+            let id = a.id();
+            if let Some(buf) = a.outbox() {
+                self.network.broadcast_take(id, buf)?;
+            }
+        }
+        self.round += 1;
+        Ok(())
+    }
+
+    /// Move one agent's block by what it received.
+    pub fn absorb<M: Member>(&self, agent: &mut M) -> Result<(), TeamError> {
+        let inbox = self.network.inbox(agent.id())?;
+        Ok(agent.absorb(self.settings.rule, inbox)?)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::algo::consenet::Mean;
+    use crate::algo::macacc::Eq8;
     use crate::comm::Network;
     use rand::SeedableRng;
     use rand_xoshiro::Xoshiro256PlusPlus;
@@ -386,7 +404,7 @@ mod tests {
         (layout, ports)
     }
 
-    fn round(blocks: &mut [Vec<f32>], s: &Settings, rngs: &mut [Xoshiro256PlusPlus]) {
+    fn round<R: Rule>(blocks: &mut [Vec<f32>], s: &Settings<R>, rngs: &mut [Xoshiro256PlusPlus]) {
         let (_, mut ports) = ports();
         let mut net = Network::chain(3);
         for (i, p) in ports.iter_mut().enumerate() {
@@ -414,7 +432,7 @@ mod tests {
     #[test]
     fn macacc_full_precision_by_hand() {
         let s = Settings {
-            rule: Rule::Macacc { eps_c: 0.1 },
+            rule: Eq8 { eps_c: 0.1 },
             quantizer: None,
             coding: Coding::default(),
         };
@@ -440,7 +458,7 @@ mod tests {
     #[test]
     fn consenet_mean_by_hand() {
         let s = Settings {
-            rule: Rule::Mean,
+            rule: Mean,
             quantizer: None,
             coding: Coding::default(),
         };
@@ -462,7 +480,7 @@ mod tests {
     fn quantized_round_is_unbiased() {
         // E[x + eps sum (Q(x_j) - Q(x_i))] = the full-precision round.
         let full = Settings {
-            rule: Rule::Macacc { eps_c: 0.5 },
+            rule: Eq8 { eps_c: 0.5 },
             quantizer: None,
             coding: Coding::default(),
         };
@@ -497,7 +515,7 @@ mod tests {
     #[test]
     fn bad_messages_are_errors() {
         let s = Settings {
-            rule: Rule::Mean,
+            rule: Mean,
             quantizer: None,
             coding: Coding::default(),
         };
@@ -519,7 +537,7 @@ mod tests {
     #[test]
     fn nothing_received_moves_nothing() {
         let (_, mut ps) = ports();
-        for rule in [Rule::Macacc { eps_c: 0.5 }, Rule::Mean] {
+        for rule in [Eq8 { eps_c: 0.5 }, Rule::Mean] {
             let s = Settings {
                 rule,
                 quantizer: None,

@@ -1,14 +1,25 @@
-//! The A2C core (SPEC section 5) and the algorithms built on it.
+//! The learners: the A2C core and the paper's algorithms built on it, for
+//! any [`MultiAgentEnv`].
 //!
-//! [`net`] is one agent's actor-critic network, [`agent`] the decentralised
-//! learner that owns it (rollout buffer, update, optimizer, RNG), [`returns`]
-//! the discounted returns, [`team`] the greedy joint policy. Every algorithm
-//! is that base A2C agent plus its own difference: [`ia2c`] (neighbour
-//! observations, shared trunk), [`fprint`] (neighbours' fingerprints through a
-//! second encoder), [`macacc`] (separate critic, critic consensus over
-//! quantized messages), [`consenet`] (neighbourhood mean of the recurrent
-//! layer); [`consensus`] is the message machinery the last two share.
+//! - [`a2c`]: the core every algorithm shares (loss, heads and the
+//!   critic's input, rollout buffer and returns, checkpoint types);
+//!   [`returns`] the discounted returns.
+//! - [`team`]: the one learner interface, [`team::Team`] (and the greedy
+//!   [`team::Policy`]), that the trainer drives.
+//! - Independent learners ([`independent`]: agents exchange nothing per
+//!   step): [`net`] one agent's actor-critic network, [`agent`] its
+//!   learner, [`inputs`] what it observes; the algorithms [`ia2c`],
+//!   [`fprint`], [`macacc`], [`consenet`], and [`consensus`], the
+//!   parameter-message machinery of the last two.
+//! - Message-passing learners ([`msgteam`]: agents exchange messages every
+//!   step and are trained through them): [`msgnet`] their networks and the
+//!   backward pass through the messages; the algorithms [`neurcomm`],
+//!   [`commnet`], [`dial`].
+//!
+//! Each algorithm's file holds its whole difference from the base; the
+//! only place that names every algorithm is [`build_team`].
 
+pub mod a2c;
 pub mod agent;
 pub mod commnet;
 pub mod consenet;
@@ -16,6 +27,8 @@ pub mod consensus;
 pub mod dial;
 pub mod fprint;
 pub mod ia2c;
+pub mod independent;
+pub mod inputs;
 pub mod macacc;
 pub mod msgnet;
 pub mod msgteam;
@@ -29,11 +42,9 @@ use std::fmt;
 use std::str::FromStr;
 
 use crate::env::MultiAgentEnv;
-use crate::env::cacc::Scenario;
-use crate::env::obs::{InputKind, input_dim};
-use crate::nn::ParamLayout;
-use msgnet::{MsgKind, MsgNet};
-use net::{AgentNet, NetShape};
+use independent::IndependentTeam;
+use msgteam::MessageTeam;
+use team::{Team, TeamSpec};
 
 /// The algorithms of the paper.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -82,57 +93,10 @@ impl Algorithm {
         }
     }
 
-    /// The message architecture of the communicating baselines.
-    pub fn msg_kind(self) -> Option<MsgKind> {
-        match self {
-            Algorithm::Neurcomm => Some(MsgKind::NeurComm),
-            Algorithm::Commnet => Some(MsgKind::CommNet),
-            Algorithm::Dial => Some(MsgKind::Dial),
-            _ => None,
-        }
-    }
-
-    /// What each agent observes (SPEC section 2).
-    pub fn input_kind(self) -> InputKind {
-        match self {
-            Algorithm::Ia2c | Algorithm::Macacc => InputKind::WithNeighbours,
-            Algorithm::Fprint => InputKind::WithFingerprints,
-            Algorithm::Consensus => InputKind::Own,
-            // Their neighbours' states arrive in the step messages.
-            Algorithm::Neurcomm | Algorithm::Commnet | Algorithm::Dial => InputKind::Own,
-        }
-    }
-
-    /// The reference's spatial reward discount gamma_c (SPEC section 3).
-    pub fn reference_coop_gamma(self, scenario: Scenario) -> f64 {
-        match (self, scenario) {
-            (Algorithm::Ia2c, Scenario::Catchup) => 1.0,
-            (Algorithm::Ia2c, Scenario::Slowdown) => 0.0,
-            (Algorithm::Fprint, Scenario::Catchup) => 1.0,
-            (Algorithm::Fprint, Scenario::Slowdown) => 0.9,
-            (Algorithm::Macacc | Algorithm::Consensus, _) => 0.0,
-            (Algorithm::Neurcomm | Algorithm::Commnet | Algorithm::Dial, _) => 1.0,
-        }
-    }
-
-    /// The consensus rule of the algorithm, if it has one (SPEC section 6).
-    pub fn consensus_rule(self, eps_c: f64) -> Option<consensus::Rule> {
-        match self {
-            Algorithm::Macacc => Some(consensus::Rule::Macacc {
-                eps_c: eps_c as f32,
-            }),
-            Algorithm::Consensus => Some(consensus::Rule::Mean),
-            _ => None,
-        }
-    }
-
-    /// The reference's reward normalisation (SPEC section 3).
-    pub fn reference_reward_norm(self) -> f64 {
-        if self.msg_kind().is_some() {
-            5000.0
-        } else {
-            800.0
-        }
+    /// Whether the algorithm trains through per-step messages (its agents
+    /// are not decentralised learners: one gradient-norm clip for all).
+    pub fn trains_through_messages(self) -> bool {
+        matches!(self, Algorithm::Neurcomm | Algorithm::Commnet | Algorithm::Dial)
     }
 }
 
@@ -155,89 +119,20 @@ impl FromStr for Algorithm {
     }
 }
 
-/// Agent `i`'s network for `algorithm` in `env`, with hidden sizes
-/// `n_fc`, `n_lstm` (SPEC section 4).
-pub fn agent_net(
+/// The one constructor that names every algorithm: `algorithm`'s freshly
+/// initialised team for `env`.
+pub fn build_team(
     algorithm: Algorithm,
-    env: &impl MultiAgentEnv,
-    i: usize,
-    n_fc: usize,
-    n_lstm: usize,
-) -> AgentNet {
-    let n_nbr = env.neighbors(i).len();
-    let n_a = env.n_actions(i);
-    let kind = algorithm.input_kind();
-    let (names, n_fp) = match algorithm {
-        Algorithm::Ia2c => (ia2c::layer_names(i), 0),
-        Algorithm::Fprint => (fprint::layer_names(i, n_nbr > 0), n_nbr * n_a),
-        Algorithm::Macacc => (macacc::layer_names(i), 0),
-        Algorithm::Consensus => (consenet::layer_names(i), 0),
-        // Not an independent learner: see [`team_nets`].
-        Algorithm::Neurcomm | Algorithm::Commnet | Algorithm::Dial => (consenet::layer_names(i), 0),
-    };
-    let shape = NetShape {
-        n_in: input_dim(env, i, kind),
-        n_fp,
-        n_a,
-        n_nbr,
-        n_fc,
-        n_lstm,
-    };
-    AgentNet::new(shape, &names)
-}
-
-/// Every agent's network.
-pub fn agent_nets(
-    algorithm: Algorithm,
-    env: &impl MultiAgentEnv,
-    n_fc: usize,
-    n_lstm: usize,
-) -> Vec<AgentNet> {
-    (0..env.n_agents())
-        .map(|i| agent_net(algorithm, env, i, n_fc, n_lstm))
-        .collect()
-}
-
-/// Every agent's network of a team: independent learners' actor-critics,
-/// or the message-passing networks of NeurComm, CommNet and DIAL.
-#[derive(Debug, Clone)]
-pub enum TeamNets {
-    Independent(Vec<AgentNet>),
-    Message(Vec<MsgNet>),
-}
-
-impl TeamNets {
-    /// Every agent's parameter layout.
-    pub fn layouts(&self) -> Vec<&ParamLayout> {
-        match self {
-            TeamNets::Independent(n) => n.iter().map(AgentNet::layout).collect(),
-            TeamNets::Message(n) => n.iter().map(MsgNet::layout).collect(),
-        }
-    }
-}
-
-/// The networks of `algorithm`'s team in `env` (SPEC section 4).
-pub fn team_nets(
-    algorithm: Algorithm,
-    env: &impl MultiAgentEnv,
-    n_fc: usize,
-    n_lstm: usize,
-) -> TeamNets {
-    match algorithm.msg_kind() {
-        Some(kind) => TeamNets::Message(msgteam::msg_nets(kind, env, n_fc, n_lstm)),
-        None => TeamNets::Independent(agent_nets(algorithm, env, n_fc, n_lstm)),
-    }
-}
-
-/// The greedy team of `nets` with `params` (one vector per agent).
-pub fn greedy_team(
-    algorithm: Algorithm,
-    env: &impl MultiAgentEnv,
-    nets: TeamNets,
-    params: Vec<Vec<f32>>,
-) -> team::GreedyTeam {
-    match nets {
-        TeamNets::Independent(n) => team::GreedyTeam::new(env, algorithm.input_kind(), n, params),
-        TeamNets::Message(n) => team::GreedyTeam::message(msgteam::MsgGreedy::new(n, params, env)),
-    }
+    env: &dyn MultiAgentEnv,
+    spec: &TeamSpec,
+) -> Result<Box<dyn Team>, String> {
+    Ok(match algorithm {
+        Algorithm::Ia2c => Box::new(IndependentTeam::new(ia2c::Ia2c, env, spec)),
+        Algorithm::Fprint => Box::new(IndependentTeam::new(fprint::Fprint, env, spec)),
+        Algorithm::Macacc => Box::new(IndependentTeam::new(macacc::Macacc, env, spec)),
+        Algorithm::Consensus => Box::new(IndependentTeam::new(consenet::ConseNet, env, spec)),
+        Algorithm::Neurcomm => Box::new(MessageTeam::new(neurcomm::NeurComm, env, spec)?),
+        Algorithm::Commnet => Box::new(MessageTeam::new(commnet::CommNet, env, spec)?),
+        Algorithm::Dial => Box::new(MessageTeam::new(dial::Dial, env, spec)?),
+    })
 }

@@ -4,9 +4,9 @@
 //! Every agent has `fc_x` (its own and its neighbours' raw states -> 64,
 //! ReLU), an LSTMCell and the two heads of the A2C core; what differs is how
 //! the neighbours' messages (their hidden states of the previous step, and
-//! for NeurComm their fingerprints) enter the LSTM input `s_i`. That
-//! difference lives in [`super::neurcomm`], [`super::commnet`] and
-//! [`super::dial`]; this module holds what they share.
+//! perhaps their fingerprints) enter the LSTM input `s_i`. That difference
+//! is a [`MessageAlgo`], implemented in each algorithm's own file; this
+//! module holds what they share and names none of them.
 //!
 //! Training runs through the messages: agent i's loss depends on neighbour
 //! j's parameters through `h_j(t-1)`, so [`joint_backward`] walks the batch
@@ -19,30 +19,66 @@
 use rand::Rng;
 use rayon::prelude::*;
 
-use super::net::{A2cCoefs, LossStats, a2c_loss};
-use super::{commnet, dial, neurcomm};
+use super::a2c::{A2cCoefs, Heads, LossStats, a2c_loss};
 use crate::nn::categorical::softmax;
 use crate::nn::linear::{Linear, relu_backward};
 use crate::nn::lstm::{LstmCell, LstmWorkspace, StepWeights};
 use crate::nn::params::ParamLayout;
 use crate::nn::{Scalar, matvec_t_acc_cols};
 
-/// Which message architecture.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum MsgKind {
-    /// `s = [relu(fc_x(x)), relu(fc_p(p_nbrs)), relu(fc_m(h_nbrs))]`.
-    NeurComm,
-    /// `s = relu(fc_x(x)) + fc_m(mean(h_nbrs))`.
-    CommNet,
-    /// `s = relu(fc_x(x)) + relu(fc_m(h_nbrs)) + onehot(argmax p_i)`.
-    Dial,
+/// What makes a message-passing algorithm: what a step message carries,
+/// how the neighbours' hidden states enter the LSTM input `s`, the
+/// encoding's backward, and which part of the message gradient goes back
+/// to which neighbour.
+pub trait MessageAlgo: Copy + Send + Sync + std::fmt::Debug + 'static {
+    /// Whether each step message carries the sender's fingerprint (its
+    /// policy at t-1) besides its state and hidden state.
+    const SENDS_FINGERPRINT: bool;
+    /// Whether `fc_m`'s output goes through a ReLU.
+    const MESSAGE_RELU: bool;
+    /// Width of `fc_m`'s input for `n_nbr` neighbours' hidden states of
+    /// `n_h` units.
+    fn message_inputs(n_h: usize, n_nbr: usize) -> usize;
+    /// Width of the LSTM input `s`.
+    fn lstm_inputs(n_fc: usize, has_nbrs: bool) -> usize;
+    /// First column of `s` that `fc_m`'s output occupies (0 when it is
+    /// added to the state encoding; the state encoding is at column 0, a
+    /// fingerprint encoding at `n_fc`).
+    fn message_col(n_fc: usize) -> usize;
+    /// `fc_m`'s input from the neighbours' hidden states (neighbour order).
+    fn gather_hidden<'a>(m: &mut [f32], hidden: impl Iterator<Item = &'a [f32]>);
+    /// The LSTM input `s` of one step, with the encodings (after their
+    /// activations) written to `ex`, `ep`, `em`.
+    #[allow(clippy::too_many_arguments)]
+    fn encode<T: Scalar>(
+        net: &MsgNet<Self>,
+        params: &[T],
+        inp: &StepInput<'_, T>,
+        ex: &mut [T],
+        ep: &mut [T],
+        em: &mut [T],
+        s: &mut [T],
+    );
+    /// Adjust `dL/dm = W_m^T dL/d(fc_m out)` for how `m` was gathered.
+    fn message_grad<T: Scalar>(_dm: &mut [T], _n_nbr: usize) {}
+    /// The part of `dL/dm` that is the gradient of neighbour `k`'s hidden
+    /// state (`n_h` values).
+    fn grad_for<T>(dm: &[T], k: usize, n_h: usize) -> &[T];
+    /// Reject sizes the algorithm cannot work with (message: what and why).
+    fn check(_n_fc: usize, _n_actions: usize) -> Result<(), String> {
+        Ok(())
+    }
 }
 
 /// Sizes of one agent's network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct MsgShape {
-    /// Length of one agent's own state (5 in the platoon).
+    /// Length of the agent's own state (5 in the platoon).
     pub n_s: usize,
+    /// Length of `[x_i, x_nbrs]` (own and neighbours' states).
+    pub n_x: usize,
+    /// Length of the neighbours' fingerprints together.
+    pub n_p: usize,
     pub n_nbr: usize,
     pub n_a: usize,
     pub n_fc: usize,
@@ -51,16 +87,15 @@ pub struct MsgShape {
 
 /// One agent's network: descriptors into its flat parameter vector.
 #[derive(Debug, Clone)]
-pub struct MsgNet {
-    pub(super) kind: MsgKind,
+pub struct MsgNet<A> {
+    pub(super) algo: A,
     pub(super) shape: MsgShape,
     layout: ParamLayout,
     pub(super) fc_x: Linear,
     pub(super) fc_p: Option<Linear>,
     pub(super) fc_m: Option<Linear>,
     pub(super) lstm: LstmCell,
-    actor: Linear,
-    critic: Linear,
+    heads: Heads,
 }
 
 /// One agent's inputs at one step, besides what it computes itself.
@@ -152,56 +187,35 @@ pub struct MsgBatch<'a, T> {
     pub advantages: &'a [T],
 }
 
-impl MsgNet {
+impl<A: MessageAlgo> MsgNet<A> {
     /// Agent `i`'s network, tensors under the reference's multi-agent
-    /// `state_dict` names (SPEC section 4).
-    pub fn new(kind: MsgKind, i: usize, shape: MsgShape) -> Self {
+    /// `state_dict` names (SPEC section 4); its neighbours have
+    /// `nbr_actions` actions each.
+    pub fn new(algo: A, i: usize, shape: MsgShape, nbr_actions: &[usize]) -> Self {
         let s = shape;
         let mut layout = ParamLayout::new();
-        let fc_x = Linear::new(
-            &mut layout,
-            &format!("fc_x_layers.{i}"),
-            s.n_s * (s.n_nbr + 1),
-            s.n_fc,
-        );
+        let fc_x = Linear::new(&mut layout, &format!("fc_x_layers.{i}"), s.n_x, s.n_fc);
         let has_nbrs = s.n_nbr > 0;
-        let fc_p = (has_nbrs && kind == MsgKind::NeurComm).then(|| {
-            Linear::new(
-                &mut layout,
-                &format!("fc_p_layers.{i}"),
-                s.n_a * s.n_nbr,
-                s.n_fc,
-            )
-        });
+        let fc_p = (has_nbrs && A::SENDS_FINGERPRINT)
+            .then(|| Linear::new(&mut layout, &format!("fc_p_layers.{i}"), s.n_p, s.n_fc));
         let fc_m = has_nbrs.then(|| {
-            let n_m = match kind {
-                MsgKind::CommNet => s.n_h,
-                MsgKind::NeurComm | MsgKind::Dial => s.n_h * s.n_nbr,
-            };
+            let n_m = A::message_inputs(s.n_h, s.n_nbr);
             Linear::new(&mut layout, &format!("fc_m_layers.{i}"), n_m, s.n_fc)
         });
-        let n_in = match kind {
-            MsgKind::NeurComm if has_nbrs => 3 * s.n_fc,
-            _ => s.n_fc,
-        };
+        let n_in = A::lstm_inputs(s.n_fc, has_nbrs);
         let lstm = LstmCell::new(&mut layout, &format!("lstm_layers.{i}"), n_in, s.n_h);
-        let actor = Linear::new(&mut layout, &format!("actor_heads.{i}"), s.n_h, s.n_a);
-        let critic = Linear::new(
-            &mut layout,
-            &format!("critic_heads.{i}"),
-            s.n_h + s.n_a * s.n_nbr,
-            1,
-        );
+        let actor = Heads::actor_head(&mut layout, &format!("actor_heads.{i}"), s.n_h, s.n_a);
+        let critic =
+            Heads::critic_head(&mut layout, &format!("critic_heads.{i}"), s.n_h, nbr_actions);
         MsgNet {
-            kind,
+            algo,
             shape,
             layout,
             fc_x,
             fc_p,
             fc_m,
             lstm,
-            actor,
-            critic,
+            heads: Heads::new(actor, critic, nbr_actions),
         }
     }
 
@@ -213,9 +227,9 @@ impl MsgNet {
     pub fn shape(&self) -> &MsgShape {
         &self.shape
     }
-    /// The architecture.
-    pub fn kind(&self) -> MsgKind {
-        self.kind
+    /// The algorithm.
+    pub fn algo(&self) -> A {
+        self.algo
     }
     /// Length of the fingerprint input (NeurComm with neighbours).
     pub fn n_p(&self) -> usize {
@@ -230,10 +244,12 @@ impl MsgNet {
         self.fc_x.n_in
     }
 
-    /// Whether the LSTM input is NeurComm's concatenation with a message
-    /// third (whose gradient is needed step by step).
-    fn split_input(&self) -> bool {
-        self.kind == MsgKind::NeurComm && self.fc_m.is_some()
+    /// Where the message encoding starts in the LSTM input when it is a
+    /// block of its own (whose gradient alone is needed step by step);
+    /// `None` when it is added to the whole input.
+    fn message_block(&self) -> Option<usize> {
+        let c = A::message_col(self.shape.n_fc);
+        (c > 0 && self.fc_m.is_some()).then_some(c)
     }
 
     /// Orthogonal weights, zero biases (SPEC section 4), in layout order.
@@ -246,8 +262,8 @@ impl MsgNet {
             l.init(params, rng);
         }
         self.lstm.init(params, rng);
-        self.actor.init(params, rng);
-        self.critic.init(params, rng);
+        self.heads.actor.init(params, rng);
+        self.heads.critic.init(params, rng);
     }
 
     /// The parameters changed: the LSTM's step copy refreshes before its
@@ -279,7 +295,7 @@ impl MsgNet {
             ep: z(cap * nf),
             em: z(cap * nf),
             logits: z(cap * s.n_a),
-            critic_x: z(cap * self.critic.n_in),
+            critic_x: z(cap * self.heads.critic.n_in),
             values: z(cap),
             dlogits: z(cap * s.n_a),
             dvalues: z(cap),
@@ -301,7 +317,7 @@ impl MsgNet {
             row_h: z(h),
             row_c: z(h),
             row_logits: z(s.n_a),
-            row_critic: z(self.critic.n_in),
+            row_critic: z(self.heads.critic.n_in),
         }
     }
 
@@ -321,11 +337,7 @@ impl MsgNet {
         em: &mut [T],
         s: &mut [T],
     ) {
-        match self.kind {
-            MsgKind::NeurComm => neurcomm::encode(self, params, inp, ex, ep, em, s),
-            MsgKind::CommNet => commnet::encode(self, params, inp, ex, em, s),
-            MsgKind::Dial => dial::encode(self, params, inp, ex, em, s),
-        }
+        A::encode(self, params, inp, ex, ep, em, s)
     }
 
     /// Recorded rollout step: the step's inputs and activations are cached
@@ -359,18 +371,10 @@ impl MsgNet {
             .forward_step_cached(params, &mut ws.sw, &mut ws.lstm, &ws.row_s);
         let na = self.shape.n_a;
         let logits = &mut ws.logits[t * na..(t + 1) * na];
-        self.actor.forward_row(params, ws.lstm.final_h(), logits);
+        self.heads
+            .actor
+            .forward_row(params, ws.lstm.final_h(), logits);
         softmax(logits, probs);
-    }
-
-    /// Write `[h, one-hot of each neighbour's action]` into `out`.
-    fn critic_input<T: Scalar>(&self, h: &[T], nbr_actions: &[usize], out: &mut [T]) {
-        let (hs, na) = (self.shape.n_h, self.shape.n_a);
-        out[..hs].copy_from_slice(h);
-        out[hs..].fill(T::zero());
-        for (k, &a) in nbr_actions.iter().enumerate() {
-            out[hs + k * na + a] = T::one();
-        }
     }
 
     /// Recorded value of the last [`MsgNet::forward_step`] given the
@@ -382,16 +386,15 @@ impl MsgNet {
         ws: &mut MsgWs<T>,
     ) -> T {
         let t = ws.lstm.steps() - 1;
-        let ci = self.critic.n_in;
-        let row = t * ci..(t + 1) * ci;
+        let ci = self.heads.critic.n_in;
         let h = ws.lstm.h(t);
         let mut cx = std::mem::take(&mut ws.critic_x);
-        self.critic_input(h, nbr_actions, &mut cx[row.clone()]);
-        let mut v = [T::zero()];
-        self.critic.forward_row(params, &cx[row], &mut v);
+        let v = self
+            .heads
+            .value_row(params, h, nbr_actions, &mut cx[t * ci..(t + 1) * ci]);
         ws.critic_x = cx;
-        ws.values[t] = v[0];
-        v[0]
+        ws.values[t] = v;
+        v
     }
 
     /// A step that is not recorded (greedy play, bootstrap peek): from the
@@ -421,7 +424,8 @@ impl MsgNet {
             &mut ws.row_c,
             &mut ws.row_gates,
         );
-        self.actor
+        self.heads
+            .actor
             .forward_row(params, &ws.row_h, &mut ws.row_logits);
         softmax(&ws.row_logits, probs);
         (ws.row_s, ws.row_ex, ws.row_ep, ws.row_em) = (s, ex, ep, em);
@@ -440,11 +444,9 @@ impl MsgNet {
         ws: &mut MsgWs<T>,
     ) -> T {
         let mut cx = std::mem::take(&mut ws.row_critic);
-        self.critic_input(&ws.row_h, nbr_actions, &mut cx);
-        let mut v = [T::zero()];
-        self.critic.forward_row(params, &cx, &mut v);
+        let v = self.heads.value_row(params, &ws.row_h, nbr_actions, &mut cx);
         ws.row_critic = cx;
-        v[0]
+        v
     }
 
     /// The A2C loss of SPEC section 5 from the cached batch, its gradient
@@ -460,7 +462,7 @@ impl MsgNet {
     ) -> LossStats<T> {
         let b = batch.actions.len();
         debug_assert_eq!(b, ws.lstm.steps());
-        let (na, hs, ci) = (self.shape.n_a, self.shape.n_h, self.critic.n_in);
+        let (na, hs, ci) = (self.shape.n_a, self.shape.n_h, self.heads.critic.n_in);
         let out = a2c_loss(
             &ws.logits[..b * na],
             &ws.values[..b],
@@ -471,16 +473,19 @@ impl MsgNet {
             &mut ws.dlogits[..b * na],
             &mut ws.dvalues[..b],
         );
-        let hseq = ws.lstm.outputs();
         let dh = &mut ws.dh_head[..b * hs];
         dh.fill(T::zero());
-        let dlogits = &ws.dlogits[..b * na];
-        self.actor.backward_params(grads, hseq, dlogits, b);
-        self.actor.backward_input(params, dlogits, b, hs, dh);
-        let dv = &ws.dvalues[..b];
-        self.critic
-            .backward_params(grads, &ws.critic_x[..b * ci], dv, b);
-        self.critic.backward_input(params, dv, b, hs, dh);
+        self.heads.backward(
+            params,
+            grads,
+            ws.lstm.outputs(),
+            &ws.critic_x[..b * ci],
+            &ws.dlogits[..b * na],
+            &ws.dvalues[..b],
+            b,
+            dh,
+            None,
+        );
         ws.dh_rec.fill(T::zero());
         ws.dc.fill(T::zero());
         out
@@ -501,9 +506,10 @@ impl MsgNet {
         ws.dc_prev.fill(T::zero());
         let ds = &mut ws.ds[t * ni..(t + 1) * ni];
         ds.fill(T::zero());
-        // NeurComm needs only the message third of dL/ds step by step; the
-        // rest is one gemm in `finish_backward`.
-        let split = self.split_input();
+        // With the message encoding in a block of its own, only that block
+        // of dL/ds is needed step by step; the rest is one gemm in
+        // `finish_backward`.
+        let split = self.message_block();
         self.lstm.backward_step(
             params,
             &mut ws.lstm,
@@ -512,20 +518,13 @@ impl MsgNet {
             &ws.dc,
             &mut ws.dh_prev,
             &mut ws.dc_prev,
-            if split { None } else { Some(ds) },
+            if split.is_some() { None } else { Some(ds) },
         );
-        if split {
+        if let Some(mc) = split {
             let g4 = 4 * hs;
             let dg = &ws.lstm.dgates()[t * g4..(t + 1) * g4];
             let w_ih = &params[self.lstm.w_ih..self.lstm.w_ih + g4 * ni];
-            let nf = self.shape.n_fc;
-            matvec_t_acc_cols(
-                w_ih,
-                ni,
-                2 * nf,
-                dg,
-                &mut ws.ds[t * ni + 2 * nf..(t + 1) * ni],
-            );
+            matvec_t_acc_cols(w_ih, ni, mc, dg, &mut ws.ds[t * ni + mc..(t + 1) * ni]);
         }
         std::mem::swap(&mut ws.dh_rec, &mut ws.dh_prev);
         std::mem::swap(&mut ws.dc, &mut ws.dc_prev);
@@ -535,11 +534,9 @@ impl MsgNet {
         let nf = self.shape.n_fc;
         let dem = &mut ws.dem[t * nf..(t + 1) * nf];
         let ds = &ws.ds[t * ni..(t + 1) * ni];
-        match self.kind {
-            MsgKind::NeurComm => dem.copy_from_slice(&ds[2 * nf..]),
-            MsgKind::CommNet | MsgKind::Dial => dem.copy_from_slice(ds),
-        }
-        if self.kind != MsgKind::CommNet {
+        let mc = A::message_col(nf);
+        dem.copy_from_slice(&ds[mc..mc + nf]);
+        if A::MESSAGE_RELU {
             relu_backward(&ws.em[t * nf..(t + 1) * nf], dem);
         }
         // dL/dm = W_m^T dem.
@@ -547,11 +544,7 @@ impl MsgNet {
         let w = fc_m.weight(params);
         ws.dm.fill(T::zero());
         matvec_t_acc_cols(w, nm, 0, dem, &mut ws.dm);
-        if self.kind == MsgKind::CommNet {
-            // m is the mean of the neighbours' states.
-            let inv = T::one() / T::from_f64(self.shape.n_nbr as f64);
-            ws.dm.iter_mut().for_each(|g| *g = *g * inv);
-        }
+        A::message_grad(&mut ws.dm, self.shape.n_nbr);
     }
 
     /// The batched parameter gradients once every step is back-propagated:
@@ -560,13 +553,13 @@ impl MsgNet {
         let b = ws.lstm.steps();
         let (nf, ni) = (self.shape.n_fc, self.lstm.n_in);
         self.lstm.backward_finish(grads, &ws.lstm);
-        if self.split_input() {
-            // dS[:, ..2nf] += dG W_ih[:, ..2nf] (the message third is done).
+        if let Some(mc) = self.message_block() {
+            // dS[:, ..mc] += dG W_ih[:, ..mc] (the message block is done).
             let g4 = 4 * self.shape.n_h;
             T::gemm(
                 b,
                 g4,
-                2 * nf,
+                mc,
                 T::one(),
                 &ws.lstm.dgates()[..b * g4],
                 g4,
@@ -583,7 +576,8 @@ impl MsgNet {
         if let Some(fc_m) = &self.fc_m {
             fc_m.backward_params(grads, &ws.m[..b * fc_m.n_in], &ws.dem[..b * nf], b);
         }
-        // fc_x reads columns [0, nf) of s (NeurComm) or all of it (the sums).
+        // fc_x's encoding is columns [0, nf) of s, a fingerprint encoding
+        // the next nf.
         let encode_grad = |col: usize, act: &[T], dtmp: &mut [T], ds: &[T]| {
             for t in 0..b {
                 let d = &mut dtmp[t * nf..(t + 1) * nf];
@@ -603,8 +597,8 @@ impl MsgNet {
 
 /// One member of a team in [`joint_backward`]: its network, parameters,
 /// gradient accumulator and recorded batch.
-pub trait JointMember<T> {
-    fn parts(&mut self) -> (&MsgNet, &[T], &mut [T], &mut MsgWs<T>);
+pub trait JointMember<T, A> {
+    fn parts(&mut self) -> (&MsgNet<A>, &[T], &mut [T], &mut MsgWs<T>);
 }
 
 /// Back-propagate a recorded batch through the whole team (after every
@@ -614,7 +608,7 @@ pub trait JointMember<T> {
 /// scratch of `n * n_h`; `on_message(from, to, floats)` is told of every
 /// gradient message sent (communication accounting). Deterministic: sums
 /// run in a fixed order.
-pub fn joint_backward<T: Scalar, M: JointMember<T> + Send>(
+pub fn joint_backward<T: Scalar, A: MessageAlgo, M: JointMember<T, A> + Send>(
     members: &mut [M],
     nbrs: &[Vec<usize>],
     b: usize,
@@ -640,13 +634,10 @@ pub fn joint_backward<T: Scalar, M: JointMember<T> + Send>(
         }
         // Deliver dL/dh_j(t-1) to every neighbour j.
         for (i, m) in members.iter_mut().enumerate() {
-            let (net, _, _, ws) = m.parts();
+            let (_, _, _, ws) = m.parts();
             let dm = ws.message_grad();
             for (k, &j) in nbrs[i].iter().enumerate() {
-                let part = match net.kind {
-                    MsgKind::CommNet => dm,
-                    MsgKind::NeurComm | MsgKind::Dial => &dm[k * hs..(k + 1) * hs],
-                };
+                let part = A::grad_for(dm, k, hs);
                 for (g, &d) in inbox[j * hs..(j + 1) * hs].iter_mut().zip(part) {
                     *g = *g + d;
                 }

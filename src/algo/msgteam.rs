@@ -1,10 +1,11 @@
-//! The team of a communicating baseline (NeurComm, CommNet, DIAL): agents
-//! that exchange a message with their neighbours every step and are trained
-//! through those messages (SPEC section 4).
+//! The team of a message-passing algorithm ([`MessageAlgo`]: NeurComm,
+//! CommNet, DIAL): agents that exchange a message with their neighbours
+//! every step and are trained through those messages (SPEC section 4).
 //!
 //! Each agent owns its parameters, optimizer moments and RNG; what crosses
 //! between agents is a message of f32 values. At the start of step t agent i
-//! sends each neighbour `[x_i(t), p_i(t-1) (NeurComm), h_i(t-1)]`, then,
+//! sends each neighbour `[x_i(t), p_i(t-1) (if the algorithm sends
+//! fingerprints), h_i(t-1)]`, then,
 //! once it has chosen, its action (the neighbours' critics read it). In the
 //! update, gradients travel back along the same links ([`joint_backward`]).
 //! Every message is counted by the f32 bytes it holds ([`StepTraffic`]).
@@ -16,29 +17,37 @@ use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 
-use super::agent::{AgentCheckpoint, NonFinite, UpdateConfig};
+use super::a2c::{AgentCheckpoint, Rollout, UpdateConfig};
 use super::msgnet::{
-    JointMember, MsgBatch, MsgKind, MsgNet, MsgShape, MsgWs, StepInput, joint_backward,
+    JointMember, MessageAlgo, MsgBatch, MsgNet, MsgShape, MsgWs, StepInput, joint_backward,
 };
-use super::returns::discounted_returns;
-use super::team::neighbour_actions;
+use super::team::{Policy, Team, TeamComm, TeamError, TeamSpec, agent_seed, neighbour_actions};
 use crate::comm::StepTraffic;
 use crate::env::MultiAgentEnv;
 use crate::nn::categorical::{argmax, sample};
-use crate::nn::{AlignedParams, RmsProp, RmsPropConfig, sum_squares};
+use crate::nn::{AlignedParams, ParamLayout, RmsProp, RmsPropConfig, sum_squares};
 
-/// Every agent's network of a message-passing team.
-pub fn msg_nets(kind: MsgKind, env: &impl MultiAgentEnv, n_fc: usize, n_h: usize) -> Vec<MsgNet> {
+/// Every agent's network of a message-passing team in `env`.
+pub fn msg_nets<A: MessageAlgo>(
+    algo: A,
+    env: &dyn MultiAgentEnv,
+    n_fc: usize,
+    n_h: usize,
+) -> Vec<MsgNet<A>> {
     (0..env.n_agents())
         .map(|i| {
+            let nbrs = env.neighbors(i);
             let shape = MsgShape {
                 n_s: env.obs_dim(i),
-                n_nbr: env.neighbors(i).len(),
+                n_x: env.obs_dim(i) + nbrs.iter().map(|&j| env.obs_dim(j)).sum::<usize>(),
+                n_p: nbrs.iter().map(|&j| env.n_actions(j)).sum(),
+                n_nbr: nbrs.len(),
                 n_a: env.n_actions(i),
                 n_fc,
                 n_h,
             };
-            MsgNet::new(kind, i, shape)
+            let nbr_actions: Vec<usize> = nbrs.iter().map(|&j| env.n_actions(j)).collect();
+            MsgNet::new(algo, i, shape, &nbr_actions)
         })
         .collect()
 }
@@ -52,15 +61,11 @@ struct MsgLayout {
 }
 
 impl MsgLayout {
-    fn of(net: &MsgNet) -> Self {
+    fn of<A: MessageAlgo>(net: &MsgNet<A>) -> Self {
         let s = net.shape();
         MsgLayout {
             n_s: s.n_s,
-            n_fp: if net.kind() == MsgKind::NeurComm {
-                s.n_a
-            } else {
-                0
-            },
+            n_fp: if A::SENDS_FINGERPRINT { s.n_a } else { 0 },
             n_h: s.n_h,
         }
     }
@@ -81,10 +86,12 @@ impl MsgLayout {
 /// What one agent computes with, shared by learning and greedy agents:
 /// network, recorded batch, recurrent state, input buffers.
 #[derive(Debug, Clone)]
-struct Body {
+struct Body<A> {
     id: usize,
-    net: MsgNet,
+    net: MsgNet<A>,
     nbrs: Vec<usize>,
+    /// Each neighbour's message layout (neighbour order).
+    nbr_msg: Vec<MsgLayout>,
     ws: MsgWs<f32>,
     /// Recurrent state at the batch start.
     h: Vec<f32>,
@@ -97,11 +104,12 @@ struct Body {
     msg: MsgLayout,
 }
 
-impl Body {
-    fn new(id: usize, net: MsgNet, nbrs: Vec<usize>, cap: usize) -> Self {
+impl<A: MessageAlgo> Body<A> {
+    fn new(id: usize, net: MsgNet<A>, nbrs: Vec<usize>, nbr_msg: Vec<MsgLayout>, cap: usize) -> Self {
         let s = *net.shape();
         Body {
             id,
+            nbr_msg,
             ws: net.workspace(cap),
             h: vec![0.0; s.n_h],
             c: vec![0.0; s.n_h],
@@ -128,8 +136,9 @@ impl Body {
     }
 
     /// This step's message: own state, last fingerprint, last hidden state.
-    fn write_message(&self, env: &impl MultiAgentEnv, obs: &mut [f64], out: &mut Vec<f32>) {
+    fn write_message(&self, env: &dyn MultiAgentEnv, obs: &mut [f64], out: &mut Vec<f32>) {
         out.clear();
+        let obs = &mut obs[..self.msg.n_s];
         env.observe(self.id, obs);
         out.extend(obs.iter().map(|&v| v as f32));
         if self.msg.n_fp > 0 {
@@ -140,31 +149,24 @@ impl Body {
 
     /// The step's inputs from the messages that arrived (neighbour order).
     fn gather(&mut self, outboxes: &[Vec<f32>]) -> usize {
-        let l = self.msg;
-        let ns = l.n_s;
-        self.x[..ns].copy_from_slice(l.state(&outboxes[self.id]));
-        let kind = self.net.kind();
-        if kind == MsgKind::CommNet {
-            self.m.fill(0.0);
-        }
-        for (k, &j) in self.nbrs.iter().enumerate() {
+        let ns = self.msg.n_s;
+        self.x[..ns].copy_from_slice(self.msg.state(&outboxes[self.id]));
+        let (mut at_x, mut at_p) = (ns, 0);
+        for (&j, l) in self.nbrs.iter().zip(&self.nbr_msg) {
             let msg = &outboxes[j];
-            self.x[(k + 1) * ns..(k + 2) * ns].copy_from_slice(l.state(msg));
+            self.x[at_x..at_x + l.n_s].copy_from_slice(l.state(msg));
+            at_x += l.n_s;
             if l.n_fp > 0 {
-                self.p[k * l.n_fp..(k + 1) * l.n_fp].copy_from_slice(l.fingerprint(msg));
-            }
-            let h = l.hidden(msg);
-            match kind {
-                MsgKind::CommNet => self.m.iter_mut().zip(h).for_each(|(a, &v)| *a += v),
-                MsgKind::NeurComm | MsgKind::Dial => {
-                    self.m[k * l.n_h..(k + 1) * l.n_h].copy_from_slice(h)
-                }
+                self.p[at_p..at_p + l.n_fp].copy_from_slice(l.fingerprint(msg));
+                at_p += l.n_fp;
             }
         }
-        if kind == MsgKind::CommNet && !self.nbrs.is_empty() {
-            let inv = 1.0 / self.nbrs.len() as f32;
-            self.m.iter_mut().for_each(|v| *v *= inv);
-        }
+        let hidden = self
+            .nbrs
+            .iter()
+            .zip(&self.nbr_msg)
+            .map(|(&j, l)| l.hidden(&outboxes[j]));
+        A::gather_hidden(&mut self.m, hidden);
         // DIAL: own previous greedy action.
         argmax(&self.probs)
     }
@@ -206,26 +208,20 @@ impl Body {
 
 /// One learning agent of the team.
 #[derive(Debug, Clone)]
-pub struct MsgAgent {
-    body: Body,
+struct MsgAgent<A> {
+    body: Body<A>,
     /// Cache-line aligned, so the weight rows load without splits.
     params: AlignedParams,
     grads: Vec<f32>,
     opt: RmsProp<f32>,
     rng: Xoshiro256PlusPlus,
-    actions: Vec<usize>,
-    rewards: Vec<f32>,
-    values: Vec<f32>,
-    dones: Vec<bool>,
-    returns: Vec<f32>,
-    advantages: Vec<f32>,
-    len: usize,
+    rollout: Rollout,
     scratch_nbr: Vec<usize>,
     peek_probs: Vec<f32>,
 }
 
-impl JointMember<f32> for MsgAgent {
-    fn parts(&mut self) -> (&MsgNet, &[f32], &mut [f32], &mut MsgWs<f32>) {
+impl<A: MessageAlgo> JointMember<f32, A> for MsgAgent<A> {
+    fn parts(&mut self) -> (&MsgNet<A>, &[f32], &mut [f32], &mut MsgWs<f32>) {
         (
             &self.body.net,
             &self.params,
@@ -235,8 +231,8 @@ impl JointMember<f32> for MsgAgent {
     }
 }
 
-impl MsgAgent {
-    fn new(body: Body, seed: u64, n_step: usize, opt: RmsPropConfig) -> Self {
+impl<A: MessageAlgo> MsgAgent<A> {
+    fn new(body: Body<A>, seed: u64, n_step: usize, opt: RmsPropConfig) -> Self {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
         let mut params = body.net.layout().zeros::<f32>();
         body.net.init(&mut params, &mut rng);
@@ -246,13 +242,7 @@ impl MsgAgent {
             grads: vec![0.0; n],
             opt: RmsProp::new(n, opt),
             rng,
-            actions: vec![0; n_step],
-            rewards: vec![0.0; n_step],
-            values: vec![0.0; n_step],
-            dones: vec![false; n_step],
-            returns: vec![0.0; n_step],
-            advantages: vec![0.0; n_step],
-            len: 0,
+            rollout: Rollout::new(n_step, 0),
             scratch_nbr: vec![0; n_nbr],
             peek_probs: vec![0.0; body.net.shape().n_a],
             params: AlignedParams::from_slice(&params),
@@ -268,76 +258,76 @@ impl MsgAgent {
 
 /// The learning team.
 #[derive(Debug, Clone)]
-pub struct MsgTeam {
-    agents: Vec<MsgAgent>,
+pub struct MessageTeam<A> {
+    agents: Vec<MsgAgent<A>>,
     outboxes: Vec<Vec<f32>>,
     inbox: Vec<f32>,
     nbrs: Vec<Vec<usize>>,
     obs: Vec<f64>,
+    /// The values of the bootstrap observation.
+    bootstrap: Vec<f32>,
+    /// Actions sampled for the bootstrap observation.
+    next_actions: Vec<usize>,
+    update: UpdateConfig,
     traffic: StepTraffic,
 }
 
-impl MsgTeam {
-    /// A freshly initialised team; agent i's RNG is seeded with `seed(i)`.
-    pub fn new(
-        nets: Vec<MsgNet>,
-        env: &impl MultiAgentEnv,
-        seed: impl Fn(usize) -> u64,
-        n_step: usize,
-        opt: RmsPropConfig,
-    ) -> Self {
-        let nbrs: Vec<Vec<usize>> = (0..nets.len()).map(|i| env.neighbors(i).to_vec()).collect();
-        let n_h = nets.first().map_or(0, |n| n.shape().n_h);
-        let layout = nets.first().map(MsgLayout::of);
-        let (what, floats) = match (nets.first().map(MsgNet::kind), layout) {
-            (Some(MsgKind::NeurComm), Some(l)) => ("state, fingerprint, hidden state", l.len()),
-            (Some(_), Some(l)) => ("state, hidden state", l.len()),
-            _ => ("", 0),
+/// Every agent's body (network, buffers, neighbours' message layouts).
+fn bodies<A: MessageAlgo>(nets: Vec<MsgNet<A>>, env: &dyn MultiAgentEnv, cap: usize) -> Vec<Body<A>> {
+    let layouts: Vec<MsgLayout> = nets.iter().map(MsgLayout::of).collect();
+    nets.into_iter()
+        .enumerate()
+        .map(|(i, net)| {
+            let nbrs = env.neighbors(i).to_vec();
+            let nbr_msg = nbrs.iter().map(|&j| layouts[j]).collect();
+            Body::new(i, net, nbrs, nbr_msg, cap)
+        })
+        .collect()
+}
+
+/// Scratch for one agent's observation: the longest of the team's.
+fn obs_scratch(env: &dyn MultiAgentEnv) -> Vec<f64> {
+    let n = (0..env.n_agents()).map(|i| env.obs_dim(i)).max();
+    vec![0.0; n.unwrap_or(0)]
+}
+
+impl<A: MessageAlgo> MessageTeam<A> {
+    /// A freshly initialised team; agent i's RNG is seeded from the run seed.
+    pub fn new(algo: A, env: &dyn MultiAgentEnv, spec: &TeamSpec) -> Result<Self, String> {
+        for i in 0..env.n_agents() {
+            A::check(spec.n_fc, env.n_actions(i))?;
+        }
+        let nets = msg_nets(algo, env, spec.n_fc, spec.n_lstm);
+        let n = nets.len();
+        let nbrs: Vec<Vec<usize>> = (0..n).map(|i| env.neighbors(i).to_vec()).collect();
+        let n_h = spec.n_lstm;
+        let what = if A::SENDS_FINGERPRINT {
+            "state, fingerprint, hidden state"
+        } else {
+            "state, hidden state"
         };
+        let floats = nets.first().map_or(0, |n| MsgLayout::of(n).len());
         let traffic = StepTraffic::new(&nbrs, format!("{what}; then the action"), floats);
-        let agents = nets
+        let agents = bodies(nets, env, spec.n_step)
             .into_iter()
             .enumerate()
-            .map(|(i, net)| {
-                MsgAgent::new(
-                    Body::new(i, net, nbrs[i].clone(), n_step),
-                    seed(i),
-                    n_step,
-                    opt,
-                )
-            })
+            .map(|(i, body)| MsgAgent::new(body, agent_seed(spec.seed, i), spec.n_step, spec.opt))
             .collect();
-        MsgTeam {
+        Ok(MessageTeam {
             agents,
-            outboxes: vec![Vec::new(); nbrs.len()],
-            inbox: vec![0.0; nbrs.len() * n_h],
-            obs: vec![
-                0.0;
-                (0..env.n_agents())
-                    .map(|i| env.obs_dim(i))
-                    .max()
-                    .unwrap_or(0)
-            ],
+            outboxes: vec![Vec::new(); n],
+            inbox: vec![0.0; n * n_h],
+            obs: obs_scratch(env),
             nbrs,
+            bootstrap: vec![0.0; n],
+            next_actions: vec![0; n],
+            update: spec.update,
             traffic,
-        }
-    }
-
-    /// Episode start.
-    pub fn begin_episode(&mut self) {
-        self.agents.iter_mut().for_each(|a| a.body.begin_episode());
-    }
-
-    /// Batch start: the rollout records the update's forward pass.
-    pub fn begin_batch(&mut self) {
-        for a in &mut self.agents {
-            a.body.begin_batch();
-            a.len = 0;
-        }
+        })
     }
 
     /// Every agent sends this step's message to its neighbours.
-    fn post(&mut self, env: &impl MultiAgentEnv, count: bool) {
+    fn post(&mut self, env: &dyn MultiAgentEnv, count: bool) {
         for (a, out) in self.agents.iter().zip(self.outboxes.iter_mut()) {
             a.body.write_message(env, &mut self.obs, out);
         }
@@ -349,11 +339,27 @@ impl MsgTeam {
             }
         }
     }
+}
 
-    /// One rollout step: messages, every agent's sampled action (in
-    /// parallel, each from its own RNG), then the critics' values with the
-    /// neighbours' actions. Returns nothing; actions are in `actions`.
-    pub fn act(&mut self, env: &impl MultiAgentEnv, actions: &mut [usize]) {
+impl<A: MessageAlgo> Team for MessageTeam<A> {
+    fn n_agents(&self) -> usize {
+        self.agents.len()
+    }
+
+    fn begin_episode(&mut self) {
+        self.agents.iter_mut().for_each(|a| a.body.begin_episode());
+    }
+
+    fn begin_batch(&mut self) {
+        for a in &mut self.agents {
+            a.body.begin_batch();
+            a.rollout.clear();
+        }
+    }
+
+    /// Messages, every agent's sampled action (in parallel, each from its
+    /// own RNG), then the critics' values with the neighbours' actions.
+    fn act(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
         self.post(env, true);
         let outboxes = &self.outboxes;
         self.agents
@@ -373,36 +379,34 @@ impl MsgTeam {
         for a in &mut self.agents {
             let mut nb = std::mem::take(&mut a.scratch_nbr);
             neighbour_actions(&a.body.nbrs, actions, &mut nb);
-            a.values[a.len] = a.body.net.value_step(&a.params, &nb, &mut a.body.ws);
+            let t = a.rollout.len();
+            a.rollout.values[t] = a.body.net.value_step(&a.params, &nb, &mut a.body.ws);
             a.scratch_nbr = nb;
         }
     }
 
-    /// Store the step's outcome: own action, mixed normalised reward, done.
-    pub fn record(&mut self, actions: &[usize], rewards: &[f64], done: bool) {
+    /// Own action, mixed normalised reward, done.
+    fn record(&mut self, actions: &[usize], rewards: &[f64], done: bool) {
         self.traffic.env_steps += 1;
         for (i, a) in self.agents.iter_mut().enumerate() {
-            let t = a.len;
-            a.actions[t] = actions[i];
-            a.rewards[t] = rewards[i] as f32;
-            a.dones[t] = done;
-            a.len += 1;
+            a.rollout.push(actions[i], &[], rewards[i] as f32, done);
         }
     }
 
     /// Bootstrap values of the observation after the batch (each recurrent
     /// state steps once per observation: SPEC section 10, item 2): a
     /// non-committing step with freshly sampled actions.
-    pub fn bootstrap(&mut self, env: &impl MultiAgentEnv, actions: &mut [usize], out: &mut [f32]) {
+    fn bootstrap(&mut self, env: &dyn MultiAgentEnv) {
         self.post(env, false);
         let outboxes = &self.outboxes;
-        for (a, act) in self.agents.iter_mut().zip(actions.iter_mut()) {
+        for (a, act) in self.agents.iter_mut().zip(self.next_actions.iter_mut()) {
             let mut probs = std::mem::take(&mut a.peek_probs);
             a.body.peek(&a.params, outboxes, &mut probs);
             *act = a.sample(&probs);
             a.peek_probs = probs;
         }
-        for (a, v) in self.agents.iter_mut().zip(out.iter_mut()) {
+        let actions = &self.next_actions;
+        for (a, v) in self.agents.iter_mut().zip(self.bootstrap.iter_mut()) {
             let mut nb = std::mem::take(&mut a.scratch_nbr);
             neighbour_actions(&a.body.nbrs, actions, &mut nb);
             *v = a.body.net.peek_value(&a.params, &nb, &mut a.body.ws);
@@ -413,33 +417,30 @@ impl MsgTeam {
     /// The A2C update of the recorded batch for the whole team: returns per
     /// agent, loss through the heads, back-propagation through the messages,
     /// one global gradient-norm clip, each agent's RMSprop step.
-    pub fn update(&mut self, bootstrap: &[f32], cfg: &UpdateConfig) -> Result<(), NonFinite> {
-        let Some(b) = self.agents.first().map(|a| a.len) else {
+    fn update(&mut self, episode_over: bool) -> Result<(), TeamError> {
+        if episode_over {
+            self.bootstrap.fill(0.0);
+        }
+        let Some(b) = self.agents.first().map(|a| a.rollout.len()) else {
             return Ok(());
         };
         if b == 0 {
             return Ok(());
         }
+        let cfg = self.update;
         let coefs = cfg.coefs;
         let losses: Vec<f32> = self
             .agents
             .par_iter_mut()
-            .zip(bootstrap.par_iter())
+            .zip(self.bootstrap.par_iter())
             .map(|(a, &boot)| {
-                discounted_returns(
-                    &a.rewards[..b],
-                    &a.values[..b],
-                    &a.dones[..b],
-                    boot,
-                    cfg.gamma,
-                    &mut a.returns[..b],
-                    &mut a.advantages[..b],
-                );
+                a.rollout.compute_returns(boot, cfg.gamma);
                 a.grads.fill(0.0);
+                let r = &a.rollout;
                 let batch = MsgBatch {
-                    actions: &a.actions[..b],
-                    returns: &a.returns[..b],
-                    advantages: &a.advantages[..b],
+                    actions: &r.actions[..b],
+                    returns: &r.returns[..b],
+                    advantages: &r.advantages[..b],
                 };
                 a.body
                     .net
@@ -448,7 +449,7 @@ impl MsgTeam {
             })
             .collect();
         if let Some(i) = losses.iter().position(|l| !l.is_finite()) {
-            return Err(NonFinite {
+            return Err(TeamError::NonFinite {
                 agent: i,
                 what: "loss",
             });
@@ -471,7 +472,7 @@ impl MsgTeam {
         let sq: f64 = per_agent.iter().sum();
         let norm = sq.sqrt();
         if !norm.is_finite() {
-            return Err(NonFinite {
+            return Err(TeamError::NonFinite {
                 agent: 0,
                 what: "gradient",
             });
@@ -486,25 +487,21 @@ impl MsgTeam {
             a.body.net.params_changed(&mut a.body.ws);
             a.body.net.prepare_steps(&a.params[..], &mut a.body.ws);
             a.body.commit();
-            a.len = 0;
+            a.rollout.clear();
         });
         Ok(())
     }
 
-    /// Every agent's parameters.
-    pub fn params(&self) -> Vec<&[f32]> {
+    fn layouts(&self) -> Vec<&ParamLayout> {
+        self.agents.iter().map(|a| a.body.net.layout()).collect()
+    }
+    fn params(&self) -> Vec<&[f32]> {
         self.agents.iter().map(|a| &a.params[..]).collect()
     }
-    /// Every agent's RMSprop moments.
-    pub fn moments(&self) -> Vec<&[f32]> {
+    fn moments(&self) -> Vec<&[f32]> {
         self.agents.iter().map(|a| a.opt.square_avg()).collect()
     }
-    /// Every agent's network.
-    pub fn nets(&self) -> Vec<MsgNet> {
-        self.agents.iter().map(|a| a.body.net.clone()).collect()
-    }
-    /// What a checkpoint keeps of each agent besides parameters and moments.
-    pub fn checkpoints(&self) -> Vec<AgentCheckpoint> {
+    fn agent_states(&self) -> Vec<AgentCheckpoint> {
         self.agents
             .iter()
             .map(|a| AgentCheckpoint {
@@ -513,28 +510,45 @@ impl MsgTeam {
             })
             .collect()
     }
-    /// Restore parameters, moments and [`MsgTeam::checkpoints`].
-    pub fn restore(
-        &mut self,
-        params: &[Vec<f32>],
-        moments: &[Vec<f32>],
-        extra: Vec<AgentCheckpoint>,
-    ) {
-        for (((a, p), m), e) in self.agents.iter_mut().zip(params).zip(moments).zip(extra) {
+    fn restore(&mut self, params: &[Vec<f32>], moments: &[Vec<f32>], states: Vec<AgentCheckpoint>) {
+        for (((a, p), m), e) in self.agents.iter_mut().zip(params).zip(moments).zip(states) {
             a.params.copy_from_slice(p);
             a.body.net.params_changed(&mut a.body.ws);
             a.rng = e.rng;
             a.opt = RmsProp::from_state(*a.opt.config(), m.clone(), e.optimizer_steps);
         }
     }
-    /// The per-step traffic counted so far.
-    pub fn traffic(&self) -> StepTraffic {
-        let mut t = self.traffic.clone();
-        t.finish(self.agents.len());
-        t
+
+    fn greedy(&self) -> Box<dyn Policy> {
+        let bodies = self
+            .agents
+            .iter()
+            .map(|a| {
+                let b = &a.body;
+                Body::new(b.id, b.net.clone(), b.nbrs.clone(), b.nbr_msg.clone(), 1)
+            })
+            .collect();
+        Box::new(MessagePolicy {
+            bodies,
+            params: self
+                .agents
+                .iter()
+                .map(|a| AlignedParams::from_slice(&a.params))
+                .collect(),
+            outboxes: vec![Vec::new(); self.agents.len()],
+            obs: self.obs.clone(),
+        })
     }
-    /// Forget the traffic counted so far (a resumed run adds its base).
-    pub fn reset_traffic(&mut self) {
+
+    fn comm(&self) -> TeamComm {
+        let mut steps = self.traffic.clone();
+        steps.finish(self.agents.len());
+        TeamComm {
+            params: None,
+            steps,
+        }
+    }
+    fn reset_comm(&mut self) {
         self.traffic = self.traffic.cleared();
     }
 }
@@ -542,53 +556,26 @@ impl MsgTeam {
 /// The greedy team (test episodes, evaluation, `simulate --policy`): the
 /// same messages, argmax actions, nothing recorded.
 #[derive(Debug, Clone)]
-pub struct MsgGreedy {
-    bodies: Vec<Body>,
+pub struct MessagePolicy<A> {
+    bodies: Vec<Body<A>>,
     params: Vec<AlignedParams>,
     outboxes: Vec<Vec<f32>>,
     obs: Vec<f64>,
 }
 
-impl MsgGreedy {
-    /// A team from networks and their parameters.
-    pub fn new(nets: Vec<MsgNet>, params: Vec<Vec<f32>>, env: &impl MultiAgentEnv) -> Self {
-        let bodies: Vec<Body> = nets
-            .into_iter()
-            .enumerate()
-            .map(|(i, net)| Body::new(i, net, env.neighbors(i).to_vec(), 1))
-            .collect();
-        MsgGreedy {
-            outboxes: vec![Vec::new(); bodies.len()],
-            bodies,
-            params: params
-                .iter()
-                .map(|p| AlignedParams::from_slice(p))
-                .collect(),
-            obs: vec![
-                0.0;
-                (0..env.n_agents())
-                    .map(|i| env.obs_dim(i))
-                    .max()
-                    .unwrap_or(0)
-            ],
-        }
-    }
-
-    /// Replace the parameters (same shapes).
-    pub fn set_params(&mut self, params: &[&[f32]]) {
+impl<A: MessageAlgo> Policy for MessagePolicy<A> {
+    fn set_params(&mut self, params: &[&[f32]]) {
         for ((p, src), b) in self.params.iter_mut().zip(params).zip(&mut self.bodies) {
             p.copy_from_slice(src);
             b.net.params_changed(&mut b.ws);
         }
     }
 
-    /// Episode start.
-    pub fn reset(&mut self) {
+    fn reset(&mut self) {
         self.bodies.iter_mut().for_each(Body::begin_episode);
     }
 
-    /// Every agent's greedy action for the environment's current step.
-    pub fn choose(&mut self, env: &impl MultiAgentEnv, actions: &mut [usize]) {
+    fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
         for (b, out) in self.bodies.iter_mut().zip(self.outboxes.iter_mut()) {
             b.begin_batch();
             b.write_message(env, &mut self.obs, out);

@@ -15,42 +15,12 @@
 use rand::Rng;
 use std::ops::Range;
 
+use super::a2c::{A2cCoefs, Heads, LossStats, a2c_loss};
 use crate::nn::Scalar;
-use crate::nn::categorical::{pg_entropy_grad, softmax};
+use crate::nn::categorical::softmax;
 use crate::nn::linear::{Linear, relu_backward};
 use crate::nn::lstm::{LstmCell, LstmWorkspace, StepWeights};
 use crate::nn::params::ParamLayout;
-
-/// Loss coefficients of SPEC section 5.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct A2cCoefs {
-    /// Entropy bonus coefficient (0.05).
-    pub entropy: f64,
-    /// Value loss coefficient (0.5).
-    pub value: f64,
-}
-
-impl Default for A2cCoefs {
-    fn default() -> Self {
-        Self {
-            entropy: 0.05,
-            value: 0.5,
-        }
-    }
-}
-
-/// Components of one agent's A2C loss over a batch.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct LossStats<T> {
-    /// `policy_loss - entropy_coef * entropy + value_coef * value_loss`.
-    pub loss: T,
-    /// `-mean(log pi(a_t) * A_t)`.
-    pub policy_loss: T,
-    /// `mean(H(pi_t))`.
-    pub entropy: T,
-    /// `mean((R_t - V_t)^2)`.
-    pub value_loss: T,
-}
 
 /// State-dict names of one agent's layers (SPEC section 4).
 #[derive(Debug, Clone)]
@@ -212,32 +182,31 @@ pub struct AgentNet {
     enc: Encoder,
     lstm: LstmCell,
     critic_trunk: Option<(Encoder, LstmCell)>,
-    actor_head: Linear,
-    critic_head: Linear,
+    heads: Heads,
 }
 
 impl AgentNet {
-    /// Register every tensor under its state-dict name.
-    pub fn new(shape: NetShape, names: &LayerNames) -> Self {
+    /// Register every tensor under its state-dict name; the critic reads
+    /// the actions of neighbours with `nbr_actions` actions each.
+    pub fn new(shape: NetShape, names: &LayerNames, nbr_actions: &[usize]) -> Self {
+        debug_assert_eq!(nbr_actions.len(), shape.n_nbr);
         let mut layout = ParamLayout::new();
         let enc = Encoder::new(&mut layout, &shape, &names.fc_x, names.fc_p.as_deref());
         let lstm = LstmCell::new(&mut layout, &names.lstm, enc.n_out(), shape.n_lstm);
-        let actor_head = Linear::new(&mut layout, &names.actor_head, shape.n_lstm, shape.n_a);
+        let actor = Heads::actor_head(&mut layout, &names.actor_head, shape.n_lstm, shape.n_a);
         let critic_trunk = names.critic_trunk.as_ref().map(|(fc, rnn)| {
             let e = Encoder::new(&mut layout, &shape, fc, None);
             let l = LstmCell::new(&mut layout, rnn, e.n_out(), shape.n_lstm);
             (e, l)
         });
-        let n_ci = shape.n_lstm + shape.n_a * shape.n_nbr;
-        let critic_head = Linear::new(&mut layout, &names.critic_head, n_ci, 1);
+        let critic = Heads::critic_head(&mut layout, &names.critic_head, shape.n_lstm, nbr_actions);
         AgentNet {
             layout,
             shape,
             enc,
             lstm,
             critic_trunk,
-            actor_head,
-            critic_head,
+            heads: Heads::new(actor, critic, nbr_actions),
         }
     }
 
@@ -271,12 +240,12 @@ impl AgentNet {
     pub fn init<T: Scalar, R: Rng + ?Sized>(&self, params: &mut [T], rng: &mut R) {
         self.enc.init(params, rng);
         self.lstm.init(params, rng);
-        self.actor_head.init(params, rng);
+        self.heads.actor.init(params, rng);
         if let Some((e, l)) = &self.critic_trunk {
             e.init(params, rng);
             l.init(params, rng);
         }
-        self.critic_head.init(params, rng);
+        self.heads.critic.init(params, rng);
     }
 
     /// A zero recurrent state.
@@ -322,7 +291,7 @@ impl AgentNet {
             dh: z(cap * s.n_lstm),
             denc: z(cap * e.n_out()),
         };
-        let n_ci = self.critic_head.n_in;
+        let n_ci = self.heads.critic.n_in;
         let max_enc = self.enc.n_out().max(s.n_fc);
         Workspace {
             cap,
@@ -380,7 +349,8 @@ impl AgentNet {
             &mut st.c,
             &mut ws.row_gates,
         );
-        self.actor_head
+        self.heads
+            .actor
             .forward_row(params, &st.h, &mut ws.row_logits);
         softmax(&ws.row_logits, probs);
     }
@@ -412,22 +382,8 @@ impl AgentNet {
             }
             _ => &st.h,
         };
-        self.critic_input(h, nbr_actions, &mut ws.row_critic);
-        let mut v = [T::zero()];
-        self.critic_head.forward_row(params, &ws.row_critic, &mut v);
-        v[0]
-    }
-
-    /// `[h, one-hot(a_0), ..., one-hot(a_{n_nbr-1})]` into `out`.
-    fn critic_input<T: Scalar>(&self, h: &[T], nbr_actions: &[usize], out: &mut [T]) {
-        let (hs, na) = (self.shape.n_lstm, self.shape.n_a);
-        debug_assert_eq!(nbr_actions.len(), self.shape.n_nbr);
-        out[..hs].copy_from_slice(h);
-        let oh = &mut out[hs..];
-        oh.fill(T::zero());
-        for (k, &a) in nbr_actions.iter().enumerate() {
-            oh[k * na + a] = T::one();
-        }
+        self.heads
+            .value_row(params, h, nbr_actions, &mut ws.row_critic)
     }
 
     /// Batch forward of one trunk from `(h0, c0)`: encoder into `tw.enc`,
@@ -530,7 +486,7 @@ impl AgentNet {
             "batch of {b} steps exceeds workspace capacity {}",
             ws.cap
         );
-        let (hs, na, ci) = (s.n_lstm, s.n_a, self.critic_head.n_in);
+        let (hs, na, ci) = (s.n_lstm, s.n_a, self.heads.critic.n_in);
         let st = batch.start;
         Self::trunk_forward(
             &self.enc,
@@ -543,7 +499,8 @@ impl AgentNet {
             &st.c,
             &mut ws.actor,
         );
-        self.actor_head
+        self.heads
+            .actor
             .forward(params, ws.actor.lstm.outputs(), b, &mut ws.logits[..b * na]);
         if let (Some((e, l)), Some(cw)) = (&self.critic_trunk, &mut ws.critic) {
             Self::trunk_forward(e, l, 0, params, batch.obs, b, &st.h_c, &st.c_c, cw);
@@ -554,13 +511,14 @@ impl AgentNet {
         };
         for t in 0..b {
             let nb = &batch.nbr_actions[t * s.n_nbr..(t + 1) * s.n_nbr];
-            self.critic_input(
+            self.heads.critic_input(
                 &hseq[t * hs..(t + 1) * hs],
                 nb,
                 &mut ws.critic_x[t * ci..(t + 1) * ci],
             );
         }
-        self.critic_head
+        self.heads
+            .critic
             .forward(params, &ws.critic_x[..b * ci], b, &mut ws.values[..b]);
         Self::loss_from_cache(batch, coefs, na, ws)
     }
@@ -636,7 +594,8 @@ impl AgentNet {
             &tw.enc[t * ne..(t + 1) * ne],
         );
         let logits = &mut ws.logits[t * na..(t + 1) * na];
-        self.actor_head
+        self.heads
+            .actor
             .forward_row(params, ws.actor.lstm.final_h(), logits);
         softmax(logits, probs);
     }
@@ -662,7 +621,7 @@ impl AgentNet {
         ws: &mut Workspace<T>,
     ) {
         let b = ws.actor.lstm.steps();
-        let (hs, ci, nn) = (self.shape.n_lstm, self.critic_head.n_in, self.shape.n_nbr);
+        let (hs, ci, nn) = (self.shape.n_lstm, self.heads.critic.n_in, self.shape.n_nbr);
         debug_assert_eq!(obs.len(), b * self.shape.n_in);
         debug_assert_eq!(nbr_actions.len(), b * nn);
         if let (Some((e, l)), Some(cw)) = (&self.critic_trunk, &mut ws.critic) {
@@ -678,14 +637,12 @@ impl AgentNet {
         };
         for t in 0..b {
             let x = &mut ws.critic_x[t * ci..(t + 1) * ci];
-            self.critic_input(
+            ws.values[t] = self.heads.value_row(
+                params,
                 &hseq[t * hs..(t + 1) * hs],
                 &nbr_actions[t * nn..(t + 1) * nn],
                 x,
             );
-            let mut v = [T::zero()];
-            self.critic_head.forward_row(params, x, &mut v);
-            ws.values[t] = v[0];
         }
     }
 
@@ -755,26 +712,24 @@ impl AgentNet {
     ) {
         let s = &self.shape;
         let b = batch.actions.len();
-        let (hs, na, ci) = (s.n_lstm, s.n_a, self.critic_head.n_in);
+        let (hs, na, ci) = (s.n_lstm, s.n_a, self.heads.critic.n_in);
         ws.actor.dh[..b * hs].fill(T::zero());
-        let dlogits = &ws.dlogits[..b * na];
-        self.actor_head
-            .backward_params(grads, ws.actor.lstm.outputs(), dlogits, b);
-        self.actor_head
-            .backward_input(params, dlogits, b, hs, &mut ws.actor.dh[..b * hs]);
-        let dv = &ws.dvalues[..b];
-        self.critic_head
-            .backward_params(grads, &ws.critic_x[..b * ci], dv, b);
-        match (&self.critic_trunk, &mut ws.critic) {
-            (Some((e, l)), Some(cw)) => {
-                cw.dh[..b * hs].fill(T::zero());
-                self.critic_head
-                    .backward_input(params, dv, b, hs, &mut cw.dh[..b * hs]);
-                Self::trunk_backward(e, l, 0, params, grads, batch.obs, b, cw);
-            }
-            _ => self
-                .critic_head
-                .backward_input(params, dv, b, hs, &mut ws.actor.dh[..b * hs]),
+        if let Some(cw) = &mut ws.critic {
+            cw.dh[..b * hs].fill(T::zero());
+        }
+        self.heads.backward(
+            params,
+            grads,
+            ws.actor.lstm.outputs(),
+            &ws.critic_x[..b * ci],
+            &ws.dlogits[..b * na],
+            &ws.dvalues[..b],
+            b,
+            &mut ws.actor.dh[..b * hs],
+            ws.critic.as_mut().map(|cw| &mut cw.dh[..b * hs]),
+        );
+        if let (Some((e, l)), Some(cw)) = (&self.critic_trunk, &mut ws.critic) {
+            Self::trunk_backward(e, l, 0, params, grads, batch.obs, b, cw);
         }
         Self::trunk_backward(
             &self.enc,
@@ -787,50 +742,6 @@ impl AgentNet {
             &mut ws.actor,
         );
     }
-}
-
-/// The A2C loss of SPEC section 5 over a batch of B steps,
-/// `-mean(log pi(a) A) - c_e mean(H(pi)) + c_v mean((R - V)^2)`, from the
-/// logits `[B, n_a]` and values `[B]`; writes its gradients wrt them into
-/// `dlogits` and `dvalues`. Shared by every network of the project.
-#[allow(clippy::too_many_arguments)]
-pub fn a2c_loss<T: Scalar>(
-    logits: &[T],
-    values: &[T],
-    actions: &[usize],
-    advantages: &[T],
-    returns: &[T],
-    coefs: A2cCoefs,
-    dlogits: &mut [T],
-    dvalues: &mut [T],
-) -> LossStats<T> {
-    let b = actions.len();
-    let na = logits.len() / b.max(1);
-    let inv_b = T::one() / T::from_f64(b as f64);
-    let coef_ent = T::from_f64(coefs.entropy) * inv_b;
-    let two_vc = T::from_f64(2.0 * coefs.value) * inv_b;
-    let mut out = LossStats::<T>::default();
-    for t in 0..b {
-        let (lp, h) = pg_entropy_grad(
-            &logits[t * na..(t + 1) * na],
-            actions[t],
-            advantages[t],
-            inv_b,
-            coef_ent,
-            &mut dlogits[t * na..(t + 1) * na],
-        );
-        out.policy_loss = out.policy_loss - lp * advantages[t];
-        out.entropy = out.entropy + h;
-        let err = values[t] - returns[t];
-        out.value_loss = out.value_loss + err * err;
-        dvalues[t] = two_vc * err;
-    }
-    out.policy_loss = out.policy_loss * inv_b;
-    out.entropy = out.entropy * inv_b;
-    out.value_loss = out.value_loss * inv_b;
-    out.loss = out.policy_loss - T::from_f64(coefs.entropy) * out.entropy
-        + T::from_f64(coefs.value) * out.value_loss;
-    out
 }
 
 #[cfg(test)]

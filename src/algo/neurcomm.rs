@@ -1,30 +1,67 @@
-//! NeurComm (SPEC section 4): the LSTM input concatenates three encodings,
-//! `s_i = [relu(fc_x([x_i, x_nbrs])), relu(fc_p(p_nbrs)), relu(fc_m(h_nbrs)))]`
-//! (3 * 64 = 192), where `p_nbrs` are the neighbours' fingerprints (their
-//! policies at t-1) and `h_nbrs` their hidden states of t-1, concatenated
-//! in neighbour order. The rest is the A2C core trained through the
-//! messages ([`super::msgnet`]).
+//! NeurComm (SPEC section 4): each step agent i sends its neighbours its
+//! state, its fingerprint (its policy at t-1) and its hidden state of t-1.
+//! The LSTM input concatenates three encodings,
+//! `s_i = [relu(fc_x([x_i, x_nbrs])), relu(fc_p(p_nbrs)), relu(fc_m(h_nbrs))]`
+//! (3 * 64 = 192), the neighbours' fingerprints and hidden states
+//! concatenated in neighbour order. In the update the gradient of `h_nbrs`
+//! (through `fc_m`'s ReLU) goes back along each link: neighbour k gets its
+//! own `n_h` slice. The rest is the A2C core trained through the messages
+//! ([`super::msgnet`], [`super::msgteam`]).
 
-use super::msgnet::{MsgNet, StepInput};
+use super::msgnet::{MessageAlgo, MsgNet, StepInput};
 use crate::nn::Scalar;
 
-/// The LSTM input of one step (`ep`, `em` unused without neighbours).
-pub(super) fn encode<T: Scalar>(
-    net: &MsgNet,
-    params: &[T],
-    inp: &StepInput<'_, T>,
-    ex: &mut [T],
-    ep: &mut [T],
-    em: &mut [T],
-    s: &mut [T],
-) {
-    let nf = net.shape.n_fc;
-    net.fc_x.forward_row_relu(params, inp.x, ex);
-    s[..nf].copy_from_slice(ex);
-    if let (Some(fc_p), Some(fc_m)) = (&net.fc_p, &net.fc_m) {
-        fc_p.forward_row_relu(params, inp.p, ep);
-        fc_m.forward_row_relu(params, inp.m, em);
-        s[nf..2 * nf].copy_from_slice(ep);
-        s[2 * nf..].copy_from_slice(em);
+/// NeurComm.
+#[derive(Debug, Clone, Copy)]
+pub struct NeurComm;
+
+impl MessageAlgo for NeurComm {
+    const SENDS_FINGERPRINT: bool = true;
+    const MESSAGE_RELU: bool = true;
+
+    fn message_inputs(n_h: usize, n_nbr: usize) -> usize {
+        n_h * n_nbr
+    }
+
+    fn lstm_inputs(n_fc: usize, has_nbrs: bool) -> usize {
+        if has_nbrs { 3 * n_fc } else { n_fc }
+    }
+
+    /// The message encoding is the third block of `s`.
+    fn message_col(n_fc: usize) -> usize {
+        2 * n_fc
+    }
+
+    fn gather_hidden<'a>(m: &mut [f32], hidden: impl Iterator<Item = &'a [f32]>) {
+        let mut at = 0;
+        for h in hidden {
+            m[at..at + h.len()].copy_from_slice(h);
+            at += h.len();
+        }
+    }
+
+    /// `ep`, `em` unused without neighbours.
+    fn encode<T: Scalar>(
+        net: &MsgNet<Self>,
+        params: &[T],
+        inp: &StepInput<'_, T>,
+        ex: &mut [T],
+        ep: &mut [T],
+        em: &mut [T],
+        s: &mut [T],
+    ) {
+        let nf = net.shape.n_fc;
+        net.fc_x.forward_row_relu(params, inp.x, ex);
+        s[..nf].copy_from_slice(ex);
+        if let (Some(fc_p), Some(fc_m)) = (&net.fc_p, &net.fc_m) {
+            fc_p.forward_row_relu(params, inp.p, ep);
+            fc_m.forward_row_relu(params, inp.m, em);
+            s[nf..2 * nf].copy_from_slice(ep);
+            s[2 * nf..].copy_from_slice(em);
+        }
+    }
+
+    fn grad_for<T>(dm: &[T], k: usize, n_h: usize) -> &[T] {
+        &dm[k * n_h..(k + 1) * n_h]
     }
 }

@@ -1,61 +1,107 @@
-//! What a team of agents shares each step: the per-agent inputs built from
-//! the environment (with the fingerprints of SPEC section 2), and the greedy
-//! joint policy used by test episodes, evaluation and `simulate --policy`.
+//! The one learner abstraction: every algorithm's team implements [`Team`]
+//! (training) and gives a [`Policy`] (its greedy joint policy for test
+//! episodes, evaluation and `simulate --policy`).
+//!
+//! A training step, as `train::rollout` drives it: the trainer calls
+//! [`Team::act`] on the environment's current step (each agent reads its
+//! input and samples its action from its own RNG; agents that exchange
+//! step messages do so here), steps the environment, mixes the reward
+//! vector into each agent's training reward and calls [`Team::record`].
+//! After `n_step` steps (or the episode's end) it calls
+//! [`Team::bootstrap`] on the next observation unless the episode ended,
+//! then [`Team::update`]: returns, the A2C loss, each agent's optimizer
+//! step, and whatever the algorithm adds (a consensus round, gradients
+//! sent back through the messages).
+//!
+//! Teams see environments only through [`MultiAgentEnv`]; they know no
+//! particular one.
 
-use super::agent::GreedyAgent;
-use super::msgteam::MsgGreedy;
-use super::net::AgentNet;
-use crate::env::obs::{InputKind, input_dim, write_input};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use super::a2c::{AgentCheckpoint, UpdateConfig};
+use crate::comm::{Coding, CommGraph, CommReport, Quantizer, StepTraffic};
+use crate::nn::RmsPropConfig;
 use crate::env::{EnvError, MultiAgentEnv};
+use crate::nn::ParamLayout;
 
-/// Every agent's input row at the current step.
-#[derive(Debug, Clone)]
-pub struct JointInputs {
-    kind: InputKind,
-    rows: Vec<Vec<f64>>,
-    /// Each agent's action probabilities of the previous step.
-    fingerprints: Vec<Vec<f64>>,
+/// Why an update failed.
+#[derive(Debug, Error)]
+pub enum TeamError {
+    /// A batch produced a non-finite loss or gradient.
+    #[error("agent {agent}: non-finite {what} in the update")]
+    NonFinite { agent: usize, what: &'static str },
+    /// A consensus round failed (a message did not encode or decode).
+    #[error(transparent)]
+    Consensus(#[from] super::consensus::ConsensusError),
+    /// The network between the agents refused a message.
+    #[error(transparent)]
+    Link(#[from] crate::comm::LinkError),
 }
 
-impl JointInputs {
-    /// Buffers for `env`'s agents.
-    pub fn new(env: &impl MultiAgentEnv, kind: InputKind) -> Self {
-        let n = env.n_agents();
-        let mut s = JointInputs {
-            kind,
-            rows: (0..n).map(|i| vec![0.0; input_dim(env, i, kind)]).collect(),
-            fingerprints: (0..n).map(|i| vec![0.0; env.n_actions(i)]).collect(),
-        };
-        s.reset_fingerprints();
-        s
-    }
+/// A team of learning agents (one per environment agent).
+pub trait Team: Send {
+    /// Number of agents.
+    fn n_agents(&self) -> usize;
+    /// Episode start: zero recurrent states, uniform fingerprints.
+    fn begin_episode(&mut self);
+    /// Batch start: the rollout records what the update needs.
+    fn begin_batch(&mut self);
+    /// Every agent's sampled action for the environment's current step.
+    fn act(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]);
+    /// The outcome of the step just taken with `actions`: each agent's
+    /// (mixed, normalised) training reward, and whether the episode ended.
+    fn record(&mut self, actions: &[usize], rewards: &[f64], done: bool);
+    /// The observation after a batch whose episode goes on: what the
+    /// bootstrap value needs (sampled next actions, values in the update).
+    fn bootstrap(&mut self, env: &dyn MultiAgentEnv);
+    /// The A2C update of the recorded batch (`episode_over`: no bootstrap).
+    fn update(&mut self, episode_over: bool) -> Result<(), TeamError>;
 
-    /// Episode start: fingerprints are uniform (SPEC section 2).
-    pub fn reset_fingerprints(&mut self) {
-        for f in &mut self.fingerprints {
-            let uniform = 1.0 / f.len() as f64;
-            f.fill(uniform);
-        }
-    }
+    /// Every agent's parameter layout (tensor names and shapes).
+    fn layouts(&self) -> Vec<&ParamLayout>;
+    /// Every agent's parameters, flat in its layout.
+    fn params(&self) -> Vec<&[f32]>;
+    /// Every agent's RMSprop moments.
+    fn moments(&self) -> Vec<&[f32]>;
+    /// What a checkpoint keeps of each agent besides parameters and moments.
+    fn agent_states(&self) -> Vec<AgentCheckpoint>;
+    /// Restore parameters, moments and [`Team::agent_states`].
+    fn restore(&mut self, params: &[Vec<f32>], moments: &[Vec<f32>], states: Vec<AgentCheckpoint>);
+    /// A greedy copy of the current policies.
+    fn greedy(&self) -> Box<dyn Policy>;
 
-    /// Build every agent's input from the environment's current step.
-    pub fn observe(&mut self, env: &impl MultiAgentEnv) {
-        for (i, row) in self.rows.iter_mut().enumerate() {
-            write_input(env, i, self.kind, &self.fingerprints, row);
-        }
+    /// Communication counted since construction (or [`Team::reset_comm`]).
+    fn comm(&self) -> TeamComm;
+    /// Forget the communication counted so far (a resumed run adds the
+    /// checkpoint's counts as its base).
+    fn reset_comm(&mut self);
+    /// The consensus round counter, for algorithms with parameter messages.
+    fn consensus_round(&self) -> Option<u64> {
+        None
     }
+    /// Continue the rounds where a checkpoint left them (messages carry
+    /// the round).
+    fn set_consensus_round(&mut self, _round: u64) {}
+}
 
-    /// Agent `i`'s input.
-    pub fn row(&self, i: usize) -> &[f64] {
-        &self.rows[i]
-    }
+/// What a team has sent.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TeamComm {
+    /// Parameter messages (consensus algorithms only).
+    pub params: Option<CommReport>,
+    /// Per-step messages of every algorithm.
+    pub steps: StepTraffic,
+}
 
-    /// Agent `i`'s fingerprint for the next step.
-    pub fn set_fingerprint(&mut self, i: usize, probs: &[f32]) {
-        for (f, &p) in self.fingerprints[i].iter_mut().zip(probs) {
-            *f = p as f64;
-        }
-    }
+/// A greedy joint policy: every agent takes its argmax action.
+pub trait Policy: Send {
+    /// Episode start.
+    fn reset(&mut self);
+    /// Every agent's action for the environment's current step.
+    fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]);
+    /// Load new parameters of the same shapes (one slice per agent).
+    fn set_params(&mut self, params: &[&[f32]]);
 }
 
 /// Write the actions of `nbrs` (in neighbour order) into `out`.
@@ -65,88 +111,12 @@ pub fn neighbour_actions(nbrs: &[usize], actions: &[usize], out: &mut [usize]) {
     }
 }
 
-/// The greedy joint policy: every agent takes its argmax action.
-#[derive(Debug, Clone)]
-pub struct GreedyTeam {
-    inner: Inner,
-}
-
-#[derive(Debug, Clone)]
-enum Inner {
-    /// Independent policies on their inputs.
-    Independent {
-        agents: Vec<GreedyAgent>,
-        inputs: JointInputs,
-    },
-    /// Policies that exchange step messages (NeurComm, CommNet, DIAL).
-    Message(MsgGreedy),
-}
-
-impl GreedyTeam {
-    /// A team from networks and their parameters (one per agent).
-    pub fn new(
-        env: &impl MultiAgentEnv,
-        kind: InputKind,
-        nets: Vec<AgentNet>,
-        params: Vec<Vec<f32>>,
-    ) -> Self {
-        let agents = nets
-            .into_iter()
-            .zip(params)
-            .map(|(n, p)| GreedyAgent::new(n, p))
-            .collect();
-        GreedyTeam {
-            inner: Inner::Independent {
-                agents,
-                inputs: JointInputs::new(env, kind),
-            },
-        }
-    }
-
-    /// A team of message-passing policies.
-    pub fn message(team: MsgGreedy) -> Self {
-        GreedyTeam {
-            inner: Inner::Message(team),
-        }
-    }
-
-    /// Refresh every agent's parameters (same shapes).
-    pub fn set_params(&mut self, params: &[&[f32]]) {
-        match &mut self.inner {
-            Inner::Independent { agents, .. } => {
-                for (g, p) in agents.iter_mut().zip(params) {
-                    g.set_params(p);
-                }
-            }
-            Inner::Message(t) => t.set_params(params),
-        }
-    }
-
-    /// Episode start.
-    pub fn reset(&mut self) {
-        match &mut self.inner {
-            Inner::Independent { agents, inputs } => {
-                agents.iter_mut().for_each(GreedyAgent::reset);
-                inputs.reset_fingerprints();
-            }
-            Inner::Message(t) => t.reset(),
-        }
-    }
-
-    /// Choose every agent's action for the environment's current step.
-    pub fn choose(&mut self, env: &impl MultiAgentEnv, actions: &mut [usize]) {
-        let (agents, inputs) = match &mut self.inner {
-            Inner::Independent { agents, inputs } => (agents, inputs),
-            Inner::Message(t) => return t.choose(env, actions),
-        };
-        inputs.observe(env);
-        for (i, (agent, a)) in agents.iter_mut().zip(actions.iter_mut()).enumerate() {
-            *a = agent.act(inputs.row(i));
-        }
-        for (i, agent) in agents.iter().enumerate() {
-            inputs.set_fingerprint(i, agent.probs());
-        }
-    }
+/// Seed of agent `i`'s own RNG (network init, then action sampling) in a
+/// run seeded with `run_seed`.
+pub fn agent_seed(run_seed: u64, i: usize) -> u64 {
+    run_seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(0xD1B5_4A32_D192_ED03u64.wrapping_mul(i as u64 + 1))
 }
 
 /// Result of one greedy episode in test mode.
@@ -162,20 +132,20 @@ pub struct EpisodeOutcome {
 /// condition `seed`, calling `on_step` after every step (for metrics).
 pub fn greedy_episode<E: MultiAgentEnv>(
     env: &mut E,
-    team: &mut GreedyTeam,
+    policy: &mut dyn Policy,
     seed: u64,
     mut on_step: impl FnMut(&E),
 ) -> Result<EpisodeOutcome, EnvError> {
     env.set_train_mode(false);
     env.reset(seed)?;
-    team.reset();
+    policy.reset();
     on_step(env);
     let n = env.n_agents();
     let mut actions = vec![0; n];
     let mut rewards = vec![0.0; n];
     let (mut total, mut steps) = (0.0, 0);
     loop {
-        team.choose(env, &mut actions);
+        policy.choose(env, &mut actions);
         let done = env.step(&actions, &mut rewards)?;
         total += rewards.iter().sum::<f64>();
         steps += 1;
@@ -189,4 +159,33 @@ pub fn greedy_episode<E: MultiAgentEnv>(
         steps,
         collided: env.collided(),
     })
+}
+
+/// What a team is built from (besides its environment): sizes, the
+/// optimizer and update settings, the run seed, the consensus settings.
+#[derive(Debug, Clone)]
+pub struct TeamSpec {
+    /// Fully connected and recurrent layer widths.
+    pub n_fc: usize,
+    pub n_lstm: usize,
+    /// Rollout (batch) length.
+    pub n_step: usize,
+    pub opt: RmsPropConfig,
+    pub update: UpdateConfig,
+    /// The run seed (each agent's RNG is seeded from it, see [`agent_seed`]).
+    pub seed: u64,
+    pub consensus: ConsensusSpec,
+}
+
+/// Settings of the parameter-consensus algorithms.
+#[derive(Debug, Clone)]
+pub struct ConsensusSpec {
+    /// MACACC's step size eps_c.
+    pub eps_c: f64,
+    /// QMACACC(n)'s quantizer (`None`: full-precision messages).
+    pub quantizer: Option<Quantizer>,
+    /// Packing of quantized payloads on the wire.
+    pub coding: Coding,
+    /// Who sends to whom, with the link weights w_ij.
+    pub graph: CommGraph,
 }

@@ -75,6 +75,33 @@ impl CommGraph {
         Self::build(neighbours)
     }
 
+    /// The chain closed into a ring: `N_i = {i-1, i+1} mod n`, weight `w`.
+    pub fn ring(n_agents: usize, w: f32) -> Result<Self, LinkError> {
+        let n = n_agents;
+        Self::from_sorted_sets(n, w, |i| vec![(i + n - 1) % n, (i + 1) % n])
+    }
+
+    /// Everyone talks to everyone, weight `w`.
+    pub fn complete(n_agents: usize, w: f32) -> Result<Self, LinkError> {
+        Self::from_sorted_sets(n_agents, w, |i| (0..n_agents).filter(|&j| j != i).collect())
+    }
+
+    /// The graph of an environment's neighbour lists (kept in their order),
+    /// weight `w` on every link.
+    pub fn of_neighbours(n_agents: usize, w: f32, nbrs: impl Fn(usize) -> Vec<usize>) -> Result<Self, LinkError> {
+        Self::from_neighbours((0..n_agents).map(|i| nbrs(i).into_iter().map(|j| (j, w)).collect()).collect())
+    }
+
+    /// Neighbour sets (increasing order, no self-loops or duplicates).
+    fn from_sorted_sets(n_agents: usize, w: f32, nbrs: impl Fn(usize) -> Vec<usize>) -> Result<Self, LinkError> {
+        Self::of_neighbours(n_agents, w, |i| {
+            let mut v: Vec<usize> = nbrs(i).into_iter().filter(|&j| j != i).collect();
+            v.sort_unstable();
+            v.dedup();
+            v
+        })
+    }
+
     /// Graph from neighbour lists `neighbours[i] = [(j, w_ij)]` (any order;
     /// the order is kept for delivery). Self-loops, duplicates, indices out
     /// of range and non-finite weights are errors.
@@ -188,6 +215,35 @@ pub struct CommReport {
     pub messages: u64,
     pub per_agent: Vec<AgentStats>,
     pub per_link: Vec<LinkStats>,
+}
+
+impl CommReport {
+    /// The sum of two reports of the same graph (a resumed run adds what
+    /// it sent to the counts of the checkpoint it resumed from).
+    pub fn merged(&self, b: &CommReport) -> CommReport {
+        let mut out = self.clone();
+        for (x, y) in out.per_agent.iter_mut().zip(&b.per_agent) {
+            x.messages_sent += y.messages_sent;
+            x.bytes_sent += y.bytes_sent;
+            x.parameters_sent += y.parameters_sent;
+            x.messages_received += y.messages_received;
+            x.bytes_received += y.bytes_received;
+        }
+        for (x, y) in out.per_link.iter_mut().zip(&b.per_link) {
+            x.messages += y.messages;
+            x.bytes += y.bytes;
+            x.parameters += y.parameters;
+        }
+        out.total_bits += b.total_bits;
+        out.total_bytes += b.total_bytes;
+        out.parameters_sent += b.parameters_sent;
+        out.full_precision_bits += b.full_precision_bits;
+        out.messages += b.messages;
+        let ratio = |n: u64, d: u64| if d == 0 { 0.0 } else { n as f64 / d as f64 };
+        out.bits_per_parameter = ratio(out.total_bits, out.parameters_sent);
+        out.fraction_of_full_precision = ratio(out.total_bits, out.full_precision_bits);
+        out
+    }
 }
 
 /// Communication accounting, per sender and per directed link, from the

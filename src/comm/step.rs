@@ -121,6 +121,18 @@ impl StepTraffic {
 }
 
 impl StepTraffic {
+    /// One environment step in which link `k` of [`StepTraffic::per_link`]
+    /// carried one forward message of `floats[k]` values.
+    pub fn add_step(&mut self, floats: &[usize]) {
+        self.env_steps += 1;
+        for (l, &f) in self.per_link.iter_mut().zip(floats) {
+            let bytes = 4 * f as u64;
+            l.forward_bytes += bytes;
+            self.forward_messages += 1;
+            self.forward_bytes += bytes;
+        }
+    }
+
     /// `steps` environment steps in which every link carried one forward
     /// message of `floats` values.
     pub fn add_uniform_steps(&mut self, steps: u64, floats: usize) {

@@ -9,7 +9,7 @@ use std::fmt;
 use std::str::FromStr;
 
 use super::{EnvError, MultiAgentEnv, check_actions};
-use crate::config::EnvConfig;
+use crate::check::{RangeError, at_least_one, finite, non_negative, positive, range_err};
 
 /// Number of values in one vehicle's observation.
 pub const OBS_DIM: usize = 5;
@@ -53,6 +53,122 @@ impl FromStr for Scenario {
     }
 }
 
+/// The platoon's settings: the constants of SPEC section 1 (defaults are
+/// SPEC's table), the scenario and its initial-condition range.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CaccConfig {
+    /// `catchup` or `slowdown`.
+    pub scenario: Scenario,
+    /// Number of vehicles N (agents); vehicle 1 is the platoon leader.
+    pub vehicles: usize,
+    /// Control interval dt [s].
+    pub dt: f64,
+    /// Episode length T [steps].
+    pub episode_steps: usize,
+    /// Batch length n_step; a collision ends the episode at the next multiple.
+    pub n_step: usize,
+    /// Collision headway h_min [m].
+    pub h_min: f64,
+    /// OVM stop headway h_st [m].
+    pub h_st: f64,
+    /// OVM full-speed headway h_go [m].
+    pub h_go: f64,
+    /// Maximum speed v_max [m/s].
+    pub v_max: f64,
+    /// Acceleration limits [m/s^2].
+    pub u_min: f64,
+    pub u_max: f64,
+    /// Target headway h* [m] and speed v* [m/s].
+    pub h_star: f64,
+    pub v_star: f64,
+    /// Reward weights of the speed error, the acceleration and the safety term.
+    pub w_v: f64,
+    pub w_u: f64,
+    pub w_c: f64,
+    /// Headway below which the safety term is active, h_c [m].
+    pub h_c: f64,
+    /// Collision penalty G per agent per step.
+    pub collision_penalty: f64,
+    /// Range [lo, hi) of the initial-condition factor (catchup a, slowdown b).
+    pub init_range: [f64; 2],
+}
+
+impl Default for CaccConfig {
+    fn default() -> Self {
+        Self {
+            scenario: Scenario::Catchup,
+            vehicles: 8,
+            dt: 0.1,
+            episode_steps: 600,
+            n_step: 60,
+            h_min: 1.0,
+            h_st: 5.0,
+            h_go: 35.0,
+            v_max: 30.0,
+            u_min: -2.5,
+            u_max: 2.5,
+            h_star: 20.0,
+            v_star: 15.0,
+            w_v: 1.0,
+            w_u: 0.1,
+            w_c: 5.0,
+            h_c: 10.0,
+            collision_penalty: 1000.0,
+            init_range: [1.5, 2.5],
+        }
+    }
+}
+
+/// Check an initial-condition range: finite, 0 < lo <= hi.
+pub fn validate_init_range(key: &'static str, r: [f64; 2]) -> Result<(), RangeError> {
+    let [lo, hi] = r;
+    if lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi {
+        Ok(())
+    } else {
+        Err(range_err(
+            key,
+            format!("[{lo}, {hi}]"),
+            "[lo, hi] with 0 < lo <= hi < inf",
+        ))
+    }
+}
+
+impl CaccConfig {
+    /// Reject out-of-range values, naming the key.
+    pub fn validate(&self) -> Result<(), RangeError> {
+        at_least_one("env.vehicles", self.vehicles as u64)?;
+        positive("env.dt", self.dt)?;
+        at_least_one("env.episode_steps", self.episode_steps as u64)?;
+        at_least_one("env.n_step", self.n_step as u64)?;
+        non_negative("env.h_min", self.h_min)?;
+        non_negative("env.h_st", self.h_st)?;
+        finite("env.h_go", self.h_go)?;
+        if self.h_go <= self.h_st {
+            return Err(range_err("env.h_go", self.h_go, "a number > env.h_st"));
+        }
+        positive("env.v_max", self.v_max)?;
+        finite("env.u_min", self.u_min)?;
+        finite("env.u_max", self.u_max)?;
+        if self.u_min >= self.u_max {
+            return Err(range_err("env.u_min", self.u_min, "a number < env.u_max"));
+        }
+        if self.u_max <= 0.0 {
+            // u_max normalises the acceleration observation.
+            return Err(range_err("env.u_max", self.u_max, "a number > 0"));
+        }
+        positive("env.h_star", self.h_star)?;
+        positive("env.v_star", self.v_star)?;
+        non_negative("env.w_v", self.w_v)?;
+        non_negative("env.w_u", self.w_u)?;
+        non_negative("env.w_c", self.w_c)?;
+        finite("env.h_c", self.h_c)?;
+        non_negative("env.collision_penalty", self.collision_penalty)?;
+        validate_init_range("env.init_range", self.init_range)
+    }
+}
+
+
 /// OVM desired speed of SPEC section 1:
 /// `vh(h) = 0` for `h <= h_st`, a raised-cosine ramp up to `v_max` on
 /// `(h_st, h_go)`, `v_max` from `h_go` on.
@@ -69,7 +185,7 @@ pub fn ovm_speed(h: f64, h_st: f64, h_go: f64, v_max: f64) -> f64 {
 /// The platoon environment.
 #[derive(Debug, Clone)]
 pub struct CaccEnv {
-    cfg: EnvConfig,
+    cfg: CaccConfig,
     n: usize,
     /// Headways, speeds and applied accelerations at the current step.
     h: Vec<f64>,
@@ -90,7 +206,7 @@ pub struct CaccEnv {
 impl CaccEnv {
     /// A platoon for a validated configuration. Call [`MultiAgentEnv::reset`]
     /// or [`CaccEnv::reset_with_factor`] before stepping.
-    pub fn new(cfg: &EnvConfig) -> Self {
+    pub fn new(cfg: &CaccConfig) -> Self {
         let n = cfg.vehicles;
         // Undirected chain: i-1 and i+1 where they exist, increasing order.
         let neighbors = (0..n)
@@ -125,7 +241,7 @@ impl CaccEnv {
     }
 
     /// The environment's configuration.
-    pub fn config(&self) -> &EnvConfig {
+    pub fn config(&self) -> &CaccConfig {
         &self.cfg
     }
 

@@ -3,11 +3,10 @@
 //! [`MultiAgentEnv`] is the only thing the trainer knows about an
 //! environment, so a second one (SUMO traffic signals, SPEC section 9) plugs
 //! in without touching the algorithms. [`cacc`] is the platoon of SPEC
-//! section 1; [`obs`] builds each algorithm's agent input (SPEC section 2);
-//! [`reward`] the spatially discounted training reward (SPEC section 3).
+//! section 1; [`reward`] the spatially discounted training reward (SPEC
+//! section 3) over any environment's graph distances.
 
 pub mod cacc;
-pub mod obs;
 pub mod reward;
 
 use thiserror::Error;
@@ -63,6 +62,47 @@ pub trait MultiAgentEnv {
     /// environment has no such notion.
     fn collided(&self) -> bool {
         false
+    }
+}
+
+/// A boxed environment is an environment (trainers hold `Box<dyn
+/// MultiAgentEnv + Send>`).
+impl<E: MultiAgentEnv + ?Sized> MultiAgentEnv for Box<E> {
+    fn n_agents(&self) -> usize {
+        (**self).n_agents()
+    }
+    fn n_actions(&self, i: usize) -> usize {
+        (**self).n_actions(i)
+    }
+    fn obs_dim(&self, i: usize) -> usize {
+        (**self).obs_dim(i)
+    }
+    fn neighbors(&self, i: usize) -> &[usize] {
+        (**self).neighbors(i)
+    }
+    fn distance(&self, i: usize, j: usize) -> usize {
+        (**self).distance(i, j)
+    }
+    fn episode_steps(&self) -> usize {
+        (**self).episode_steps()
+    }
+    fn t(&self) -> usize {
+        (**self).t()
+    }
+    fn reset(&mut self, seed: u64) -> Result<(), EnvError> {
+        (**self).reset(seed)
+    }
+    fn set_train_mode(&mut self, train: bool) {
+        (**self).set_train_mode(train)
+    }
+    fn step(&mut self, actions: &[usize], rewards: &mut [f64]) -> Result<bool, EnvError> {
+        (**self).step(actions, rewards)
+    }
+    fn observe(&self, i: usize, out: &mut [f64]) {
+        (**self).observe(i, out)
+    }
+    fn collided(&self) -> bool {
+        (**self).collided()
     }
 }
 

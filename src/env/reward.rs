@@ -14,7 +14,7 @@ pub struct SpatialReward {
 
 impl SpatialReward {
     /// Weights for `env`'s graph distances.
-    pub fn new(env: &impl MultiAgentEnv, gamma_c: f64, reward_norm: f64) -> Self {
+    pub fn new<E: MultiAgentEnv + ?Sized>(env: &E, gamma_c: f64, reward_norm: f64) -> Self {
         let n = env.n_agents();
         let mut weights = vec![0.0; n * n];
         for i in 0..n {

@@ -17,24 +17,29 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 
 use anyhow::{Result, bail};
 
-use super::{EpisodeRow, TrainedEpisode};
-use crate::algo::team::{GreedyTeam, greedy_episode};
+use super::EpisodeRow;
+use super::rollout::TrainedEpisode;
+use crate::algo::team::{Policy, greedy_episode};
 use crate::env::MultiAgentEnv;
 
-/// A test environment and a greedy team to load snapshots into.
-#[derive(Clone)]
-pub(super) struct Tester<E> {
-    pub(super) env: E,
-    pub(super) team: GreedyTeam,
+/// A test environment and a greedy policy to load snapshots into.
+pub(super) struct Tester {
+    env: Box<dyn MultiAgentEnv + Send>,
+    policy: Box<dyn Policy>,
 }
 
-impl<E: MultiAgentEnv> Tester<E> {
+impl Tester {
+    /// A tester on its own copy of the environment.
+    pub(super) fn new(env: Box<dyn MultiAgentEnv + Send>, policy: Box<dyn Policy>) -> Self {
+        Tester { env, policy }
+    }
+
     /// The greedy test of `job`: its trained episode's seed, its snapshot.
     fn test(&mut self, job: &Job) -> Result<EpisodeRow, crate::env::EnvError> {
         let params: Vec<&[f32]> = job.params.iter().map(Vec::as_slice).collect();
-        self.team.set_params(&params);
+        self.policy.set_params(&params);
         let ep = &job.ep;
-        let test = greedy_episode(&mut self.env, &mut self.team, ep.seed, |_| {})?;
+        let test = greedy_episode(&mut self.env, &mut *self.policy, ep.seed, |_| {})?;
         Ok(EpisodeRow {
             step: job.step,
             episode: job.episode,
@@ -56,10 +61,10 @@ struct Job {
     params: Vec<Vec<f32>>,
 }
 
-struct State<E> {
+struct State {
     queue: VecDeque<Job>,
     /// Testers not running a job.
-    idle: Vec<Tester<E>>,
+    idle: Vec<Tester>,
     /// Testers in all.
     testers: usize,
     /// Spawned tasks that have not exited.
@@ -72,13 +77,13 @@ struct State<E> {
     failed: Option<String>,
 }
 
-struct Shared<E> {
-    state: Mutex<State<E>>,
+struct Shared {
+    state: Mutex<State>,
     changed: Condvar,
 }
 
-impl<E> Shared<E> {
-    fn lock(&self) -> MutexGuard<'_, State<E>> {
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, State> {
         // A panicking test is caught before it can poison the lock; the
         // state stays consistent either way.
         self.state.lock().unwrap_or_else(PoisonError::into_inner)
@@ -86,17 +91,16 @@ impl<E> Shared<E> {
 }
 
 /// Tests queued by training and run by the free threads.
-pub(super) struct TestPool<E> {
-    shared: Arc<Shared<E>>,
+pub(super) struct TestPool {
+    shared: Arc<Shared>,
     /// Queued tests beyond which training waits for (or runs) tests.
     max_backlog: usize,
 }
 
-impl<E: MultiAgentEnv + Clone + Send + 'static> TestPool<E> {
-    /// A pool of `testers` copies of `tester` (one per thread is enough).
-    pub(super) fn new(tester: Tester<E>, testers: usize) -> Self {
-        let testers = testers.max(1);
-        let idle = vec![tester; testers];
+impl TestPool {
+    /// A pool of testers (one per thread is enough).
+    pub(super) fn new(idle: Vec<Tester>) -> Self {
+        let testers = idle.len();
         TestPool {
             shared: Arc::new(Shared {
                 state: Mutex::new(State {
@@ -154,7 +158,7 @@ impl<E: MultiAgentEnv + Clone + Send + 'static> TestPool<E> {
     }
 
     /// Start tasks (up to one per tester) for the queued tests.
-    fn kick(&self, st: &mut State<E>) {
+    fn kick(&self, st: &mut State) {
         while st.tasks < st.testers && st.tasks < st.queue.len() {
             st.tasks += 1;
             let shared = Arc::clone(&self.shared);
@@ -165,7 +169,7 @@ impl<E: MultiAgentEnv + Clone + Send + 'static> TestPool<E> {
     /// Run one queued test on this thread if a tester is free, else wait
     /// for a change. Waiting is safe: a tester is taken only by a thread
     /// that then runs its job to the end, without waiting on anything.
-    fn help_or_wait<'a>(&'a self, st: MutexGuard<'a, State<E>>) -> MutexGuard<'a, State<E>> {
+    fn help_or_wait<'a>(&'a self, st: MutexGuard<'a, State>) -> MutexGuard<'a, State> {
         if !st.queue.is_empty() && !st.idle.is_empty() {
             run_one(&self.shared, st);
             let mut st = self.shared.lock();
@@ -179,7 +183,7 @@ impl<E: MultiAgentEnv + Clone + Send + 'static> TestPool<E> {
         }
     }
 
-    fn take(st: &mut State<E>) -> Result<Vec<EpisodeRow>> {
+    fn take(st: &mut State) -> Result<Vec<EpisodeRow>> {
         if let Some(msg) = st.failed.take() {
             bail!("a greedy test episode failed: {msg}");
         }
@@ -188,7 +192,7 @@ impl<E: MultiAgentEnv + Clone + Send + 'static> TestPool<E> {
 }
 
 /// A spawned task: run queued tests while there are any and a tester is free.
-fn work<E: MultiAgentEnv + Send + 'static>(shared: &Shared<E>) {
+fn work(shared: &Shared) {
     loop {
         let st = shared.lock();
         if st.queue.is_empty() || st.idle.is_empty() {
@@ -203,7 +207,7 @@ fn work<E: MultiAgentEnv + Send + 'static>(shared: &Shared<E>) {
 }
 
 /// Take a job and a tester (both present), run the test unlocked, record it.
-fn run_one<E: MultiAgentEnv>(shared: &Shared<E>, mut st: MutexGuard<'_, State<E>>) {
+fn run_one(shared: &Shared, mut st: MutexGuard<'_, State>) {
     let (Some(job), Some(mut tester)) = (st.queue.pop_front(), st.idle.pop()) else {
         return;
     };

@@ -1,15 +1,16 @@
 //! Determinism, resumption and learning of the trainer.
 
+use super::curve::{CURVE_HEADER, parse_curve};
 use super::*;
-use crate::config::EnvConfig;
-use crate::env::cacc::Scenario;
+use crate::algo::Algorithm;
+use crate::env::cacc::{CaccConfig, CaccEnv, Scenario};
 
 fn small(algorithm: Algorithm, vehicles: usize, steps: u64) -> Config {
     let mut c = Config {
-        env: EnvConfig {
+        env: CaccConfig {
             scenario: Scenario::Catchup,
             vehicles,
-            ..EnvConfig::default()
+            ..CaccConfig::default()
         },
         ..Config::default()
     };
@@ -19,17 +20,17 @@ fn small(algorithm: Algorithm, vehicles: usize, steps: u64) -> Config {
     c.resolved()
 }
 
-fn trainer(cfg: &Config) -> Trainer<CaccEnv> {
+fn trainer(cfg: &Config) -> Trainer {
     Trainer::new(cfg.clone(), CaccEnv::new(&cfg.env)).unwrap()
 }
 
-fn run(t: &mut Trainer<CaccEnv>, episodes: usize) {
+fn run(t: &mut Trainer, episodes: usize) {
     for _ in 0..episodes {
         t.run_episode().unwrap();
     }
 }
 
-fn same_state(a: &Trainer<CaccEnv>, b: &Trainer<CaccEnv>) {
+fn same_state(a: &Trainer, b: &Trainer) {
     assert_eq!(a.rows(), b.rows());
     for (pa, pb) in a.params().iter().zip(b.params()) {
         assert!(pa.iter().zip(pb).all(|(x, y)| x.to_bits() == y.to_bits()));
@@ -138,7 +139,7 @@ fn step_messages_are_counted_per_link() {
         assert_eq!(tr.forward_bytes, steps * links * floats * 4, "{alg}");
         let per_link: u64 = tr.per_link.iter().map(|l| l.forward_bytes).sum();
         assert_eq!(per_link, tr.forward_bytes);
-        let grads = if alg.msg_kind().is_some() {
+        let grads = if alg.trains_through_messages() {
             // 59 gradient steps per batch (step 0 reads the batch-start
             // state), 64 floats per link each.
             (steps / 60) * 59 * links * 64 * 4

@@ -5,6 +5,9 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::*;
+use crate::algo::commnet::CommNet;
+use crate::algo::dial::Dial;
+use crate::algo::neurcomm::NeurComm;
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
@@ -14,15 +17,15 @@ const N_FC: usize = 6;
 const N_H: usize = 5;
 const B: usize = 5;
 
-struct Member {
-    net: MsgNet,
+struct Member<A> {
+    net: MsgNet<A>,
     params: Vec<f64>,
     grads: Vec<f64>,
     ws: MsgWs<f64>,
 }
 
-impl JointMember<f64> for Member {
-    fn parts(&mut self) -> (&MsgNet, &[f64], &mut [f64], &mut MsgWs<f64>) {
+impl<A: MessageAlgo> JointMember<f64, A> for Member<A> {
+    fn parts(&mut self) -> (&MsgNet<A>, &[f64], &mut [f64], &mut MsgWs<f64>) {
         (&self.net, &self.params, &mut self.grads, &mut self.ws)
     }
 }
@@ -30,6 +33,9 @@ impl JointMember<f64> for Member {
 /// Everything the batch holds fixed: observations, fingerprints, previous
 /// greedy actions, actions, returns, advantages, the batch-start states.
 struct Fixed {
+    /// Whether the message input is the neighbours' mean (CommNet) rather
+    /// than their concatenation.
+    mean: bool,
     nbrs: Vec<Vec<usize>>,
     obs: Vec<Vec<f64>>,
     fps: Vec<Vec<f64>>,
@@ -52,20 +58,26 @@ fn chain(n: usize) -> Vec<Vec<usize>> {
         .collect()
 }
 
-fn setup(kind: MsgKind, n: usize, seed: u64) -> (Vec<Member>, Fixed) {
+fn shape(n_s: usize, n_nbr: usize, n_a: usize, n_fc: usize, n_h: usize) -> MsgShape {
+    MsgShape {
+        n_s,
+        n_x: n_s * (n_nbr + 1),
+        n_p: n_a * n_nbr,
+        n_nbr,
+        n_a,
+        n_fc,
+        n_h,
+    }
+}
+
+fn setup<A: MessageAlgo>(algo: A, mean: bool, n: usize, seed: u64) -> (Vec<Member<A>>, Fixed) {
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
     let nbrs = chain(n);
     let mut u = |s: f64| (rng.random::<f64>() * 2.0 - 1.0) * s;
-    let members: Vec<Member> = (0..n)
+    let members: Vec<Member<A>> = (0..n)
         .map(|i| {
-            let shape = MsgShape {
-                n_s: N_S,
-                n_nbr: nbrs[i].len(),
-                n_a: N_A,
-                n_fc: N_FC,
-                n_h: N_H,
-            };
-            let net = MsgNet::new(kind, i, shape);
+            let s = shape(N_S, nbrs[i].len(), N_A, N_FC, N_H);
+            let net = MsgNet::new(algo, i, s, &vec![N_A; nbrs[i].len()]);
             // Random weights and biases (so ReLUs sit on both sides).
             let params: Vec<f64> = (0..net.layout().len()).map(|_| u(0.6)).collect();
             Member {
@@ -101,6 +113,7 @@ fn setup(kind: MsgKind, n: usize, seed: u64) -> (Vec<Member>, Fixed) {
     let a_prev = ints(B);
     let actions = ints(B);
     let fixed = Fixed {
+        mean,
         nbrs,
         obs,
         fps,
@@ -116,7 +129,7 @@ fn setup(kind: MsgKind, n: usize, seed: u64) -> (Vec<Member>, Fixed) {
 
 /// The recorded joint forward of the batch; every agent at step t reads its
 /// neighbours' hidden states of t-1.
-fn forward(members: &mut [Member], f: &Fixed) {
+fn forward<A: MessageAlgo>(members: &mut [Member<A>], f: &Fixed) {
     let n = members.len();
     for (m, (h, c)) in members.iter_mut().zip(f.h0.iter().zip(&f.c0)) {
         // The finite differences move the parameters between passes.
@@ -136,12 +149,14 @@ fn forward(members: &mut [Member], f: &Fixed) {
                     p.extend_from_slice(&f.fps[j][t * N_A..(t + 1) * N_A]);
                 }
             }
-            let m: Vec<f64> = match members[i].net.kind() {
-                _ if nb.is_empty() => Vec::new(),
-                MsgKind::CommNet => (0..N_H)
+            let m: Vec<f64> = if nb.is_empty() {
+                Vec::new()
+            } else if f.mean {
+                (0..N_H)
                     .map(|k| nb.iter().map(|&j| prev_h[j][k]).sum::<f64>() / nb.len() as f64)
-                    .collect(),
-                _ => nb.iter().flat_map(|&j| prev_h[j].clone()).collect(),
+                    .collect()
+            } else {
+                nb.iter().flat_map(|&j| prev_h[j].clone()).collect()
             };
             let inp = StepInput {
                 x: &x,
@@ -162,7 +177,7 @@ fn forward(members: &mut [Member], f: &Fixed) {
 }
 
 /// Per-agent losses after a forward pass (gradients go to scratch).
-fn losses(members: &mut [Member], f: &Fixed) -> Vec<f64> {
+fn losses<A: MessageAlgo>(members: &mut [Member<A>], f: &Fixed) -> Vec<f64> {
     forward(members, f);
     members
         .iter_mut()
@@ -187,7 +202,7 @@ fn losses(members: &mut [Member], f: &Fixed) -> Vec<f64> {
         .collect()
 }
 
-fn analytic(members: &mut [Member], f: &Fixed) -> Vec<Vec<f64>> {
+fn analytic<A: MessageAlgo>(members: &mut [Member<A>], f: &Fixed) -> Vec<Vec<f64>> {
     forward(members, f);
     for (i, m) in members.iter_mut().enumerate() {
         m.grads.fill(0.0);
@@ -213,8 +228,9 @@ fn analytic(members: &mut [Member], f: &Fixed) -> Vec<Vec<f64>> {
     members.iter().map(|m| m.grads.clone()).collect()
 }
 
-fn check(kind: MsgKind, n: usize, seed: u64) {
-    let (mut members, f) = setup(kind, n, seed);
+fn check<A: MessageAlgo>(algo: A, mean: bool, n: usize, seed: u64) {
+    let kind = algo;
+    let (mut members, f) = setup(algo, mean, n, seed);
     let grads = analytic(&mut members, &f);
     let eps = 1e-6;
     let mut cross = 0.0f64;
@@ -260,38 +276,34 @@ fn check(kind: MsgKind, n: usize, seed: u64) {
 
 #[test]
 fn neurcomm_gradients_through_messages() {
-    check(MsgKind::NeurComm, 3, 11);
+    check(NeurComm, false, 3, 11);
 }
 
 #[test]
 fn commnet_gradients_through_messages() {
-    check(MsgKind::CommNet, 3, 12);
+    check(CommNet, true, 3, 12);
 }
 
 #[test]
 fn dial_gradients_through_messages() {
-    check(MsgKind::Dial, 3, 13);
+    check(Dial, false, 3, 13);
 }
 
 #[test]
 fn lone_agent_gradients() {
-    for kind in [MsgKind::NeurComm, MsgKind::CommNet, MsgKind::Dial] {
-        check(kind, 1, 14);
-    }
+    check(NeurComm, false, 1, 14);
+    check(CommNet, true, 1, 14);
+    check(Dial, false, 1, 14);
 }
 
 #[test]
 fn reference_shapes() {
     // 8-vehicle platoon, middle agent: NeurComm 192 -> LSTM.
-    let s = MsgShape {
-        n_s: 5,
-        n_nbr: 2,
-        n_a: 4,
-        n_fc: 64,
-        n_h: 64,
-    };
-    let shape_of = |net: &MsgNet, name: &str| net.layout().get(name).map(|t| t.shape.clone());
-    let nc = MsgNet::new(MsgKind::NeurComm, 3, s);
+    let s = shape(5, 2, 4, 64, 64);
+    fn shape_of<A: MessageAlgo>(net: &MsgNet<A>, name: &str) -> Option<Vec<usize>> {
+        net.layout().get(name).map(|t| t.shape.clone())
+    }
+    let nc = MsgNet::new(NeurComm, 3, s, &[4, 4]);
     assert_eq!(shape_of(&nc, "fc_x_layers.3.weight"), Some(vec![64, 15]));
     assert_eq!(shape_of(&nc, "fc_p_layers.3.weight"), Some(vec![64, 8]));
     assert_eq!(shape_of(&nc, "fc_m_layers.3.weight"), Some(vec![64, 128]));
@@ -300,21 +312,21 @@ fn reference_shapes() {
         Some(vec![256, 192])
     );
     assert_eq!(shape_of(&nc, "critic_heads.3.weight"), Some(vec![1, 72]));
-    let cn = MsgNet::new(MsgKind::CommNet, 3, s);
+    let cn = MsgNet::new(CommNet, 3, s, &[4, 4]);
     assert_eq!(shape_of(&cn, "fc_m_layers.3.weight"), Some(vec![64, 64]));
     assert_eq!(shape_of(&cn, "fc_p_layers.3.weight"), None);
     assert_eq!(
         shape_of(&cn, "lstm_layers.3.weight_ih"),
         Some(vec![256, 64])
     );
-    let di = MsgNet::new(MsgKind::Dial, 3, s);
+    let di = MsgNet::new(Dial, 3, s, &[4, 4]);
     assert_eq!(shape_of(&di, "fc_m_layers.3.weight"), Some(vec![64, 128]));
     assert_eq!(
         shape_of(&di, "lstm_layers.3.weight_ih"),
         Some(vec![256, 64])
     );
     // A lone vehicle has no message layers.
-    let lone = MsgNet::new(MsgKind::NeurComm, 0, MsgShape { n_nbr: 0, ..s });
+    let lone = MsgNet::new(NeurComm, 0, shape(5, 0, 4, 64, 64), &[]);
     assert_eq!(shape_of(&lone, "fc_m_layers.0.weight"), None);
     assert_eq!(
         shape_of(&lone, "lstm_layers.0.weight_ih"),
@@ -325,14 +337,7 @@ fn reference_shapes() {
 #[test]
 fn dial_adds_previous_greedy_action() {
     // With zero weights everywhere, s is exactly the one-hot.
-    let s = MsgShape {
-        n_s: 2,
-        n_nbr: 1,
-        n_a: 4,
-        n_fc: 6,
-        n_h: 3,
-    };
-    let net = MsgNet::new(MsgKind::Dial, 0, s);
+    let net = MsgNet::new(Dial, 0, shape(2, 1, 4, 6, 3), &[4]);
     let params = vec![0.0f64; net.layout().len()];
     let mut ws = net.workspace::<f64>(2);
     net.begin(&mut ws, &[0.0; 3], &[0.0; 3]);

@@ -1,14 +1,14 @@
 //! Hand-computed checks of every formula of SPEC section 1.
 
 use super::*;
-use crate::env::obs::{InputKind, input_dim, write_input};
+use crate::algo::inputs::{InputKind, input_dim, write_input};
 use crate::env::reward::SpatialReward;
 
-fn cfg(scenario: Scenario, n: usize) -> EnvConfig {
-    EnvConfig {
+fn cfg(scenario: Scenario, n: usize) -> CaccConfig {
+    CaccConfig {
         scenario,
         vehicles: n,
-        ..EnvConfig::default()
+        ..CaccConfig::default()
     }
 }
 
@@ -126,7 +126,7 @@ fn speed_floor_at_zero() {
     // With dt = 2 s a braking command can overshoot 0: follower at 1 m/s
     // behind a stopped leader, h = 3: 0.5*(0-1) + 0.5*(0-1) = -1 -> v = 1 - 2
     // -> clipped to 0, applied u = (0 - 1)/2.
-    let c = EnvConfig {
+    let c = CaccConfig {
         dt: 2.0,
         ..cfg(Scenario::Catchup, 2)
     };
@@ -176,7 +176,7 @@ fn safety_term_only_in_training_mode() {
 }
 
 fn crash_at_first_step(n_step: usize) -> CaccEnv {
-    let c = EnvConfig {
+    let c = CaccConfig {
         n_step,
         ..cfg(Scenario::Catchup, 2)
     };
@@ -226,7 +226,7 @@ fn collision_on_a_boundary_ends_at_once() {
 
 #[test]
 fn episode_ends_at_t() {
-    let c = EnvConfig {
+    let c = CaccConfig {
         episode_steps: 5,
         ..cfg(Scenario::Catchup, 1)
     };

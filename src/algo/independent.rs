@@ -1,0 +1,353 @@
+//! A team of independent learners (IA2C, FPrint, MACACC, ConseNet): agents
+//! that exchange nothing per step beyond what their inputs read (the
+//! neighbours' observations and, for FPrint, their fingerprints) and the
+//! actions their critics read. Each agent is the base A2C agent
+//! ([`super::agent::Agent`]); an algorithm is an [`Independent`]: what its
+//! agents observe, how its network is named (and whether its critic has
+//! its own trunk), and an optional consensus round after each update.
+
+use rayon::prelude::*;
+
+use super::a2c::{AgentCheckpoint, UpdateConfig};
+use super::agent::{Agent, GreedyAgent};
+use super::consensus::{Consensus, ConsensusError, Member, Rule, Settings};
+use super::inputs::{InputKind, JointInputs, input_dim};
+use super::net::{AgentNet, LayerNames, NetShape};
+use super::team::{Policy, Team, TeamComm, TeamError, TeamSpec, agent_seed, neighbour_actions};
+use crate::comm::{Delivery, StepTraffic};
+use crate::env::MultiAgentEnv;
+use crate::nn::ParamLayout;
+
+/// What makes an independent-learner algorithm.
+pub trait Independent: Copy + Send + Sync + 'static {
+    /// How received consensus blocks move an agent's own (an uninhabited
+    /// type for algorithms without a consensus round).
+    type Rule: Rule;
+    /// What each agent observes (SPEC section 2).
+    fn input(self) -> InputKind;
+    /// Agent `i`'s layer names (SPEC section 4); `n_nbr` neighbours.
+    fn layer_names(self, i: usize, n_nbr: usize) -> LayerNames;
+    /// The consensus round after every update, if the algorithm has one.
+    fn consensus(self, _spec: &TeamSpec) -> Option<Settings<Self::Rule>> {
+        None
+    }
+}
+
+/// No consensus round: a rule that cannot be constructed.
+#[derive(Debug, Clone, Copy)]
+pub enum NoConsensus {}
+
+impl Rule for NoConsensus {
+    fn sends_before_update(self) -> bool {
+        match self {}
+    }
+    fn term(self, _: f32, _: f32, _: f32) -> f32 {
+        match self {}
+    }
+    fn scale(self, _: usize) -> f32 {
+        match self {}
+    }
+    fn apply(self, _: &mut f32, _: f32, _: f32, _: f32) {
+        match self {}
+    }
+}
+
+impl Member for Agent {
+    fn id(&self) -> usize {
+        Agent::id(self)
+    }
+    fn send<R: Rule>(&mut self, round: u64, s: &Settings<R>) -> Result<(), ConsensusError> {
+        self.consensus_message(round, s).map(|_| ())
+    }
+    fn outbox(&mut self) -> Option<&mut Vec<u8>> {
+        Agent::outbox(self)
+    }
+    fn absorb<'a, R: Rule>(
+        &mut self,
+        rule: R,
+        inbox: impl Iterator<Item = Delivery<'a>>,
+    ) -> Result<(), ConsensusError> {
+        self.absorb_consensus(rule, inbox)
+    }
+}
+
+/// Agent `i`'s network for algorithm `a` in `env` (SPEC section 4).
+pub fn agent_net<A: Independent>(a: A, env: &dyn MultiAgentEnv, i: usize, spec: &TeamSpec) -> AgentNet {
+    let nbrs = env.neighbors(i);
+    let kind = a.input();
+    let n_fp = match kind {
+        InputKind::WithFingerprints => nbrs.iter().map(|&j| env.n_actions(j)).sum(),
+        InputKind::Own | InputKind::WithNeighbours => 0,
+    };
+    let shape = NetShape {
+        n_in: input_dim(env, i, kind),
+        n_fp,
+        n_a: env.n_actions(i),
+        n_nbr: nbrs.len(),
+        n_fc: spec.n_fc,
+        n_lstm: spec.n_lstm,
+    };
+    let nbr_actions: Vec<usize> = nbrs.iter().map(|&j| env.n_actions(j)).collect();
+    AgentNet::new(shape, &a.layer_names(i, nbrs.len()), &nbr_actions)
+}
+
+/// The values agent `i` shares with each neighbour per step for inputs of
+/// `kind`: its state and fingerprint when their inputs hold them, and its
+/// action, which their critics read.
+fn shared_floats(env: &dyn MultiAgentEnv, i: usize, kind: InputKind) -> usize {
+    match kind {
+        InputKind::Own => 1,
+        InputKind::WithNeighbours => env.obs_dim(i) + 1,
+        InputKind::WithFingerprints => env.obs_dim(i) + env.n_actions(i) + 1,
+    }
+}
+
+/// The learning team.
+pub struct IndependentTeam<A: Independent> {
+    agents: Vec<Agent>,
+    inputs: JointInputs,
+    neighbors: Vec<Vec<usize>>,
+    nbr_actions: Vec<Vec<usize>>,
+    /// The actions sampled for the bootstrap observation.
+    next_actions: Vec<usize>,
+    consensus: Option<Consensus<A::Rule>>,
+    update: UpdateConfig,
+    /// What each agent shares with each neighbour every step, and the
+    /// values each link carries.
+    traffic: StepTraffic,
+    link_floats: Vec<usize>,
+}
+
+impl<A: Independent> IndependentTeam<A> {
+    /// A freshly initialised team: agent i's network from its own RNG,
+    /// seeded from the run seed.
+    pub fn new(algo: A, env: &dyn MultiAgentEnv, spec: &TeamSpec) -> Self {
+        let n = env.n_agents();
+        let neighbors: Vec<Vec<usize>> = (0..n).map(|i| env.neighbors(i).to_vec()).collect();
+        let kind = algo.input();
+        let agents = (0..n)
+            .map(|i| {
+                let net = agent_net(algo, env, i, spec);
+                Agent::new(i, net, agent_seed(spec.seed, i), spec.n_step, spec.opt)
+            })
+            .collect();
+        let what = match kind {
+            InputKind::Own => "action",
+            InputKind::WithNeighbours => "state, action",
+            InputKind::WithFingerprints => "state, fingerprint, action",
+        };
+        let floats = if n > 0 { shared_floats(env, 0, kind) } else { 0 };
+        let traffic = StepTraffic::new(&neighbors, what.into(), floats);
+        let link_floats = traffic
+            .per_link
+            .iter()
+            .map(|l| shared_floats(env, l.from, kind))
+            .collect();
+        let consensus = algo.consensus(spec).map(|s| Consensus::new(s, spec.consensus.graph.clone()));
+        IndependentTeam {
+            agents,
+            inputs: JointInputs::new(env, kind),
+            nbr_actions: neighbors.iter().map(|nb| vec![0; nb.len()]).collect(),
+            neighbors,
+            next_actions: vec![0; n],
+            consensus,
+            update: spec.update,
+            traffic,
+            link_floats,
+        }
+    }
+}
+
+impl<A: Independent> Team for IndependentTeam<A> {
+    fn n_agents(&self) -> usize {
+        self.agents.len()
+    }
+
+    fn begin_episode(&mut self) {
+        self.agents.iter_mut().for_each(Agent::begin_episode);
+        self.inputs.reset_fingerprints();
+    }
+
+    fn begin_batch(&mut self) {
+        self.agents.iter_mut().for_each(Agent::begin_batch);
+    }
+
+    fn act(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
+        self.inputs.observe(env);
+        // Agents act in parallel: each touches only its own state. The
+        // critics run over the whole batch in the update (no step of the
+        // rollout reads a value).
+        let inputs = &self.inputs;
+        self.agents
+            .par_iter_mut()
+            .zip(actions.par_iter_mut())
+            .for_each(|(agent, a)| *a = agent.act(inputs.row(agent.id())));
+        for (nbrs, nb) in self.neighbors.iter().zip(self.nbr_actions.iter_mut()) {
+            neighbour_actions(nbrs, actions, nb);
+        }
+        for agent in &self.agents {
+            self.inputs.set_fingerprint(agent.id(), agent.probs());
+        }
+    }
+
+    fn record(&mut self, actions: &[usize], rewards: &[f64], done: bool) {
+        for (i, agent) in self.agents.iter_mut().enumerate() {
+            agent.record(actions[i], &self.nbr_actions[i], rewards[i] as f32, done);
+        }
+        self.traffic.add_step(&self.link_floats);
+    }
+
+    fn bootstrap(&mut self, env: &dyn MultiAgentEnv) {
+        // Actions sampled for the next observation here, values in the update.
+        self.inputs.observe(env);
+        let inputs = &self.inputs;
+        self.agents
+            .par_iter_mut()
+            .zip(self.next_actions.par_iter_mut())
+            .for_each(|(agent, a)| *a = agent.peek_act(inputs.row(agent.id())));
+    }
+
+    /// Every agent's A2C update of the batch, with the consensus round of
+    /// MACACC (messages of the pre-update blocks, eq. 8) or ConseNet
+    /// (messages of the post-update blocks). Each agent changes only
+    /// itself, so the order (and the thread count) cannot change the result.
+    fn update(&mut self, done: bool) -> Result<(), TeamError> {
+        let update = self.update;
+        let (actions, neighbors) = (&self.next_actions, &self.neighbors);
+        // The bootstrap reads the neighbours' actions sampled for the next
+        // observation (`nb`: the agent's own buffer, free after the rollout).
+        let local = |a: &mut Agent, nb: &mut Vec<usize>| {
+            neighbour_actions(&neighbors[a.id()], actions, nb);
+            a.update((!done).then_some(nb.as_slice()), &update)
+                .map(|_| ())
+        };
+        // Each agent's step copies refresh on its own thread right after
+        // its last change, while its parameters are in that core's cache.
+        let refresh = |a: &mut Agent| a.prepare_steps();
+        match &mut self.consensus {
+            None => {
+                self.agents
+                    .par_iter_mut()
+                    .zip(self.nbr_actions.par_iter_mut())
+                    .map(|(a, nb)| local(a, nb).map(|_| refresh(a)))
+                    .collect::<Result<Vec<()>, _>>()?;
+            }
+            Some(c) if c.settings.rule.sends_before_update() => {
+                c.exchange(&mut self.agents)?;
+                let c = &*c;
+                self.agents
+                    .par_iter_mut()
+                    .zip(self.nbr_actions.par_iter_mut())
+                    .map(|(a, nb)| {
+                        local(a, nb)?;
+                        c.absorb(a)?;
+                        refresh(a);
+                        Ok(())
+                    })
+                    .collect::<Result<Vec<()>, TeamError>>()?;
+            }
+            Some(c) => {
+                self.agents
+                    .par_iter_mut()
+                    .zip(self.nbr_actions.par_iter_mut())
+                    .map(|(a, nb)| local(a, nb))
+                    .collect::<Result<Vec<()>, _>>()?;
+                c.exchange(&mut self.agents)?;
+                let c = &*c;
+                self.agents
+                    .par_iter_mut()
+                    .map(|a| {
+                        c.absorb(a)?;
+                        refresh(a);
+                        Ok(())
+                    })
+                    .collect::<Result<Vec<()>, TeamError>>()?;
+            }
+        }
+        Ok(())
+    }
+
+    fn layouts(&self) -> Vec<&ParamLayout> {
+        self.agents.iter().map(|a| a.net().layout()).collect()
+    }
+    fn params(&self) -> Vec<&[f32]> {
+        self.agents.iter().map(Agent::params).collect()
+    }
+    fn moments(&self) -> Vec<&[f32]> {
+        self.agents.iter().map(|a| a.optimizer().square_avg()).collect()
+    }
+    fn agent_states(&self) -> Vec<AgentCheckpoint> {
+        self.agents.iter().map(Agent::checkpoint).collect()
+    }
+    fn restore(&mut self, params: &[Vec<f32>], moments: &[Vec<f32>], states: Vec<AgentCheckpoint>) {
+        for (((a, p), m), e) in self.agents.iter_mut().zip(params).zip(moments).zip(states) {
+            a.params_mut().copy_from_slice(p);
+            a.restore(e, m);
+        }
+    }
+
+    fn greedy(&self) -> Box<dyn Policy> {
+        let agents = self
+            .agents
+            .iter()
+            .map(|a| GreedyAgent::new(a.net().clone(), a.params().to_vec()))
+            .collect();
+        Box::new(IndependentPolicy {
+            agents,
+            inputs: self.inputs.clone(),
+        })
+    }
+
+    fn comm(&self) -> TeamComm {
+        let mut steps = self.traffic.clone();
+        steps.finish(self.agents.len());
+        TeamComm {
+            params: self.consensus.as_ref().map(|c| c.network.stats().report()),
+            steps,
+        }
+    }
+    fn reset_comm(&mut self) {
+        self.traffic = self.traffic.cleared();
+        if let Some(c) = &mut self.consensus {
+            c.network.reset_stats();
+        }
+    }
+    fn consensus_round(&self) -> Option<u64> {
+        self.consensus.as_ref().map(|c| c.round)
+    }
+    fn set_consensus_round(&mut self, round: u64) {
+        if let Some(c) = &mut self.consensus {
+            c.round = round;
+        }
+    }
+}
+
+/// The greedy joint policy of independent learners.
+#[derive(Debug, Clone)]
+pub struct IndependentPolicy {
+    agents: Vec<GreedyAgent>,
+    inputs: JointInputs,
+}
+
+impl Policy for IndependentPolicy {
+    fn reset(&mut self) {
+        self.agents.iter_mut().for_each(GreedyAgent::reset);
+        self.inputs.reset_fingerprints();
+    }
+
+    fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
+        self.inputs.observe(env);
+        for (i, (agent, a)) in self.agents.iter_mut().zip(actions.iter_mut()).enumerate() {
+            *a = agent.act(self.inputs.row(i));
+        }
+        for (i, agent) in self.agents.iter().enumerate() {
+            self.inputs.set_fingerprint(i, agent.probs());
+        }
+    }
+
+    fn set_params(&mut self, params: &[&[f32]]) {
+        for (g, p) in self.agents.iter_mut().zip(params) {
+            g.set_params(p);
+        }
+    }
+}

@@ -1,0 +1,350 @@
+//! Training (SPEC sections 5 and 7) of any algorithm's team in any
+//! environment: [`rollout`] runs training episodes, [`tester`] the greedy
+//! test episode after each one (the paper's training curve) beside
+//! training, [`curve`] is `train.csv`, [`checkpoint`] the resumable state,
+//! [`rundir`] the run directory a `macacc train` writes.
+
+pub mod checkpoint;
+pub mod curve;
+pub mod rollout;
+pub mod rundir;
+mod tester;
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+use crate::algo::a2c::{A2cCoefs, UpdateConfig};
+use crate::algo::build_team;
+use crate::algo::team::{ConsensusSpec, Policy, Team, TeamSpec};
+use crate::comm::{CommGraph, CommReport, CommStats, Quantizer, RangeMode, StepTraffic};
+use crate::config::{Config, GraphKind, Reference};
+use crate::env::MultiAgentEnv;
+use crate::env::reward::SpatialReward;
+use crate::nn::RmsPropConfig;
+use crate::tensorfile::TensorFile;
+pub use curve::{EpisodeRow, curve_csv};
+use rollout::{Rollout, TrainedEpisode};
+pub use rundir::{
+    CHECKPOINT_FILE, COMM_FILE, CONFIG_FILE, CURVE_FILE, MODEL_FILE, Observer, RunOptions,
+    train_cacc,
+};
+use tester::{TestPool, Tester};
+
+/// Environment seed of training episode `k`: it increments every episode,
+/// as the reference's does, but lives above 2^63, so it can never coincide
+/// with an evaluation seed (those are below 2^63, e.g. 2000, 2010, ...).
+pub fn training_seed(run_seed: u64, k: u64) -> u64 {
+    (1 << 63) | ((run_seed << 32).wrapping_add(k) & !(1 << 63))
+}
+
+/// The team settings of a (validated, resolved) configuration in `env`.
+pub fn team_spec(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<TeamSpec> {
+    let t = &cfg.train;
+    let c = &cfg.consensus;
+    let n = env.n_agents();
+    let w = c.weight as f32;
+    let graph = match c.graph {
+        GraphKind::Chain => CommGraph::of_neighbours(n, w, |i| {
+            [i.checked_sub(1), (i + 1 < n).then_some(i + 1)]
+                .into_iter()
+                .flatten()
+                .collect()
+        }),
+        GraphKind::Ring => CommGraph::ring(n, w),
+        GraphKind::Complete => CommGraph::complete(n, w),
+        GraphKind::Neighbours => CommGraph::of_neighbours(n, w, |i| env.neighbors(i).to_vec()),
+    }?;
+    let quantizer = match c.quantize {
+        0 => None,
+        levels => {
+            let range = match c.fixed_range {
+                Some(r) => RangeMode::Fixed(r as f32),
+                None => RangeMode::InfNorm,
+            };
+            Some(Quantizer::with_range(levels, range)?)
+        }
+    };
+    let eps_c = c
+        .eps_c
+        .or(Reference::of(t.algorithm, cfg.env.scenario).eps_c)
+        .unwrap_or(0.0);
+    Ok(TeamSpec {
+        n_fc: t.n_fc,
+        n_lstm: t.n_lstm,
+        n_step: cfg.env.n_step,
+        opt: RmsPropConfig {
+            lr: t.lr,
+            alpha: t.rmsprop_alpha,
+            eps: t.rmsprop_eps,
+        },
+        update: UpdateConfig {
+            gamma: t.gamma as f32,
+            coefs: A2cCoefs {
+                entropy: t.entropy_coef,
+                value: t.value_coef,
+            },
+            max_grad_norm: t.max_grad_norm as f32,
+        },
+        seed: t.seed,
+        consensus: ConsensusSpec {
+            eps_c,
+            quantizer,
+            coding: c.coding,
+            graph,
+        },
+    })
+}
+
+/// A freshly initialised team of `cfg`'s algorithm for `env`.
+pub fn new_team(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<Box<dyn Team>> {
+    let spec = team_spec(cfg, env)?;
+    build_team(cfg.train.algorithm, env, &spec).map_err(anyhow::Error::msg)
+}
+
+/// `comm.json`: the parameter messages of the consensus algorithms (empty
+/// for the others) and every algorithm's per-step messages.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CommFile {
+    #[serde(flatten)]
+    pub params: CommReport,
+    pub step_messages: StepTraffic,
+    /// All bytes sent (parameter and step messages) per agent per training
+    /// environment step.
+    pub total_bytes_per_agent_per_step: f64,
+}
+
+/// The trainer of every algorithm: the training environment and team, the
+/// greedy tests queued behind them, the curve and the communication
+/// accounting.
+pub struct Trainer {
+    cfg: Config,
+    env: Box<dyn MultiAgentEnv + Send>,
+    team: Box<dyn Team>,
+    mixer: SpatialReward,
+    rollout: Rollout,
+    /// `None`: no test episodes; the curve is the training episodes'.
+    tests: Option<TestPool>,
+    /// Finished test rows waiting for an earlier episode's row.
+    early: Vec<EpisodeRow>,
+    step: u64,
+    episode: u64,
+    rows: Vec<EpisodeRow>,
+    /// Communication counted before the checkpoint this run resumed from.
+    comm_base: Option<CommReport>,
+    step_base: Option<StepTraffic>,
+}
+
+impl Trainer {
+    /// A fresh run in `env` with the greedy test episode after every
+    /// training episode (SPEC section 7), run on copies of `env`. `cfg`
+    /// must be validated and [`Config::resolved`].
+    pub fn new<E: MultiAgentEnv + Clone + Send + 'static>(cfg: Config, env: E) -> Result<Self> {
+        let testers = rayon::current_num_threads().max(1);
+        let mut t = Self::without_tests(cfg, Box::new(env.clone()))?;
+        let pool = (0..testers)
+            .map(|_| Tester::new(Box::new(env.clone()), t.team.greedy()))
+            .collect();
+        t.tests = Some(TestPool::new(pool));
+        Ok(t)
+    }
+
+    /// A fresh run without test episodes: the curve is the training
+    /// episodes' own reward (the reference's ATSC curve, SPEC section 9).
+    pub fn without_tests(cfg: Config, env: Box<dyn MultiAgentEnv + Send>) -> Result<Self> {
+        let t = &cfg.train;
+        let r = Reference::of(t.algorithm, cfg.env.scenario);
+        let mixer = SpatialReward::new(
+            &*env,
+            t.coop_gamma.unwrap_or(r.coop_gamma),
+            t.reward_norm.unwrap_or(r.reward_norm),
+        );
+        let team = new_team(&cfg, &*env)?;
+        Ok(Trainer {
+            rollout: Rollout::new(env.n_agents()),
+            env,
+            team,
+            mixer,
+            tests: None,
+            early: Vec::new(),
+            step: 0,
+            episode: 0,
+            rows: Vec::new(),
+            comm_base: None,
+            step_base: None,
+            cfg,
+        })
+    }
+
+    /// The parameter-message accounting so far (consensus algorithms only).
+    pub fn comm_report(&self) -> Option<CommReport> {
+        let now = self.team.comm().params?;
+        Some(match &self.comm_base {
+            Some(base) => base.merged(&now),
+            None => now,
+        })
+    }
+
+    /// The per-step message accounting so far.
+    pub fn step_traffic(&self) -> StepTraffic {
+        let now = self.team.comm().steps;
+        match &self.step_base {
+            Some(base) => base.merged(&now, self.team.n_agents()),
+            None => now,
+        }
+    }
+
+    /// Everything `comm.json` reports.
+    pub fn comm_file(&self) -> CommFile {
+        let params = self
+            .comm_report()
+            .unwrap_or_else(|| CommStats::new().report());
+        let step_messages = self.step_traffic();
+        let d = (self.team.n_agents() as u64 * step_messages.env_steps) as f64;
+        let bytes = params.total_bytes + step_messages.forward_bytes + step_messages.gradient_bytes;
+        CommFile {
+            total_bytes_per_agent_per_step: if d > 0.0 { bytes as f64 / d } else { 0.0 },
+            params,
+            step_messages,
+        }
+    }
+
+    /// Training steps done.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+    /// Episodes done.
+    pub fn episode(&self) -> u64 {
+        self.episode
+    }
+    /// The training curve so far.
+    pub fn rows(&self) -> &[EpisodeRow] {
+        &self.rows
+    }
+    /// The run's configuration.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+    /// The team.
+    pub fn team(&self) -> &dyn Team {
+        &*self.team
+    }
+    /// Whether the configured number of steps is done.
+    pub fn finished(&self) -> bool {
+        self.step >= self.cfg.train.steps
+    }
+
+    /// Train one episode, queue its greedy test, and return the curve rows
+    /// completed since the last call, in episode order (tests run on
+    /// whichever thread is free; see `train/tester.rs`).
+    pub fn advance(&mut self) -> Result<Vec<EpisodeRow>> {
+        let seed = training_seed(self.cfg.train.seed, self.episode);
+        let step0 = self.step;
+        let n_step = self.cfg.env.n_step;
+        let (env, team, mixer, rollout) = (
+            &mut *self.env,
+            &mut *self.team,
+            &self.mixer,
+            &mut self.rollout,
+        );
+        // On a pool thread, so that the rollout's parallel loops start
+        // from a worker rather than from outside the pool.
+        let trained: TrainedEpisode =
+            rayon::scope(|_| rollout.train_episode(env, team, mixer, n_step, seed, step0))?;
+        self.step += trained.steps;
+        self.episode += 1;
+        let done = match &self.tests {
+            Some(pool) => pool.submit(trained, self.step, self.episode, &self.team.params())?,
+            None => vec![EpisodeRow {
+                step: self.step,
+                episode: self.episode,
+                seed,
+                reward: trained.mean_reward,
+                test_collided: trained.collided,
+                train_reward: trained.mean_reward,
+                train_collided: trained.collided,
+            }],
+        };
+        Ok(self.collect(done))
+    }
+
+    /// Append finished rows to the curve in episode order; returns those
+    /// appended.
+    fn collect(&mut self, done: Vec<EpisodeRow>) -> Vec<EpisodeRow> {
+        self.early.extend(done);
+        self.early.sort_by_key(|r| r.episode);
+        let mut out = Vec::new();
+        while let Some(r) = self.early.first()
+            && r.episode == (self.rows.len() + out.len()) as u64 + 1
+        {
+            out.push(self.early.remove(0));
+        }
+        self.rows.extend_from_slice(&out);
+        out
+    }
+
+    /// Run the queued greedy tests and return their rows (episode order).
+    pub fn flush(&mut self) -> Result<Vec<EpisodeRow>> {
+        let done = match &self.tests {
+            Some(pool) => pool.finish()?,
+            None => Vec::new(),
+        };
+        let out = self.collect(done);
+        debug_assert!(self.early.is_empty());
+        Ok(out)
+    }
+
+    /// One training episode and its test episode, in order.
+    pub fn run_episode(&mut self) -> Result<EpisodeRow> {
+        self.flush()?;
+        self.advance()?;
+        self.flush()?.pop().context("no episode was trained")
+    }
+
+    /// Every agent's parameters.
+    pub fn params(&self) -> Vec<&[f32]> {
+        self.team.params()
+    }
+
+    /// A greedy copy of the current policies (for evaluation).
+    pub fn greedy(&self) -> Box<dyn Policy> {
+        self.team.greedy()
+    }
+
+    /// The complete training state as a checkpoint file (the pending test
+    /// runs first, so the curve is complete).
+    pub fn checkpoint(&mut self) -> Result<TensorFile> {
+        self.flush()?;
+        let progress = checkpoint::Progress {
+            algorithm: self.cfg.train.algorithm.name().into(),
+            step: self.step,
+            episode: self.episode,
+            config_toml: self.cfg.to_toml(),
+            rows: self.rows.clone(),
+            comm: crate::algo::team::TeamComm {
+                params: self.comm_report(),
+                steps: self.step_traffic(),
+            },
+            round: self.team.consensus_round(),
+        };
+        checkpoint::write(&*self.team, &progress)
+    }
+
+    /// Continue from a checkpoint written by [`Trainer::checkpoint`] of a
+    /// run with the same configuration (apart from `train.steps`).
+    pub fn restore(&mut self, f: &TensorFile) -> Result<()> {
+        let r = checkpoint::restore(f, self.cfg.train.algorithm.name(), &mut *self.team)?;
+        if self.team.consensus_round().is_some() && r.comm_params.is_none() {
+            bail!("the checkpoint lacks the consensus accounting");
+        }
+        self.step = r.step;
+        self.episode = r.episode;
+        self.rows = r.rows;
+        self.early.clear();
+        self.comm_base = r.comm_params;
+        self.step_base = r.comm_steps;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests;
