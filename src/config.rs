@@ -93,7 +93,12 @@ impl ConsensusConfig {
             non_negative("consensus.eps_c", e)?;
         }
         if self.quantize > crate::comm::quant::MAX_LEVELS {
-            return Err(range_err("consensus.quantize", self.quantize, "an integer in 0..=65536").into());
+            return Err(range_err(
+                "consensus.quantize",
+                self.quantize,
+                "an integer in 0..=65536",
+            )
+            .into());
         }
         if let Some(r) = self.fixed_range {
             positive("consensus.fixed_range", r)?;
@@ -167,7 +172,12 @@ impl TrainConfig {
         unit_interval("train.gamma", self.gamma)?;
         positive("train.lr", self.lr)?;
         if !(0.0..1.0).contains(&self.rmsprop_alpha) {
-            return Err(range_err("train.rmsprop_alpha", self.rmsprop_alpha, "a number in [0, 1)").into());
+            return Err(range_err(
+                "train.rmsprop_alpha",
+                self.rmsprop_alpha,
+                "a number in [0, 1)",
+            )
+            .into());
         }
         positive("train.rmsprop_eps", self.rmsprop_eps)?;
         non_negative("train.entropy_coef", self.entropy_coef)?;

@@ -29,7 +29,7 @@ fn learns(algorithm: Algorithm) {
         let mut env = CaccEnv::new(&cfg.env);
         let mut t = Trainer::new(cfg.clone(), CaccEnv::new(&cfg.env)).unwrap();
         before.push(
-            evaluate(&mut env, &mut t.greedy_team(), &seeds)
+            evaluate(&mut env, &mut *t.greedy(), &seeds)
                 .unwrap()
                 .summary
                 .reward,
@@ -39,7 +39,7 @@ fn learns(algorithm: Algorithm) {
         }
         t.flush().unwrap();
         after.push(
-            evaluate(&mut env, &mut t.greedy_team(), &seeds)
+            evaluate(&mut env, &mut *t.greedy(), &seeds)
                 .unwrap()
                 .summary
                 .reward,

@@ -17,7 +17,6 @@ use std::ops::Range;
 use crate::comm::wire::{
     self, Coding, Frame, FramePayload, Message, Payload, PayloadRef, TensorMsg,
 };
-use super::team::TeamError;
 use crate::comm::{CommGraph, Delivery, Network, Quantizer};
 use crate::nn::params::ParamLayout;
 
@@ -66,6 +65,8 @@ pub enum ConsensusError {
         from: usize,
         source: crate::comm::WireError,
     },
+    #[error("the network between the agents refused a message: {0}")]
+    Link(#[from] crate::comm::LinkError),
     #[error("agent {agent}: message from agent {from} does not fit its block: {why}")]
     Mismatch {
         agent: usize,
@@ -318,7 +319,10 @@ fn add_into<R: Rule>(
         Step::Last { first: true, scale } => it
             .zip(x)
             .for_each(|(((_, &o), q), x)| rule.apply(x, 0.0 + rule.term(q, o, w), o, scale)),
-        Step::Last { first: false, scale } => it
+        Step::Last {
+            first: false,
+            scale,
+        } => it
             .zip(x)
             .for_each(|(((a, &o), q), x)| rule.apply(x, *a + rule.term(q, o, w), o, scale)),
     }
@@ -360,7 +364,7 @@ impl<R: Rule> Consensus<R> {
     }
 
     /// Every agent encodes its block; the network carries the bytes.
-    pub fn exchange<M: Member>(&mut self, agents: &mut [M]) -> Result<(), TeamError> {
+    pub fn exchange<M: Member>(&mut self, agents: &mut [M]) -> Result<(), ConsensusError> {
         let (round, settings) = (self.round, self.settings);
         agents
             .par_iter_mut()
@@ -380,9 +384,9 @@ impl<R: Rule> Consensus<R> {
     }
 
     /// Move one agent's block by what it received.
-    pub fn absorb<M: Member>(&self, agent: &mut M) -> Result<(), TeamError> {
+    pub fn absorb<M: Member>(&self, agent: &mut M) -> Result<(), ConsensusError> {
         let inbox = self.network.inbox(agent.id())?;
-        Ok(agent.absorb(self.settings.rule, inbox)?)
+        agent.absorb(self.settings.rule, inbox)
     }
 }
 
@@ -537,7 +541,7 @@ mod tests {
     #[test]
     fn nothing_received_moves_nothing() {
         let (_, mut ps) = ports();
-        for rule in [Eq8 { eps_c: 0.5 }, Rule::Mean] {
+        fn nothing<R: Rule>(ps: &mut [Port], rule: R) -> (Vec<f32>, Vec<f32>) {
             let s = Settings {
                 rule,
                 quantizer: None,
@@ -548,13 +552,12 @@ mod tests {
             ps[0].encode(&sent, 0, &s, &mut rngs()[0]).unwrap();
             x[0] = 3.0;
             ps[0].absorb(&mut x, rule, std::iter::empty()).unwrap();
-            let want = if rule == Rule::Mean {
-                sent
-            } else {
-                vec![3.0, -2.0, 0.25]
-            };
-            assert_eq!(x, want);
+            (x, sent)
         }
+        let (x, _) = nothing(&mut ps, Eq8 { eps_c: 0.5 });
+        assert_eq!(x, vec![3.0, -2.0, 0.25]);
+        let (x, sent) = nothing(&mut ps, Mean);
+        assert_eq!(x, sent);
     }
 
     fn d(bytes: &[u8]) -> Delivery<'_> {

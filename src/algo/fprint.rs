@@ -7,8 +7,8 @@
 //! neighbours there is no fingerprint and no `fc_p_layer` (as in the
 //! reference).
 
-use super::independent::NoConsensus;
 use super::independent::Independent;
+use super::independent::NoConsensus;
 use super::inputs::InputKind;
 use super::net::LayerNames;
 

@@ -3,8 +3,8 @@
 //! one shared trunk `fc_layer -> lstm_layer` feeds `actor_head` and
 //! `critic_head`. Nothing else: no fingerprints, no consensus.
 
-use super::independent::NoConsensus;
 use super::independent::Independent;
+use super::independent::NoConsensus;
 use super::inputs::InputKind;
 use super::net::LayerNames;
 

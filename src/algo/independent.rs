@@ -72,7 +72,12 @@ impl Member for Agent {
 }
 
 /// Agent `i`'s network for algorithm `a` in `env` (SPEC section 4).
-pub fn agent_net<A: Independent>(a: A, env: &dyn MultiAgentEnv, i: usize, spec: &TeamSpec) -> AgentNet {
+pub fn agent_net<A: Independent>(
+    a: A,
+    env: &dyn MultiAgentEnv,
+    i: usize,
+    spec: &TeamSpec,
+) -> AgentNet {
     let nbrs = env.neighbors(i);
     let kind = a.input();
     let n_fp = match kind {
@@ -136,14 +141,20 @@ impl<A: Independent> IndependentTeam<A> {
             InputKind::WithNeighbours => "state, action",
             InputKind::WithFingerprints => "state, fingerprint, action",
         };
-        let floats = if n > 0 { shared_floats(env, 0, kind) } else { 0 };
+        let floats = if n > 0 {
+            shared_floats(env, 0, kind)
+        } else {
+            0
+        };
         let traffic = StepTraffic::new(&neighbors, what.into(), floats);
         let link_floats = traffic
             .per_link
             .iter()
             .map(|l| shared_floats(env, l.from, kind))
             .collect();
-        let consensus = algo.consensus(spec).map(|s| Consensus::new(s, spec.consensus.graph.clone()));
+        let consensus = algo
+            .consensus(spec)
+            .map(|s| Consensus::new(s, spec.consensus.graph.clone()));
         IndependentTeam {
             agents,
             inputs: JointInputs::new(env, kind),
@@ -274,7 +285,10 @@ impl<A: Independent> Team for IndependentTeam<A> {
         self.agents.iter().map(Agent::params).collect()
     }
     fn moments(&self) -> Vec<&[f32]> {
-        self.agents.iter().map(|a| a.optimizer().square_avg()).collect()
+        self.agents
+            .iter()
+            .map(|a| a.optimizer().square_avg())
+            .collect()
     }
     fn agent_states(&self) -> Vec<AgentCheckpoint> {
         self.agents.iter().map(Agent::checkpoint).collect()

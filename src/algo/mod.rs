@@ -96,7 +96,10 @@ impl Algorithm {
     /// Whether the algorithm trains through per-step messages (its agents
     /// are not decentralised learners: one gradient-norm clip for all).
     pub fn trains_through_messages(self) -> bool {
-        matches!(self, Algorithm::Neurcomm | Algorithm::Commnet | Algorithm::Dial)
+        matches!(
+            self,
+            Algorithm::Neurcomm | Algorithm::Commnet | Algorithm::Dial
+        )
     }
 }
 

@@ -205,8 +205,12 @@ impl<A: MessageAlgo> MsgNet<A> {
         let n_in = A::lstm_inputs(s.n_fc, has_nbrs);
         let lstm = LstmCell::new(&mut layout, &format!("lstm_layers.{i}"), n_in, s.n_h);
         let actor = Heads::actor_head(&mut layout, &format!("actor_heads.{i}"), s.n_h, s.n_a);
-        let critic =
-            Heads::critic_head(&mut layout, &format!("critic_heads.{i}"), s.n_h, nbr_actions);
+        let critic = Heads::critic_head(
+            &mut layout,
+            &format!("critic_heads.{i}"),
+            s.n_h,
+            nbr_actions,
+        );
         MsgNet {
             algo,
             shape,
@@ -444,7 +448,9 @@ impl<A: MessageAlgo> MsgNet<A> {
         ws: &mut MsgWs<T>,
     ) -> T {
         let mut cx = std::mem::take(&mut ws.row_critic);
-        let v = self.heads.value_row(params, &ws.row_h, nbr_actions, &mut cx);
+        let v = self
+            .heads
+            .value_row(params, &ws.row_h, nbr_actions, &mut cx);
         ws.row_critic = cx;
         v
     }

@@ -105,7 +105,13 @@ struct Body<A> {
 }
 
 impl<A: MessageAlgo> Body<A> {
-    fn new(id: usize, net: MsgNet<A>, nbrs: Vec<usize>, nbr_msg: Vec<MsgLayout>, cap: usize) -> Self {
+    fn new(
+        id: usize,
+        net: MsgNet<A>,
+        nbrs: Vec<usize>,
+        nbr_msg: Vec<MsgLayout>,
+        cap: usize,
+    ) -> Self {
         let s = *net.shape();
         Body {
             id,
@@ -273,7 +279,11 @@ pub struct MessageTeam<A> {
 }
 
 /// Every agent's body (network, buffers, neighbours' message layouts).
-fn bodies<A: MessageAlgo>(nets: Vec<MsgNet<A>>, env: &dyn MultiAgentEnv, cap: usize) -> Vec<Body<A>> {
+fn bodies<A: MessageAlgo>(
+    nets: Vec<MsgNet<A>>,
+    env: &dyn MultiAgentEnv,
+    cap: usize,
+) -> Vec<Body<A>> {
     let layouts: Vec<MsgLayout> = nets.iter().map(MsgLayout::of).collect();
     nets.into_iter()
         .enumerate()

@@ -21,9 +21,9 @@ use thiserror::Error;
 
 use super::a2c::{AgentCheckpoint, UpdateConfig};
 use crate::comm::{Coding, CommGraph, CommReport, Quantizer, StepTraffic};
-use crate::nn::RmsPropConfig;
 use crate::env::{EnvError, MultiAgentEnv};
 use crate::nn::ParamLayout;
+use crate::nn::RmsPropConfig;
 
 /// Why an update failed.
 #[derive(Debug, Error)]
@@ -31,12 +31,10 @@ pub enum TeamError {
     /// A batch produced a non-finite loss or gradient.
     #[error("agent {agent}: non-finite {what} in the update")]
     NonFinite { agent: usize, what: &'static str },
-    /// A consensus round failed (a message did not encode or decode).
+    /// A consensus round failed (a message did not encode, travel or
+    /// decode).
     #[error(transparent)]
     Consensus(#[from] super::consensus::ConsensusError),
-    /// The network between the agents refused a message.
-    #[error(transparent)]
-    Link(#[from] crate::comm::LinkError),
 }
 
 /// A team of learning agents (one per environment agent).

@@ -88,12 +88,24 @@ impl CommGraph {
 
     /// The graph of an environment's neighbour lists (kept in their order),
     /// weight `w` on every link.
-    pub fn of_neighbours(n_agents: usize, w: f32, nbrs: impl Fn(usize) -> Vec<usize>) -> Result<Self, LinkError> {
-        Self::from_neighbours((0..n_agents).map(|i| nbrs(i).into_iter().map(|j| (j, w)).collect()).collect())
+    pub fn of_neighbours(
+        n_agents: usize,
+        w: f32,
+        nbrs: impl Fn(usize) -> Vec<usize>,
+    ) -> Result<Self, LinkError> {
+        Self::from_neighbours(
+            (0..n_agents)
+                .map(|i| nbrs(i).into_iter().map(|j| (j, w)).collect())
+                .collect(),
+        )
     }
 
     /// Neighbour sets (increasing order, no self-loops or duplicates).
-    fn from_sorted_sets(n_agents: usize, w: f32, nbrs: impl Fn(usize) -> Vec<usize>) -> Result<Self, LinkError> {
+    fn from_sorted_sets(
+        n_agents: usize,
+        w: f32,
+        nbrs: impl Fn(usize) -> Vec<usize>,
+    ) -> Result<Self, LinkError> {
         Self::of_neighbours(n_agents, w, |i| {
             let mut v: Vec<usize> = nbrs(i).into_iter().filter(|&j| j != i).collect();
             v.sort_unstable();

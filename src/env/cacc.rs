@@ -168,7 +168,6 @@ impl CaccConfig {
     }
 }
 
-
 /// OVM desired speed of SPEC section 1:
 /// `vh(h) = 0` for `h <= h_st`, a raised-cosine ramp up to `v_max` on
 /// `(h_st, h_go)`, `v_max` from `h_go` on.

@@ -41,7 +41,10 @@ pub fn write(team: &dyn Team, p: &Progress) -> Result<TensorFile> {
     m.insert("algorithm".into(), p.algorithm.clone());
     m.insert("step".into(), p.step.to_string());
     m.insert("episode".into(), p.episode.to_string());
-    m.insert("agents".into(), serde_json::to_string(&team.agent_states())?);
+    m.insert(
+        "agents".into(),
+        serde_json::to_string(&team.agent_states())?,
+    );
     m.insert("config".into(), p.config_toml.clone());
     m.insert("curve".into(), curve_csv(&p.rows));
     if let (Some(r), Some(round)) = (&p.comm.params, p.round) {
@@ -82,8 +85,8 @@ pub fn restore(f: &TensorFile, algorithm: &str, team: &mut dyn Team) -> Result<R
     let layouts = team.layouts();
     let params = extract_tensors(f, "model.", &layouts)?;
     let moments = extract_tensors(f, "optimizer.", &layouts)?;
-    let states: Vec<AgentCheckpoint> = serde_json::from_str(f.meta("agents")?)
-        .context("corrupt agent state in the checkpoint")?;
+    let states: Vec<AgentCheckpoint> =
+        serde_json::from_str(f.meta("agents")?).context("corrupt agent state in the checkpoint")?;
     if states.len() != layouts.len() {
         bail!(
             "the checkpoint has {} agents, the run has {}",
@@ -112,8 +115,9 @@ pub fn restore(f: &TensorFile, algorithm: &str, team: &mut dyn Team) -> Result<R
     };
     let mut comm_params = None;
     if team.consensus_round().is_some() {
-        comm_params =
-            Some(serde_json::from_str(f.meta("comm")?).context("corrupt `comm` in the checkpoint")?);
+        comm_params = Some(
+            serde_json::from_str(f.meta("comm")?).context("corrupt `comm` in the checkpoint")?,
+        );
         // Rounds continue where they were (messages carry the round).
         team.set_consensus_round(f.meta("round")?.parse().map_err(|_| bad("round"))?);
     }

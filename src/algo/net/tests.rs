@@ -44,7 +44,7 @@ fn case(fp: bool, separate: bool, seed: u64) -> Case {
         n_fc: 8,
         n_lstm: 6,
     };
-    let net = AgentNet::new(shape, &names(fp, separate));
+    let net = AgentNet::new(shape, &names(fp, separate), &[4, 4]);
     let mut params = net.layout().zeros::<f64>();
     net.init(&mut params, &mut rng);
     // Non-zero biases so that every term is exercised.
