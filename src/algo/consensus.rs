@@ -90,7 +90,7 @@ pub struct Port {
     /// A received message, decoded (full-precision values stay in the
     /// received bytes).
     in_frame: Frame,
-    /// The agent's own block as it sent it (`Q(x_i)` for MACACC).
+    /// The agent's own block as it sent it (`Q(x_i)` when quantized).
     own: Vec<f32>,
     /// The running correction.
     acc: Vec<f32>,
@@ -226,9 +226,9 @@ impl Port {
     }
 
     /// Add the message [`Port::receive`] decoded from `bytes` into the
-    /// correction, element by element as its values decode: `w (Q(x_j) -
-    /// Q(x_i))` (MACACC) or `x_j` (mean). The last message of the round
-    /// also moves `x` (the block) in the same pass.
+    /// correction, element by element as its values decode (the rule's
+    /// term). The last message of the round also moves `x` (the block) in
+    /// the same pass.
     fn accumulate<R: Rule>(&mut self, bytes: &[u8], w: f32, rule: R, step: Step, x: &mut [f32]) {
         for ((r, _), t) in self.tensors.iter().zip(self.in_frame.tensors()) {
             let (acc, own) = (&mut self.acc[r.clone()], &self.own[r.clone()]);
@@ -296,8 +296,8 @@ impl Port {
 enum Step {
     /// Add into the correction (the first term into 0.0).
     Sum { first: bool },
-    /// The last term: move the block by the finished sum (`scale`: eps_c
-    /// for MACACC, 1 / (k + 1) for the mean).
+    /// The last term: move the block by the finished sum (`scale`: the
+    /// rule's scale for the messages received).
     Last { first: bool, scale: f32 },
 }
 

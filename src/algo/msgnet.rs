@@ -73,7 +73,7 @@ pub trait MessageAlgo: Copy + Send + Sync + std::fmt::Debug + 'static {
 /// Sizes of one agent's network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct MsgShape {
-    /// Length of the agent's own state (5 in the platoon).
+    /// Length of the agent's own state.
     pub n_s: usize,
     /// Length of `[x_i, x_nbrs]` (own and neighbours' states).
     pub n_x: usize,
