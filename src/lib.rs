@@ -1,9 +1,14 @@
 //! macacc: fully decentralised multi-agent reinforcement learning for
 //! cooperative adaptive cruise control (CACC), after the MACACC paper.
 //!
-//! Layout: [`env`] the multi-agent environments and their inputs/rewards,
-//! [`config`] the TOML configuration, [`simulate`] trajectories from given
-//! actions, [`io`] atomic file writes.
+//! Modules, in dependency order: [`check`] range checks of settings;
+//! [`env`] the multi-agent environments (the platoon, the training
+//! reward); [`nn`] the neural core; [`comm`] quantizer, wire codec, links
+//! and accounting; [`algo`] the learners (the A2C core, the `Team`
+//! interface, the seven algorithms); [`config`] the TOML configuration;
+//! [`train`] training and run directories; [`eval`] evaluation; [`run`]
+//! opening run directories; [`model`] and [`tensorfile`] safetensors
+//! files; [`simulate`] trajectories as CSV; [`io`] atomic file writes.
 
 pub mod algo;
 pub mod check;
