@@ -16,7 +16,7 @@ use crate::env::cacc::{CaccConfig, Scenario};
 /// A configuration error: which key, what was wrong, what is allowed.
 #[derive(Debug, Error)]
 pub enum ConfigError {
-    #[error("cannot read config file {path}: {source}")]
+    #[error("cannot read config file {path}")]
     Read {
         path: String,
         source: std::io::Error,
@@ -139,8 +139,11 @@ pub struct TrainConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_norm: Option<f64>,
     /// Write a resumable checkpoint every this many steps (at the end of
-    /// the episode that crosses it).
+    /// the episode that crosses it)...
     pub checkpoint_every: u64,
+    /// ...or when this many seconds have passed since the last one, so a
+    /// run killed early can still resume.
+    pub checkpoint_seconds: f64,
 }
 
 impl Default for TrainConfig {
@@ -161,6 +164,7 @@ impl Default for TrainConfig {
             coop_gamma: None,
             reward_norm: None,
             checkpoint_every: 100_000,
+            checkpoint_seconds: 60.0,
         }
     }
 }
@@ -192,6 +196,7 @@ impl TrainConfig {
             positive("train.reward_norm", n)?;
         }
         at_least_one("train.checkpoint_every", self.checkpoint_every)?;
+        positive("train.checkpoint_seconds", self.checkpoint_seconds)?;
         Ok(())
     }
 }

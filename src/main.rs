@@ -260,14 +260,21 @@ fn cmd_train(a: &TrainArgs) -> Result<()> {
     let start = Instant::now();
     let (cfg, opts) = match &a.resume {
         Some(dir) => {
-            if a.env.config.is_some()
-                || a.env.scenario.is_some()
-                || a.env.vehicles.is_some()
-                || a.algo.algorithm.is_some()
-                || a.algo.seed.is_some()
-            {
+            let given: Vec<&str> = [
+                ("--config", a.env.config.is_some()),
+                ("--scenario", a.env.scenario.is_some()),
+                ("--vehicles", a.env.vehicles.is_some()),
+                ("--algorithm", a.algo.algorithm.is_some()),
+                ("--seed", a.algo.seed.is_some()),
+                ("--quantize", a.algo.quantize.is_some()),
+            ]
+            .into_iter()
+            .filter_map(|(flag, on)| on.then_some(flag))
+            .collect();
+            if !given.is_empty() {
                 bail!(
-                    "--resume continues a run with its own configuration: only --steps may be given with it"
+                    "--resume continues a run with its own configuration: only --steps may be given with it, not {}",
+                    given.join(", ")
                 );
             }
             let opts = RunOptions {

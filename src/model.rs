@@ -13,8 +13,9 @@ use crate::tensorfile::TensorFile;
 
 /// Metadata value of `format` in model files.
 pub const MODEL_FORMAT: &str = "macacc-model";
-/// Version of the model file layout.
-pub const MODEL_VERSION: &str = "1";
+/// Version of the model file layout (2: with the content checksum; files
+/// of version 1 still load).
+pub const MODEL_VERSION: &str = "2";
 
 /// Put every agent's tensors into `file`, names prefixed by `prefix` (empty
 /// in model files; `model.` and `optimizer.` in checkpoints).
@@ -47,7 +48,14 @@ pub fn extract_tensors(
     for net in nets {
         let mut v = net.zeros::<f32>();
         for spec in net.tensors() {
-            let data = file.get(&format!("{prefix}{}", spec.name), &spec.shape)?;
+            let name = format!("{prefix}{}", spec.name);
+            let data = file.get(&name, &spec.shape)?;
+            if let Some(k) = data.iter().position(|x| !x.is_finite()) {
+                bail!(
+                    "tensor `{name}` holds a non-finite value ({}) at element {k}: the file is damaged or the run diverged",
+                    data[k]
+                );
+            }
             v[spec.range()].copy_from_slice(data);
             used += 1;
         }

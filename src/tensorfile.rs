@@ -1,6 +1,12 @@
 //! Named f32 tensors in safetensors files: the model format shared with the
 //! reference PyTorch code (tensor names are its `state_dict` keys, SPEC
 //! section 4). Written atomically; validated on read.
+//!
+//! Integrity: every file we write carries, in its metadata (so PyTorch
+//! still loads it), `checksum` = the CRC-32 of its whole content (every
+//! other metadata entry, every tensor's name, shape and data), verified on
+//! read; a file that names a format version above 1 must carry it. Files
+//! without one (ours before version 2, or saved by PyTorch) still load.
 
 use anyhow::{Context, Result, bail};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
@@ -8,6 +14,9 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use crate::io::write_atomic;
+
+/// The metadata entry holding the content checksum.
+const CHECKSUM_KEY: &str = "checksum";
 
 /// One named tensor, row-major f32.
 #[derive(Debug, Clone, PartialEq)]
@@ -60,7 +69,69 @@ impl TensorFile {
             .with_context(|| format!("metadata entry `{key}` is missing"))
     }
 
-    /// Serialise to safetensors bytes.
+    /// The CRC-32 of everything in the file but the `checksum` entry.
+    pub fn content_checksum(&self) -> u32 {
+        let mut h = crc32fast::Hasher::new();
+        for (k, v) in self.metadata.iter().filter(|(k, _)| *k != CHECKSUM_KEY) {
+            h.update(&(k.len() as u64).to_le_bytes());
+            h.update(k.as_bytes());
+            h.update(&(v.len() as u64).to_le_bytes());
+            h.update(v.as_bytes());
+        }
+        for (name, t) in &self.tensors {
+            h.update(&(name.len() as u64).to_le_bytes());
+            h.update(name.as_bytes());
+            h.update(&(t.shape.len() as u64).to_le_bytes());
+            for &d in &t.shape {
+                h.update(&(d as u64).to_le_bytes());
+            }
+            for x in &t.data {
+                h.update(&x.to_le_bytes());
+            }
+        }
+        h.finalize()
+    }
+
+    /// Check the stored checksum (see the module docs).
+    fn verify(&self) -> Result<()> {
+        match self.metadata.get(CHECKSUM_KEY) {
+            Some(stored) => {
+                let want = format!("crc32:{:08x}", self.content_checksum());
+                if *stored != want {
+                    bail!(
+                        "the file is corrupt: its checksum is {stored}, its content gives {want}"
+                    );
+                }
+            }
+            None => {
+                let versioned = self
+                    .metadata
+                    .get("version")
+                    .is_some_and(|v| v.parse::<u32>().map_or(true, |v| v > 1));
+                if self.metadata.contains_key("format") && versioned {
+                    bail!(
+                        "the file is corrupt: it names format version 2 or later but has no checksum"
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Every tensor value must be finite; the error names the tensor.
+    pub fn check_finite(&self) -> Result<()> {
+        for (name, t) in &self.tensors {
+            if let Some(k) = t.data.iter().position(|x| !x.is_finite()) {
+                bail!(
+                    "tensor `{name}` holds a non-finite value ({}) at element {k}: the file is damaged or the run diverged",
+                    t.data[k]
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Serialise to safetensors bytes, with the content checksum.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = self
             .tensors
@@ -76,11 +147,16 @@ impl TensorFile {
                 TensorView::new(Dtype::F32, shape.clone(), b).map(|v| (name.clone(), v))
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
+        let mut meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
+        meta.insert(
+            CHECKSUM_KEY.into(),
+            format!("crc32:{:08x}", self.content_checksum()),
+        );
         canonical_header(safetensors::serialize(views, Some(meta))?)
     }
 
-    /// Parse safetensors bytes; every tensor must be f32.
+    /// Parse safetensors bytes (every tensor must be f32) and verify the
+    /// checksum; the `checksum` entry is not kept in [`TensorFile::metadata`].
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let st = SafeTensors::deserialize(bytes).context("not a valid safetensors file")?;
         let (_, header) =
@@ -109,6 +185,8 @@ impl TensorFile {
                 },
             );
         }
+        out.verify()?;
+        out.metadata.remove(CHECKSUM_KEY);
         Ok(out)
     }
 
@@ -130,7 +208,12 @@ impl TensorFile {
 /// metadata map in hash order). The data section is untouched; the header
 /// is padded with spaces to a multiple of 8 bytes, as the format requires.
 fn canonical_header(bytes: Vec<u8>) -> Result<Vec<u8>> {
-    let n = u64::from_le_bytes(bytes[..8].try_into()?) as usize;
+    let n = u64::from_le_bytes(
+        bytes
+            .get(..8)
+            .context("short safetensors output")?
+            .try_into()?,
+    ) as usize;
     // serde_json's default map is ordered by key.
     let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n])?;
     let mut text = serde_json::to_vec(&header)?;
@@ -187,5 +270,68 @@ mod tests {
             assert!(TensorFile::from_bytes(&bytes[..cut]).is_err());
         }
         assert!(TensorFile::from_bytes(b"not a model at all").is_err());
+    }
+
+    #[test]
+    fn every_byte_flip_is_detected() {
+        let mut f = TensorFile::default();
+        f.insert(
+            "a.weight",
+            &[3, 4],
+            &(0..12).map(|k| k as f32 * 0.37 - 1.0).collect::<Vec<_>>(),
+        );
+        f.insert("b.bias", &[5], &[0.5, -0.25, 0.0, 1e-3, 7.0]);
+        f.metadata.insert("format".into(), "macacc-model".into());
+        f.metadata.insert("version".into(), "2".into());
+        f.metadata.insert("algorithm".into(), "ia2c".into());
+        let bytes = f.to_bytes().unwrap();
+        assert_eq!(TensorFile::from_bytes(&bytes).unwrap(), f);
+        // Every position, three different replacement bytes each.
+        let mut undetected = Vec::new();
+        for pos in 0..bytes.len() {
+            for delta in [1u8, 0x20, 0x80] {
+                let mut b = bytes.clone();
+                b[pos] ^= delta;
+                if TensorFile::from_bytes(&b).is_ok_and(|g| g == f) {
+                    continue; // the flip did not change the content (JSON padding)
+                }
+                if TensorFile::from_bytes(&b).is_ok() {
+                    undetected.push((pos, delta));
+                }
+            }
+        }
+        assert!(undetected.is_empty(), "undetected flips at {undetected:?}");
+        // An old-style file without a checksum still loads; one that claims
+        // version 2 without a checksum does not.
+        let mut old = f.clone();
+        old.metadata.insert("version".into(), "1".into());
+        let mut plain = old.to_bytes().unwrap();
+        strip_checksum(&mut plain);
+        assert!(TensorFile::from_bytes(&plain).is_ok());
+        let mut v2 = bytes.clone();
+        strip_checksum(&mut v2);
+        assert!(
+            TensorFile::from_bytes(&v2)
+                .unwrap_err()
+                .to_string()
+                .contains("no checksum")
+        );
+    }
+
+    /// Rename the checksum key in place (same length), as a file without one.
+    fn strip_checksum(bytes: &mut [u8]) {
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let header = std::str::from_utf8(&bytes[8..8 + n])
+            .unwrap()
+            .replace("\"checksum\"", "\"zzzzzzzz\"");
+        bytes[8..8 + n].copy_from_slice(header.as_bytes());
+    }
+
+    #[test]
+    fn non_finite_values_are_named() {
+        let mut f = TensorFile::default();
+        f.insert("w", &[2], &[1.0, f32::NAN]);
+        let e = f.check_finite().unwrap_err().to_string();
+        assert!(e.contains("`w`") && e.contains("element 1"), "{e}");
     }
 }

@@ -49,23 +49,23 @@ pub struct Settings<R> {
 /// Errors of a consensus round.
 #[derive(Debug, thiserror::Error)]
 pub enum ConsensusError {
-    #[error("agent {agent}: cannot quantize its block: {source}")]
+    #[error("agent {agent}: cannot quantize its block")]
     Quantize {
         agent: usize,
         source: crate::comm::QuantError,
     },
-    #[error("agent {agent}: cannot encode its message: {source}")]
+    #[error("agent {agent}: cannot encode its message")]
     Encode {
         agent: usize,
         source: crate::comm::WireError,
     },
-    #[error("agent {agent}: message from agent {from} does not decode: {source}")]
+    #[error("agent {agent}: message from agent {from} does not decode")]
     Decode {
         agent: usize,
         from: usize,
         source: crate::comm::WireError,
     },
-    #[error("the network between the agents refused a message: {0}")]
+    #[error("the network between the agents refused a message")]
     Link(#[from] crate::comm::LinkError),
     #[error("agent {agent}: message from agent {from} does not fit its block: {why}")]
     Mismatch {

@@ -169,7 +169,7 @@ pub enum WireError {
         len: usize,
     },
     /// (encode) The quantized payload is invalid.
-    #[error("tensor {tensor}: {source}")]
+    #[error("tensor {tensor}")]
     InvalidTensor {
         tensor: usize,
         #[source]

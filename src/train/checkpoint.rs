@@ -14,7 +14,8 @@ use crate::model::{extract_tensors, insert_tensors};
 use crate::tensorfile::TensorFile;
 
 const CHECKPOINT_FORMAT: &str = "macacc-checkpoint";
-const CHECKPOINT_VERSION: &str = "1";
+/// 2: with the content checksum (files of version 1 still resume).
+const CHECKPOINT_VERSION: &str = "2";
 
 /// The trainer's state besides the team's tensors.
 #[derive(Debug, Clone)]
@@ -72,10 +73,10 @@ pub fn restore(f: &TensorFile, algorithm: &str, team: &mut dyn Team) -> Result<R
     if f.meta("format")? != CHECKPOINT_FORMAT {
         bail!("not a macacc checkpoint");
     }
-    if f.meta("version")? != CHECKPOINT_VERSION {
+    let version = f.meta("version")?;
+    if version != CHECKPOINT_VERSION && version != "1" {
         bail!(
-            "checkpoint version {} is not supported (this build reads {CHECKPOINT_VERSION})",
-            f.meta("version")?
+            "checkpoint version {version} is not supported (this build reads 1 and {CHECKPOINT_VERSION})"
         );
     }
     let alg = f.meta("algorithm")?;

@@ -12,12 +12,13 @@
 
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use super::Trainer;
 use super::curve::{EpisodeRow, curve_csv};
 use crate::config::Config;
 use crate::env::cacc::CaccEnv;
-use crate::io::write_atomic;
+use crate::io::{DirLock, remove_stale_temporaries, write_atomic};
 use crate::model::save_model;
 use crate::tensorfile::TensorFile;
 
@@ -47,9 +48,134 @@ impl Observer for () {
     fn episode(&mut self, _: &EpisodeRow, _: u64) {}
 }
 
+/// The curve first, then the checkpoint: a kill between the two leaves a
+/// curve ahead of the checkpoint, which the next open rewrites from the
+/// checkpoint (the checkpoint is the run's state; see [`open_run`]).
 fn write_checkpoint(t: &mut Trainer, dir: &Path) -> Result<()> {
-    t.checkpoint()?.save(&dir.join(CHECKPOINT_FILE))?;
-    write_atomic(&dir.join(CURVE_FILE), curve_csv(t.rows()).as_bytes())
+    let f = t.checkpoint()?;
+    write_atomic(&dir.join(CURVE_FILE), curve_csv(t.rows()).as_bytes())?;
+    f.save(&dir.join(CHECKPOINT_FILE))
+}
+
+/// The keys (dotted) whose values differ between two configurations.
+fn differing_keys(a: &Config, b: &Config) -> Vec<String> {
+    fn flat(prefix: &str, v: &toml::Value, out: &mut Vec<(String, String)>) {
+        match v {
+            toml::Value::Table(t) => {
+                for (k, v) in t {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    flat(&key, v, out);
+                }
+            }
+            other => out.push((prefix.to_string(), other.to_string())),
+        }
+    }
+    let table = |c: &Config| {
+        let mut out = Vec::new();
+        if let Ok(v) = toml::Value::try_from(c) {
+            flat("", &v, &mut out);
+        }
+        out
+    };
+    let (ta, tb) = (table(a), table(b));
+    let mut keys: Vec<String> = ta
+        .iter()
+        .filter(|kv| !tb.contains(kv))
+        .chain(tb.iter().filter(|kv| !ta.contains(kv)))
+        .map(|(k, _)| k.clone())
+        .collect();
+    keys.sort();
+    keys.dedup();
+    keys
+}
+
+/// An opened run directory: its lock (held while the value lives), the
+/// configuration to run and, when resuming, the checkpoint.
+struct OpenRun {
+    _lock: DirLock,
+    cfg: Config,
+    checkpoint: Option<TensorFile>,
+}
+
+/// Open (or create) the run directory of `opts`: take its lock, remove the
+/// temporaries of killed writers, and for a resume check the checkpoint
+/// against the directory's `config.toml` (only `--steps` may change, and
+/// only beyond the steps done).
+fn open_run(cfg: Option<Config>, opts: &RunOptions) -> Result<OpenRun> {
+    let dir = &opts.dir;
+    if dir.exists() && !dir.is_dir() {
+        bail!("{} is a file, not a run directory", dir.display());
+    }
+    if !opts.resume {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    } else if !dir.is_dir() {
+        bail!("run directory {} does not exist", dir.display());
+    }
+    let lock = DirLock::acquire(dir)?;
+    remove_stale_temporaries(dir)?;
+    if !opts.resume {
+        let cfg = cfg.context("a new run needs a configuration")?.resolved();
+        if dir.join(CHECKPOINT_FILE).exists() || dir.join(MODEL_FILE).exists() {
+            bail!(
+                "{} already holds a run; continue it with --resume {} or choose another --output",
+                dir.display(),
+                dir.display()
+            );
+        }
+        return Ok(OpenRun {
+            _lock: lock,
+            cfg,
+            checkpoint: None,
+        });
+    }
+    let ck_path = dir.join(CHECKPOINT_FILE);
+    if !ck_path.exists() {
+        bail!(
+            "no checkpoint to resume from: {} does not exist (a run writes its first checkpoint within a minute or `train.checkpoint_every` steps)",
+            ck_path.display()
+        );
+    }
+    let f = TensorFile::load(&ck_path)?;
+    let stored = Config::from_toml(
+        f.meta("config")?,
+        &format!("stored in {}", ck_path.display()),
+    )?
+    .resolved();
+    let cfg_path = dir.join(CONFIG_FILE);
+    if cfg_path.exists() {
+        let on_disk = Config::load(&cfg_path)?.resolved();
+        let mut keys = differing_keys(&stored, &on_disk);
+        keys.retain(|k| k != "train.steps");
+        if !keys.is_empty() {
+            bail!(
+                "{} differs from the configuration the checkpoint was trained with in {}; a run resumes with its own configuration (only --steps may change): restore the file or start a new run",
+                cfg_path.display(),
+                keys.join(", ")
+            );
+        }
+    }
+    let mut cfg = stored;
+    let done: u64 = f
+        .meta("step")?
+        .parse()
+        .map_err(|_| anyhow::anyhow!("corrupt `step` in the checkpoint"))?;
+    if let Some(s) = opts.steps {
+        if s <= done {
+            bail!(
+                "--steps {s} is not more than the {done} steps this run has done: give a larger total"
+            );
+        }
+        cfg.train.steps = s;
+    }
+    Ok(OpenRun {
+        _lock: lock,
+        cfg,
+        checkpoint: Some(f),
+    })
 }
 
 /// Train on the CACC platoon into a run directory: a new run from `cfg`
@@ -60,74 +186,58 @@ pub fn train_cacc(
     observer: &mut dyn Observer,
 ) -> Result<Trainer> {
     let dir = &opts.dir;
-    let (cfg, checkpoint) = if opts.resume {
-        let ck_path = dir.join(CHECKPOINT_FILE);
-        if !ck_path.exists() {
-            bail!(
-                "no checkpoint to resume from: {} does not exist",
-                ck_path.display()
-            );
-        }
-        let f = TensorFile::load(&ck_path)?;
-        let mut cfg = Config::from_toml(
-            f.meta("config")?,
-            &format!("stored in {}", ck_path.display()),
-        )?
-        .resolved();
-        if let Some(s) = opts.steps {
-            cfg.train.steps = s;
-        }
-        (cfg, Some(f))
-    } else {
-        let cfg = cfg.context("a new run needs a configuration")?.resolved();
-        if dir.join(CHECKPOINT_FILE).exists() || dir.join(MODEL_FILE).exists() {
-            bail!(
-                "{} already holds a run; continue it with --resume {} or choose another --output",
-                dir.display(),
-                dir.display()
-            );
-        }
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        (cfg, None)
-    };
+    let run = open_run(cfg, opts)?;
+    let cfg = run.cfg.clone();
     write_atomic(&dir.join(CONFIG_FILE), cfg.to_toml().as_bytes())?;
     let env = CaccEnv::new(&cfg.env);
     let mut t = Trainer::new(cfg, env)?;
-    if let Some(f) = &checkpoint {
+    if let Some(f) = &run.checkpoint {
         t.restore(f).with_context(|| {
             format!("cannot resume from {}", dir.join(CHECKPOINT_FILE).display())
         })?;
+        // The curve as the checkpoint has it (a kill may have left it ahead).
+        write_atomic(&dir.join(CURVE_FILE), curve_csv(t.rows()).as_bytes())?;
     }
     let every = t.config().train.checkpoint_every;
+    let every_secs = t.config().train.checkpoint_seconds;
     let total = t.config().train.steps;
-    let mut last_ckpt = t.step();
+    let mut last_ckpt = run.checkpoint.is_some().then_some(t.step());
+    let mut last_time = Instant::now();
     while !t.finished() {
         match t.advance() {
             Ok(rows) => rows.iter().for_each(|r| observer.episode(r, total)),
             Err(e) => {
-                return Err(e.context(format!(
-                    "the last good checkpoint (step {last_ckpt}) is in {}",
-                    dir.join(CHECKPOINT_FILE).display()
-                )));
+                let where_ = match last_ckpt {
+                    Some(s) => format!(
+                        "the last good checkpoint (step {s}) is in {}",
+                        dir.join(CHECKPOINT_FILE).display()
+                    ),
+                    None => "no checkpoint was written yet, so the run cannot be resumed".into(),
+                };
+                return Err(e.context(where_));
             }
         }
-        if t.step() - last_ckpt >= every && !t.finished() {
+        let since = t.step() - last_ckpt.unwrap_or(0);
+        let due = since >= every || last_time.elapsed().as_secs_f64() >= every_secs;
+        if due && !t.finished() {
             t.flush()?.iter().for_each(|r| observer.episode(r, total));
             write_checkpoint(&mut t, dir)?;
-            last_ckpt = t.step();
+            last_ckpt = Some(t.step());
+            last_time = Instant::now();
         }
     }
     t.flush()?.iter().for_each(|r| observer.episode(r, total));
-    write_checkpoint(&mut t, dir)?;
-    write_atomic(
-        &dir.join(COMM_FILE),
-        serde_json::to_string_pretty(&t.comm_file())?.as_bytes(),
-    )?;
+    // The model first: whatever happens after it, the run can be evaluated.
     save_model(
         &dir.join(MODEL_FILE),
         t.config().train.algorithm,
         &t.team().layouts(),
         &t.params(),
     )?;
+    write_atomic(
+        &dir.join(COMM_FILE),
+        serde_json::to_string_pretty(&t.comm_file())?.as_bytes(),
+    )?;
+    write_checkpoint(&mut t, dir)?;
     Ok(t)
 }
