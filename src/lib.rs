@@ -15,5 +15,6 @@ pub mod model;
 pub mod nn;
 pub mod run;
 pub mod simulate;
+pub mod sweep;
 pub mod tensorfile;
 pub mod train;

@@ -38,6 +38,10 @@ enum Command {
     Bench(BenchArgs),
     /// Print the full configuration (defaults, or a file with flags applied) as TOML.
     Config(ConfigArgs),
+    /// Plan and run sweeps of many runs (here, on Slurm or Kubernetes).
+    Sweep(macacc::sweep::SweepArgs),
+    /// The paper's CACC experiments: plan, run and report them.
+    Reproduce(macacc::sweep::reproduce::ReproduceArgs),
 }
 
 /// Settings shared by the commands; flags override `--config`.
@@ -453,6 +457,8 @@ fn main() {
         Command::Evaluate(a) => cmd_evaluate(a),
         Command::Simulate(a) => cmd_simulate(a),
         Command::Bench(a) => cmd_bench(a),
+        Command::Sweep(a) => macacc::sweep::run(a),
+        Command::Reproduce(a) => macacc::sweep::reproduce(a),
         Command::Config(a) => full_config(&a.env, &a.algo).map(|c| {
             print!("{}", c.to_toml());
             if c.train.coop_gamma.is_none() && c.train.reward_norm.is_none() {

@@ -1,0 +1,110 @@
+//! `macacc sweep local`: every unfinished entry on this machine, N at a
+//! time. Ctrl-C or SIGTERM stops the children (their entries are recorded
+//! as interrupted); running the command again resumes them.
+
+use anyhow::{Result, bail};
+use std::io::IsTerminal;
+use std::path::Path;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use super::exec::{CANCEL, Outcome, Runner, run_entry};
+use super::manifest::Manifest;
+use super::state::{Status, status};
+
+/// Run every entry of the sweep in `dir` that is not done, `jobs` at a time.
+pub fn run_local(dir: &Path, jobs: usize, runner: &Runner) -> Result<()> {
+    if jobs == 0 {
+        bail!("-j must be >= 1");
+    }
+    let m = Manifest::read(dir)?;
+    let todo: Vec<usize> = (0..m.entries.len())
+        .filter(|&i| status(&Manifest::run_dir(dir, &m.entries[i]), &m.entries[i]) != Status::Done)
+        .collect();
+    let n = m.entries.len();
+    if todo.is_empty() {
+        eprintln!("all {n} entries are done");
+        return Ok(());
+    }
+    eprintln!(
+        "{} of {n} entries to run, {jobs} at a time ({} thread(s) each)",
+        todo.len(),
+        runner.threads
+    );
+    let bar = std::io::stderr().is_terminal().then(|| {
+        let b = indicatif::ProgressBar::new(todo.len() as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} runs  elapsed {elapsed}  eta {eta}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    });
+    let log = |s: String| match &bar {
+        Some(b) => b.println(s),
+        None => eprintln!("{s}"),
+    };
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<(String, Outcome)>> = Mutex::new(Vec::new());
+    let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..jobs.min(todo.len()) {
+            s.spawn(|| {
+                loop {
+                    if CANCEL.load(Ordering::SeqCst) {
+                        break;
+                    }
+                    let k = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(&i) = todo.get(k) else { break };
+                    let e = &m.entries[i];
+                    match run_entry(dir, e, runner, &log) {
+                        Ok(o) => {
+                            if let Outcome::Failed(msg) = &o {
+                                log(format!("{}: FAILED\n{msg}", e.id));
+                            }
+                            if let Ok(mut r) = results.lock() {
+                                r.push((e.id.clone(), o));
+                            }
+                        }
+                        Err(x) => {
+                            log(format!("{}: {x:#}", e.id));
+                            if let Ok(mut f) = first_error.lock() {
+                                f.get_or_insert(x);
+                            }
+                        }
+                    }
+                    if let Some(b) = &bar {
+                        b.inc(1);
+                    }
+                }
+            });
+        }
+    });
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    if let Some(x) = first_error.into_inner().ok().flatten() {
+        return Err(x);
+    }
+    let results = results.into_inner().unwrap_or_default();
+    let count = |want: fn(&Outcome) -> bool| results.iter().filter(|(_, o)| want(o)).count();
+    let done = count(|o| *o == Outcome::Done);
+    let failed = count(|o| matches!(o, Outcome::Failed(_)));
+    if CANCEL.load(Ordering::SeqCst) || count(|o| *o == Outcome::Interrupted) > 0 {
+        bail!(
+            "interrupted: {} of {} entries unfinished; run the same command again to resume them",
+            todo.len() - done,
+            todo.len()
+        );
+    }
+    if failed > 0 {
+        bail!(
+            "{failed} of {} entries failed; see `macacc sweep status {}` and the runs' *.log files",
+            todo.len(),
+            dir.display()
+        );
+    }
+    eprintln!("all {n} entries are done");
+    Ok(())
+}

@@ -1,0 +1,175 @@
+//! `macacc reproduce`: the sweep of the paper's CACC experiments (SPEC
+//! sections 7-8), planned, run (here or on Slurm), then reported.
+//!
+//! - Tables I and II: the seven algorithms x catchup / slowdown, 8 vehicles;
+//! - quantization: QMACACC(n), n = 1, 2, 4 (n = 0 is MACACC above);
+//! - platoon size: MACACC, QMACACC(1) and FPrint (the paper's strongest
+//!   baseline there) with 2 and 12 vehicles (8 is above);
+//! - evaluations: `reference` (the 50 reference seeds, the training range)
+//!   for every run; `unseen` (catchup a in [2.5, 3.5], slowdown b in
+//!   [0.5, 1.5]) for the runs Tables III and IV compare: ConseNet, FPrint,
+//!   QMACACC(1) and MACACC at 8 vehicles.
+
+use anyhow::{Context, Result};
+use clap::Args;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+use super::exec::Runner;
+use super::slurm::SlurmOptions;
+use crate::io::write_atomic;
+
+/// The configuration keys the paper's sweep sets (one place to follow a
+/// renaming of the configuration).
+const ALGORITHM: &str = "train.algorithm";
+const SCENARIO: &str = "env.scenario";
+const VEHICLES: &str = "env.vehicles";
+const SEED: &str = "train.seed";
+const STEPS: &str = "train.steps";
+const QUANTIZE: &str = "consensus.quantize";
+
+const ALGORITHMS: [&str; 7] = [
+    "ia2c",
+    "fprint",
+    "consensus",
+    "neurcomm",
+    "commnet",
+    "dial",
+    "macacc",
+];
+
+#[derive(Args, Debug)]
+pub struct ReproduceArgs {
+    /// Seeds per setting (1, 2, ..., N); the paper used 3.
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    /// Training steps of every run (default: the paper's 1M); smaller for a quick look.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Run on this machine (the default).
+    #[arg(long, conflicts_with = "slurm")]
+    pub local: bool,
+    /// Runs at a time with --local, one thread each.
+    #[arg(short = 'j', long = "jobs", default_value_t = 2)]
+    pub jobs: usize,
+    /// Submit to Slurm instead (the aggregation job writes the report).
+    #[arg(long)]
+    pub slurm: bool,
+    #[command(flatten)]
+    pub slurm_opts: SlurmOptions,
+    /// Write the sweep file and manifest only.
+    #[arg(long)]
+    pub plan_only: bool,
+    /// The sweep directory.
+    #[arg(long, value_name = "DIR", default_value = "runs/reproduce")]
+    pub output: PathBuf,
+}
+
+fn list(xs: impl IntoIterator<Item = String>) -> String {
+    format!("[{}]", xs.into_iter().collect::<Vec<_>>().join(", "))
+}
+
+fn quoted(xs: &[&str]) -> String {
+    list(xs.iter().map(|s| format!("\"{s}\"")))
+}
+
+/// The paper's sweep as a sweep file.
+pub fn paper_sweep(seeds: u64, steps: Option<u64>) -> String {
+    let seeds = list((1..=seeds).map(|s| s.to_string()));
+    let both = quoted(&["catchup", "slowdown"]);
+    let mut t =
+        String::from("# The paper's CACC experiments (written by `macacc reproduce`).\n\n[base]\n");
+    t += &format!("\"{VEHICLES}\" = 8\n");
+    if let Some(s) = steps {
+        t += &format!("\"{STEPS}\" = {s}\n");
+    }
+    t += "\n# Tables I and II: every algorithm.\n[[grid]]\n";
+    t += &format!("\"{ALGORITHM}\" = {}\n", quoted(&ALGORITHMS));
+    t += &format!("\"{SCENARIO}\" = {both}\n\"{SEED}\" = {seeds}\n");
+    t += "\n# Quantization table: QMACACC(n).\n[[grid]]\n";
+    t += &format!("\"{ALGORITHM}\" = [\"macacc\"]\n\"{QUANTIZE}\" = [1, 2, 4]\n");
+    t += &format!("\"{SCENARIO}\" = {both}\n\"{SEED}\" = {seeds}\n");
+    t += "\n# Platoon sizes 2 and 12 (8 is above): MACACC, FPrint, QMACACC(1).\n[[grid]]\n";
+    t += &format!("\"{ALGORITHM}\" = [\"macacc\", \"fprint\"]\n\"{VEHICLES}\" = [2, 12]\n");
+    t += &format!("\"{SCENARIO}\" = {both}\n\"{SEED}\" = {seeds}\n");
+    t += "\n[[grid]]\n";
+    t += &format!(
+        "\"{ALGORITHM}\" = [\"macacc\"]\n\"{QUANTIZE}\" = [1]\n\"{VEHICLES}\" = [2, 12]\n"
+    );
+    t += &format!("\"{SCENARIO}\" = {both}\n\"{SEED}\" = {seeds}\n");
+    t += "\n# Table I/II and every table: the 50 reference seeds.\n[[evaluation]]\nname = \"reference\"\nepisodes = 50\n";
+    // One name, two ranges: the condition picks the range by scenario, so
+    // every Table III run has eval-unseen.json.
+    for (scenario, range) in [("catchup", "[2.5, 3.5]"), ("slowdown", "[0.5, 1.5]")] {
+        t += &format!(
+            "\n# Tables III and IV: unseen initial conditions ({scenario}).\n[[evaluation]]\nname = \"unseen\"\nepisodes = 50\ninit_range = {range}\n"
+        );
+        t += &format!(
+            "when = {{ \"{SCENARIO}\" = \"{scenario}\", \"{VEHICLES}\" = 8, \"{ALGORITHM}\" = {}, \"{QUANTIZE}\" = [0, 1] }}\n",
+            quoted(&["consensus", "fprint", "macacc"])
+        );
+    }
+    t
+}
+
+/// Whether this binary has the `report` subcommand.
+pub fn has_report(exe: &Path) -> bool {
+    Command::new(exe)
+        .args(["report", "--help"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// Run `macacc report DIR --output DIR/report` when the binary has it.
+pub fn report(exe: &Path, dir: &Path) -> Result<()> {
+    if !has_report(exe) {
+        eprintln!(
+            "this macacc has no `report` command: the runs are in {}/runs (eval-*.json, train.csv, comm.json)",
+            dir.display()
+        );
+        return Ok(());
+    }
+    let out = dir.join("report");
+    let status = Command::new(exe)
+        .arg("report")
+        .arg(dir)
+        .arg("--output")
+        .arg(&out)
+        .status()
+        .context("cannot run macacc report")?;
+    if !status.success() {
+        anyhow::bail!("macacc report {} failed ({status})", dir.display());
+    }
+    eprintln!("report in {}", out.display());
+    Ok(())
+}
+
+/// `macacc reproduce`.
+pub fn run(a: &ReproduceArgs) -> Result<()> {
+    if a.seeds == 0 {
+        anyhow::bail!("--seeds must be >= 1");
+    }
+    let dir = &a.output;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let file = dir.join("sweep.toml");
+    write_atomic(&file, paper_sweep(a.seeds, a.steps).as_bytes())?;
+    let n = super::plan(&file, dir)?;
+    eprintln!("planned {n} runs in {}", dir.display());
+    if a.plan_only {
+        return Ok(());
+    }
+    if a.slurm {
+        super::slurm::submit(dir, &a.slurm_opts)?;
+        eprintln!(
+            "the aggregation job writes the report to {}/report",
+            dir.display()
+        );
+        return Ok(());
+    }
+    let runner = Runner::current(1)?;
+    super::local::run_local(dir, a.jobs, &runner)?;
+    report(&runner.exe, dir)
+}
