@@ -1,0 +1,537 @@
+//! Sweeps: planning (ids, grid expansion, bad files), `macacc sweep run`
+//! (index from the environment, skipping finished runs, resuming killed
+//! ones bit for bit, recording failures) and `macacc reproduce`'s plan.
+
+use macacc::algo::Algorithm;
+use macacc::sweep::manifest::Manifest;
+use macacc::sweep::spec::{PlannedRun, expand};
+use std::collections::HashSet;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_macacc"));
+    c.env_remove("SLURM_ARRAY_TASK_ID")
+        .env_remove("JOB_COMPLETION_INDEX");
+    c
+}
+
+fn ok(out: Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "failed: {err}");
+    err
+}
+
+/// A sweep of 2 algorithms x 2 seeds on a 3-vehicle platoon.
+fn small_sweep(steps: u64, every: u64) -> String {
+    format!(
+        r#"
+[base]
+"train.steps" = {steps}
+"train.checkpoint_every" = {every}
+"env.vehicles" = 3
+
+[grid]
+"train.algorithm" = ["macacc", "ia2c"]
+"train.seed" = [1, 2]
+
+[[evaluation]]
+name = "reference"
+episodes = 3
+
+[[evaluation]]
+name = "unseen"
+episodes = 2
+init_range = [2.5, 3.5]
+when = {{ "train.algorithm" = "macacc" }}
+"#
+    )
+}
+
+fn plan(text: &str, dir: &Path) -> Manifest {
+    let file = dir.join("sweep.toml");
+    std::fs::write(&file, text).unwrap();
+    ok(bin()
+        .args(["sweep", "plan"])
+        .arg(&file)
+        .arg("--output")
+        .arg(dir)
+        .output()
+        .unwrap());
+    Manifest::read(dir).unwrap()
+}
+
+fn ids(runs: &[PlannedRun]) -> Vec<String> {
+    runs.iter().map(|r| r.id.clone()).collect()
+}
+
+#[test]
+fn ids_are_distinct_and_survive_adding_grid_values() {
+    let a = expand(
+        "[grid]\n\"train.algorithm\" = [\"macacc\", \"ia2c\"]\n\"train.seed\" = [1, 2]\n",
+        "a",
+    )
+    .unwrap();
+    let b = expand(
+        "[grid]\n\"train.algorithm\" = [\"dial\", \"macacc\", \"ia2c\"]\n\"train.seed\" = [3, 1, 2]\n",
+        "b",
+    )
+    .unwrap();
+    assert_eq!((a.len(), b.len()), (4, 9));
+    let bs: HashSet<String> = ids(&b).into_iter().collect();
+    assert_eq!(bs.len(), 9, "ids must be distinct: {bs:?}");
+    for r in &a {
+        assert!(bs.contains(&r.id), "{} lost when values were added", r.id);
+        let same = b.iter().find(|x| x.id == r.id).unwrap();
+        assert_eq!(same.config, r.config);
+    }
+    // Nested tables instead of dotted keys: the same runs, the same ids.
+    let c = expand(
+        "[grid.train]\nseed = [1, 2]\nalgorithm = [\"macacc\", \"ia2c\"]\n",
+        "c",
+    )
+    .unwrap();
+    let cs: HashSet<String> = ids(&c).into_iter().collect();
+    assert_eq!(cs, ids(&a).into_iter().collect());
+    // Readable part: text values, then key+number; then 8 hex digits.
+    let m1 = a
+        .iter()
+        .find(|r| r.config.train.algorithm == Algorithm::Macacc && r.config.train.seed == 1)
+        .unwrap();
+    let (slug, hash) = m1.id.rsplit_once('-').unwrap();
+    assert_eq!(slug, "macacc_seed1");
+    assert!(hash.len() == 8 && hash.chars().all(|c| c.is_ascii_hexdigit()));
+    // A different base is a different run.
+    let d = expand(
+        "[base]\n\"env.vehicles\" = 3\n[grid]\n\"train.algorithm\" = [\"macacc\", \"ia2c\"]\n\"train.seed\" = [1, 2]\n",
+        "d",
+    )
+    .unwrap();
+    assert!(ids(&d).iter().all(|i| !bs.contains(i)));
+}
+
+#[test]
+fn grids_entries_and_duplicates_expand_to_the_expected_runs() {
+    let runs = expand(
+        r#"
+[base]
+"env.vehicles" = 3
+[[grid]]
+"train.algorithm" = ["ia2c", "fprint", "macacc"]
+"env.scenario" = ["catchup", "slowdown"]
+"train.seed" = [1, 2]
+[[grid]]
+"train.algorithm" = ["macacc"]
+"consensus.quantize" = [1, 2]
+[[entry]]
+"train.algorithm" = "ia2c"
+"train.seed" = 1
+"env.scenario" = "catchup"
+[[entry]]
+"train.algorithm" = "dial"
+"env.vehicles" = 5
+"#,
+        "t",
+    )
+    .unwrap();
+    // 3*2*2 + 2 + (the ia2c entry repeats a grid run) + 1.
+    assert_eq!(runs.len(), 15);
+    assert_eq!(ids(&runs).into_iter().collect::<HashSet<_>>().len(), 15);
+    let count = |f: &dyn Fn(&PlannedRun) -> bool| runs.iter().filter(|r| f(r)).count();
+    assert_eq!(count(&|r| r.config.env.vehicles == 3), 14);
+    assert_eq!(
+        count(&|r| r.config.train.algorithm == Algorithm::Dial && r.config.env.vehicles == 5),
+        1
+    );
+    assert_eq!(count(&|r| r.config.consensus.quantize == 2), 1);
+    assert_eq!(
+        count(
+            &|r| r.config.train.algorithm == Algorithm::Macacc && r.config.consensus.quantize == 0
+        ),
+        4
+    );
+    assert_eq!(count(&|r| r.config.train.seed == 2), 6);
+}
+
+#[test]
+fn evaluations_follow_their_conditions() {
+    let runs = expand(
+        r#"
+[grid]
+"env.scenario" = ["catchup", "slowdown"]
+"train.algorithm" = ["macacc", "ia2c"]
+[[evaluation]]
+name = "reference"
+[[evaluation]]
+name = "unseen"
+init_range = [2.5, 3.5]
+when = { "env.scenario" = "catchup", "train.algorithm" = ["macacc", "fprint"] }
+[[evaluation]]
+name = "unseen"
+init_range = [0.5, 1.5]
+when = { "env.scenario" = "slowdown", "env.vehicles" = 8 }
+"#,
+        "t",
+    )
+    .unwrap();
+    for r in &runs {
+        let names: Vec<(&str, Option<[f64; 2]>)> = r
+            .evaluations
+            .iter()
+            .map(|e| (e.name.as_str(), e.init_range))
+            .collect();
+        let catchup = r.config.env.scenario.to_string() == "catchup";
+        let macacc = r.config.train.algorithm == Algorithm::Macacc;
+        // env.vehicles is not set: the default (8) meets the condition.
+        let want: Vec<(&str, Option<[f64; 2]>)> = match (catchup, macacc) {
+            (true, true) => vec![("reference", None), ("unseen", Some([2.5, 3.5]))],
+            (true, false) => vec![("reference", None)],
+            (false, _) => vec![("reference", None), ("unseen", Some([0.5, 1.5]))],
+        };
+        assert_eq!(names, want, "{}", r.id);
+    }
+}
+
+#[test]
+fn bad_sweep_files_are_rejected_naming_the_key() {
+    for (text, want) in [
+        ("[base]\n\"env.vehicle\" = 3\n", "vehicle"),
+        ("[base]\n\"env.vehicles\" = 0\n", "env.vehicles"),
+        ("[grid]\n\"env.vehicles\" = [2, 0]\n", "env.vehicles"),
+        ("[grid]\n\"train.seed\" = 3\n", "train.seed"),
+        ("[grid]\n\"train.seed\" = []\n", "train.seed"),
+        ("[grid]\n\"train.algorithm\" = [\"sarsa\"]\n", "sarsa"),
+        ("[grids]\nx = [1]\n", "grids"),
+        ("[[evaluation]]\nname = \"a\"\nepisode = 3\n", "episode"),
+        ("[[evaluation]]\nname = \"a\"\nepisodes = 0\n", "episodes"),
+        (
+            "[[evaluation]]\nname = \"a\"\ninit_range = [3.0, 2.0]\n",
+            "init_range",
+        ),
+        ("[[evaluation]]\nname = \"a/b\"\n", "a/b"),
+        (
+            "[[evaluation]]\nname = \"a\"\nwhen = { \"env.scenaro\" = \"catchup\" }\n",
+            "env.scenaro",
+        ),
+        (
+            "[[evaluation]]\nname = \"u\"\n[[evaluation]]\nname = \"u\"\nepisodes = 2\n",
+            "`u`",
+        ),
+        ("[base\n", "sweep file"),
+    ] {
+        let e = expand(text, "test.toml").unwrap_err().to_string();
+        assert!(e.contains(want), "{text:?}: {e:?} does not name {want:?}");
+    }
+    // Through the command: a failing exit and the key in the message.
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("bad.toml");
+    std::fs::write(&file, "[grid]\n\"consensus.quantize\" = [1, 70000]\n").unwrap();
+    let out = bin()
+        .args(["sweep", "plan"])
+        .arg(&file)
+        .arg("--output")
+        .arg(dir.path().join("out"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("consensus.quantize") && err.contains("allowed"),
+        "{err}"
+    );
+    assert!(!dir.path().join("out/manifest.json").exists());
+}
+
+#[test]
+fn manifest_is_validated_on_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = plan(&small_sweep(600, 600), dir.path());
+    assert_eq!(m.entries.len(), 4);
+    let path = dir.path().join("manifest.json");
+    let good = std::fs::read_to_string(&path).unwrap();
+    let dup = good.replacen(&m.entries[1].id, &m.entries[0].id, 1);
+    std::fs::write(&path, dup).unwrap();
+    let e = Manifest::read(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("twice"), "{e}");
+    let bad_cfg = good.replacen("vehicles = 3", "vehicles = 0", 1);
+    assert_ne!(bad_cfg, good);
+    std::fs::write(&path, bad_cfg).unwrap();
+    let e = Manifest::read(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("env.vehicles"), "{e}");
+    std::fs::write(&path, &good[..good.len() / 2]).unwrap();
+    assert!(Manifest::read(dir.path()).is_err());
+}
+
+fn run_dir(dir: &Path, m: &Manifest, i: usize) -> PathBuf {
+    Manifest::run_dir(dir, &m.entries[i])
+}
+
+#[test]
+fn index_comes_from_slurm_or_kubernetes_and_blocks_cover_entries() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let m = plan(&small_sweep(600, 600), d);
+    let model = |i: usize| run_dir(d, &m, i).join("model.safetensors").exists();
+    ok(bin()
+        .args(["sweep", "run"])
+        .arg(d)
+        .env("SLURM_ARRAY_TASK_ID", "2")
+        .output()
+        .unwrap());
+    assert_eq!(
+        (0..4).map(model).collect::<Vec<_>>(),
+        [false, false, true, false]
+    );
+    ok(bin()
+        .args(["sweep", "run"])
+        .arg(d)
+        .env("JOB_COMPLETION_INDEX", "0")
+        .output()
+        .unwrap());
+    assert_eq!(
+        (0..4).map(model).collect::<Vec<_>>(),
+        [true, false, true, false]
+    );
+    // Block 1 of 2 entries: entries 2 (done, skipped) and 3.
+    let err = ok(bin()
+        .args(["sweep", "run", "--index", "1", "--block", "2"])
+        .arg(d)
+        .output()
+        .unwrap());
+    assert!(
+        !err.contains(&format!("{}: train", m.entries[2].id)),
+        "{err}"
+    );
+    assert!(
+        err.contains(&format!("{}: train", m.entries[3].id)),
+        "{err}"
+    );
+    assert_eq!(
+        (0..4).map(model).collect::<Vec<_>>(),
+        [true, false, true, true]
+    );
+    // Only macacc runs get the `unseen` evaluation.
+    for i in [0, 2, 3] {
+        let rd = run_dir(d, &m, i);
+        assert!(rd.join("eval-reference.json").exists());
+        let macacc = m.entries[i].config.contains("algorithm = \"macacc\"");
+        assert_eq!(rd.join("eval-unseen.json").exists(), macacc, "entry {i}");
+    }
+    let none = bin().args(["sweep", "run"]).arg(d).output().unwrap();
+    assert!(!none.status.success());
+    let e = String::from_utf8_lossy(&none.stderr);
+    assert!(
+        e.contains("--index") && e.contains("JOB_COMPLETION_INDEX"),
+        "{e}"
+    );
+    let out = bin()
+        .args(["sweep", "run", "--index", "2", "--block", "2"])
+        .arg(d)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("out of range"));
+    let status = bin().args(["sweep", "status"]).arg(d).output().unwrap();
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(
+        text.contains("4 entries: 3 done, 0 running, 0 failed, 1 pending"),
+        "{text}"
+    );
+}
+
+/// Wait until `f` holds, at most `secs` seconds.
+fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
+    let t = Instant::now();
+    while !f() {
+        assert!(
+            t.elapsed() < Duration::from_secs(secs),
+            "timed out after {secs} s waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn read(p: &Path) -> Vec<u8> {
+    std::fs::read(p).unwrap_or_else(|e| panic!("cannot read {}: {e}", p.display()))
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_uninterrupted_result_and_a_finished_one_is_skipped() {
+    let text = small_sweep(60_000, 3000);
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let ma = plan(&text, a.path());
+    let mb = plan(&text, b.path());
+    assert_eq!(ma, mb);
+    // Entry 0 (macacc, seed 1), uninterrupted, in B.
+    ok(bin()
+        .args(["sweep", "run", "--index", "0"])
+        .arg(b.path())
+        .output()
+        .unwrap());
+    // In A: kill the runner and its train child (the whole process group,
+    // as a lost node would) after the first checkpoint.
+    let ra = run_dir(a.path(), &ma, 0);
+    let mut child = bin()
+        .args(["sweep", "run", "--index", "0"])
+        .arg(a.path())
+        .stderr(Stdio::null())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    wait_for(120, "the first checkpoint", || {
+        ra.join("checkpoint.safetensors").exists()
+    });
+    let pgid = child.id().to_string();
+    let killed = Command::new("kill")
+        .args(["-KILL", "--", &format!("-{pgid}")])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let _ = child.wait();
+    assert!(
+        !ra.join("model.safetensors").exists(),
+        "the run finished before it was killed: lengthen it"
+    );
+    let err = ok(bin()
+        .args(["sweep", "run", "--index", "0"])
+        .arg(a.path())
+        .output()
+        .unwrap());
+    assert!(err.contains("resuming train"), "{err}");
+    let rb = run_dir(b.path(), &mb, 0);
+    for f in [
+        "model.safetensors",
+        "train.csv",
+        "comm.json",
+        "eval-reference.json",
+        "eval-unseen.json",
+    ] {
+        assert!(
+            read(&ra.join(f)) == read(&rb.join(f)),
+            "{f} differs from the uninterrupted run's"
+        );
+    }
+    let state: serde_json::Value =
+        serde_json::from_slice(&read(&ra.join("sweep-state.json"))).unwrap();
+    assert_eq!(state["attempts"], 2);
+    assert_eq!(state["phase"], "done");
+
+    // Finished: nothing reruns. A deleted evaluation is redone alone.
+    let model_time = std::fs::metadata(ra.join("model.safetensors"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    let log_len = read(&ra.join("train.log")).len();
+    std::fs::remove_file(ra.join("eval-unseen.json")).unwrap();
+    let err = ok(bin()
+        .args(["sweep", "run", "--index", "0"])
+        .arg(a.path())
+        .output()
+        .unwrap());
+    assert!(!err.contains("train"), "{err}");
+    assert!(
+        err.contains("evaluate unseen") && !err.contains("evaluate reference"),
+        "{err}"
+    );
+    let after = std::fs::metadata(ra.join("model.safetensors"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    assert_eq!(after, model_time);
+    assert_eq!(read(&ra.join("train.log")).len(), log_len);
+    assert!(read(&ra.join("eval-unseen.json")) == read(&rb.join("eval-unseen.json")));
+}
+
+#[test]
+fn a_failing_child_marks_the_entry_failed_with_its_stderr() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let m = plan(&small_sweep(600, 600), d);
+    let rd = run_dir(d, &m, 1);
+    std::fs::create_dir_all(&rd).unwrap();
+    // A corrupt checkpoint: `macacc train --resume` must fail reading it.
+    std::fs::write(rd.join("checkpoint.safetensors"), b"not a tensor file").unwrap();
+    let out = bin()
+        .args(["sweep", "run", "--index", "1"])
+        .arg(d)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let state: serde_json::Value =
+        serde_json::from_slice(&read(&rd.join("sweep-state.json"))).unwrap();
+    assert_eq!(state["phase"], "failed");
+    let msg = state["error"].as_str().unwrap();
+    assert!(
+        msg.contains("macacc train") && msg.contains("exit status 1"),
+        "{msg}"
+    );
+    assert!(msg.contains("checkpoint.safetensors"), "{msg}");
+    let status = bin().args(["sweep", "status"]).arg(d).output().unwrap();
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(
+        text.contains(&format!("failed   {}", m.entries[1].id)),
+        "{text}"
+    );
+    assert!(text.contains("1 failed"), "{text}");
+}
+
+#[test]
+fn reproduce_plans_the_papers_sweep() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().join("paper");
+    ok(bin()
+        .args([
+            "reproduce",
+            "--plan-only",
+            "--seeds",
+            "2",
+            "--steps",
+            "1000",
+        ])
+        .arg("--output")
+        .arg(&d)
+        .output()
+        .unwrap());
+    let m = Manifest::read(&d).unwrap();
+    let cfgs: Vec<macacc::config::Config> = m
+        .entries
+        .iter()
+        .map(|e| macacc::config::Config::from_toml(&e.config, "t").unwrap())
+        .collect();
+    // Tables I/II: 7 algorithms x 2 scenarios x 2 seeds; QMACACC(1, 2, 4)
+    // x 2 x 2; sizes 2 and 12 of MACACC, FPrint, QMACACC(1) x 2 x 2.
+    assert_eq!(m.entries.len(), 28 + 12 + 24);
+    assert!(cfgs.iter().all(|c| c.train.steps == 1000));
+    let n = |f: &dyn Fn(&macacc::config::Config) -> bool| cfgs.iter().filter(|c| f(c)).count();
+    assert_eq!(n(&|c| c.env.vehicles == 8), 40);
+    assert_eq!(n(&|c| c.env.vehicles == 12), 12);
+    assert_eq!(n(&|c| c.consensus.quantize == 4), 4);
+    for (e, c) in m.entries.iter().zip(&cfgs) {
+        let names: Vec<&str> = e.evaluations.iter().map(|v| v.name.as_str()).collect();
+        let table3 = c.env.vehicles == 8
+            && c.consensus.quantize <= 1
+            && matches!(
+                c.train.algorithm,
+                Algorithm::Consensus | Algorithm::Fprint | Algorithm::Macacc
+            );
+        assert_eq!(names.len(), 1 + table3 as usize, "{}", e.id);
+        assert_eq!(e.evaluations[0].episodes, Some(50));
+        if table3 {
+            let want = if c.env.scenario.to_string() == "catchup" {
+                [2.5, 3.5]
+            } else {
+                [0.5, 1.5]
+            };
+            assert_eq!(e.evaluations[1].init_range, Some(want), "{}", e.id);
+        }
+    }
+    assert_eq!(
+        m.entries
+            .iter()
+            .filter(|e| e.evaluations.len() == 2)
+            .count(),
+        16
+    );
+}
