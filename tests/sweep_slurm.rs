@@ -1,0 +1,206 @@
+//! A sweep on a real Slurm cluster (scripts/components/30-slurm.sh starts
+//! a one-node one): `macacc sweep slurm` submits the job array, one task is
+//! requeued in the middle of its training, and every run's model, curve and
+//! evaluations must equal, byte for byte, those of `macacc sweep local`.
+//!
+//! Under CI=true a missing cluster fails the test; otherwise it is skipped.
+
+use macacc::sweep::manifest::Manifest;
+use std::path::Path;
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_macacc"));
+    c.env_remove("SLURM_ARRAY_TASK_ID")
+        .env_remove("JOB_COMPLETION_INDEX");
+    c
+}
+
+fn ok(what: &str, out: std::io::Result<Output>) -> String {
+    let out = out.unwrap_or_else(|e| panic!("cannot run {what}: {e}"));
+    assert!(
+        out.status.success(),
+        "{what} failed: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn slurm_answers() -> bool {
+    Command::new("sinfo")
+        .arg("-h")
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+/// Wait until `f` holds, at most `secs` seconds.
+fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
+    let t = Instant::now();
+    while !f() {
+        assert!(
+            t.elapsed() < Duration::from_secs(secs),
+            "timed out after {secs} s waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Cancels the submitted jobs if the test ends early.
+struct Cancel(Vec<String>);
+impl Drop for Cancel {
+    fn drop(&mut self) {
+        if !self.0.is_empty() {
+            let _ = Command::new("scancel").args(&self.0).output();
+        }
+    }
+}
+
+const SWEEP: &str = r#"
+[base]
+"train.steps" = 60000
+"train.checkpoint_every" = 3000
+"env.vehicles" = 3
+
+[grid]
+"train.algorithm" = ["macacc", "ia2c"]
+"train.seed" = [1, 2]
+
+[[evaluation]]
+name = "reference"
+episodes = 3
+
+[[evaluation]]
+name = "unseen"
+episodes = 2
+init_range = [2.5, 3.5]
+when = { "train.algorithm" = "macacc" }
+"#;
+
+fn plan(dir: &Path) -> Manifest {
+    let file = dir.join("sweep.toml");
+    std::fs::write(&file, SWEEP).unwrap();
+    ok(
+        "sweep plan",
+        bin()
+            .args(["sweep", "plan"])
+            .arg(&file)
+            .arg("--output")
+            .arg(dir)
+            .output(),
+    );
+    Manifest::read(dir).unwrap()
+}
+
+#[test]
+fn a_slurm_sweep_with_a_requeued_task_equals_sweep_local() {
+    if !slurm_answers() {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "no Slurm controller answers `sinfo` under CI=true: scripts/components/30-slurm.sh should have started one"
+        );
+        eprintln!("skipped: no Slurm controller answers (scripts/slurm-local.sh start makes one)");
+        return;
+    }
+    let start = Instant::now();
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let m = plan(a.path());
+    assert_eq!(plan(b.path()), m);
+
+    ok(
+        "sweep slurm",
+        bin()
+            .args(["sweep", "slurm", "--max-parallel", "2"])
+            .arg(a.path())
+            .output(),
+    );
+    let jobs: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.path().join("slurm/jobs.json")).unwrap()).unwrap();
+    let array = jobs["array"].as_str().unwrap().to_string();
+    let aggregate = jobs["aggregate"].as_str().unwrap().to_string();
+    assert_eq!(jobs["tasks"], 4);
+    let _cancel = Cancel(vec![array.clone(), aggregate.clone()]);
+
+    // Task 0 (macacc, seed 1): requeue it once it has checkpointed.
+    let r0 = Manifest::run_dir(a.path(), &m.entries[0]);
+    wait_for(300, "task 0's first checkpoint", || {
+        r0.join("checkpoint.safetensors").exists()
+    });
+    let task = format!("{array}_0");
+    ok(
+        "scontrol requeue",
+        Command::new("scontrol").args(["requeue", &task]).output(),
+    );
+    assert!(
+        !r0.join("model.safetensors").exists(),
+        "task 0 finished before the requeue: lengthen its run"
+    );
+    // Slurm holds a requeued job for about two minutes (its BeginTime is
+    // set once the requeue completes, asynchronously): start it now.
+    let log0_path = a.path().join("slurm/logs/task-0.out");
+    wait_for(120, "the requeued task to start again", || {
+        let reason = Command::new("squeue")
+            .args(["-h", "-j", &task, "-o", "%r"])
+            .output()
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+            .unwrap_or_default();
+        if reason == "BeginTime" {
+            let _ = Command::new("scontrol")
+                .args(["update", &format!("JobId={task}"), "StartTime=now"])
+                .output();
+        }
+        std::fs::read_to_string(&log0_path).is_ok_and(|t| t.contains("restart 1"))
+    });
+    wait_for(600, "the array and the aggregation job to finish", || {
+        let out = Command::new("squeue")
+            .args(["-h", "-j", &format!("{array},{aggregate}")])
+            .output();
+        out.is_ok_and(|o| o.status.success() && o.stdout.iter().all(u8::is_ascii_whitespace))
+    });
+
+    let log0 = std::fs::read_to_string(&log0_path).unwrap();
+    assert!(
+        log0.contains("restart 1"),
+        "task 0 was not requeued:\n{log0}"
+    );
+    assert!(
+        log0.contains("resuming train"),
+        "task 0 did not resume:\n{log0}"
+    );
+    let agg = std::fs::read_to_string(a.path().join("slurm/aggregate.out")).unwrap();
+    assert!(
+        agg.contains("4 entries: 4 done, 0 running, 0 failed, 0 pending"),
+        "{agg}"
+    );
+    let slurm_secs = start.elapsed().as_secs_f64();
+
+    ok(
+        "sweep local",
+        bin()
+            .args(["sweep", "local", "-j", "2"])
+            .arg(b.path())
+            .output(),
+    );
+    for e in &m.entries {
+        let (ra, rb) = (
+            Manifest::run_dir(a.path(), e),
+            Manifest::run_dir(b.path(), e),
+        );
+        let mut files = vec!["model.safetensors".to_string(), "train.csv".to_string()];
+        files.extend(
+            e.evaluations
+                .iter()
+                .map(|v| format!("eval-{}.json", v.name)),
+        );
+        for f in files {
+            let (x, y) = (std::fs::read(ra.join(&f)), std::fs::read(rb.join(&f)));
+            let (x, y) = (x.unwrap(), y.unwrap());
+            assert!(x == y, "{}/{f}: Slurm and local runs differ", e.id);
+        }
+    }
+    eprintln!(
+        "slurm sweep with a requeue: {slurm_secs:.1} s; whole test {:.1} s",
+        start.elapsed().as_secs_f64()
+    );
+}
