@@ -535,3 +535,51 @@ fn reproduce_plans_the_papers_sweep() {
         16
     );
 }
+
+#[test]
+fn sweep_local_stops_its_children_on_sigterm_and_a_rerun_finishes() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let m = plan(&small_sweep(60_000, 3000), d);
+    let err_path = d.join("local.err");
+    let mut child = bin()
+        .args(["sweep", "local", "-j", "2"])
+        .arg(d)
+        .stderr(std::fs::File::create(&err_path).unwrap())
+        .spawn()
+        .unwrap();
+    wait_for(120, "a first checkpoint", || {
+        (0..4).any(|i| run_dir(d, &m, i).join("checkpoint.safetensors").exists())
+    });
+    // SIGTERM to the parent alone: it must stop its children itself.
+    let term = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let status = child.wait().unwrap();
+    assert!(!status.success());
+    let err = std::fs::read_to_string(&err_path).unwrap();
+    assert!(err.contains("interrupted"), "{err}");
+    let ps = Command::new("ps").args(["-eo", "args"]).output().unwrap();
+    let procs = String::from_utf8_lossy(&ps.stdout);
+    let here = d.display().to_string();
+    assert!(
+        !procs.lines().any(|l| l.contains(&here) && !l.contains("ps -eo")),
+        "children outlived `sweep local`:\n{procs}"
+    );
+    let st = bin().args(["sweep", "status"]).arg(d).output().unwrap();
+    let text = String::from_utf8_lossy(&st.stdout);
+    assert!(text.contains("0 running") && text.contains("interrupted in train"), "{text}");
+    let err = ok(bin()
+        .args(["sweep", "local", "-j", "2"])
+        .arg(d)
+        .output()
+        .unwrap());
+    assert!(err.contains("resuming train"), "{err}");
+    let st = bin().args(["sweep", "status", "--quiet"]).arg(d).output().unwrap();
+    assert_eq!(
+        String::from_utf8_lossy(&st.stdout).trim(),
+        "4 entries: 4 done, 0 running, 0 failed, 0 pending"
+    );
+}

@@ -132,6 +132,9 @@ struct EvaluationSpec {
     when: Table,
 }
 
+/// Dotted configuration keys with their values.
+type Assignments = Vec<(String, Value)>;
+
 /// One planned run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlannedRun {
@@ -257,7 +260,7 @@ pub fn expand(text: &str, origin: &str) -> Result<Vec<PlannedRun>, SweepError> {
 fn parse_evaluations(
     v: Option<&Value>,
     parse_err: &dyn Fn(String) -> SweepError,
-) -> Result<Vec<(EvalRun, Vec<(String, Value)>)>, SweepError> {
+) -> Result<Vec<(EvalRun, Assignments)>, SweepError> {
     let list = match v {
         None => return Ok(Vec::new()),
         Some(Value::Array(a)) => a,
@@ -391,7 +394,7 @@ fn same(a: &Value, b: &Value) -> bool {
 fn build_run(
     base: &[(String, Value)],
     values: Vec<(String, Value)>,
-    evals: &[(EvalRun, Vec<(String, Value)>)],
+    evals: &[(EvalRun, Assignments)],
 ) -> Result<PlannedRun, SweepError> {
     let mut table = Table::new();
     for (k, v) in base.iter().chain(values.iter()) {
