@@ -17,9 +17,10 @@
 SLURM_LOCAL_DIR=${SLURM_LOCAL_DIR:-/tmp/macacc-slurm}
 _slurm_marker="# macacc one-node cluster (scripts/slurm-local.sh)"
 
-# True when a controller answers with the current SLURM_CONF.
+# True when a controller answers with the current SLURM_CONF (`scontrol
+# ping` returns at once when it is down; sinfo keeps retrying).
 slurm_local_answers() {
-  command -v sinfo >/dev/null 2>&1 && timeout 5 sinfo -h >/dev/null 2>&1
+  command -v scontrol >/dev/null 2>&1 && timeout 10 scontrol ping >/dev/null 2>&1
 }
 
 _slurm_install() {
@@ -102,10 +103,11 @@ _slurm_start_munge() {
   chmod 0400 /etc/munge/munge.key
   mkdir -p /run/munge /var/lib/munge /var/log/munge
   chown munge:munge /run/munge /var/lib/munge /var/log/munge 2>/dev/null || true
+  # The pid file goes where the munge user may write.
   if id munge >/dev/null 2>&1; then
-    runuser -u munge -- munged --pid-file="$SLURM_LOCAL_DIR/munged.pid"
+    runuser -u munge -- munged --pid-file=/run/munge/macacc-munged.pid
   else
-    munged --force --pid-file="$SLURM_LOCAL_DIR/munged.pid"
+    munged --force --pid-file=/run/munge/macacc-munged.pid
   fi
   echo munged >>"$SLURM_LOCAL_DIR/started"
 }
@@ -168,7 +170,7 @@ slurm_local_stop() {
     _slurm_kill_pidfile "$SLURM_LOCAL_DIR/slurmctld.pid"
   fi
   if grep -qx munged "$SLURM_LOCAL_DIR/started"; then
-    _slurm_kill_pidfile "$SLURM_LOCAL_DIR/munged.pid"
+    _slurm_kill_pidfile /run/munge/macacc-munged.pid
   fi
   rm -f "$SLURM_LOCAL_DIR/started"
 }

@@ -29,8 +29,9 @@ fn ok(what: &str, out: std::io::Result<Output>) -> String {
 }
 
 fn slurm_answers() -> bool {
-    Command::new("sinfo")
-        .arg("-h")
+    // `scontrol ping` fails at once when no controller is up.
+    Command::new("scontrol")
+        .arg("ping")
         .output()
         .is_ok_and(|o| o.status.success())
 }
@@ -98,7 +99,7 @@ fn a_slurm_sweep_with_a_requeued_task_equals_sweep_local() {
     if !slurm_answers() {
         assert!(
             std::env::var("CI").as_deref() != Ok("true"),
-            "no Slurm controller answers `sinfo` under CI=true: scripts/components/30-slurm.sh should have started one"
+            "no Slurm controller answers `scontrol ping` under CI=true: scripts/components/30-slurm.sh should have started one"
         );
         eprintln!("skipped: no Slurm controller answers (scripts/slurm-local.sh start makes one)");
         return;
