@@ -394,6 +394,16 @@ fn a_killed_run_resumes_to_the_uninterrupted_result_and_a_finished_one_is_skippe
         !ra.join("model.safetensors").exists(),
         "the run finished before it was killed: lengthen it"
     );
+    let st = bin()
+        .args(["sweep", "status"])
+        .arg(a.path())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&st.stdout);
+    assert!(
+        text.contains("0 running") && text.contains("ended in train without recording"),
+        "{text}"
+    );
     let err = ok(bin()
         .args(["sweep", "run", "--index", "0"])
         .arg(a.path())
@@ -565,19 +575,28 @@ fn sweep_local_stops_its_children_on_sigterm_and_a_rerun_finishes() {
     let procs = String::from_utf8_lossy(&ps.stdout);
     let here = d.display().to_string();
     assert!(
-        !procs.lines().any(|l| l.contains(&here) && !l.contains("ps -eo")),
+        !procs
+            .lines()
+            .any(|l| l.contains(&here) && !l.contains("ps -eo")),
         "children outlived `sweep local`:\n{procs}"
     );
     let st = bin().args(["sweep", "status"]).arg(d).output().unwrap();
     let text = String::from_utf8_lossy(&st.stdout);
-    assert!(text.contains("0 running") && text.contains("interrupted in train"), "{text}");
+    assert!(
+        text.contains("0 running") && text.contains("interrupted in train"),
+        "{text}"
+    );
     let err = ok(bin()
         .args(["sweep", "local", "-j", "2"])
         .arg(d)
         .output()
         .unwrap());
     assert!(err.contains("resuming train"), "{err}");
-    let st = bin().args(["sweep", "status", "--quiet"]).arg(d).output().unwrap();
+    let st = bin()
+        .args(["sweep", "status", "--quiet"])
+        .arg(d)
+        .output()
+        .unwrap();
     assert_eq!(
         String::from_utf8_lossy(&st.stdout).trim(),
         "4 entries: 4 done, 0 running, 0 failed, 0 pending"

@@ -151,6 +151,16 @@ pub fn status(run_dir: &Path, e: &Entry) -> Status {
         return Status::Done;
     }
     match st.phase {
+        // A runner on this host whose process is gone was killed outright
+        // (SIGKILL, a crash): the entry resumes on the next run.
+        Phase::Running
+            if st.host == hostname() && !Path::new(&format!("/proc/{}", st.pid)).exists() =>
+        {
+            Status::Pending(format!(
+                "its runner (pid {}) ended in {} without recording it; resumes from its checkpoint",
+                st.pid, st.stage
+            ))
+        }
         Phase::Running => Status::Running(format!("{} on {} pid {}", st.stage, st.host, st.pid)),
         Phase::Failed => Status::Failed(format!(
             "{}: {}",
