@@ -602,3 +602,54 @@ fn sweep_local_stops_its_children_on_sigterm_and_a_rerun_finishes() {
         "4 entries: 4 done, 0 running, 0 failed, 0 pending"
     );
 }
+
+#[test]
+fn sweep_slurm_dry_run_writes_the_scripts_without_submitting() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    plan(&small_sweep(600, 600), d);
+    let out = bin()
+        .args([
+            "sweep",
+            "slurm",
+            "--dry-run",
+            "--block",
+            "3",
+            "--max-parallel",
+            "2",
+        ])
+        .args([
+            "--partition",
+            "p",
+            "--time",
+            "0:10:00",
+            "--extra-sbatch",
+            "--account=x",
+        ])
+        .arg(d)
+        .output()
+        .unwrap();
+    ok(out.clone());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("--dependency=afterany:"), "{stdout}");
+    let array = std::fs::read_to_string(d.join("slurm/array.sbatch")).unwrap();
+    // 4 entries at 3 per task: tasks 0 and 1.
+    for want in [
+        "--array=0-1%2\n",
+        "--partition=p\n",
+        "--time=0:10:00\n",
+        "#SBATCH --account=x\n",
+        "--block 3",
+    ] {
+        assert!(array.contains(want), "{want:?} missing:\n{array}");
+    }
+    for s in ["array.sbatch", "aggregate.sbatch"] {
+        let syntax = Command::new("bash")
+            .arg("-n")
+            .arg(d.join("slurm").join(s))
+            .status()
+            .unwrap();
+        assert!(syntax.success(), "{s} is not valid bash");
+    }
+    assert!(!d.join("slurm/jobs.json").exists());
+}

@@ -3,7 +3,8 @@
 //! requeued in the middle of its training, and every run's model, curve and
 //! evaluations must equal, byte for byte, those of `macacc sweep local`.
 //!
-//! Under CI=true a missing cluster fails the test; otherwise it is skipped.
+//! Under CI=true (or MACACC_SLURM=1, exported by the component script) a
+//! missing cluster fails the test; otherwise it is skipped.
 
 use macacc::sweep::manifest::Manifest;
 use std::path::Path;
@@ -98,8 +99,9 @@ fn plan(dir: &Path) -> Manifest {
 fn a_slurm_sweep_with_a_requeued_task_equals_sweep_local() {
     if !slurm_answers() {
         assert!(
-            std::env::var("CI").as_deref() != Ok("true"),
-            "no Slurm controller answers `scontrol ping` under CI=true: scripts/components/30-slurm.sh should have started one"
+            std::env::var("CI").as_deref() != Ok("true")
+                && std::env::var("MACACC_SLURM").as_deref() != Ok("1"),
+            "no Slurm controller answers `scontrol ping` under CI=true (or with MACACC_SLURM=1): scripts/components/30-slurm.sh should have started one"
         );
         eprintln!("skipped: no Slurm controller answers (scripts/slurm-local.sh start makes one)");
         return;
