@@ -172,7 +172,8 @@ pub fn status(run_dir: &Path, e: &Entry) -> Status {
                 .last()
                 .unwrap_or("")
         )),
-        Phase::Interrupted | Phase::Done => {
+        Phase::Done => Status::Pending("trained; an evaluation is missing".to_string()),
+        Phase::Interrupted => {
             let resumable = run_dir.join(CHECKPOINT_FILE).exists();
             Status::Pending(format!(
                 "interrupted in {}{}",
