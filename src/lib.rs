@@ -17,3 +17,4 @@ pub mod run;
 pub mod simulate;
 pub mod tensorfile;
 pub mod train;
+pub mod report;

@@ -38,6 +38,8 @@ enum Command {
     Bench(BenchArgs),
     /// Print the full configuration (defaults, or a file with flags applied) as TOML.
     Config(ConfigArgs),
+    /// Tables and figures (Markdown, HTML, CSV, PNG, SVG) from run directories.
+    Report(macacc::report::ReportArgs),
 }
 
 /// Settings shared by the commands; flags override `--config`.
@@ -453,6 +455,7 @@ fn main() {
         Command::Evaluate(a) => cmd_evaluate(a),
         Command::Simulate(a) => cmd_simulate(a),
         Command::Bench(a) => cmd_bench(a),
+        Command::Report(a) => macacc::report::run(a),
         Command::Config(a) => full_config(&a.env, &a.algo).map(|c| {
             print!("{}", c.to_toml());
             if c.train.coop_gamma.is_none() && c.train.reward_norm.is_none() {

@@ -1,0 +1,325 @@
+//! The report's figures, drawn with `plotters` to SVG and PNG. Text in
+//! the PNGs is rasterised with DejaVu Sans, embedded in the binary
+//! (assets/fonts, Bitstream Vera licence), so no system font library is
+//! needed and the same data give the same bytes on every run.
+
+use anyhow::{Context, Result, anyhow};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use std::sync::OnceLock;
+
+/// DejaVu Sans (assets/fonts/LICENSE-DejaVu.txt).
+static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+/// The font family name the figures ask for.
+const FAMILY: &str = "sans-serif";
+
+/// Figure size in pixels.
+pub const WIDTH: u32 = 900;
+pub const HEIGHT: u32 = 540;
+
+fn register_font() -> Result<()> {
+    static OK: OnceLock<bool> = OnceLock::new();
+    if *OK.get_or_init(|| plotters::style::register_font(FAMILY, FontStyle::Normal, FONT).is_ok()) {
+        Ok(())
+    } else {
+        Err(anyhow!("the embedded font could not be loaded"))
+    }
+}
+
+/// One line of a curve figure: `(x, mean, low, high)` points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Series {
+    pub label: String,
+    pub points: Vec<(f64, f64, f64, f64)>,
+}
+
+/// One set of bars (one colour), one value per category.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BarSet {
+    pub label: String,
+    /// `(value, error)` per category; None draws nothing.
+    pub values: Vec<Option<(f64, Option<f64>)>>,
+}
+
+/// A labelled point with a vertical error bar.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Point {
+    pub label: String,
+    pub x: f64,
+    pub y: f64,
+    pub err: Option<f64>,
+}
+
+/// What a figure shows.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Kind {
+    /// Mean lines with a shaded band.
+    Curves { series: Vec<Series> },
+    /// Grouped bars per category.
+    Bars { categories: Vec<String>, sets: Vec<BarSet> },
+    /// Points with error bars, one series per group.
+    Points { groups: Vec<(String, Vec<Point>)> },
+}
+
+/// A figure of the report.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Figure {
+    /// File stem (`train-catchup`, ...).
+    pub id: String,
+    pub title: String,
+    pub caption: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub kind: Kind,
+}
+
+/// Colours of the series, in order (colour-blind-safe Okabe-Ito, then grey).
+const PALETTE: [RGBColor; 8] = [
+    RGBColor(0, 114, 178),
+    RGBColor(230, 159, 0),
+    RGBColor(0, 158, 115),
+    RGBColor(204, 121, 167),
+    RGBColor(86, 180, 233),
+    RGBColor(213, 94, 0),
+    RGBColor(240, 228, 66),
+    RGBColor(0, 0, 0),
+];
+
+fn colour(i: usize) -> RGBColor {
+    PALETTE[i % PALETTE.len()]
+}
+
+/// A range padded by 5% (and widened when empty).
+fn padded(lo: f64, hi: f64) -> (f64, f64) {
+    let (lo, hi) = if lo.is_finite() && hi.is_finite() { (lo, hi) } else { (0.0, 1.0) };
+    let span = hi - lo;
+    let pad = if span > 0.0 { 0.05 * span } else { lo.abs().max(1.0) * 0.1 };
+    (lo - pad, hi + pad)
+}
+
+type DrawResult<T> = Result<T, Box<dyn std::error::Error>>;
+
+fn draw_err<E: std::fmt::Display>(e: E) -> anyhow::Error {
+    anyhow!("drawing failed: {e}")
+}
+
+fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, f: &Figure) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let title_font = (FAMILY, 22).into_font();
+    let label_font = (FAMILY, 15).into_font();
+    match &f.kind {
+        Kind::Curves { series } => {
+            let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+            for s in series {
+                for &(x, _, lo, hi) in &s.points {
+                    x0 = x0.min(x);
+                    x1 = x1.max(x);
+                    y0 = y0.min(lo);
+                    y1 = y1.max(hi);
+                }
+            }
+            let (x0, x1) = if x0.is_finite() { (x0.min(0.0), x1) } else { (0.0, 1.0) };
+            let (y0, y1) = padded(y0, y1);
+            let mut chart = ChartBuilder::on(root)
+                .caption(&f.title, title_font)
+                .margin(12)
+                .x_label_area_size(45)
+                .y_label_area_size(75)
+                .build_cartesian_2d(x0..x1.max(x0 + 1.0), y0..y1)?;
+            chart
+                .configure_mesh()
+                .x_desc(&f.x_label)
+                .y_desc(&f.y_label)
+                .label_style(label_font.clone())
+                .x_label_formatter(&|x| human(*x))
+                .light_line_style(RGBColor(235, 235, 235))
+                .draw()?;
+            for (i, s) in series.iter().enumerate() {
+                let c = colour(i);
+                let mut band: Vec<(f64, f64)> = s.points.iter().map(|p| (p.0, p.3)).collect();
+                band.extend(s.points.iter().rev().map(|p| (p.0, p.2)));
+                if band.len() >= 3 {
+                    chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.18).filled())))?;
+                }
+                chart
+                    .draw_series(LineSeries::new(s.points.iter().map(|p| (p.0, p.1)), c.stroke_width(2)))?
+                    .label(&s.label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .label_font(label_font)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()?;
+        }
+        Kind::Bars { categories, sets } => {
+            let n = categories.len().max(1);
+            let (mut lo, mut hi) = (0.0f64, 0.0f64);
+            for s in sets {
+                for (v, e) in s.values.iter().flatten() {
+                    let e = e.unwrap_or(0.0);
+                    lo = lo.min(v - e);
+                    hi = hi.max(v + e);
+                }
+            }
+            let (lo, hi) = padded(lo, hi);
+            let (lo, hi) = (if lo > 0.0 { 0.0 } else { lo }, if hi < 0.0 { 0.0 } else { hi });
+            let mut chart = ChartBuilder::on(root)
+                .caption(&f.title, title_font)
+                .margin(12)
+                .x_label_area_size(45)
+                .y_label_area_size(75)
+                .build_cartesian_2d(0.0..n as f64, lo..hi)?;
+            chart
+                .configure_mesh()
+                .disable_x_mesh()
+                .x_labels(0)
+                .x_desc(&f.x_label)
+                .y_desc(&f.y_label)
+                .label_style(label_font.clone())
+                .light_line_style(RGBColor(235, 235, 235))
+                .draw()?;
+            let k = sets.len().max(1) as f64;
+            let width = 0.8 / k;
+            for (si, s) in sets.iter().enumerate() {
+                let c = colour(si);
+                let mut first = true;
+                for (ci, v) in s.values.iter().enumerate() {
+                    let Some((v, e)) = v else { continue };
+                    let left = ci as f64 + 0.1 + si as f64 * width;
+                    let right = left + width * 0.92;
+                    let rect = Rectangle::new([(left, 0.0), (right, *v)], c.filled());
+                    let ann = chart.draw_series(std::iter::once(rect))?;
+                    if first {
+                        ann.label(&s.label)
+                            .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 14, y + 6)], c.filled()));
+                        first = false;
+                    }
+                    if let Some(e) = e {
+                        let mid = (left + right) / 2.0;
+                        chart.draw_series(std::iter::once(ErrorBar::new_vertical(mid, v - e, *v, v + e, BLACK.stroke_width(1), 8)))?;
+                    }
+                }
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerLeft)
+                .label_font(label_font.clone())
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()?;
+            // Category names under the plot area, at each group's centre.
+            for (ci, name) in categories.iter().enumerate() {
+                let (px, py) = chart.backend_coord(&(ci as f64 + 0.5, lo));
+                root.draw(&Text::new(
+                    name.clone(),
+                    (px, py + 6),
+                    TextStyle::from(label_font.clone()).pos(Pos::new(HPos::Center, VPos::Top)),
+                ))?;
+            }
+        }
+        Kind::Points { groups } => {
+            let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+            for (_, pts) in groups {
+                for p in pts {
+                    let e = p.err.unwrap_or(0.0);
+                    x0 = x0.min(p.x);
+                    x1 = x1.max(p.x);
+                    y0 = y0.min(p.y - e);
+                    y1 = y1.max(p.y + e);
+                }
+            }
+            let (x0, x1) = padded(x0.min(0.0), x1);
+            let (y0, y1) = padded(y0, y1);
+            let mut chart = ChartBuilder::on(root)
+                .caption(&f.title, title_font)
+                .margin(12)
+                .x_label_area_size(45)
+                .y_label_area_size(75)
+                .build_cartesian_2d(x0..x1, y0..y1)?;
+            chart
+                .configure_mesh()
+                .x_desc(&f.x_label)
+                .y_desc(&f.y_label)
+                .label_style(label_font.clone())
+                .light_line_style(RGBColor(235, 235, 235))
+                .draw()?;
+            for (gi, (name, pts)) in groups.iter().enumerate() {
+                let c = colour(gi);
+                chart
+                    .draw_series(LineSeries::new(pts.iter().map(|p| (p.x, p.y)), c.stroke_width(1)))?
+                    .label(name)
+                    .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
+                for p in pts {
+                    if let Some(e) = p.err {
+                        chart.draw_series(std::iter::once(ErrorBar::new_vertical(p.x, p.y - e, p.y, p.y + e, c.stroke_width(1), 8)))?;
+                    }
+                    chart.draw_series(std::iter::once(Circle::new((p.x, p.y), 5, c.filled())))?;
+                    chart.draw_series(std::iter::once(Text::new(
+                        p.label.clone(),
+                        (p.x, p.y),
+                        TextStyle::from(label_font.clone()).pos(Pos::new(HPos::Left, VPos::Bottom)),
+                    )))?;
+                }
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .label_font(label_font)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()?;
+        }
+    }
+    root.present()?;
+    Ok(())
+}
+
+/// Axis numbers in k / M for training steps.
+fn human(x: f64) -> String {
+    let a = x.abs();
+    if a >= 1e6 {
+        format!("{:.1}M", x / 1e6)
+    } else if a >= 1e3 {
+        format!("{:.0}k", x / 1e3)
+    } else {
+        format!("{x:.0}")
+    }
+}
+
+/// The figure as an SVG document.
+pub fn svg(f: &Figure) -> Result<String> {
+    register_font()?;
+    let mut out = String::new();
+    {
+        let root = SVGBackend::with_string(&mut out, (WIDTH, HEIGHT)).into_drawing_area();
+        draw(&root, f).map_err(draw_err)?;
+    }
+    Ok(out)
+}
+
+/// The figure as PNG bytes (RGB, 8 bits).
+pub fn png(f: &Figure) -> Result<Vec<u8>> {
+    register_font()?;
+    let mut rgb = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (WIDTH, HEIGHT)).into_drawing_area();
+        draw(&root, f).map_err(draw_err)?;
+    }
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, WIDTH, HEIGHT);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().context("cannot encode PNG")?;
+        w.write_image_data(&rgb).context("cannot encode PNG")?;
+        w.finish().context("cannot encode PNG")?;
+    }
+    Ok(out)
+}

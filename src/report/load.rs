@@ -1,0 +1,493 @@
+//! Finding and reading run directories. A run is any directory holding a
+//! `config.toml`; its configuration is read as a plain TOML table (not
+//! through `macacc::config`) so that reports keep working while the
+//! configuration layout changes: every value is looked up under each of the
+//! names it has had (`env.scenario` or `cacc.scenario`, ...).
+
+use anyhow::{Context, Result, bail};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// The consensus step size MACACC uses when the configuration leaves
+/// `consensus.eps_c` out (SPEC section 6).
+pub fn default_eps_c(scenario: &str) -> Option<f64> {
+    match scenario {
+        "catchup" => Some(1e-3),
+        "slowdown" => Some(1e-4),
+        _ => None,
+    }
+}
+
+/// What a run is, read from its `config.toml`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunConfig {
+    /// `cacc`, `atsc`, ...
+    pub environment: String,
+    /// The CLI algorithm name (`macacc`, `ia2c`, ...).
+    pub algorithm: String,
+    pub scenario: String,
+    /// Platoon size (None for environments without vehicles).
+    pub vehicles: Option<usize>,
+    pub seed: u64,
+    /// QMACACC(n) levels; 0 is full precision.
+    pub quantize: u32,
+    /// MACACC's consensus step (None for algorithms without one).
+    pub eps_c: Option<f64>,
+}
+
+impl RunConfig {
+    /// The name the paper gives the algorithm, QMACACC(n) included.
+    pub fn label(&self) -> String {
+        algorithm_label(&self.algorithm, self.quantize)
+    }
+}
+
+/// The paper's name of an algorithm (unknown names are kept as written).
+pub fn algorithm_label(algorithm: &str, quantize: u32) -> String {
+    match algorithm {
+        "macacc" if quantize > 0 => format!("QMACACC({quantize})"),
+        "macacc" => "MACACC".into(),
+        "ia2c" => "IA2C".into(),
+        "fprint" => "FPrint".into(),
+        "consensus" => "ConseNet".into(),
+        "neurcomm" => "NeurComm".into(),
+        "commnet" => "CommNet".into(),
+        "dial" => "DIAL".into(),
+        other => other.to_string(),
+    }
+}
+
+/// Look a dotted key up in a TOML table.
+fn lookup<'a>(t: &'a toml::Table, key: &str) -> Option<&'a toml::Value> {
+    let mut parts = key.split('.');
+    let mut v = t.get(parts.next()?)?;
+    for p in parts {
+        v = v.as_table()?.get(p)?;
+    }
+    Some(v)
+}
+
+/// The first of `keys` present in `t`.
+fn first<'a>(t: &'a toml::Table, keys: &[String]) -> Option<(&'a toml::Value, String)> {
+    keys.iter()
+        .find_map(|k| lookup(t, k).map(|v| (v, k.clone())))
+}
+
+/// Classify a run from the text of its `config.toml`.
+pub fn parse_config(text: &str) -> Result<RunConfig> {
+    let t: toml::Table = text.parse().context("config.toml is not valid TOML")?;
+    let environment = match lookup(&t, "environment") {
+        Some(v) => v
+            .as_str()
+            .context("`environment` must be a string (\"cacc\" or \"atsc\")")?
+            .to_string(),
+        None => "cacc".to_string(),
+    };
+    // The environment's own table: [cacc] / [atsc] in the new layout, [env]
+    // in the old one.
+    let env_keys = |field: &str| vec![format!("{environment}.{field}"), format!("env.{field}")];
+    let scenario = match first(&t, &env_keys("scenario")) {
+        Some((v, k)) => v
+            .as_str()
+            .with_context(|| format!("`{k}` must be a string"))?
+            .to_string(),
+        None if environment != "cacc" => environment.clone(),
+        None => bail!("no scenario: neither `cacc.scenario` nor `env.scenario` is set"),
+    };
+    let vehicles = match first(&t, &env_keys("vehicles")) {
+        Some((v, k)) => Some(
+            v.as_integer()
+                .and_then(|n| usize::try_from(n).ok())
+                .with_context(|| format!("`{k}` must be a non-negative integer"))?,
+        ),
+        None => None,
+    };
+    let algorithm = match first(&t, &["train.algorithm".into(), "algorithm".into()]) {
+        Some((v, k)) => v
+            .as_str()
+            .with_context(|| format!("`{k}` must be a string"))?
+            .to_string(),
+        None => bail!("no algorithm: `train.algorithm` is not set"),
+    };
+    let seed = match first(&t, &["train.seed".into(), "seed".into()]) {
+        Some((v, k)) => v
+            .as_integer()
+            .and_then(|n| u64::try_from(n).ok())
+            .with_context(|| format!("`{k}` must be a non-negative integer"))?,
+        None => bail!("no seed: `train.seed` is not set"),
+    };
+    let quantize = match lookup(&t, "consensus.quantize") {
+        Some(v) => v
+            .as_integer()
+            .and_then(|n| u32::try_from(n).ok())
+            .context("`consensus.quantize` must be a non-negative integer")?,
+        None => 0,
+    };
+    // eps_c only means something for MACACC; other algorithms group
+    // without it so that an eps_c in their files does not split them.
+    let eps_c = if algorithm == "macacc" {
+        match lookup(&t, "consensus.eps_c") {
+            Some(v) => Some(
+                v.as_float()
+                    .or_else(|| v.as_integer().map(|i| i as f64))
+                    .context("`consensus.eps_c` must be a number")?,
+            ),
+            None => default_eps_c(&scenario),
+        }
+    } else {
+        None
+    };
+    Ok(RunConfig {
+        environment,
+        algorithm,
+        scenario,
+        vehicles,
+        seed,
+        quantize,
+        eps_c,
+    })
+}
+
+/// One row of `train.csv` (the columns the report uses).
+#[derive(Debug, Clone, Deserialize)]
+pub struct CurvePoint {
+    pub step: u64,
+    pub reward: f64,
+}
+
+/// Summary and episodes of an `eval*.json` file.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Eval {
+    pub summary: EvalSummary,
+    #[serde(default)]
+    pub episodes: Vec<EvalEpisode>,
+}
+
+/// The table row of an evaluation.
+#[derive(Debug, Clone, Deserialize)]
+pub struct EvalSummary {
+    pub reward: f64,
+    pub avg_headway: Option<f64>,
+    pub avg_velocity: Option<f64>,
+    pub collisions: usize,
+    pub episodes: usize,
+}
+
+/// One evaluation episode.
+#[derive(Debug, Clone, Deserialize)]
+pub struct EvalEpisode {
+    pub seed: u64,
+    pub reward: f64,
+    pub collided: bool,
+}
+
+/// Communication cost of a run, read from `comm.json`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Comm {
+    /// Bits per consensus parameter actually sent (0 when none was sent).
+    pub bits_per_parameter: f64,
+    /// Fraction of the 32-bit full-precision bits.
+    pub fraction_of_full_precision: f64,
+    /// Parameter (consensus) bytes per agent per environment step.
+    pub param_bytes_per_agent_step: f64,
+    /// Per-step message bytes per agent per environment step.
+    pub step_bytes_per_agent_step: f64,
+    /// All bytes per agent per environment step.
+    pub total_bytes_per_agent_step: f64,
+    /// Mean over directed links of the bytes per environment step.
+    pub bytes_per_link_step: f64,
+    /// Whether any parameter was sent (consensus algorithms).
+    pub sends_parameters: bool,
+}
+
+fn num(v: &serde_json::Value, key: &str) -> Result<f64> {
+    v.get(key)
+        .and_then(|x| x.as_f64())
+        .with_context(|| format!("`{key}` is missing or not a number"))
+}
+
+/// Read the communication accounting from the text of `comm.json`
+/// (the layout of `macacc::train::CommFile`).
+pub fn parse_comm(text: &str) -> Result<Comm> {
+    let v: serde_json::Value = serde_json::from_str(text).context("not valid JSON")?;
+    let sm = v
+        .get("step_messages")
+        .context("`step_messages` is missing")?;
+    let env_steps = num(sm, "env_steps")?;
+    let agents = v
+        .get("per_agent")
+        .and_then(|a| a.as_array())
+        .map(|a| a.len())
+        .unwrap_or(0);
+    let param_bytes = num(&v, "total_bytes")?;
+    let step_bytes = num(sm, "forward_bytes")? + num(sm, "gradient_bytes")?;
+    // Parameter bytes per link, keyed by (from, to), plus the step bytes of
+    // the same link.
+    let mut links: BTreeMap<(u64, u64), f64> = BTreeMap::new();
+    let pair = |l: &serde_json::Value| -> Option<(u64, u64)> {
+        Some((l.get("from")?.as_u64()?, l.get("to")?.as_u64()?))
+    };
+    for l in v
+        .get("per_link")
+        .and_then(|a| a.as_array())
+        .into_iter()
+        .flatten()
+    {
+        if let Some(k) = pair(l) {
+            *links.entry(k).or_default() += l.get("bytes").and_then(|b| b.as_f64()).unwrap_or(0.0);
+        }
+    }
+    for l in sm
+        .get("per_link")
+        .and_then(|a| a.as_array())
+        .into_iter()
+        .flatten()
+    {
+        if let Some(k) = pair(l) {
+            let b = ["forward_bytes", "gradient_bytes"]
+                .iter()
+                .filter_map(|f| l.get(*f).and_then(|b| b.as_f64()))
+                .sum::<f64>();
+            *links.entry(k).or_default() += b;
+        }
+    }
+    let per = |x: f64, d: f64| if d > 0.0 { x / d } else { 0.0 };
+    let n_agents = if agents > 0 {
+        agents
+    } else {
+        // Runs without parameter messages still list the step links; the
+        // agents are the distinct link ends.
+        let mut ends: Vec<u64> = links.keys().flat_map(|&(a, b)| [a, b]).collect();
+        ends.sort_unstable();
+        ends.dedup();
+        ends.len()
+    } as f64;
+    Ok(Comm {
+        bits_per_parameter: num(&v, "bits_per_parameter")?,
+        fraction_of_full_precision: num(&v, "fraction_of_full_precision").unwrap_or(0.0),
+        param_bytes_per_agent_step: per(param_bytes, n_agents * env_steps),
+        step_bytes_per_agent_step: per(step_bytes, n_agents * env_steps),
+        total_bytes_per_agent_step: per(param_bytes + step_bytes, n_agents * env_steps),
+        bytes_per_link_step: per(
+            links.values().sum::<f64>(),
+            links.len() as f64 * env_steps,
+        ),
+        sends_parameters: num(&v, "parameters_sent").unwrap_or(0.0) > 0.0,
+    })
+}
+
+/// Everything the report knows about one run.
+#[derive(Debug, Clone)]
+pub struct Run {
+    pub dir: PathBuf,
+    pub config: RunConfig,
+    /// The training curve (test reward after each episode).
+    pub curve: Vec<CurvePoint>,
+    /// Evaluations by name (`test`, `unseen`, ...).
+    pub evals: BTreeMap<String, Eval>,
+    pub comm: Option<Comm>,
+}
+
+/// What loading found: the runs, and notes on what was skipped.
+#[derive(Debug, Default)]
+pub struct Loaded {
+    pub runs: Vec<Run>,
+    pub notes: Vec<String>,
+}
+
+/// Every directory under `root` (itself included) holding a `config.toml`,
+/// sorted, so the report does not depend on directory listing order.
+fn find_run_dirs(root: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    if root.join("config.toml").is_file() {
+        out.push(root.to_path_buf());
+    }
+    let mut subdirs = Vec::new();
+    for entry in
+        std::fs::read_dir(root).with_context(|| format!("cannot list {}", root.display()))?
+    {
+        let entry = entry.with_context(|| format!("cannot list {}", root.display()))?;
+        // file_type does not follow symbolic links, so a link cycle
+        // cannot make the walk loop.
+        if entry.file_type().map(|t| t.is_dir()).unwrap_or(false) {
+            subdirs.push(entry.path());
+        }
+    }
+    subdirs.sort();
+    for d in subdirs {
+        find_run_dirs(&d, out)?;
+    }
+    Ok(())
+}
+
+fn rel(root: &Path, p: &Path) -> String {
+    p.strip_prefix(root)
+        .ok()
+        .filter(|r| !r.as_os_str().is_empty())
+        .unwrap_or(p)
+        .display()
+        .to_string()
+}
+
+/// Read one run directory; `Err` says why it cannot be used.
+fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
+    let text = std::fs::read_to_string(dir.join("config.toml")).context("cannot read config.toml")?;
+    let config = parse_config(&text)?;
+    let mut curve = Vec::new();
+    let train = dir.join("train.csv");
+    if train.is_file() {
+        let mut rd = csv::Reader::from_path(&train).context("cannot read train.csv")?;
+        for (i, row) in rd.deserialize::<CurvePoint>().enumerate() {
+            match row {
+                Ok(p) if p.reward.is_finite() => curve.push(p),
+                Ok(_) => {}
+                Err(e) => {
+                    notes.push(format!(
+                        "{name}: train.csv row {} unreadable ({e}); curve cut there",
+                        i + 2
+                    ));
+                    break;
+                }
+            }
+        }
+    }
+    let mut evals = BTreeMap::new();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot list {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    files.sort();
+    for f in files {
+        let Some(fname) = f.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        let eval_name = if fname == "eval.json" {
+            "test".to_string()
+        } else if let Some(n) = fname
+            .strip_prefix("eval-")
+            .and_then(|n| n.strip_suffix(".json"))
+        {
+            n.to_string()
+        } else {
+            continue;
+        };
+        // A sweep's eval-test.json wins over a hand-made eval.json.
+        if fname == "eval.json" && evals.contains_key("test") {
+            continue;
+        }
+        let parsed = std::fs::read_to_string(&f)
+            .map_err(anyhow::Error::from)
+            .and_then(|t| serde_json::from_str::<Eval>(&t).map_err(anyhow::Error::from));
+        match parsed {
+            Ok(e) => {
+                evals.insert(eval_name, e);
+            }
+            Err(e) => notes.push(format!("{name}: {fname} unreadable ({e}); ignored")),
+        }
+    }
+    let comm = match std::fs::read_to_string(dir.join("comm.json")) {
+        Ok(t) => match parse_comm(&t) {
+            Ok(c) => Some(c),
+            Err(e) => {
+                notes.push(format!("{name}: comm.json unreadable ({e:#}); ignored"));
+                None
+            }
+        },
+        Err(_) => None,
+    };
+    Ok(Run {
+        dir: dir.to_path_buf(),
+        config,
+        curve,
+        evals,
+        comm,
+    })
+}
+
+/// Load every run under `root`. Runs that cannot be classified are skipped
+/// with a note; `root` itself must be a readable directory.
+pub fn load_runs(root: &Path) -> Result<Loaded> {
+    if !root.is_dir() {
+        bail!("{} is not a directory (give the directory holding the run directories)", root.display());
+    }
+    let mut dirs = Vec::new();
+    find_run_dirs(root, &mut dirs)?;
+    let mut out = Loaded::default();
+    for d in dirs {
+        let name = rel(root, &d);
+        match load_run(&d, &mut out.notes, &name) {
+            Ok(r) => out.runs.push(r),
+            Err(e) => out.notes.push(format!("{name}: skipped ({e:#})")),
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_the_current_layout_with_defaults() {
+        let c = parse_config(
+            "[env]\nscenario = \"slowdown\"\nvehicles = 8\n[train]\nalgorithm = \"macacc\"\nseed = 3\n[consensus]\nquantize = 2\n",
+        )
+        .unwrap();
+        assert_eq!(c.environment, "cacc");
+        assert_eq!(c.scenario, "slowdown");
+        assert_eq!(c.vehicles, Some(8));
+        assert_eq!(c.seed, 3);
+        assert_eq!(c.label(), "QMACACC(2)");
+        assert_eq!(c.eps_c, Some(1e-4));
+    }
+
+    #[test]
+    fn reads_the_per_environment_layout() {
+        let c = parse_config(
+            "environment = \"cacc\"\n[cacc]\nscenario = \"catchup\"\nvehicles = 2\n[train]\nalgorithm = \"fprint\"\nseed = 1\n[consensus]\neps_c = 0.5\n",
+        )
+        .unwrap();
+        assert_eq!((c.scenario.as_str(), c.vehicles), ("catchup", Some(2)));
+        // eps_c is MACACC's; FPrint runs group without it.
+        assert_eq!(c.eps_c, None);
+        let a = parse_config("environment = \"atsc\"\n[train]\nalgorithm = \"ia2c\"\nseed = 1\n")
+            .unwrap();
+        assert_eq!((a.scenario.as_str(), a.vehicles), ("atsc", None));
+    }
+
+    #[test]
+    fn unclassifiable_configs_say_what_is_missing() {
+        let e = parse_config("[train]\nalgorithm = \"ia2c\"\nseed = 1\n").unwrap_err();
+        assert!(format!("{e:#}").contains("scenario"), "{e:#}");
+        let e = parse_config("[env]\nscenario = \"catchup\"\n[train]\nseed = 1\n").unwrap_err();
+        assert!(format!("{e:#}").contains("algorithm"), "{e:#}");
+        let e = parse_config("[env]\nscenario = 3\n").unwrap_err();
+        assert!(format!("{e:#}").contains("env.scenario"), "{e:#}");
+    }
+
+    #[test]
+    fn comm_costs_per_agent_and_link() {
+        // 2 agents, 10 env steps; 400 parameter bytes on 2 links, step
+        // messages 100 + 60 bytes forward and 40 gradient on the same links.
+        let text = r#"{"bits_per_parameter": 4.0, "total_bits": 3200, "total_bytes": 400,
+          "parameters_sent": 800, "full_precision_bits": 25600, "fraction_of_full_precision": 0.125,
+          "messages": 4,
+          "per_agent": [{"agent":0},{"agent":1}],
+          "per_link": [{"from":0,"to":1,"messages":2,"bytes":200,"parameters":400},
+                       {"from":1,"to":0,"messages":2,"bytes":200,"parameters":400}],
+          "step_messages": {"message":"x","floats_per_message":1,"env_steps":10,
+            "forward_messages":5,"forward_bytes":160,"gradient_messages":2,"gradient_bytes":40,
+            "bytes_per_agent_per_step":10.0,
+            "per_link":[{"from":0,"to":1,"forward_bytes":100,"gradient_bytes":40},
+                        {"from":1,"to":0,"forward_bytes":60,"gradient_bytes":0}]},
+          "total_bytes_per_agent_per_step": 30.0}"#;
+        let c = parse_comm(text).unwrap();
+        assert_eq!(c.param_bytes_per_agent_step, 400.0 / 20.0);
+        assert_eq!(c.step_bytes_per_agent_step, 200.0 / 20.0);
+        assert_eq!(c.total_bytes_per_agent_step, 30.0);
+        // (200 + 140 + 200 + 60) bytes over 2 links and 10 steps.
+        assert_eq!(c.bytes_per_link_step, 30.0);
+        assert_eq!(c.bits_per_parameter, 4.0);
+        assert!(c.sends_parameters);
+    }
+}

@@ -1,0 +1,266 @@
+//! What the figures show, computed from the grouped runs: smoothed
+//! training curves (mean and band over seeds), reward against bits per
+//! parameter for QMACACC(n), and Table I as bars.
+//!
+//! Smoothing follows the reference's plotting notebook
+//! (cts198859/deeprl_network, `result_plot.ipynb`): a trailing moving
+//! average over `window = 100` episodes of the per-episode test reward
+//! (pandas `rolling(100).mean()`). Unlike pandas, which leaves the first 99
+//! points empty, the first points average the episodes so far, so that
+//! short runs still draw a curve.
+
+use super::figures::{BarSet, Figure, Kind, Point, Series};
+use super::load::CurvePoint;
+use super::paper;
+use super::tables::{Data, Group, comm_mean, eval_reward};
+
+/// The reference's smoothing window, in episodes.
+pub const SMOOTH_WINDOW: usize = 100;
+/// Points of the common step grid the seeds are averaged on.
+pub const GRID_POINTS: usize = 200;
+
+/// Trailing moving average over up to `window` points.
+pub fn smooth(values: &[f64], window: usize) -> Vec<f64> {
+    let w = window.max(1);
+    let mut out = Vec::with_capacity(values.len());
+    let mut sum = 0.0;
+    for (i, v) in values.iter().enumerate() {
+        sum += v;
+        if i >= w {
+            sum -= values[i - w];
+        }
+        out.push(sum / (i + 1).min(w) as f64);
+    }
+    out
+}
+
+/// Linear interpolation of `(x, y)` (x increasing) at `x`; None outside.
+fn interp(xy: &[(f64, f64)], x: f64) -> Option<f64> {
+    let first = xy.first()?;
+    let last = xy.last()?;
+    if x < first.0 || x > last.0 {
+        return None;
+    }
+    let i = xy.partition_point(|p| p.0 < x);
+    if i == 0 {
+        return Some(first.1);
+    }
+    let (a, b) = (xy[i - 1], xy[i]);
+    if b.0 == a.0 {
+        return Some(b.1);
+    }
+    Some(a.1 + (b.1 - a.1) * (x - a.0) / (b.0 - a.0))
+}
+
+/// Mean and mean ± one sample standard deviation over seeds of the
+/// smoothed curves, on a common grid of training steps (seeds end their
+/// episodes at different steps, so each is interpolated; a grid point
+/// uses the seeds whose curve covers it).
+pub fn mean_band(curves: &[&[CurvePoint]], window: usize, points: usize) -> Vec<(f64, f64, f64, f64)> {
+    let smoothed: Vec<Vec<(f64, f64)>> = curves
+        .iter()
+        .filter(|c| !c.is_empty())
+        .map(|c| {
+            let y = smooth(&c.iter().map(|p| p.reward).collect::<Vec<_>>(), window);
+            c.iter().map(|p| p.step as f64).zip(y).collect()
+        })
+        .collect();
+    let Some(x0) = smoothed.iter().map(|c| c[0].0).reduce(f64::min) else {
+        return Vec::new();
+    };
+    let x1 = smoothed.iter().map(|c| c[c.len() - 1].0).fold(x0, f64::max);
+    let n = points.max(2);
+    let mut out = Vec::with_capacity(n);
+    for k in 0..n {
+        let x = if x1 > x0 { x0 + (x1 - x0) * k as f64 / (n - 1) as f64 } else { x0 };
+        let ys: Vec<f64> = smoothed.iter().filter_map(|c| interp(c, x)).collect();
+        if ys.is_empty() {
+            continue;
+        }
+        let m = ys.iter().sum::<f64>() / ys.len() as f64;
+        let sd = if ys.len() > 1 {
+            (ys.iter().map(|y| (y - m).powi(2)).sum::<f64>() / (ys.len() - 1) as f64).sqrt()
+        } else {
+            0.0
+        };
+        out.push((x, m, m - sd, m + sd));
+        if x1 <= x0 {
+            break;
+        }
+    }
+    out
+}
+
+fn curve_series(g: &Group) -> Option<Series> {
+    let curves: Vec<&[CurvePoint]> = g.runs.iter().map(|r| r.curve.as_slice()).collect();
+    let points = mean_band(&curves, SMOOTH_WINDOW, GRID_POINTS);
+    (!points.is_empty()).then(|| Series {
+        label: format!("{} ({} seeds)", g.key.label, curves.iter().filter(|c| !c.is_empty()).count()),
+        points,
+    })
+}
+
+/// A file-name-safe form of a name.
+pub fn slug(s: &str) -> String {
+    let mut out: String = s
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' })
+        .collect();
+    while out.contains("--") {
+        out = out.replace("--", "-");
+    }
+    out.trim_matches('-').to_string()
+}
+
+fn veh(v: Option<usize>) -> String {
+    v.map(|n| format!(", N = {n}")).unwrap_or_default()
+}
+
+/// All figures, in report order.
+pub fn build(data: &Data) -> Vec<Figure> {
+    let mut figs = Vec::new();
+    for (env, sc) in data.scenarios() {
+        let v = data.main_vehicles(&env, &sc);
+        let labels = data.labels(&env, &sc, v);
+        let groups: Vec<&Group> = labels
+            .iter()
+            .filter_map(|l| data.main_group(&env, &sc, v, l))
+            .collect();
+        let stem = slug(&format!("{env}-{sc}"));
+        let stem = if env == "cacc" { slug(&sc) } else { stem };
+        // Training curves: the paper's algorithms (Fig. 3), then MACACC
+        // against QMACACC(n) (Fig. 5).
+        let base: Vec<Series> = groups
+            .iter()
+            .filter(|g| !g.key.label.starts_with("QMACACC("))
+            .filter_map(|g| curve_series(g))
+            .collect();
+        if !base.is_empty() {
+            figs.push(Figure {
+                id: format!("train-{stem}"),
+                title: format!("Training curves: {sc}{}", veh(v)),
+                caption: format!(
+                    "Test reward after each training episode against training steps, smoothed by a trailing \
+                     {SMOOTH_WINDOW}-episode moving average (as the reference's plots), mean over seeds with a \
+                     band of ± one standard deviation. Scenario {sc}{}.",
+                    veh(v)
+                ),
+                x_label: "Training step".into(),
+                y_label: "Test reward".into(),
+                kind: Kind::Curves { series: base },
+            });
+        }
+        let quant: Vec<Series> = groups
+            .iter()
+            .filter(|g| g.key.label == "MACACC" || g.key.label.starts_with("QMACACC("))
+            .filter_map(|g| curve_series(g))
+            .collect();
+        if quant.len() > 1 {
+            figs.push(Figure {
+                id: format!("train-quant-{stem}"),
+                title: format!("MACACC and QMACACC(n): {sc}{}", veh(v)),
+                caption: format!(
+                    "As the training curves, for MACACC and QMACACC(n) (the paper's Fig. 5). Scenario {sc}{}.",
+                    veh(v)
+                ),
+                x_label: "Training step".into(),
+                y_label: "Test reward".into(),
+                kind: Kind::Curves { series: quant },
+            });
+        }
+        // Reward against bits per parameter (the paper's Fig. 6).
+        let pts: Vec<Point> = groups
+            .iter()
+            .filter(|g| g.key.label == "MACACC" || g.key.label.starts_with("QMACACC("))
+            .filter_map(|g| {
+                let s = eval_reward(g, "test")?;
+                let bits = comm_mean(g, |c| c.bits_per_parameter)?;
+                let n = if g.key.label == "MACACC" {
+                    "n=0".to_string()
+                } else {
+                    format!("n={}", g.key.label.trim_start_matches("QMACACC(").trim_end_matches(')'))
+                };
+                Some(Point { label: n, x: bits, y: s.mean, err: s.std })
+            })
+            .collect();
+        if pts.len() > 1 {
+            let mut pts = pts;
+            pts.sort_by(|a, b| a.x.total_cmp(&b.x));
+            figs.push(Figure {
+                id: format!("quant-bits-{stem}"),
+                title: format!("Reward vs bits per parameter: {sc}{}", veh(v)),
+                caption: format!(
+                    "Evaluation reward (mean ± standard deviation over seeds) of QMACACC(n) against the bits \
+                     per consensus parameter actually sent (comm.json); n = 0 is MACACC at full precision. \
+                     Scenario {sc}{}.",
+                    veh(v)
+                ),
+                x_label: "Bits per parameter".into(),
+                y_label: "Evaluation reward".into(),
+                kind: Kind::Points { groups: vec![("QMACACC(n)".into(), pts)] },
+            });
+        }
+        // Table I as bars: ours (mean ± std) beside the paper's.
+        let mut cats = Vec::new();
+        let mut ours = Vec::new();
+        let mut theirs = Vec::new();
+        for l in labels.iter().filter(|l| !l.starts_with("QMACACC(")) {
+            let s = data.main_group(&env, &sc, v, l).and_then(|g| eval_reward(g, "test"));
+            if s.is_none() {
+                continue;
+            }
+            cats.push(l.clone());
+            ours.push(s.map(|s| (s.mean, s.std)));
+            theirs.push(paper::find(paper::TABLE_I, &sc, l).map(|p| (p, None)));
+        }
+        if !cats.is_empty() {
+            let mut sets = vec![BarSet { label: "ours".into(), values: ours }];
+            if theirs.iter().any(|t| t.is_some()) {
+                sets.push(BarSet { label: "paper".into(), values: theirs });
+            }
+            figs.push(Figure {
+                id: format!("table1-{stem}"),
+                title: format!("Evaluation reward: {sc}{}", veh(v)),
+                caption: format!(
+                    "Table I as bars: our evaluation reward (mean, error bar ± one standard deviation over \
+                     seeds) beside the paper's Table I value. Scenario {sc}{}.",
+                    veh(v)
+                ),
+                x_label: "Algorithm".into(),
+                y_label: "Evaluation reward".into(),
+                kind: Kind::Bars { categories: cats, sets },
+            });
+        }
+    }
+    figs
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trailing_average_with_partial_start() {
+        // Window 2: 1, (1+3)/2, (3+5)/2, (5+7)/2.
+        assert_eq!(smooth(&[1.0, 3.0, 5.0, 7.0], 2), vec![1.0, 2.0, 4.0, 6.0]);
+        assert_eq!(smooth(&[4.0], 100), vec![4.0]);
+    }
+
+    #[test]
+    fn band_over_seeds_on_a_common_grid() {
+        let a = [CurvePoint { step: 0, reward: 0.0 }, CurvePoint { step: 10, reward: 10.0 }];
+        let b = [CurvePoint { step: 0, reward: 2.0 }, CurvePoint { step: 10, reward: 12.0 }];
+        // Window 1 = no smoothing; 3 grid points at 0, 5, 10.
+        let m = mean_band(&[&a, &b], 1, 3);
+        assert_eq!(m.len(), 3);
+        // At 5: seeds interpolate to 5 and 7: mean 6, sample std sqrt(2).
+        let (x, mean, lo, hi) = m[1];
+        assert_eq!((x, mean), (5.0, 6.0));
+        assert!((hi - mean - 2f64.sqrt()).abs() < 1e-12 && (mean - lo - 2f64.sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn slugs_are_file_safe() {
+        assert_eq!(slug("QMACACC(1) slow/down"), "qmacacc-1-slow-down");
+    }
+}
