@@ -74,7 +74,8 @@ pub struct Figure {
     pub kind: Kind,
 }
 
-/// Colours of the series, in order (colour-blind-safe Okabe-Ito, then grey).
+/// Colours of the series, in order (colour-blind-safe Okabe-Ito without its
+/// pale yellow; the seventh, MACACC in the paper's order, is black).
 const PALETTE: [RGBColor; 8] = [
     RGBColor(0, 114, 178),
     RGBColor(230, 159, 0),
@@ -82,8 +83,8 @@ const PALETTE: [RGBColor; 8] = [
     RGBColor(204, 121, 167),
     RGBColor(86, 180, 233),
     RGBColor(213, 94, 0),
-    RGBColor(240, 228, 66),
     RGBColor(0, 0, 0),
+    RGBColor(153, 153, 153),
 ];
 
 fn colour(i: usize) -> RGBColor {
@@ -136,7 +137,9 @@ where
                 .y_desc(&f.y_label)
                 .label_style(label_font.clone())
                 .x_label_formatter(&|x| human(*x))
-                .light_line_style(RGBColor(235, 235, 235))
+                .max_light_lines(1)
+                .light_line_style(RGBColor(240, 240, 240))
+                .y_label_formatter(&|y| axis_number(*y))
                 .draw()?;
             for (i, s) in series.iter().enumerate() {
                 let c = colour(i);
@@ -183,7 +186,9 @@ where
                 .x_desc(&f.x_label)
                 .y_desc(&f.y_label)
                 .label_style(label_font.clone())
-                .light_line_style(RGBColor(235, 235, 235))
+                .max_light_lines(1)
+                .light_line_style(RGBColor(240, 240, 240))
+                .y_label_formatter(&|y| axis_number(*y))
                 .draw()?;
             let k = sets.len().max(1) as f64;
             let width = 0.8 / k;
@@ -235,20 +240,25 @@ where
                     y1 = y1.max(p.y + e);
                 }
             }
-            let (x0, x1) = padded(x0.min(0.0), x1);
+            // Bits per parameter span 1 to 32: a log axis keeps the
+            // quantized levels apart.
+            let (x0, x1) = if x0.is_finite() && x0 > 0.0 { (x0 / 1.5, x1 * 1.5) } else { (0.5, 64.0) };
             let (y0, y1) = padded(y0, y1);
             let mut chart = ChartBuilder::on(root)
                 .caption(&f.title, title_font)
                 .margin(12)
                 .x_label_area_size(45)
                 .y_label_area_size(75)
-                .build_cartesian_2d(x0..x1, y0..y1)?;
+                .build_cartesian_2d((x0..x1).log_scale(), y0..y1)?;
             chart
                 .configure_mesh()
                 .x_desc(&f.x_label)
+                .x_label_formatter(&|x| power_of_two(*x))
                 .y_desc(&f.y_label)
                 .label_style(label_font.clone())
-                .light_line_style(RGBColor(235, 235, 235))
+                .max_light_lines(1)
+                .light_line_style(RGBColor(240, 240, 240))
+                .y_label_formatter(&|y| axis_number(*y))
                 .draw()?;
             for (gi, (name, pts)) in groups.iter().enumerate() {
                 let c = colour(gi);
@@ -261,11 +271,13 @@ where
                         chart.draw_series(std::iter::once(ErrorBar::new_vertical(p.x, p.y - e, p.y, p.y + e, c.stroke_width(1), 8)))?;
                     }
                     chart.draw_series(std::iter::once(Circle::new((p.x, p.y), 5, c.filled())))?;
-                    chart.draw_series(std::iter::once(Text::new(
-                        p.label.clone(),
-                        (p.x, p.y),
-                        TextStyle::from(label_font.clone()).pos(Pos::new(HPos::Left, VPos::Bottom)),
-                    )))?;
+                    let label = EmptyElement::at((p.x, p.y))
+                        + Text::new(
+                            p.label.clone(),
+                            (8, -6),
+                            TextStyle::from(label_font.clone()).pos(Pos::new(HPos::Left, VPos::Bottom)),
+                        );
+                    chart.draw_series(std::iter::once(label))?;
                 }
             }
             chart
@@ -290,6 +302,28 @@ fn human(x: f64) -> String {
         format!("{:.0}k", x / 1e3)
     } else {
         format!("{x:.0}")
+    }
+}
+
+/// Log-axis labels: only powers of two below 10 and multiples of ten
+/// (the log ticks plotters puts between them would overlap).
+fn power_of_two(x: f64) -> String {
+    let l = x.log2();
+    let pow2 = x > 0.0 && x < 10.0 && (l - l.round()).abs() < 1e-9;
+    let tens = x >= 10.0 && ((x / 10.0) - (x / 10.0).round()).abs() < 1e-9;
+    if pow2 || tens {
+        format!("{x:.0}")
+    } else {
+        String::new()
+    }
+}
+
+/// Axis numbers: no decimals on wide ranges, two on narrow ones.
+fn axis_number(y: f64) -> String {
+    if y.abs() >= 10.0 || y == 0.0 {
+        format!("{y:.0}")
+    } else {
+        format!("{y:.2}")
     }
 }
 

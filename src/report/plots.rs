@@ -55,7 +55,7 @@ fn interp(xy: &[(f64, f64)], x: f64) -> Option<f64> {
 /// Mean and mean ± one sample standard deviation over seeds of the
 /// smoothed curves, on a common grid of training steps (seeds end their
 /// episodes at different steps, so each is interpolated; a grid point
-/// uses the seeds whose curve covers it).
+/// spans the steps all seeds cover).
 pub fn mean_band(curves: &[&[CurvePoint]], window: usize, points: usize) -> Vec<(f64, f64, f64, f64)> {
     let smoothed: Vec<Vec<(f64, f64)>> = curves
         .iter()
@@ -65,10 +65,15 @@ pub fn mean_band(curves: &[&[CurvePoint]], window: usize, points: usize) -> Vec<
             c.iter().map(|p| p.step as f64).zip(y).collect()
         })
         .collect();
-    let Some(x0) = smoothed.iter().map(|c| c[0].0).reduce(f64::min) else {
+    // The grid covers the steps every seed reached, so that the mean never
+    // jumps where one seed's curve ends.
+    let Some(x0) = smoothed.iter().map(|c| c[0].0).reduce(f64::max) else {
         return Vec::new();
     };
-    let x1 = smoothed.iter().map(|c| c[c.len() - 1].0).fold(x0, f64::max);
+    let x1 = smoothed.iter().map(|c| c[c.len() - 1].0).fold(f64::INFINITY, f64::min);
+    if x1 < x0 {
+        return Vec::new();
+    }
     let n = points.max(2);
     let mut out = Vec::with_capacity(n);
     for k in 0..n {
@@ -180,7 +185,8 @@ pub fn build(data: &Data) -> Vec<Figure> {
                 } else {
                     format!("n={}", g.key.label.trim_start_matches("QMACACC(").trim_end_matches(')'))
                 };
-                Some(Point { label: n, x: bits, y: s.mean, err: s.std })
+                // A log axis cannot show 0 bits (nothing sent).
+                (bits > 0.0).then_some(Point { label: n, x: bits, y: s.mean, err: s.std })
             })
             .collect();
         if pts.len() > 1 {
