@@ -15,6 +15,7 @@ pub mod model;
 pub mod nn;
 pub mod run;
 pub mod simulate;
+pub mod tensorboard;
 pub mod tensorfile;
 pub mod train;
 pub mod report;

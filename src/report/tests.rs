@@ -1,0 +1,318 @@
+//! Reports of small hand-made run directories, checked against values
+//! worked out by hand.
+
+use super::*;
+use std::path::Path;
+
+/// What one hand-made run holds.
+struct Spec<'a> {
+    dir: &'a str,
+    scenario: &'a str,
+    vehicles: usize,
+    algorithm: &'a str,
+    seed: u64,
+    quantize: u32,
+    /// eval-test summary: reward, headway, velocity, collisions of 10.
+    test: Option<(f64, Option<f64>, Option<f64>, usize)>,
+    unseen: Option<f64>,
+    /// comm.json bits per parameter (parameters sent when > 0).
+    bits: f64,
+}
+
+fn eval_json(reward: f64, h: Option<f64>, v: Option<f64>, collisions: usize) -> String {
+    let o = |x: Option<f64>| x.map(|x| x.to_string()).unwrap_or_else(|| "null".into());
+    format!(
+        r#"{{"summary": {{"reward": {reward}, "avg_headway": {}, "avg_velocity": {}, "collisions": {collisions}, "episodes": 10}},
+           "episodes": [{{"seed": 2000, "init_factor": 2.0, "reward": {reward}, "collided": false, "steps": 600, "avg_headway": 20.0, "avg_velocity": 15.0}}]}}"#,
+        o(h),
+        o(v)
+    )
+}
+
+fn write_run(root: &Path, s: &Spec) {
+    let d = root.join(s.dir);
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(
+        d.join("config.toml"),
+        format!(
+            "[env]\nscenario = \"{}\"\nvehicles = {}\ninit_range = [1.5, 2.5]\n\n[train]\nalgorithm = \"{}\"\nsteps = 1200\nseed = {}\n\n[consensus]\nquantize = {}\n",
+            s.scenario, s.vehicles, s.algorithm, s.seed, s.quantize
+        ),
+    )
+    .unwrap();
+    // A rising curve, different per seed.
+    let mut csv = String::from("step,episode,seed,reward,test_collided,train_reward,train_collided\n");
+    for k in 1..=4u64 {
+        csv.push_str(&format!("{},{k},7,{},0,-1.0,0\n", 300 * k, -400.0 + 50.0 * k as f64 + 10.0 * s.seed as f64));
+    }
+    std::fs::write(d.join("train.csv"), csv).unwrap();
+    if let Some((r, h, v, c)) = s.test {
+        std::fs::write(d.join("eval-test.json"), eval_json(r, h, v, c)).unwrap();
+    }
+    if let Some(r) = s.unseen {
+        std::fs::write(d.join("eval-unseen.json"), eval_json(r, Some(20.0), Some(15.0), 0)).unwrap();
+    }
+    let params: u64 = if s.bits > 0.0 { 1000 } else { 0 };
+    let bits = (s.bits * params as f64) as u64;
+    std::fs::write(
+        d.join("comm.json"),
+        format!(
+            r#"{{"bits_per_parameter": {}, "total_bits": {bits}, "total_bytes": {}, "parameters_sent": {params},
+               "full_precision_bits": {}, "fraction_of_full_precision": {}, "messages": 2,
+               "per_agent": [{{"agent": 0}}, {{"agent": 1}}],
+               "per_link": [{{"from": 0, "to": 1, "messages": 1, "bytes": {}, "parameters": 500}},
+                            {{"from": 1, "to": 0, "messages": 1, "bytes": {}, "parameters": 500}}],
+               "step_messages": {{"message": "state", "floats_per_message": 1, "env_steps": 100,
+                 "forward_messages": 100, "forward_bytes": 400, "gradient_messages": 0, "gradient_bytes": 0,
+                 "bytes_per_agent_per_step": 2.0,
+                 "per_link": [{{"from": 0, "to": 1, "forward_bytes": 200, "gradient_bytes": 0}},
+                              {{"from": 1, "to": 0, "forward_bytes": 200, "gradient_bytes": 0}}]}},
+               "total_bytes_per_agent_per_step": 0.0}}"#,
+            s.bits,
+            bits / 8,
+            32 * params,
+            s.bits / 32.0,
+            bits / 16,
+            bits / 16
+        ),
+    )
+    .unwrap();
+}
+
+fn spec<'a>(dir: &'a str, algorithm: &'a str, seed: u64, quantize: u32, reward: f64) -> Spec<'a> {
+    Spec {
+        dir,
+        scenario: "catchup",
+        vehicles: 8,
+        algorithm,
+        seed,
+        quantize,
+        test: Some((reward, Some(20.0), Some(15.0), 0)),
+        unseen: None,
+        bits: 0.0,
+    }
+}
+
+/// MACACC seeds 1-3 (rewards -10, -20, -30), QMACACC(1) seeds 1-2 (-40,
+/// -40; 4 and 2 bits), FPrint seed 1 at N = 2, one broken run.
+fn fixture(root: &Path) {
+    let mut runs = vec![
+        Spec { test: Some((-10.0, Some(20.0), Some(15.0), 1)), unseen: Some(-100.0), bits: 32.0, ..spec("m/s1", "macacc", 1, 0, 0.0) },
+        Spec { test: Some((-20.0, Some(22.0), Some(16.0), 2)), unseen: Some(-200.0), bits: 32.0, ..spec("m/s2", "macacc", 2, 0, 0.0) },
+        Spec { test: Some((-30.0, None, None, 10)), bits: 32.0, ..spec("m/s3", "macacc", 3, 0, 0.0) },
+        Spec { bits: 4.0, ..spec("q/s1", "macacc", 1, 1, -40.0) },
+        Spec { bits: 2.0, ..spec("q/s2", "macacc", 2, 1, -40.0) },
+    ];
+    runs.push(Spec { vehicles: 2, ..spec("f2/s1", "fprint", 1, 0, -5.0) });
+    for r in &runs {
+        write_run(root, r);
+    }
+    // Unclassifiable: no algorithm.
+    std::fs::create_dir_all(root.join("broken")).unwrap();
+    std::fs::write(root.join("broken/config.toml"), "[env]\nscenario = \"catchup\"\n").unwrap();
+}
+
+fn table<'a>(tabs: &'a [tables::Table], id: &str) -> &'a tables::Table {
+    tabs.iter().find(|t| t.id == id).unwrap()
+}
+
+fn row<'a>(t: &'a tables::Table, label: &str) -> &'a Vec<String> {
+    let col = t.header.iter().position(|h| h == "Algorithm").unwrap();
+    t.rows.iter().find(|r| r[col] == label).unwrap_or_else(|| panic!("no {label} row in {}", t.id))
+}
+
+#[test]
+fn tables_from_hand_made_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    fixture(dir.path());
+    let loaded = load::load_runs(dir.path()).unwrap();
+    assert_eq!(loaded.runs.len(), 6);
+    assert_eq!(loaded.notes.len(), 1);
+    assert!(loaded.notes[0].starts_with("broken: skipped") && loaded.notes[0].contains("algorithm"), "{:?}", loaded.notes);
+    let data = tables::Data::new(&loaded.runs);
+    let tabs = tables::build(&data);
+
+    // Table I: mean -20, sample std sqrt(((10)^2 + 0 + (10)^2) / 2) = 10.
+    let t1 = table(&tabs, "table1-reward");
+    let m = row(t1, "MACACC");
+    assert_eq!(m[..8], ["catchup", "8", "MACACC", "3", "-20.00", "10.00", "1: -10.00; 2: -20.00; 3: -30.00", "-50.44"]);
+    // IA2C has no run: only the paper's value.
+    let ia2c = row(t1, "IA2C");
+    assert_eq!(ia2c[3..], ["0", "-", "-", "-", "-241.38"]);
+    // Table II: headway over seeds that have one: (20 + 22) / 2 = 21;
+    // velocity 15.5; collisions 1 + 2 + 10 of 30.
+    let m2 = row(table(&tabs, "table2-metrics"), "MACACC");
+    assert_eq!(m2[3..], ["3", "21.00", "19.91", "15.50", "15.32", "13/30", "0/50"]);
+    // Table III: two seeds: mean -150, std sqrt(2 * 50^2) = 70.71.
+    let m3 = row(table(&tabs, "table3-unseen"), "MACACC");
+    assert_eq!(m3[3..], ["2", "-150.00", "70.71", "1: -100.00; 2: -200.00", "-167.34"]);
+    // Quantization: QMACACC(1) -40 against MACACC -20: 50% of the
+    // performance; bits (4 + 2) / 2 = 3, i.e. 9.375% of 32.
+    let q = table(&tabs, "quantization");
+    let q1 = row(q, "QMACACC(1)");
+    assert_eq!(q1[2..], ["1", "QMACACC(1)", "2", "-40.00", "0.00", "50.00", "98.63", "3.00", "9.38", "12.50"]);
+    assert_eq!(row(q, "QMACACC(2)")[4..8], ["0", "-", "-", "-"]);
+    // Communication: MACACC sends 32 * 1000 / 8 = 4000 parameter bytes and
+    // 400 step bytes over 2 agents and 100 steps; per link (2000 + 200) /
+    // 100.
+    let c = row(table(&tabs, "communication"), "MACACC");
+    assert_eq!(c[3..], ["3", "22.00", "20.00", "2.00", "22.00", "32.00"]);
+    // Platoon size: FPrint only at N = 2, MACACC only at 8.
+    let p = table(&tabs, "platoon-size");
+    assert_eq!(p.header[2..], ["N = 2", "N = 8", "N = 12"]);
+    assert_eq!(row(p, "FPrint")[2..], ["-5.00 ± - (1)", "-", "-"]);
+    assert_eq!(row(p, "MACACC")[2..], ["-", "-20.00 ± 10.00 (3)", "-"]);
+    // Every group is listed once.
+    assert_eq!(table(&tabs, "groups").rows.len(), 3);
+}
+
+#[test]
+fn hand_made_eval_json_counts_as_test_and_layouts_group_together() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    write_run(root, &Spec { test: None, ..spec("a", "ia2c", 1, 0, 0.0) });
+    std::fs::write(root.join("a/eval.json"), eval_json(-7.0, None, None, 0)).unwrap();
+    // The per-environment layout, same configuration, another seed.
+    std::fs::create_dir_all(root.join("b")).unwrap();
+    std::fs::write(
+        root.join("b/config.toml"),
+        "environment = \"cacc\"\n[cacc]\nscenario = \"catchup\"\nvehicles = 8\n[train]\nalgorithm = \"ia2c\"\nseed = 2\n",
+    )
+    .unwrap();
+    std::fs::write(root.join("b/eval-test.json"), eval_json(-9.0, None, None, 0)).unwrap();
+    let loaded = load::load_runs(root).unwrap();
+    let data = tables::Data::new(&loaded.runs);
+    let tabs = tables::build(&data);
+    assert_eq!(row(table(&tabs, "table1-reward"), "IA2C")[3..5], ["2", "-8.00"]);
+}
+
+fn read_all(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for sub in ["", "tables", "figures"] {
+        let mut names: Vec<_> = std::fs::read_dir(dir.join(sub))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.is_file())
+            .collect();
+        names.sort();
+        for p in names {
+            out.push((p.strip_prefix(dir).unwrap().display().to_string(), std::fs::read(&p).unwrap()));
+        }
+    }
+    out
+}
+
+#[test]
+fn reports_are_identical_and_figures_are_real_pngs() {
+    let runs = tempfile::tempdir().unwrap();
+    fixture(runs.path());
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let wa = write_report(runs.path(), a.path()).unwrap();
+    write_report(runs.path(), b.path()).unwrap();
+    let (fa, fb) = (read_all(a.path()), read_all(b.path()));
+    let names: Vec<&str> = fa.iter().map(|f| f.0.as_str()).collect();
+    for want in ["report.md", "report.html", "tables/table1-reward.csv", "tables/quantization.csv", "figures/train-catchup.png", "figures/train-catchup.svg", "figures/table1-catchup.png", "figures/quant-bits-catchup.png"] {
+        assert!(names.contains(&want), "{want} missing from {names:?}");
+    }
+    assert_eq!(names.iter().filter(|n| n.ends_with(".png")).count(), wa.figures);
+    // Bit-identical, file by file (the report names the source directory,
+    // the same in both).
+    assert_eq!(fa, fb);
+    for (name, bytes) in fa.iter().filter(|f| f.0.ends_with(".png")) {
+        let dec = png::Decoder::new(std::io::Cursor::new(bytes.as_slice()));
+        let mut r = dec.read_info().unwrap_or_else(|e| panic!("{name}: {e}"));
+        let mut buf = vec![0; r.output_buffer_size().unwrap()];
+        let info = r.next_frame(&mut buf).unwrap();
+        assert_eq!((info.width, info.height), (figures::WIDTH, figures::HEIGHT), "{name}");
+        let px = &buf[..info.buffer_size()];
+        // Not blank: a real share of non-white pixels, and coloured ones
+        // (series), not only black axes and text.
+        let pixels: Vec<&[u8]> = px.chunks(3).collect();
+        let non_white = pixels.iter().filter(|p| p[..] != [255u8, 255, 255]).count();
+        let coloured = pixels.iter().filter(|p| p[0].abs_diff(p[1]) > 40 || p[1].abs_diff(p[2]) > 40).count();
+        assert!(non_white > pixels.len() / 100, "{name}: {non_white} non-white pixels");
+        assert!(coloured > 200, "{name}: {coloured} coloured pixels");
+    }
+    // CSV agrees with the table: the MACACC row of Table I.
+    let csv = std::fs::read_to_string(a.path().join("tables/table1-reward.csv")).unwrap();
+    assert!(csv.starts_with("Scenario,Vehicles,Algorithm,Seeds,Reward (mean),Std,Per seed,Paper\n"), "{csv}");
+    assert!(csv.contains("catchup,8,MACACC,3,-20.00,10.00,1: -10.00; 2: -20.00; 3: -30.00,-50.44\n"), "{csv}");
+}
+
+#[test]
+fn html_is_self_contained_with_tables_and_figures() {
+    let runs = tempfile::tempdir().unwrap();
+    fixture(runs.path());
+    let out = tempfile::tempdir().unwrap();
+    let w = write_report(runs.path(), out.path()).unwrap();
+    let text = std::fs::read_to_string(out.path().join("report.html")).unwrap();
+    let doc = scraper::Html::parse_document(&text);
+    let sel = |s: &str| scraper::Selector::parse(s).unwrap();
+    assert!(doc.errors.is_empty(), "HTML parse errors: {:?}", doc.errors);
+    // One <table> per table with rows; every table has a section.
+    let tabs = tables::build(&tables::Data::new(&load::load_runs(runs.path()).unwrap().runs));
+    let with_rows = tabs.iter().filter(|t| !t.rows.is_empty()).count();
+    assert_eq!(doc.select(&sel("table")).count(), with_rows);
+    assert_eq!(doc.select(&sel("section")).count(), tabs.len());
+    // The Table I cell of MACACC's mean.
+    let t1 = doc.select(&sel("section#table1-reward td")).map(|td| td.text().collect::<String>()).collect::<Vec<_>>();
+    assert!(t1.contains(&"-20.00".to_string()), "{t1:?}");
+    // Every figure inline as SVG, with a caption.
+    assert_eq!(doc.select(&sel("figure svg")).count(), w.figures);
+    assert_eq!(doc.select(&sel("figure figcaption")).count(), w.figures);
+    // Nothing runs, nothing is fetched.
+    for bad in ["script", "link", "img", "iframe", "object", "embed", "[src]", "[href]", "[onload]"] {
+        assert_eq!(doc.select(&sel(bad)).count(), 0, "found {bad}");
+    }
+    assert!(!text.contains("http://") && !text.contains("https://") && !text.contains("url("));
+    // The skipped run's note is in the page.
+    assert!(text.contains("broken: skipped"));
+}
+
+#[test]
+fn a_directory_without_runs_reports_empty_tables() {
+    let runs = tempfile::tempdir().unwrap();
+    let out = tempfile::tempdir().unwrap();
+    let w = write_report(runs.path(), out.path()).unwrap();
+    assert_eq!((w.runs, w.figures), (0, 0));
+    let md = std::fs::read_to_string(out.path().join("report.md")).unwrap();
+    assert_eq!(md.matches("No data for this table").count(), w.tables);
+    assert!(md.contains("no run directory"));
+    assert!(write_report(&runs.path().join("missing"), out.path()).is_err());
+}
+
+/// A headless Chromium screenshot of report.html is not blank (skipped
+/// when no Chromium is installed: it is not a required component).
+#[test]
+fn chromium_renders_the_html() {
+    let Some(browser) = ["chromium", "chromium-browser", "google-chrome"]
+        .into_iter()
+        .find(|b| std::process::Command::new(b).arg("--version").output().is_ok_and(|o| o.status.success()))
+    else {
+        eprintln!("skipped: no chromium installed");
+        return;
+    };
+    let runs = tempfile::tempdir().unwrap();
+    fixture(runs.path());
+    let out = tempfile::tempdir().unwrap();
+    write_report(runs.path(), out.path()).unwrap();
+    let profile = tempfile::tempdir().unwrap();
+    let shot = out.path().join("shot.png");
+    let status = std::process::Command::new(browser)
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--window-size=1200,2000"])
+        .arg(format!("--user-data-dir={}", profile.path().display()))
+        .arg(format!("--screenshot={}", shot.display()))
+        .arg(format!("file://{}", out.path().join("report.html").display()))
+        .output()
+        .unwrap();
+    assert!(shot.is_file(), "no screenshot: {}", String::from_utf8_lossy(&status.stderr));
+    let bytes = std::fs::read(&shot).unwrap();
+    let mut r = png::Decoder::new(std::io::Cursor::new(bytes.as_slice())).read_info().unwrap();
+    let mut buf = vec![0; r.output_buffer_size().unwrap()];
+    let info = r.next_frame(&mut buf).unwrap();
+    let px = &buf[..info.buffer_size()];
+    let step = info.color_type.samples();
+    let non_white = px.chunks(step).filter(|p| p[..3] != [255, 255, 255]).count();
+    assert!(non_white > px.len() / step / 200, "screenshot is blank: {non_white} non-white pixels");
+}
