@@ -116,7 +116,13 @@ fn hostname() -> String {
         .filter(|s| !s.is_empty())
         .unwrap_or_else(|| "localhost".into());
     name.chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '.' { c } else { '_' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '.' {
+                c
+            } else {
+                '_'
+            }
+        })
         .collect()
 }
 
@@ -194,7 +200,10 @@ mod tests {
     #[test]
     fn masked_crc_rotates_and_offsets() {
         // 0xE3069283 rotated right 15 = 0x2507C60D; + 0xA282EAD8.
-        assert_eq!(masked_crc32c(b"123456789"), 0x2507_C60Du32.wrapping_add(0xA282_EAD8));
+        assert_eq!(
+            masked_crc32c(b"123456789"),
+            0x2507_C60Du32.wrapping_add(0xA282_EAD8)
+        );
         assert_eq!(masked_crc32c(b"123456789"), 0xC78A_B0E5);
     }
 
@@ -243,7 +252,12 @@ mod tests {
         let e = scalar_event(0.0, 300, "t", 0.0);
         assert_eq!(&e[9..12], &[0x10, 0xac, 0x02]);
         let e = scalar_event(0.0, -1, "t", 0.0);
-        assert_eq!(&e[9..20], &[0x10, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x01]);
+        assert_eq!(
+            &e[9..20],
+            &[
+                0x10, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x01
+            ]
+        );
     }
 
     /// Read the file back with TensorBoard's own reader (the `tensorboard`
@@ -259,7 +273,9 @@ mod tests {
         };
         let dir = tempfile::tempdir().unwrap();
         let mut w = EventWriter::create(dir.path()).unwrap();
-        let series: Vec<(i64, f32)> = (0..20).map(|k| (600 * k, -1000.0 + 37.25 * k as f32)).collect();
+        let series: Vec<(i64, f32)> = (0..20)
+            .map(|k| (600 * k, -1000.0 + 37.25 * k as f32))
+            .collect();
         for &(s, v) in &series {
             w.scalar("test/reward", s, v).unwrap();
             w.scalar("train/reward", s, 2.0 * v).unwrap();
@@ -281,7 +297,11 @@ for tag in sorted(acc.Tags()["scalars"]):
             .arg(dir.path())
             .output()
             .unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let text = String::from_utf8(out.stdout).unwrap();
         let mut want = String::new();
         for (tag, k) in [("test/reward", 1.0f32), ("train/reward", 2.0)] {

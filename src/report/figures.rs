@@ -57,7 +57,10 @@ pub enum Kind {
     /// Mean lines with a shaded band.
     Curves { series: Vec<Series> },
     /// Grouped bars per category.
-    Bars { categories: Vec<String>, sets: Vec<BarSet> },
+    Bars {
+        categories: Vec<String>,
+        sets: Vec<BarSet>,
+    },
     /// Points with error bars, one series per group.
     Points { groups: Vec<(String, Vec<Point>)> },
 }
@@ -93,9 +96,17 @@ fn colour(i: usize) -> RGBColor {
 
 /// A range padded by 5% (and widened when empty).
 fn padded(lo: f64, hi: f64) -> (f64, f64) {
-    let (lo, hi) = if lo.is_finite() && hi.is_finite() { (lo, hi) } else { (0.0, 1.0) };
+    let (lo, hi) = if lo.is_finite() && hi.is_finite() {
+        (lo, hi)
+    } else {
+        (0.0, 1.0)
+    };
     let span = hi - lo;
-    let pad = if span > 0.0 { 0.05 * span } else { lo.abs().max(1.0) * 0.1 };
+    let pad = if span > 0.0 {
+        0.05 * span
+    } else {
+        lo.abs().max(1.0) * 0.1
+    };
     (lo - pad, hi + pad)
 }
 
@@ -114,7 +125,12 @@ where
     let label_font = (FAMILY, 15).into_font();
     match &f.kind {
         Kind::Curves { series } => {
-            let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+            let (mut x0, mut x1, mut y0, mut y1) = (
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            );
             for s in series {
                 for &(x, _, lo, hi) in &s.points {
                     x0 = x0.min(x);
@@ -123,7 +139,11 @@ where
                     y1 = y1.max(hi);
                 }
             }
-            let (x0, x1) = if x0.is_finite() { (x0.min(0.0), x1) } else { (0.0, 1.0) };
+            let (x0, x1) = if x0.is_finite() {
+                (x0.min(0.0), x1)
+            } else {
+                (0.0, 1.0)
+            };
             let (y0, y1) = padded(y0, y1);
             let mut chart = ChartBuilder::on(root)
                 .caption(&f.title, title_font)
@@ -149,9 +169,14 @@ where
                     chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.18).filled())))?;
                 }
                 chart
-                    .draw_series(LineSeries::new(s.points.iter().map(|p| (p.0, p.1)), c.stroke_width(2)))?
+                    .draw_series(LineSeries::new(
+                        s.points.iter().map(|p| (p.0, p.1)),
+                        c.stroke_width(2),
+                    ))?
                     .label(&s.label)
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3))
+                    });
             }
             chart
                 .configure_series_labels()
@@ -172,7 +197,10 @@ where
                 }
             }
             let (lo, hi) = padded(lo, hi);
-            let (lo, hi) = (if lo > 0.0 { 0.0 } else { lo }, if hi < 0.0 { 0.0 } else { hi });
+            let (lo, hi) = (
+                if lo > 0.0 { 0.0 } else { lo },
+                if hi < 0.0 { 0.0 } else { hi },
+            );
             let mut chart = ChartBuilder::on(root)
                 .caption(&f.title, title_font)
                 .margin(12)
@@ -202,13 +230,21 @@ where
                     let rect = Rectangle::new([(left, 0.0), (right, *v)], c.filled());
                     let ann = chart.draw_series(std::iter::once(rect))?;
                     if first {
-                        ann.label(&s.label)
-                            .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 14, y + 6)], c.filled()));
+                        ann.label(&s.label).legend(move |(x, y)| {
+                            Rectangle::new([(x, y - 6), (x + 14, y + 6)], c.filled())
+                        });
                         first = false;
                     }
                     if let Some(e) = e {
                         let mid = (left + right) / 2.0;
-                        chart.draw_series(std::iter::once(ErrorBar::new_vertical(mid, v - e, *v, v + e, BLACK.stroke_width(1), 8)))?;
+                        chart.draw_series(std::iter::once(ErrorBar::new_vertical(
+                            mid,
+                            v - e,
+                            *v,
+                            v + e,
+                            BLACK.stroke_width(1),
+                            8,
+                        )))?;
                     }
                 }
             }
@@ -230,7 +266,12 @@ where
             }
         }
         Kind::Points { groups } => {
-            let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+            let (mut x0, mut x1, mut y0, mut y1) = (
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            );
             for (_, pts) in groups {
                 for p in pts {
                     let e = p.err.unwrap_or(0.0);
@@ -242,7 +283,11 @@ where
             }
             // Bits per parameter span 1 to 32: a log axis keeps the
             // quantized levels apart.
-            let (x0, x1) = if x0.is_finite() && x0 > 0.0 { (x0 / 1.5, x1 * 1.5) } else { (0.5, 64.0) };
+            let (x0, x1) = if x0.is_finite() && x0 > 0.0 {
+                (x0 / 1.5, x1 * 1.5)
+            } else {
+                (0.5, 64.0)
+            };
             let (y0, y1) = padded(y0, y1);
             let mut chart = ChartBuilder::on(root)
                 .caption(&f.title, title_font)
@@ -263,19 +308,30 @@ where
             for (gi, (name, pts)) in groups.iter().enumerate() {
                 let c = colour(gi);
                 chart
-                    .draw_series(LineSeries::new(pts.iter().map(|p| (p.x, p.y)), c.stroke_width(1)))?
+                    .draw_series(LineSeries::new(
+                        pts.iter().map(|p| (p.x, p.y)),
+                        c.stroke_width(1),
+                    ))?
                     .label(name)
                     .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
                 for p in pts {
                     if let Some(e) = p.err {
-                        chart.draw_series(std::iter::once(ErrorBar::new_vertical(p.x, p.y - e, p.y, p.y + e, c.stroke_width(1), 8)))?;
+                        chart.draw_series(std::iter::once(ErrorBar::new_vertical(
+                            p.x,
+                            p.y - e,
+                            p.y,
+                            p.y + e,
+                            c.stroke_width(1),
+                            8,
+                        )))?;
                     }
                     chart.draw_series(std::iter::once(Circle::new((p.x, p.y), 5, c.filled())))?;
                     let label = EmptyElement::at((p.x, p.y))
                         + Text::new(
                             p.label.clone(),
                             (8, -6),
-                            TextStyle::from(label_font.clone()).pos(Pos::new(HPos::Left, VPos::Bottom)),
+                            TextStyle::from(label_font.clone())
+                                .pos(Pos::new(HPos::Left, VPos::Bottom)),
                         );
                     chart.draw_series(std::iter::once(label))?;
                 }

@@ -269,10 +269,7 @@ pub fn parse_comm(text: &str) -> Result<Comm> {
         param_bytes_per_agent_step: per(param_bytes, n_agents * env_steps),
         step_bytes_per_agent_step: per(step_bytes, n_agents * env_steps),
         total_bytes_per_agent_step: per(param_bytes + step_bytes, n_agents * env_steps),
-        bytes_per_link_step: per(
-            links.values().sum::<f64>(),
-            links.len() as f64 * env_steps,
-        ),
+        bytes_per_link_step: per(links.values().sum::<f64>(), links.len() as f64 * env_steps),
         sends_parameters: num(&v, "parameters_sent").unwrap_or(0.0) > 0.0,
     })
 }
@@ -331,7 +328,8 @@ fn rel(root: &Path, p: &Path) -> String {
 
 /// Read one run directory; `Err` says why it cannot be used.
 fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
-    let text = std::fs::read_to_string(dir.join("config.toml")).context("cannot read config.toml")?;
+    let text =
+        std::fs::read_to_string(dir.join("config.toml")).context("cannot read config.toml")?;
     let config = parse_config(&text)?;
     let mut curve = Vec::new();
     let train = dir.join("train.csv");
@@ -408,7 +406,10 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
 /// with a note; `root` itself must be a readable directory.
 pub fn load_runs(root: &Path) -> Result<Loaded> {
     if !root.is_dir() {
-        bail!("{} is not a directory (give the directory holding the run directories)", root.display());
+        bail!(
+            "{} is not a directory (give the directory holding the run directories)",
+            root.display()
+        );
     }
     let mut dirs = Vec::new();
     find_run_dirs(root, &mut dirs)?;

@@ -63,13 +63,19 @@ pub fn write_report(dir: &Path, out: &Path) -> Result<Written> {
             .with_context(|| format!("cannot create {}", out.join(sub).display()))?;
     }
     for t in &tabs {
-        write_atomic(&out.join("tables").join(format!("{}.csv", t.id)), &write::csv(t)?)?;
+        write_atomic(
+            &out.join("tables").join(format!("{}.csv", t.id)),
+            &write::csv(t)?,
+        )?;
     }
     let mut rendered = Vec::with_capacity(figs.len());
     for f in figs {
         let svg = figures::svg(&f).with_context(|| format!("figure {}", f.id))?;
         let png = figures::png(&f).with_context(|| format!("figure {}", f.id))?;
-        write_atomic(&out.join("figures").join(format!("{}.svg", f.id)), svg.as_bytes())?;
+        write_atomic(
+            &out.join("figures").join(format!("{}.svg", f.id)),
+            svg.as_bytes(),
+        )?;
         write_atomic(&out.join("figures").join(format!("{}.png", f.id)), &png)?;
         rendered.push((f, svg));
     }

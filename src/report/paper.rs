@@ -26,7 +26,11 @@ pub const TABLE_I: &[(&str, &str, f64)] = &[
 /// `(scenario, algorithm, avg headway m, avg velocity m/s, collisions of
 /// 50)`. The paper prints "-" for IA2C's slowdown averages (every episode
 /// collided): None.
-pub const TABLE_II: &[(&str, &str, Option<f64>, Option<f64>, u32)] = &[
+/// A row of Table II or IV: `(scenario, algorithm, avg headway m, avg
+/// velocity m/s, collisions of 50)`.
+pub type MetricRow = (&'static str, &'static str, Option<f64>, Option<f64>, u32);
+
+pub const TABLE_II: &[MetricRow] = &[
     ("catchup", "IA2C", Some(19.43), Some(15.00), 0),
     ("catchup", "FPrint", Some(20.02), Some(15.34), 0),
     ("catchup", "ConseNet", Some(20.28), Some(15.30), 0),
@@ -63,7 +67,7 @@ pub const TABLE_III: &[(&str, &str, f64)] = &[
 
 /// Temporal averages on unseen initial conditions, paper Table IV
 /// (`tab:iv`), same layout as [`TABLE_II`].
-pub const TABLE_IV: &[(&str, &str, Option<f64>, Option<f64>, u32)] = &[
+pub const TABLE_IV: &[MetricRow] = &[
     ("catchup", "ConseNet", Some(14.82), Some(10.82), 15),
     ("catchup", "FPrint", Some(12.51), Some(9.28), 20),
     ("catchup", "QMACACC(1)", Some(20.8), Some(15.65), 0),
@@ -106,11 +110,7 @@ pub fn find<T: Copy>(table: &[(&str, &str, T)], scenario: &str, algorithm: &str)
 pub type Metrics = (Option<f64>, Option<f64>, u32);
 
 /// Look a `(scenario, algorithm)` row of Table II or IV up.
-pub fn find_metrics(
-    table: &[(&str, &str, Option<f64>, Option<f64>, u32)],
-    scenario: &str,
-    algorithm: &str,
-) -> Option<Metrics> {
+pub fn find_metrics(table: &[MetricRow], scenario: &str, algorithm: &str) -> Option<Metrics> {
     table
         .iter()
         .find(|(s, a, ..)| *s == scenario && *a == algorithm)

@@ -56,7 +56,11 @@ fn interp(xy: &[(f64, f64)], x: f64) -> Option<f64> {
 /// smoothed curves, on a common grid of training steps (seeds end their
 /// episodes at different steps, so each is interpolated; a grid point
 /// spans the steps all seeds cover).
-pub fn mean_band(curves: &[&[CurvePoint]], window: usize, points: usize) -> Vec<(f64, f64, f64, f64)> {
+pub fn mean_band(
+    curves: &[&[CurvePoint]],
+    window: usize,
+    points: usize,
+) -> Vec<(f64, f64, f64, f64)> {
     let smoothed: Vec<Vec<(f64, f64)>> = curves
         .iter()
         .filter(|c| !c.is_empty())
@@ -70,14 +74,21 @@ pub fn mean_band(curves: &[&[CurvePoint]], window: usize, points: usize) -> Vec<
     let Some(x0) = smoothed.iter().map(|c| c[0].0).reduce(f64::max) else {
         return Vec::new();
     };
-    let x1 = smoothed.iter().map(|c| c[c.len() - 1].0).fold(f64::INFINITY, f64::min);
+    let x1 = smoothed
+        .iter()
+        .map(|c| c[c.len() - 1].0)
+        .fold(f64::INFINITY, f64::min);
     if x1 < x0 {
         return Vec::new();
     }
     let n = points.max(2);
     let mut out = Vec::with_capacity(n);
     for k in 0..n {
-        let x = if x1 > x0 { x0 + (x1 - x0) * k as f64 / (n - 1) as f64 } else { x0 };
+        let x = if x1 > x0 {
+            x0 + (x1 - x0) * k as f64 / (n - 1) as f64
+        } else {
+            x0
+        };
         let ys: Vec<f64> = smoothed.iter().filter_map(|c| interp(c, x)).collect();
         if ys.is_empty() {
             continue;
@@ -100,7 +111,11 @@ fn curve_series(g: &Group) -> Option<Series> {
     let curves: Vec<&[CurvePoint]> = g.runs.iter().map(|r| r.curve.as_slice()).collect();
     let points = mean_band(&curves, SMOOTH_WINDOW, GRID_POINTS);
     (!points.is_empty()).then(|| Series {
-        label: format!("{} ({} seeds)", g.key.label, curves.iter().filter(|c| !c.is_empty()).count()),
+        label: format!(
+            "{} ({} seeds)",
+            g.key.label,
+            curves.iter().filter(|c| !c.is_empty()).count()
+        ),
         points,
     })
 }
@@ -109,7 +124,13 @@ fn curve_series(g: &Group) -> Option<Series> {
 pub fn slug(s: &str) -> String {
     let mut out: String = s
         .chars()
-        .map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '-'
+            }
+        })
         .collect();
     while out.contains("--") {
         out = out.replace("--", "-");
@@ -183,10 +204,21 @@ pub fn build(data: &Data) -> Vec<Figure> {
                 let n = if g.key.label == "MACACC" {
                     "n=0".to_string()
                 } else {
-                    format!("n={}", g.key.label.trim_start_matches("QMACACC(").trim_end_matches(')'))
+                    format!(
+                        "n={}",
+                        g.key
+                            .label
+                            .trim_start_matches("QMACACC(")
+                            .trim_end_matches(')')
+                    )
                 };
                 // A log axis cannot show 0 bits (nothing sent).
-                (bits > 0.0).then_some(Point { label: n, x: bits, y: s.mean, err: s.std })
+                (bits > 0.0).then_some(Point {
+                    label: n,
+                    x: bits,
+                    y: s.mean,
+                    err: s.std,
+                })
             })
             .collect();
         if pts.len() > 1 {
@@ -211,7 +243,9 @@ pub fn build(data: &Data) -> Vec<Figure> {
         let mut ours = Vec::new();
         let mut theirs = Vec::new();
         for l in labels.iter().filter(|l| !l.starts_with("QMACACC(")) {
-            let s = data.main_group(&env, &sc, v, l).and_then(|g| eval_reward(g, "test"));
+            let s = data
+                .main_group(&env, &sc, v, l)
+                .and_then(|g| eval_reward(g, "test"));
             if s.is_none() {
                 continue;
             }
@@ -220,9 +254,15 @@ pub fn build(data: &Data) -> Vec<Figure> {
             theirs.push(paper::find(paper::TABLE_I, &sc, l).map(|p| (p, None)));
         }
         if !cats.is_empty() {
-            let mut sets = vec![BarSet { label: "ours".into(), values: ours }];
+            let mut sets = vec![BarSet {
+                label: "ours".into(),
+                values: ours,
+            }];
             if theirs.iter().any(|t| t.is_some()) {
-                sets.push(BarSet { label: "paper".into(), values: theirs });
+                sets.push(BarSet {
+                    label: "paper".into(),
+                    values: theirs,
+                });
             }
             figs.push(Figure {
                 id: format!("table1-{stem}"),
@@ -254,8 +294,26 @@ mod tests {
 
     #[test]
     fn band_over_seeds_on_a_common_grid() {
-        let a = [CurvePoint { step: 0, reward: 0.0 }, CurvePoint { step: 10, reward: 10.0 }];
-        let b = [CurvePoint { step: 0, reward: 2.0 }, CurvePoint { step: 10, reward: 12.0 }];
+        let a = [
+            CurvePoint {
+                step: 0,
+                reward: 0.0,
+            },
+            CurvePoint {
+                step: 10,
+                reward: 10.0,
+            },
+        ];
+        let b = [
+            CurvePoint {
+                step: 0,
+                reward: 2.0,
+            },
+            CurvePoint {
+                step: 10,
+                reward: 12.0,
+            },
+        ];
         // Window 1 = no smoothing; 3 grid points at 0, 5, 10.
         let m = mean_band(&[&a, &b], 1, 3);
         assert_eq!(m.len(), 3);

@@ -67,9 +67,8 @@ pub fn stat(values: Vec<(u64, f64)>) -> Option<Stat> {
     }
     let n = values.len() as f64;
     let mean = values.iter().map(|v| v.1).sum::<f64>() / n;
-    let std = (values.len() > 1).then(|| {
-        (values.iter().map(|v| (v.1 - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
-    });
+    let std = (values.len() > 1)
+        .then(|| (values.iter().map(|v| (v.1 - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt());
     Some(Stat { mean, std, values })
 }
 
@@ -125,10 +124,17 @@ impl<'a> Data<'a> {
             return Some(8);
         }
         let best = count.values().copied().max()?;
-        count.into_iter().find(|(_, c)| *c == best).and_then(|(v, _)| v)
+        count
+            .into_iter()
+            .find(|(_, c)| *c == best)
+            .and_then(|(v, _)| v)
     }
 
-    fn in_scenario<'s>(&'s self, env: &'s str, scenario: &'s str) -> impl Iterator<Item = &'s Group<'a>> {
+    fn in_scenario<'s>(
+        &'s self,
+        env: &'s str,
+        scenario: &'s str,
+    ) -> impl Iterator<Item = &'s Group<'a>> {
         self.groups
             .iter()
             .filter(move |g| g.key.environment == env && g.key.scenario == scenario)
@@ -136,7 +142,13 @@ impl<'a> Data<'a> {
 
     /// The group of `label` at `vehicles` with the scenario's default
     /// eps_c (the main configuration).
-    pub fn main_group(&self, env: &str, scenario: &str, vehicles: Option<usize>, label: &str) -> Option<&Group<'a>> {
+    pub fn main_group(
+        &self,
+        env: &str,
+        scenario: &str,
+        vehicles: Option<usize>,
+        label: &str,
+    ) -> Option<&Group<'a>> {
         let want = default_eps_c(scenario);
         let mut candidates = self.groups.iter().filter(|g| {
             g.key.environment == env
@@ -187,8 +199,18 @@ pub fn eval_metrics(g: &Group, eval: &str) -> Option<(Option<Stat>, Option<Stat>
     if evals.is_empty() {
         return None;
     }
-    let h = stat(evals.iter().filter_map(|(s, e)| e.summary.avg_headway.map(|v| (*s, v))).collect());
-    let v = stat(evals.iter().filter_map(|(s, e)| e.summary.avg_velocity.map(|v| (*s, v))).collect());
+    let h = stat(
+        evals
+            .iter()
+            .filter_map(|(s, e)| e.summary.avg_headway.map(|v| (*s, v)))
+            .collect(),
+    );
+    let v = stat(
+        evals
+            .iter()
+            .filter_map(|(s, e)| e.summary.avg_velocity.map(|v| (*s, v)))
+            .collect(),
+    );
     let c = evals.iter().map(|(_, e)| e.summary.collisions).sum();
     let n = evals.iter().map(|(_, e)| e.summary.episodes).sum();
     Some((h, v, c, n))
@@ -196,7 +218,11 @@ pub fn eval_metrics(g: &Group, eval: &str) -> Option<(Option<Stat>, Option<Stat>
 
 /// Mean of a communication quantity over the runs that have `comm.json`.
 pub fn comm_mean(g: &Group, f: impl Fn(&Comm) -> f64) -> Option<f64> {
-    let v: Vec<f64> = g.runs.iter().filter_map(|r| r.comm.as_ref().map(&f)).collect();
+    let v: Vec<f64> = g
+        .runs
+        .iter()
+        .filter_map(|r| r.comm.as_ref().map(&f))
+        .collect();
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
@@ -237,7 +263,9 @@ fn per_seed(s: &Option<Stat>) -> String {
 }
 
 fn seeds(s: &Option<Stat>) -> String {
-    s.as_ref().map(|s| s.values.len().to_string()).unwrap_or_else(|| "0".into())
+    s.as_ref()
+        .map(|s| s.values.len().to_string())
+        .unwrap_or_else(|| "0".into())
 }
 
 fn header(cols: &[&str]) -> Vec<String> {
@@ -246,7 +274,14 @@ fn header(cols: &[&str]) -> Vec<String> {
 
 /// Labels of a scenario's reward table: the paper's ones (always, so that
 /// its values show even without our runs) and any other present.
-fn row_labels(data: &Data, env: &str, scenario: &str, vehicles: Option<usize>, paper_labels: &[&str], include_q: bool) -> Vec<String> {
+fn row_labels(
+    data: &Data,
+    env: &str,
+    scenario: &str,
+    vehicles: Option<usize>,
+    paper_labels: &[&str],
+    include_q: bool,
+) -> Vec<String> {
     let mut out: Vec<String> = paper_labels.iter().map(|s| s.to_string()).collect();
     for l in data.labels(env, scenario, vehicles) {
         let is_q = l.starts_with("QMACACC(");
@@ -269,33 +304,38 @@ fn main_configs(data: &Data) -> Vec<(String, String, Option<usize>)> {
         .collect()
 }
 
-fn paper_labels_for(table: &[(&str, &str, f64)], scenario: &str) -> Vec<&'static str> {
-    let _ = table;
-    let mut v: Vec<&'static str> = Vec::new();
-    for (s, a, _) in table.iter() {
-        if *s == scenario {
-            // The tables are 'static; the names are too.
-            v.push(static_label(a));
-        }
-    }
-    v
-}
-
-/// The 'static copy of a paper label.
-fn static_label(a: &str) -> &'static str {
-    paper::ALGORITHMS
+/// The algorithms a paper table has values for in `scenario`.
+fn paper_labels_for(
+    table: &[(&'static str, &'static str, f64)],
+    scenario: &str,
+) -> Vec<&'static str> {
+    table
         .iter()
-        .copied()
-        .chain(["QMACACC(1)"])
-        .find(|x| *x == a)
-        .unwrap_or("")
+        .filter(|r| r.0 == scenario)
+        .map(|r| r.1)
+        .collect()
 }
 
 /// A reward table (Table I on `test`, Table III on `unseen`).
-fn reward_table(data: &Data, eval: &str, paper_t: &[(&str, &str, f64)], include_q: bool, id: &str, title: &str, caption: &str) -> Table {
+fn reward_table(
+    data: &Data,
+    eval: &str,
+    paper_t: &[(&'static str, &'static str, f64)],
+    include_q: bool,
+    id: &str,
+    title: &str,
+    caption: &str,
+) -> Table {
     let mut rows = Vec::new();
     for (env, sc, veh) in main_configs(data) {
-        let labels = row_labels(data, &env, &sc, veh, &paper_labels_for(paper_t, &sc), include_q);
+        let labels = row_labels(
+            data,
+            &env,
+            &sc,
+            veh,
+            &paper_labels_for(paper_t, &sc),
+            include_q,
+        );
         for label in labels {
             let s = data
                 .main_group(&env, &sc, veh, &label)
@@ -320,15 +360,32 @@ fn reward_table(data: &Data, eval: &str, paper_t: &[(&str, &str, f64)], include_
         id: id.into(),
         title: title.into(),
         caption: caption.into(),
-        header: header(&["Scenario", "Vehicles", "Algorithm", "Seeds", "Reward (mean)", "Std", "Per seed", "Paper"]),
+        header: header(&[
+            "Scenario",
+            "Vehicles",
+            "Algorithm",
+            "Seeds",
+            "Reward (mean)",
+            "Std",
+            "Per seed",
+            "Paper",
+        ]),
         rows,
     }
 }
 
-type MetricTable = [(&'static str, &'static str, Option<f64>, Option<f64>, u32)];
+type MetricTable = [paper::MetricRow];
 
 /// A metrics table (Table II on `test`, Table IV on `unseen`).
-fn metrics_table(data: &Data, eval: &str, paper_t: &MetricTable, include_q: bool, id: &str, title: &str, caption: &str) -> Table {
+fn metrics_table(
+    data: &Data,
+    eval: &str,
+    paper_t: &MetricTable,
+    include_q: bool,
+    id: &str,
+    title: &str,
+    caption: &str,
+) -> Table {
     let mut rows = Vec::new();
     for (env, sc, veh) in main_configs(data) {
         let paper_labels: Vec<&str> = paper_t.iter().filter(|r| r.0 == sc).map(|r| r.1).collect();
@@ -360,7 +417,18 @@ fn metrics_table(data: &Data, eval: &str, paper_t: &MetricTable, include_q: bool
                         .unwrap_or(0)
                 })
                 .unwrap_or(0);
-            rows.push(vec![sc.clone(), opt_usize(veh), label.clone(), n_seeds.to_string(), h, ph, v, pv, coll, pc]);
+            rows.push(vec![
+                sc.clone(),
+                opt_usize(veh),
+                label.clone(),
+                n_seeds.to_string(),
+                h,
+                ph,
+                v,
+                pv,
+                coll,
+                pc,
+            ]);
         }
     }
     Table {
@@ -368,8 +436,16 @@ fn metrics_table(data: &Data, eval: &str, paper_t: &MetricTable, include_q: bool
         title: title.into(),
         caption: caption.into(),
         header: header(&[
-            "Scenario", "Vehicles", "Algorithm", "Seeds", "Headway [m]", "Paper", "Velocity [m/s]", "Paper",
-            "Collisions", "Paper",
+            "Scenario",
+            "Vehicles",
+            "Algorithm",
+            "Seeds",
+            "Headway [m]",
+            "Paper",
+            "Velocity [m/s]",
+            "Paper",
+            "Collisions",
+            "Paper",
         ]),
         rows,
     }
@@ -392,7 +468,10 @@ fn platoon_table(data: &Data) -> Table {
         labels.sort();
         labels.dedup();
         // Only scenarios that vary the size belong here.
-        let sizes_here: BTreeSet<Option<usize>> = data.in_scenario(&env, &sc).map(|g| g.key.vehicles).collect();
+        let sizes_here: BTreeSet<Option<usize>> = data
+            .in_scenario(&env, &sc)
+            .map(|g| g.key.vehicles)
+            .collect();
         if sizes_here.len() < 2 {
             continue;
         }
@@ -403,12 +482,7 @@ fn platoon_table(data: &Data) -> Table {
                     .main_group(&env, &sc, Some(n), &label)
                     .and_then(|g| eval_reward(g, "test"));
                 row.push(match s {
-                    Some(s) => format!(
-                        "{} ± {} ({})",
-                        f2(Some(s.mean)),
-                        f2(s.std),
-                        s.values.len()
-                    ),
+                    Some(s) => format!("{} ± {} ({})", f2(Some(s.mean)), f2(s.std), s.values.len()),
                     None => "-".into(),
                 });
             }
@@ -450,7 +524,13 @@ fn quant_table(data: &Data) -> Table {
     for (env, sc, veh) in main_configs(data) {
         let mut levels: BTreeSet<u32> = [0].into_iter().chain(paper::QUANT_LEVELS).collect();
         for g in data.in_scenario(&env, &sc) {
-            if let Some(n) = g.key.label.strip_prefix("QMACACC(").and_then(|r| r.strip_suffix(')')).and_then(|n| n.parse().ok()) {
+            if let Some(n) = g
+                .key
+                .label
+                .strip_prefix("QMACACC(")
+                .and_then(|r| r.strip_suffix(')'))
+                .and_then(|n| n.parse().ok())
+            {
                 levels.insert(n);
             }
         }
@@ -460,7 +540,11 @@ fn quant_table(data: &Data) -> Table {
         let mut any = false;
         let mut scen_rows = Vec::new();
         for n in levels {
-            let label = if n == 0 { "MACACC".to_string() } else { format!("QMACACC({n})") };
+            let label = if n == 0 {
+                "MACACC".to_string()
+            } else {
+                format!("QMACACC({n})")
+            };
             let g = data.main_group(&env, &sc, veh, &label);
             any |= g.is_some();
             let s = g.and_then(|g| eval_reward(g, "test"));
@@ -471,12 +555,18 @@ fn quant_table(data: &Data) -> Table {
             let paper_pct = if n == 0 {
                 Some(100.0)
             } else {
-                paper::QUANT_PERCENT.iter().find(|(s, k, _)| *s == sc && *k == n).map(|t| t.2)
+                paper::QUANT_PERCENT
+                    .iter()
+                    .find(|(s, k, _)| *s == sc && *k == n)
+                    .map(|t| t.2)
             };
             let paper_frac = if n == 0 {
                 Some(1.0)
             } else {
-                paper::QUANT_BIT_FRACTION.iter().find(|(k, _)| *k == n).map(|t| t.1)
+                paper::QUANT_BIT_FRACTION
+                    .iter()
+                    .find(|(k, _)| *k == n)
+                    .map(|t| t.1)
             };
             let bits = g.and_then(|g| comm_mean(g, |c| c.bits_per_parameter));
             let frac = g.and_then(|g| comm_mean(g, |c| c.fraction_of_full_precision));
@@ -529,7 +619,10 @@ fn comm_table(data: &Data) -> Table {
                 continue;
             }
             let bits = comm_mean(g, |c| c.bits_per_parameter);
-            let sends = g.runs.iter().any(|r| r.comm.as_ref().is_some_and(|c| c.sends_parameters));
+            let sends = g
+                .runs
+                .iter()
+                .any(|r| r.comm.as_ref().is_some_and(|c| c.sends_parameters));
             rows.push(vec![
                 sc.clone(),
                 opt_usize(veh),
@@ -563,7 +656,11 @@ fn comm_table(data: &Data) -> Table {
 fn all_groups_table(data: &Data) -> Table {
     let mut rows = Vec::new();
     for g in &data.groups {
-        let evals: BTreeSet<&str> = g.runs.iter().flat_map(|r| r.evals.keys().map(|k| k.as_str())).collect();
+        let evals: BTreeSet<&str> = g
+            .runs
+            .iter()
+            .flat_map(|r| r.evals.keys().map(|k| k.as_str()))
+            .collect();
         let t = eval_reward(g, "test");
         let u = eval_reward(g, "unseen");
         rows.push(vec![
@@ -571,14 +668,25 @@ fn all_groups_table(data: &Data) -> Table {
             g.key.scenario.clone(),
             opt_usize(g.key.vehicles),
             g.key.label.clone(),
-            g.key.eps_c().map(|e| format!("{e:e}")).unwrap_or_else(|| "-".into()),
+            g.key
+                .eps_c()
+                .map(|e| format!("{e:e}"))
+                .unwrap_or_else(|| "-".into()),
             g.runs.len().to_string(),
-            g.runs.iter().map(|r| r.config.seed.to_string()).collect::<Vec<_>>().join(" "),
+            g.runs
+                .iter()
+                .map(|r| r.config.seed.to_string())
+                .collect::<Vec<_>>()
+                .join(" "),
             f2(t.as_ref().map(|s| s.mean)),
             f2(t.as_ref().and_then(|s| s.std)),
             f2(u.as_ref().map(|s| s.mean)),
             f2(u.as_ref().and_then(|s| s.std)),
-            if evals.is_empty() { "-".into() } else { evals.into_iter().collect::<Vec<_>>().join(" ") },
+            if evals.is_empty() {
+                "-".into()
+            } else {
+                evals.into_iter().collect::<Vec<_>>().join(" ")
+            },
         ]);
     }
     Table {

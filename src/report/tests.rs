@@ -41,16 +41,25 @@ fn write_run(root: &Path, s: &Spec) {
     )
     .unwrap();
     // A rising curve, different per seed.
-    let mut csv = String::from("step,episode,seed,reward,test_collided,train_reward,train_collided\n");
+    let mut csv =
+        String::from("step,episode,seed,reward,test_collided,train_reward,train_collided\n");
     for k in 1..=4u64 {
-        csv.push_str(&format!("{},{k},7,{},0,-1.0,0\n", 300 * k, -400.0 + 50.0 * k as f64 + 10.0 * s.seed as f64));
+        csv.push_str(&format!(
+            "{},{k},7,{},0,-1.0,0\n",
+            300 * k,
+            -400.0 + 50.0 * k as f64 + 10.0 * s.seed as f64
+        ));
     }
     std::fs::write(d.join("train.csv"), csv).unwrap();
     if let Some((r, h, v, c)) = s.test {
         std::fs::write(d.join("eval-test.json"), eval_json(r, h, v, c)).unwrap();
     }
     if let Some(r) = s.unseen {
-        std::fs::write(d.join("eval-unseen.json"), eval_json(r, Some(20.0), Some(15.0), 0)).unwrap();
+        std::fs::write(
+            d.join("eval-unseen.json"),
+            eval_json(r, Some(20.0), Some(15.0), 0),
+        )
+        .unwrap();
     }
     let params: u64 = if s.bits > 0.0 { 1000 } else { 0 };
     let bits = (s.bits * params as f64) as u64;
@@ -97,19 +106,46 @@ fn spec<'a>(dir: &'a str, algorithm: &'a str, seed: u64, quantize: u32, reward: 
 /// -40; 4 and 2 bits), FPrint seed 1 at N = 2, one broken run.
 fn fixture(root: &Path) {
     let mut runs = vec![
-        Spec { test: Some((-10.0, Some(20.0), Some(15.0), 1)), unseen: Some(-100.0), bits: 32.0, ..spec("m/s1", "macacc", 1, 0, 0.0) },
-        Spec { test: Some((-20.0, Some(22.0), Some(16.0), 2)), unseen: Some(-200.0), bits: 32.0, ..spec("m/s2", "macacc", 2, 0, 0.0) },
-        Spec { test: Some((-30.0, None, None, 10)), bits: 32.0, ..spec("m/s3", "macacc", 3, 0, 0.0) },
-        Spec { bits: 4.0, ..spec("q/s1", "macacc", 1, 1, -40.0) },
-        Spec { bits: 2.0, ..spec("q/s2", "macacc", 2, 1, -40.0) },
+        Spec {
+            test: Some((-10.0, Some(20.0), Some(15.0), 1)),
+            unseen: Some(-100.0),
+            bits: 32.0,
+            ..spec("m/s1", "macacc", 1, 0, 0.0)
+        },
+        Spec {
+            test: Some((-20.0, Some(22.0), Some(16.0), 2)),
+            unseen: Some(-200.0),
+            bits: 32.0,
+            ..spec("m/s2", "macacc", 2, 0, 0.0)
+        },
+        Spec {
+            test: Some((-30.0, None, None, 10)),
+            bits: 32.0,
+            ..spec("m/s3", "macacc", 3, 0, 0.0)
+        },
+        Spec {
+            bits: 4.0,
+            ..spec("q/s1", "macacc", 1, 1, -40.0)
+        },
+        Spec {
+            bits: 2.0,
+            ..spec("q/s2", "macacc", 2, 1, -40.0)
+        },
     ];
-    runs.push(Spec { vehicles: 2, ..spec("f2/s1", "fprint", 1, 0, -5.0) });
+    runs.push(Spec {
+        vehicles: 2,
+        ..spec("f2/s1", "fprint", 1, 0, -5.0)
+    });
     for r in &runs {
         write_run(root, r);
     }
     // Unclassifiable: no algorithm.
     std::fs::create_dir_all(root.join("broken")).unwrap();
-    std::fs::write(root.join("broken/config.toml"), "[env]\nscenario = \"catchup\"\n").unwrap();
+    std::fs::write(
+        root.join("broken/config.toml"),
+        "[env]\nscenario = \"catchup\"\n",
+    )
+    .unwrap();
 }
 
 fn table<'a>(tabs: &'a [tables::Table], id: &str) -> &'a tables::Table {
@@ -118,7 +154,10 @@ fn table<'a>(tabs: &'a [tables::Table], id: &str) -> &'a tables::Table {
 
 fn row<'a>(t: &'a tables::Table, label: &str) -> &'a Vec<String> {
     let col = t.header.iter().position(|h| h == "Algorithm").unwrap();
-    t.rows.iter().find(|r| r[col] == label).unwrap_or_else(|| panic!("no {label} row in {}", t.id))
+    t.rows
+        .iter()
+        .find(|r| r[col] == label)
+        .unwrap_or_else(|| panic!("no {label} row in {}", t.id))
 }
 
 #[test]
@@ -128,29 +167,65 @@ fn tables_from_hand_made_runs() {
     let loaded = load::load_runs(dir.path()).unwrap();
     assert_eq!(loaded.runs.len(), 6);
     assert_eq!(loaded.notes.len(), 1);
-    assert!(loaded.notes[0].starts_with("broken: skipped") && loaded.notes[0].contains("algorithm"), "{:?}", loaded.notes);
+    assert!(
+        loaded.notes[0].starts_with("broken: skipped") && loaded.notes[0].contains("algorithm"),
+        "{:?}",
+        loaded.notes
+    );
     let data = tables::Data::new(&loaded.runs);
     let tabs = tables::build(&data);
 
     // Table I: mean -20, sample std sqrt(((10)^2 + 0 + (10)^2) / 2) = 10.
     let t1 = table(&tabs, "table1-reward");
     let m = row(t1, "MACACC");
-    assert_eq!(m[..8], ["catchup", "8", "MACACC", "3", "-20.00", "10.00", "1: -10.00; 2: -20.00; 3: -30.00", "-50.44"]);
+    assert_eq!(
+        m[..8],
+        [
+            "catchup",
+            "8",
+            "MACACC",
+            "3",
+            "-20.00",
+            "10.00",
+            "1: -10.00; 2: -20.00; 3: -30.00",
+            "-50.44"
+        ]
+    );
     // IA2C has no run: only the paper's value.
     let ia2c = row(t1, "IA2C");
     assert_eq!(ia2c[3..], ["0", "-", "-", "-", "-241.38"]);
     // Table II: headway over seeds that have one: (20 + 22) / 2 = 21;
     // velocity 15.5; collisions 1 + 2 + 10 of 30.
     let m2 = row(table(&tabs, "table2-metrics"), "MACACC");
-    assert_eq!(m2[3..], ["3", "21.00", "19.91", "15.50", "15.32", "13/30", "0/50"]);
+    assert_eq!(
+        m2[3..],
+        ["3", "21.00", "19.91", "15.50", "15.32", "13/30", "0/50"]
+    );
     // Table III: two seeds: mean -150, std sqrt(2 * 50^2) = 70.71.
     let m3 = row(table(&tabs, "table3-unseen"), "MACACC");
-    assert_eq!(m3[3..], ["2", "-150.00", "70.71", "1: -100.00; 2: -200.00", "-167.34"]);
+    assert_eq!(
+        m3[3..],
+        ["2", "-150.00", "70.71", "1: -100.00; 2: -200.00", "-167.34"]
+    );
     // Quantization: QMACACC(1) -40 against MACACC -20: 50% of the
     // performance; bits (4 + 2) / 2 = 3, i.e. 9.375% of 32.
     let q = table(&tabs, "quantization");
     let q1 = row(q, "QMACACC(1)");
-    assert_eq!(q1[2..], ["1", "QMACACC(1)", "2", "-40.00", "0.00", "50.00", "98.63", "3.00", "9.38", "12.50"]);
+    assert_eq!(
+        q1[2..],
+        [
+            "1",
+            "QMACACC(1)",
+            "2",
+            "-40.00",
+            "0.00",
+            "50.00",
+            "98.63",
+            "3.00",
+            "9.38",
+            "12.50"
+        ]
+    );
     assert_eq!(row(q, "QMACACC(2)")[4..8], ["0", "-", "-", "-"]);
     // Communication: MACACC sends 32 * 1000 / 8 = 4000 parameter bytes and
     // 400 step bytes over 2 agents and 100 steps; per link (2000 + 200) /
@@ -170,7 +245,13 @@ fn tables_from_hand_made_runs() {
 fn hand_made_eval_json_counts_as_test_and_layouts_group_together() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    write_run(root, &Spec { test: None, ..spec("a", "ia2c", 1, 0, 0.0) });
+    write_run(
+        root,
+        &Spec {
+            test: None,
+            ..spec("a", "ia2c", 1, 0, 0.0)
+        },
+    );
     std::fs::write(root.join("a/eval.json"), eval_json(-7.0, None, None, 0)).unwrap();
     // The per-environment layout, same configuration, another seed.
     std::fs::create_dir_all(root.join("b")).unwrap();
@@ -179,11 +260,18 @@ fn hand_made_eval_json_counts_as_test_and_layouts_group_together() {
         "environment = \"cacc\"\n[cacc]\nscenario = \"catchup\"\nvehicles = 8\n[train]\nalgorithm = \"ia2c\"\nseed = 2\n",
     )
     .unwrap();
-    std::fs::write(root.join("b/eval-test.json"), eval_json(-9.0, None, None, 0)).unwrap();
+    std::fs::write(
+        root.join("b/eval-test.json"),
+        eval_json(-9.0, None, None, 0),
+    )
+    .unwrap();
     let loaded = load::load_runs(root).unwrap();
     let data = tables::Data::new(&loaded.runs);
     let tabs = tables::build(&data);
-    assert_eq!(row(table(&tabs, "table1-reward"), "IA2C")[3..5], ["2", "-8.00"]);
+    assert_eq!(
+        row(table(&tabs, "table1-reward"), "IA2C")[3..5],
+        ["2", "-8.00"]
+    );
 }
 
 fn read_all(dir: &Path) -> Vec<(String, Vec<u8>)> {
@@ -196,7 +284,10 @@ fn read_all(dir: &Path) -> Vec<(String, Vec<u8>)> {
             .collect();
         names.sort();
         for p in names {
-            out.push((p.strip_prefix(dir).unwrap().display().to_string(), std::fs::read(&p).unwrap()));
+            out.push((
+                p.strip_prefix(dir).unwrap().display().to_string(),
+                std::fs::read(&p).unwrap(),
+            ));
         }
     }
     out
@@ -212,10 +303,22 @@ fn reports_are_identical_and_figures_are_real_pngs() {
     write_report(runs.path(), b.path()).unwrap();
     let (fa, fb) = (read_all(a.path()), read_all(b.path()));
     let names: Vec<&str> = fa.iter().map(|f| f.0.as_str()).collect();
-    for want in ["report.md", "report.html", "tables/table1-reward.csv", "tables/quantization.csv", "figures/train-catchup.png", "figures/train-catchup.svg", "figures/table1-catchup.png", "figures/quant-bits-catchup.png"] {
+    for want in [
+        "report.md",
+        "report.html",
+        "tables/table1-reward.csv",
+        "tables/quantization.csv",
+        "figures/train-catchup.png",
+        "figures/train-catchup.svg",
+        "figures/table1-catchup.png",
+        "figures/quant-bits-catchup.png",
+    ] {
         assert!(names.contains(&want), "{want} missing from {names:?}");
     }
-    assert_eq!(names.iter().filter(|n| n.ends_with(".png")).count(), wa.figures);
+    assert_eq!(
+        names.iter().filter(|n| n.ends_with(".png")).count(),
+        wa.figures
+    );
     // Bit-identical, file by file (the report names the source directory,
     // the same in both).
     assert_eq!(fa, fb);
@@ -224,20 +327,36 @@ fn reports_are_identical_and_figures_are_real_pngs() {
         let mut r = dec.read_info().unwrap_or_else(|e| panic!("{name}: {e}"));
         let mut buf = vec![0; r.output_buffer_size().unwrap()];
         let info = r.next_frame(&mut buf).unwrap();
-        assert_eq!((info.width, info.height), (figures::WIDTH, figures::HEIGHT), "{name}");
+        assert_eq!(
+            (info.width, info.height),
+            (figures::WIDTH, figures::HEIGHT),
+            "{name}"
+        );
         let px = &buf[..info.buffer_size()];
         // Not blank: a real share of non-white pixels, and coloured ones
         // (series), not only black axes and text.
         let pixels: Vec<&[u8]> = px.chunks(3).collect();
         let non_white = pixels.iter().filter(|p| p[..] != [255u8, 255, 255]).count();
-        let coloured = pixels.iter().filter(|p| p[0].abs_diff(p[1]) > 40 || p[1].abs_diff(p[2]) > 40).count();
-        assert!(non_white > pixels.len() / 100, "{name}: {non_white} non-white pixels");
+        let coloured = pixels
+            .iter()
+            .filter(|p| p[0].abs_diff(p[1]) > 40 || p[1].abs_diff(p[2]) > 40)
+            .count();
+        assert!(
+            non_white > pixels.len() / 100,
+            "{name}: {non_white} non-white pixels"
+        );
         assert!(coloured > 200, "{name}: {coloured} coloured pixels");
     }
     // CSV agrees with the table: the MACACC row of Table I.
     let csv = std::fs::read_to_string(a.path().join("tables/table1-reward.csv")).unwrap();
-    assert!(csv.starts_with("Scenario,Vehicles,Algorithm,Seeds,Reward (mean),Std,Per seed,Paper\n"), "{csv}");
-    assert!(csv.contains("catchup,8,MACACC,3,-20.00,10.00,1: -10.00; 2: -20.00; 3: -30.00,-50.44\n"), "{csv}");
+    assert!(
+        csv.starts_with("Scenario,Vehicles,Algorithm,Seeds,Reward (mean),Std,Per seed,Paper\n"),
+        "{csv}"
+    );
+    assert!(
+        csv.contains("catchup,8,MACACC,3,-20.00,10.00,1: -10.00; 2: -20.00; 3: -30.00,-50.44\n"),
+        "{csv}"
+    );
 }
 
 #[test]
@@ -251,18 +370,25 @@ fn html_is_self_contained_with_tables_and_figures() {
     let sel = |s: &str| scraper::Selector::parse(s).unwrap();
     assert!(doc.errors.is_empty(), "HTML parse errors: {:?}", doc.errors);
     // One <table> per table with rows; every table has a section.
-    let tabs = tables::build(&tables::Data::new(&load::load_runs(runs.path()).unwrap().runs));
+    let tabs = tables::build(&tables::Data::new(
+        &load::load_runs(runs.path()).unwrap().runs,
+    ));
     let with_rows = tabs.iter().filter(|t| !t.rows.is_empty()).count();
     assert_eq!(doc.select(&sel("table")).count(), with_rows);
     assert_eq!(doc.select(&sel("section")).count(), tabs.len());
     // The Table I cell of MACACC's mean.
-    let t1 = doc.select(&sel("section#table1-reward td")).map(|td| td.text().collect::<String>()).collect::<Vec<_>>();
+    let t1 = doc
+        .select(&sel("section#table1-reward td"))
+        .map(|td| td.text().collect::<String>())
+        .collect::<Vec<_>>();
     assert!(t1.contains(&"-20.00".to_string()), "{t1:?}");
     // Every figure inline as SVG, with a caption.
     assert_eq!(doc.select(&sel("figure svg")).count(), w.figures);
     assert_eq!(doc.select(&sel("figure figcaption")).count(), w.figures);
     // Nothing runs, nothing is fetched.
-    for bad in ["script", "link", "img", "iframe", "object", "embed", "[src]", "[href]", "[onload]"] {
+    for bad in [
+        "script", "link", "img", "iframe", "object", "embed", "[src]", "[href]", "[onload]",
+    ] {
         assert_eq!(doc.select(&sel(bad)).count(), 0, "found {bad}");
     }
     assert!(!text.contains("http://") && !text.contains("https://") && !text.contains("url("));
@@ -288,7 +414,12 @@ fn a_directory_without_runs_reports_empty_tables() {
 fn chromium_renders_the_html() {
     let Some(browser) = ["chromium", "chromium-browser", "google-chrome"]
         .into_iter()
-        .find(|b| std::process::Command::new(b).arg("--version").output().is_ok_and(|o| o.status.success()))
+        .find(|b| {
+            std::process::Command::new(b)
+                .arg("--version")
+                .output()
+                .is_ok_and(|o| o.status.success())
+        })
     else {
         eprintln!("skipped: no chromium installed");
         return;
@@ -300,19 +431,43 @@ fn chromium_renders_the_html() {
     let profile = tempfile::tempdir().unwrap();
     let shot = out.path().join("shot.png");
     let status = std::process::Command::new(browser)
-        .args(["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--window-size=1200,2000"])
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--window-size=1200,2000",
+        ])
         .arg(format!("--user-data-dir={}", profile.path().display()))
         .arg(format!("--screenshot={}", shot.display()))
-        .arg(format!("file://{}", out.path().join("report.html").display()))
+        .arg(format!(
+            "file://{}",
+            out.path().join("report.html").display()
+        ))
         .output()
         .unwrap();
-    assert!(shot.is_file(), "no screenshot: {}", String::from_utf8_lossy(&status.stderr));
+    assert!(
+        shot.is_file(),
+        "no screenshot: {}",
+        String::from_utf8_lossy(&status.stderr)
+    );
     let bytes = std::fs::read(&shot).unwrap();
-    let mut r = png::Decoder::new(std::io::Cursor::new(bytes.as_slice())).read_info().unwrap();
+    let mut r = png::Decoder::new(std::io::Cursor::new(bytes.as_slice()))
+        .read_info()
+        .unwrap();
     let mut buf = vec![0; r.output_buffer_size().unwrap()];
     let info = r.next_frame(&mut buf).unwrap();
     let px = &buf[..info.buffer_size()];
     let step = info.color_type.samples();
-    let non_white = px.chunks(step).filter(|p| p[..3] != [255, 255, 255]).count();
-    assert!(non_white > px.len() / step / 200, "screenshot is blank: {non_white} non-white pixels");
+    let non_white = px
+        .chunks(step)
+        .filter(|p| p[..3] != [255, 255, 255])
+        .count();
+    assert!(
+        non_white > px.len() / step / 200,
+        "screenshot is blank: {non_white} non-white pixels"
+    );
 }

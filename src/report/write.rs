@@ -56,10 +56,20 @@ pub fn markdown(d: &Doc) -> String {
             s.push_str(&format!("*{NO_DATA}*\n\n"));
             continue;
         }
-        s.push_str(&format!("| {} |\n", t.header.iter().map(|h| md_cell(h)).collect::<Vec<_>>().join(" | ")));
+        s.push_str(&format!(
+            "| {} |\n",
+            t.header
+                .iter()
+                .map(|h| md_cell(h))
+                .collect::<Vec<_>>()
+                .join(" | ")
+        ));
         s.push_str(&format!("|{}\n", "---|".repeat(t.header.len())));
         for r in &t.rows {
-            s.push_str(&format!("| {} |\n", r.iter().map(|c| md_cell(c)).collect::<Vec<_>>().join(" | ")));
+            s.push_str(&format!(
+                "| {} |\n",
+                r.iter().map(|c| md_cell(c)).collect::<Vec<_>>().join(" | ")
+            ));
         }
         s.push_str(&format!("\n(`tables/{}.csv`)\n\n", t.id));
     }
@@ -68,7 +78,10 @@ pub fn markdown(d: &Doc) -> String {
         s.push_str("*No figures: no run has a training curve or an evaluation.*\n");
     }
     for (f, _) in d.figures {
-        s.push_str(&format!("### {}\n\n![{}](figures/{}.png)\n\n{}\n\n", f.title, f.title, f.id, f.caption));
+        s.push_str(&format!(
+            "### {}\n\n![{}](figures/{}.png)\n\n{}\n\n",
+            f.title, f.title, f.id, f.caption
+        ));
     }
     s
 }
@@ -112,7 +125,9 @@ pub fn html(d: &Doc) -> String {
     let mut s = String::new();
     s.push_str("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n");
     s.push_str("<title>macacc report</title>\n");
-    s.push_str(&format!("<style>{CSS}</style>\n</head>\n<body>\n<h1>macacc report</h1>\n"));
+    s.push_str(&format!(
+        "<style>{CSS}</style>\n</head>\n<body>\n<h1>macacc report</h1>\n"
+    ));
     s.push_str(&format!(
         "<p>Made by <code>macacc report</code> from {} run directories ({} groups) under <code>{}</code>.</p>\n",
         d.runs,
@@ -134,7 +149,10 @@ pub fn html(d: &Doc) -> String {
             esc(&t.caption)
         ));
         if t.rows.is_empty() {
-            s.push_str(&format!("<p class=\"nodata\">{}</p>\n</section>\n", esc(NO_DATA)));
+            s.push_str(&format!(
+                "<p class=\"nodata\">{}</p>\n</section>\n",
+                esc(NO_DATA)
+            ));
             continue;
         }
         s.push_str("<table>\n<thead><tr>");
@@ -153,7 +171,9 @@ pub fn html(d: &Doc) -> String {
     }
     s.push_str("<h2>Figures</h2>\n");
     if d.figures.is_empty() {
-        s.push_str("<p class=\"nodata\">No figures: no run has a training curve or an evaluation.</p>\n");
+        s.push_str(
+            "<p class=\"nodata\">No figures: no run has a training curve or an evaluation.</p>\n",
+        );
     }
     for (f, svg) in d.figures {
         s.push_str(&format!(
