@@ -277,8 +277,66 @@ pub fn build(data: &Data) -> Vec<Figure> {
                 kind: Kind::Bars { categories: cats, sets },
             });
         }
+        if let Some(f) = platoon_bars(data, &env, &sc, &stem) {
+            figs.push(f);
+        }
     }
     figs
+}
+
+/// The platoon-size table as bars: one group per size, one colour per
+/// algorithm run at two sizes or more.
+fn platoon_bars(data: &Data, env: &str, sc: &str, stem: &str) -> Option<Figure> {
+    let mut sizes: Vec<usize> = data
+        .groups
+        .iter()
+        .filter(|g| g.key.environment == env && g.key.scenario == sc)
+        .filter_map(|g| g.key.vehicles)
+        .collect();
+    sizes.sort_unstable();
+    sizes.dedup();
+    if sizes.len() < 2 {
+        return None;
+    }
+    let mut labels: Vec<String> = Vec::new();
+    for &n in &sizes {
+        for l in data.labels(env, sc, Some(n)) {
+            if !labels.contains(&l) {
+                labels.push(l);
+            }
+        }
+    }
+    let mut sets = Vec::new();
+    for l in labels {
+        let values: Vec<Option<(f64, Option<f64>)>> = sizes
+            .iter()
+            .map(|&n| {
+                data.main_group(env, sc, Some(n), &l)
+                    .and_then(|g| eval_reward(g, "test"))
+                    .map(|s| (s.mean, s.std))
+            })
+            .collect();
+        if values.iter().filter(|v| v.is_some()).count() >= 2 {
+            sets.push(BarSet { label: l, values });
+        }
+    }
+    if sets.is_empty() {
+        return None;
+    }
+    Some(Figure {
+        id: format!("platoon-size-{stem}"),
+        title: format!("Evaluation reward by platoon size: {sc}"),
+        caption: format!(
+            "The platoon-size table as bars: evaluation reward (mean, error bar ± one standard deviation \
+             over seeds) per number of vehicles, for the algorithms run at two sizes or more. Scenario {sc}."
+        ),
+        x_label: "Vehicles".into(),
+        y_label: "Evaluation reward".into(),
+        kind: Kind::Bars {
+            categories: sizes.iter().map(|n| format!("N = {n}")).collect(),
+            sets,
+        },
+    })
 }
 
 #[cfg(test)]
