@@ -115,8 +115,8 @@ fn inline_svg(svg: &str) -> String {
 
 const CSS: &str = "body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}\
 table{border-collapse:collapse;margin:1em 0;font-size:0.9em}\
-th,td{border:1px solid #bbb;padding:0.25em 0.5em;text-align:right;vertical-align:top}\
-th{background:#eee}td:first-child,th:first-child{text-align:left}\
+th,td{border:1px solid #bbb;padding:0.25em 0.5em;text-align:left;vertical-align:top}\
+th{background:#eee}td.n{text-align:right}\
 figure{margin:1.5em 0}figcaption{font-size:0.9em;color:#444;max-width:900px}\
 svg{max-width:100%;height:auto}.nodata{font-style:italic;color:#666}";
 
@@ -163,7 +163,12 @@ pub fn html(d: &Doc) -> String {
         for r in &t.rows {
             s.push_str("<tr>");
             for c in r {
-                s.push_str(&format!("<td>{}</td>", esc(c)));
+                // Numbers right-aligned, text left.
+                if c.parse::<f64>().is_ok() || c == "-" {
+                    s.push_str(&format!("<td class=\"n\">{}</td>", esc(c)));
+                } else {
+                    s.push_str(&format!("<td>{}</td>", esc(c)));
+                }
             }
             s.push_str("</tr>\n");
         }
