@@ -14,6 +14,13 @@
 //! - Summary: repeated `value` Value = 1;
 //! - Summary.Value: `tag` string = 1, `simple_value` float = 2.
 //!
+//! Use from training: open one writer per run directory, beside
+//! `train.csv` (`EventWriter::create(run_dir)`), write a scalar per
+//! training-curve row (`scalar("test/reward", step, reward)`, and e.g.
+//! `train/reward`, `test/collided`), and `flush()` after each row or batch
+//! so that TensorBoard (`tensorboard --logdir runs/`) sees it live. A
+//! resumed run opens a new file; TensorBoard merges a directory's files.
+//!
 //! The file is appended to as training goes (it is a log that TensorBoard
 //! tails), so it is not written atomically; `flush` makes what was written
 //! so far visible.
