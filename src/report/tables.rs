@@ -610,20 +610,25 @@ fn quant_table(data: &Data) -> Table {
 fn comm_table(data: &Data) -> Table {
     let mut rows = Vec::new();
     for (env, sc, veh) in main_configs(data) {
-        for label in data.labels(&env, &sc, veh) {
-            let Some(g) = data.main_group(&env, &sc, veh, &label) else {
+        let mut scen_rows = Vec::new();
+        let mut any = false;
+        // All seven algorithms, "-" where there is no run, then the rest.
+        for label in row_labels(data, &env, &sc, veh, &paper::ALGORITHMS, true) {
+            let g = data.main_group(&env, &sc, veh, &label);
+            let n = g.map_or(0, |g| g.runs.iter().filter(|r| r.comm.is_some()).count());
+            let Some(g) = g.filter(|_| n > 0) else {
+                let mut row = vec![sc.clone(), opt_usize(veh), label, "0".into()];
+                row.extend(std::iter::repeat_n("-".to_string(), 5));
+                scen_rows.push(row);
                 continue;
             };
-            let n = g.runs.iter().filter(|r| r.comm.is_some()).count();
-            if n == 0 {
-                continue;
-            }
+            any = true;
             let bits = comm_mean(g, |c| c.bits_per_parameter);
             let sends = g
                 .runs
                 .iter()
                 .any(|r| r.comm.as_ref().is_some_and(|c| c.sends_parameters));
-            rows.push(vec![
+            scen_rows.push(vec![
                 sc.clone(),
                 opt_usize(veh),
                 label,
@@ -634,6 +639,9 @@ fn comm_table(data: &Data) -> Table {
                 f2(comm_mean(g, |c| c.bytes_per_link_step)),
                 if sends { f2(bits) } else { "-".into() },
             ]);
+        }
+        if any {
+            rows.extend(scen_rows);
         }
     }
     Table {

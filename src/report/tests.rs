@@ -230,8 +230,12 @@ fn tables_from_hand_made_runs() {
     // Communication: MACACC sends 32 * 1000 / 8 = 4000 parameter bytes and
     // 400 step bytes over 2 agents and 100 steps; per link (2000 + 200) /
     // 100.
-    let c = row(table(&tabs, "communication"), "MACACC");
+    let comm = table(&tabs, "communication");
+    let c = row(comm, "MACACC");
     assert_eq!(c[3..], ["3", "22.00", "20.00", "2.00", "22.00", "32.00"]);
+    // All seven algorithms are listed, "-" without runs; QMACACC(1) too.
+    assert_eq!(comm.rows.len(), 8);
+    assert_eq!(row(comm, "DIAL")[3..], ["0", "-", "-", "-", "-", "-"]);
     // Platoon size: FPrint only at N = 2, MACACC only at 8.
     let p = table(&tabs, "platoon-size");
     assert_eq!(p.header[2..], ["N = 2", "N = 8", "N = 12"]);
