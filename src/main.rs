@@ -43,6 +43,8 @@ enum Command {
     Sweep(macacc::sweep::SweepArgs),
     /// The paper's CACC experiments: plan, run and report them.
     Reproduce(macacc::sweep::reproduce::ReproduceArgs),
+    /// Tables and figures (Markdown, HTML, CSV, PNG, SVG) from run directories.
+    Report(macacc::report::ReportArgs),
 }
 
 /// Settings shared by the commands; flags override `--config`.
@@ -467,6 +469,7 @@ fn main() {
         Command::Bench(a) => cmd_bench(a),
         Command::Sweep(a) => macacc::sweep::run(a),
         Command::Reproduce(a) => macacc::sweep::reproduce(a),
+        Command::Report(a) => macacc::report::run(a),
         Command::Config(a) => full_config(&a.env, &a.algo).map(|c| {
             print!("{}", c.to_toml());
             if c.train.coop_gamma.is_none() && c.train.reward_norm.is_none() {

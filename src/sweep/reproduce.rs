@@ -5,7 +5,7 @@
 //! - quantization: QMACACC(n), n = 1, 2, 4 (n = 0 is MACACC above);
 //! - platoon size: MACACC, QMACACC(1) and FPrint (the paper's strongest
 //!   baseline there) with 2 and 12 vehicles (8 is above);
-//! - evaluations: `reference` (the 50 reference seeds, the training range)
+//! - evaluations: `test` (the 50 reference seeds, the training range; the report's Tables I, II)
 //!   for every run; `unseen` (catchup a in [2.5, 3.5], slowdown b in
 //!   [0.5, 1.5]) for the runs Tables III and IV compare: ConseNet, FPrint,
 //!   QMACACC(1) and MACACC at 8 vehicles.
@@ -97,7 +97,7 @@ pub fn paper_sweep(seeds: u64, steps: Option<u64>) -> String {
         "\"{ALGORITHM}\" = [\"macacc\"]\n\"{QUANTIZE}\" = [1]\n\"{VEHICLES}\" = [2, 12]\n"
     );
     t += &format!("\"{SCENARIO}\" = {both}\n\"{SEED}\" = {seeds}\n");
-    t += "\n# Table I/II and every table: the 50 reference seeds.\n[[evaluation]]\nname = \"reference\"\nepisodes = 50\n";
+    t += "\n# Table I/II and every table: the 50 reference seeds.\n[[evaluation]]\nname = \"test\"\nepisodes = 50\n";
     // One name, two ranges: the condition picks the range by scenario, so
     // every Table III run has eval-unseen.json.
     for (scenario, range) in [("catchup", "[2.5, 3.5]"), ("slowdown", "[0.5, 1.5]")] {

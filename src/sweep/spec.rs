@@ -31,7 +31,8 @@ use std::collections::{BTreeMap, HashSet};
 use thiserror::Error;
 use toml::{Table, Value};
 
-use crate::config::{Config, ConfigError, validate_init_range};
+use crate::config::{Config, ConfigError};
+use crate::env::cacc::validate_init_range;
 
 /// What is wrong with a sweep file or a manifest.
 #[derive(Debug, Error)]
@@ -40,8 +41,8 @@ pub enum SweepError {
     Parse { origin: String, message: String },
     #[error("sweep key `{key}`: {message}")]
     Key { key: String, message: String },
-    #[error("sweep run {run}: {source}")]
-    Config { run: String, source: ConfigError },
+    #[error("sweep run {run}: {error}")]
+    Config { run: String, error: ConfigError },
     #[error("evaluation `{name}`: {message}")]
     Evaluation { name: String, message: String },
     #[error("invalid manifest {path}: {message}")]
@@ -415,10 +416,10 @@ fn build_run(
         key: describe(),
         message: e.to_string(),
     })?;
-    let config = Config::from_toml(&text, "(the sweep's configuration)").map_err(|source| {
+    let config = Config::from_toml(&text, "(the sweep's configuration)").map_err(|error| {
         SweepError::Config {
             run: describe(),
-            source,
+            error,
         }
     })?;
     // Conditions read the run's settings, then the configuration's values
