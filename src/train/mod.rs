@@ -25,8 +25,8 @@ use crate::tensorfile::TensorFile;
 pub use curve::{EpisodeRow, curve_csv};
 use rollout::{Rollout, TrainedEpisode};
 pub use rundir::{
-    CHECKPOINT_FILE, COMM_FILE, CONFIG_FILE, CURVE_FILE, MODEL_FILE, Observer, RunOptions,
-    train_cacc,
+    CHECKPOINT_FILE, COMM_FILE, CONFIG_FILE, CURVE_FILE, EVENTS_FILE, MODEL_FILE, Observer,
+    RunOptions, train_cacc,
 };
 use tester::{TestPool, Tester};
 

@@ -7,8 +7,11 @@
 //! | `checkpoint.safetensors` | everything needed to continue |
 //! | `model.safetensors` | the final model (reference `state_dict` names) |
 //! | `comm.json` | the communication accounting |
+//! | `events.out.tfevents.0.macacc` | the curve as TensorBoard scalars (live view) |
 //!
-//! Every file is written atomically (temporary file, then rename).
+//! Every file is written atomically (temporary file, then rename), the
+//! curve and its TensorBoard copy at every checkpoint, so that they always
+//! agree with it.
 
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
@@ -28,6 +31,34 @@ pub const CURVE_FILE: &str = "train.csv";
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const COMM_FILE: &str = "comm.json";
+/// The TensorBoard event file (the name TensorBoard looks for).
+pub const EVENTS_FILE: &str = "events.out.tfevents.0.macacc";
+
+/// The curve as a TensorBoard event file: per row `test/reward` (the
+/// curve), `train/reward`, `test/collided` and `train/collided` at its
+/// step, stamped with the wall time it was written.
+pub fn events_bytes(rows: &[EpisodeRow], wall_time: f64) -> Vec<u8> {
+    use crate::tensorboard::{record, scalar_event, version_event};
+    let mut out = record(&version_event(wall_time));
+    for r in rows {
+        let step = r.step as i64;
+        for (tag, v) in [
+            ("test/reward", r.reward),
+            ("train/reward", r.train_reward),
+            ("test/collided", f64::from(u8::from(r.test_collided))),
+            ("train/collided", f64::from(u8::from(r.train_collided))),
+        ] {
+            out.extend(record(&scalar_event(wall_time, step, tag, v as f32)));
+        }
+    }
+    out
+}
+
+fn now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
 
 /// What `macacc train` does with a run directory.
 #[derive(Debug, Clone)]
@@ -53,8 +84,14 @@ impl Observer for () {
 /// checkpoint (the checkpoint is the run's state; see [`open_run`]).
 fn write_checkpoint(t: &mut Trainer, dir: &Path) -> Result<()> {
     let f = t.checkpoint()?;
-    write_atomic(&dir.join(CURVE_FILE), curve_csv(t.rows()).as_bytes())?;
+    write_curve(t, dir)?;
     f.save(&dir.join(CHECKPOINT_FILE))
+}
+
+/// `train.csv` and its TensorBoard copy.
+fn write_curve(t: &Trainer, dir: &Path) -> Result<()> {
+    write_atomic(&dir.join(CURVE_FILE), curve_csv(t.rows()).as_bytes())?;
+    write_atomic(&dir.join(EVENTS_FILE), &events_bytes(t.rows(), now()))
 }
 
 /// The keys (dotted) whose values differ between two configurations.
@@ -196,7 +233,7 @@ pub fn train_cacc(
             format!("cannot resume from {}", dir.join(CHECKPOINT_FILE).display())
         })?;
         // The curve as the checkpoint has it (a kill may have left it ahead).
-        write_atomic(&dir.join(CURVE_FILE), curve_csv(t.rows()).as_bytes())?;
+        write_curve(&t, dir)?;
     }
     let every = t.config().train.checkpoint_every;
     let every_secs = t.config().train.checkpoint_seconds;

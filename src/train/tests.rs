@@ -255,3 +255,52 @@ fn curve_csv_round_trips() {
     assert_eq!(parse_curve(&curve_csv(&rows)).unwrap(), rows);
     assert!(parse_curve("bogus\n").is_err());
 }
+
+/// A run directory's TensorBoard file holds its curve: read back with
+/// TensorBoard's own reader (the test venv of scripts/components/10-python.sh),
+/// every row's reward at its step, as the f32 of the `train.csv` value.
+#[test]
+fn run_directory_events_hold_the_curve() {
+    let Some(py) = std::env::var_os("MACACC_PYTHON") else {
+        if std::env::var("CI").as_deref() == Ok("true") {
+            panic!("MACACC_PYTHON is not set: scripts/components/10-python.sh makes the venv");
+        }
+        eprintln!("skipped: MACACC_PYTHON is not set (source scripts/components/10-python.sh)");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let cfg = small(Algorithm::Ia2c, 2, 2400);
+    let opts = RunOptions {
+        dir: run.clone(),
+        resume: false,
+        steps: None,
+    };
+    let t = train_cacc(Some(cfg), &opts, &mut ()).unwrap();
+    let script = r#"
+import sys
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+acc = EventAccumulator(sys.argv[1], size_guidance={"scalars": 0})
+acc.Reload()
+for e in acc.Scalars("test/reward"):
+    print(e.step, repr(e.value))
+"#;
+    let out = std::process::Command::new(py)
+        .arg("-c")
+        .arg(script)
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let want: String = t
+        .rows()
+        .iter()
+        .map(|r| format!("{} {:?}\n", r.step, f64::from(r.reward as f32)))
+        .collect();
+    assert!(!t.rows().is_empty());
+    assert_eq!(String::from_utf8(out.stdout).unwrap(), want);
+}
