@@ -112,13 +112,10 @@ class CaccParallelEnv(ParallelEnv):
         return self.action_spaces[agent]
 
     def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
-        factor = None
-        if options:
-            unknown = set(options) - {"init_factor"}
-            if unknown:
-                raise ValueError(f"unknown reset options {sorted(unknown)}: allowed 'init_factor'")
-            factor = options.get("init_factor")
-            factor = None if factor is None else float(factor)
+        # Only "init_factor" is read; other options are ignored, as PettingZoo
+        # envs do (its api test passes one).
+        factor = (options or {}).get("init_factor")
+        factor = None if factor is None else float(factor)
         obs, infos = self._core.reset(seed, factor)
         self.agents = self.possible_agents[:]
         return obs, infos
