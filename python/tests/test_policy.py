@@ -1,0 +1,96 @@
+"""load_policy acts as `macacc simulate --policy`; train and evaluate write
+what the CLI writes."""
+
+import json
+
+import pytest
+
+import macacc
+from macacc import cacc_v0
+
+from conftest import read_csv, run_cli
+
+STEPS = 1200  # two episodes: a few updates, enough to give varied actions
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Tiny trained runs of an independent-LSTM, a fingerprint and two
+    message-passing algorithms, trained through macacc.train."""
+    root = tmp_path_factory.mktemp("runs")
+    out = {}
+    for alg in ["macacc", "fprint", "commnet", "dial"]:
+        cfg = {"env": {"vehicles": 4}, "train": {"algorithm": alg, "steps": STEPS, "seed": 5}}
+        resolved = macacc.train(cfg, output=root / alg)
+        assert resolved["train"]["algorithm"] == alg and resolved["env"]["vehicles"] == 4
+        out[alg] = root / alg
+    return out
+
+
+@pytest.mark.parametrize("alg", ["macacc", "fprint", "commnet", "dial"])
+@pytest.mark.parametrize("inputs", ["own", "ia2c"])
+def test_load_policy_equals_simulate_policy(tmp_path, macacc_bin, runs, alg, inputs):
+    factor = 2.2
+    out = tmp_path / "policy.csv"
+    run_cli(macacc_bin, "simulate", "--policy", str(runs[alg]), "--init-factor", str(factor), "--output", str(out))
+    rows = read_csv(out)
+
+    policy = macacc.load_policy(runs[alg])
+    env = cacc_v0.parallel_env(**policy.env_kwargs(), init_factor=factor, inputs=inputs, train_reward=True)
+    n = len(env.possible_agents)
+    obs, _ = env.reset()
+    policy.reset()
+    t, seen = 0, set()
+    while env.agents:
+        actions = policy.act(obs, env.state())
+        t += 1
+        want = {f"vehicle_{i}": int(rows[t][f"a_{i}"]) for i in range(1, n + 1)}
+        assert actions == want, f"step {t}"
+        seen.update(actions.values())
+        obs, rewards, *_ = env.step(actions)
+        assert [rewards[f"vehicle_{i}"] for i in range(1, n + 1)] == [float(rows[t][f"r_{i}"]) for i in range(1, n + 1)]
+    assert t >= 60
+    # The comparison means something only if the policy's choices vary.
+    assert len(seen) > 1, f"{alg} chose only {seen}"
+    # A second episode after reset() repeats the first.
+    obs, _ = env.reset()
+    policy.reset()
+    assert policy.act(obs) == {f"vehicle_{i}": int(rows[1][f"a_{i}"]) for i in range(1, n + 1)}
+
+
+def test_train_writes_what_the_cli_writes(tmp_path, macacc_bin, runs):
+    cli = tmp_path / "cli"
+    run_cli(
+        macacc_bin, "train", "--vehicles", "4", "--algorithm", "commnet",
+        "--steps", str(STEPS), "--seed", "5", "--output", str(cli),
+    )
+    py = runs["commnet"]
+    for name in ["config.toml", "train.csv", "model.safetensors", "checkpoint.safetensors", "comm.json"]:
+        assert (py / name).read_bytes() == (cli / name).read_bytes(), name
+
+
+def test_train_resume_and_config_file(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[env]\nvehicles = 2\n[train]\nalgorithm = "ia2c"\nsteps = 600\n')
+    resolved = macacc.train(cfg, output=tmp_path / "r")
+    # The algorithm's reference values are filled in (SPEC section 3:
+    # IA2C on catchup gamma_c = 1, reward_norm 800).
+    assert resolved["train"]["coop_gamma"] == 1.0 and resolved["train"]["reward_norm"] == 800.0
+    more = macacc.train(output=tmp_path / "r", resume=True, steps=1200)
+    assert more["train"]["steps"] == 1200
+    lines = (tmp_path / "r" / "train.csv").read_text().splitlines()
+    assert lines[-1].split(",")[0] == "1200"
+
+
+def test_evaluate_equals_the_cli(tmp_path, macacc_bin, runs):
+    cli = tmp_path / "cli.json"
+    run_cli(macacc_bin, "evaluate", "--run", str(runs["macacc"]), "--episodes", "3", "--output", str(cli))
+    out = tmp_path / "py.json"
+    report = macacc.evaluate(runs["macacc"], episodes=3, output=out)
+    assert out.read_bytes() == cli.read_bytes()
+    want = json.loads(cli.read_text())
+    assert report["summary"] == want["summary"] and report["episodes"] == want["episodes"]
+    assert [e["seed"] for e in report["episodes"]] == [2000, 2010, 2020]
+    assert report["overlapping_training_seed"] is None
+    unseen = macacc.evaluate(runs["macacc"], seeds=[7], init_range=(2.5, 3.5))
+    assert 2.5 <= unseen["episodes"][0]["init_factor"] < 3.5
