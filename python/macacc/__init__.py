@@ -88,7 +88,9 @@ def train(
     "train": {...}, "consensus": {...}}``, missing keys take their
     defaults) or the path of a TOML file. ``resume=True`` continues the run
     in ``output`` (``steps`` may raise its total). Returns the run's
-    resolved configuration. The GIL is released while training.
+    resolved configuration. The GIL is released while training (other
+    Python threads run; Ctrl-C is seen only when training returns, and a
+    run stopped otherwise resumes from its last checkpoint).
     """
     cfg_json = cfg_path = None
     if isinstance(config, Mapping):
