@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test, parallel_seed_test
+from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 from macacc import cacc_v0
 
@@ -18,6 +18,10 @@ from macacc import cacc_v0
 )
 def test_parallel_api(kwargs):
     parallel_api_test(cacc_v0.parallel_env(**kwargs), num_cycles=1000)
+
+
+def test_aec_conversion():
+    api_test(cacc_v0.env(vehicles=3), num_cycles=300)
 
 
 @pytest.mark.parametrize("scenario", ["catchup", "slowdown"])
