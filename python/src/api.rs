@@ -9,9 +9,9 @@ use pyo3::prelude::*;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
-use macacc::algo::team::GreedyTeam;
-use macacc::config::{Config, validate_init_range};
-use macacc::env::cacc::CaccEnv;
+use macacc::algo::team::Policy;
+use macacc::config::Config;
+use macacc::env::cacc::{CaccEnv, validate_init_range};
 use macacc::eval;
 use macacc::io::write_atomic;
 use macacc::run::{RunDir, load_team};
@@ -34,7 +34,7 @@ fn open_run(dir: &Path) -> PyResult<RunDir> {
 /// A trained run's greedy joint policy, choosing from the observations
 /// held in an [`ObsMirror`] (as `simulate --policy` chooses from the env).
 pub struct Greedy {
-    team: GreedyTeam,
+    team: Box<dyn Policy>,
     /// The agents' own observations of the current step.
     pub mirror: ObsMirror,
     /// The run's resolved configuration.
@@ -154,7 +154,7 @@ pub fn evaluate(
         let mut team = load_team(&run, &env).map_err(anyhow_err)?;
         let overlap = run.overlapping_training_seed(&seeds);
         let json = py.detach(|| -> Result<String> {
-            let report = eval::evaluate(&mut env, &mut team, &seeds)?;
+            let report = eval::evaluate(&mut env, &mut *team, &seeds)?;
             if let Some(out) = &output {
                 write_atomic(out, serde_json::to_string_pretty(&report)?.as_bytes())?;
             }

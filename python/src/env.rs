@@ -10,9 +10,9 @@ use pyo3::types::{PyDict, PyList, PyString, PyTuple};
 use std::fmt::Write;
 
 use macacc::algo::Algorithm;
-use macacc::config::EnvConfig;
+use macacc::algo::inputs::{InputKind, input_dim, write_input};
+use macacc::env::cacc::CaccConfig as EnvConfig;
 use macacc::env::cacc::CaccEnv;
-use macacc::env::obs::{InputKind, input_dim, write_input};
 use macacc::env::{EnvError, MultiAgentEnv};
 
 use crate::{guard, runtime_err, value_err};
@@ -28,7 +28,7 @@ fn parse_inputs(s: &str) -> Result<InputKind, String> {
         "fingerprints" => Ok(InputKind::WithFingerprints),
         _ => s
             .parse::<Algorithm>()
-            .map(Algorithm::input_kind)
+            .map(macacc::algo::input_kind)
             .map_err(|_| format!("unknown inputs `{s}`: allowed {INPUT_NAMES}")),
     }
 }

@@ -122,6 +122,21 @@ impl FromStr for Algorithm {
     }
 }
 
+/// What each agent of `algorithm` observes from the environment (SPEC
+/// section 2; the message-passing algorithms get their neighbours'
+/// states through their messages), for tools that build agent inputs
+/// outside a team (e.g. the Python environment).
+pub fn input_kind(algorithm: Algorithm) -> inputs::InputKind {
+    use independent::Independent;
+    match algorithm {
+        Algorithm::Ia2c => ia2c::Ia2c.input(),
+        Algorithm::Fprint => fprint::Fprint.input(),
+        Algorithm::Macacc => macacc::Macacc.input(),
+        Algorithm::Consensus => consenet::ConseNet.input(),
+        Algorithm::Neurcomm | Algorithm::Commnet | Algorithm::Dial => inputs::InputKind::Own,
+    }
+}
+
 /// The one constructor that names every algorithm: `algorithm`'s freshly
 /// initialised team for `env`.
 pub fn build_team(

@@ -93,7 +93,7 @@ pub struct TeamComm {
 }
 
 /// A greedy joint policy: every agent takes its argmax action.
-pub trait Policy: Send {
+pub trait Policy: Send + Sync {
     /// Episode start.
     fn reset(&mut self);
     /// Every agent's action for the environment's current step.
