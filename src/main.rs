@@ -322,7 +322,41 @@ fn cmd_train(a: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// Check before any work that `path` can be written: its directory exists
+/// and it is not itself a directory.
+fn check_output(path: &Path) -> Result<()> {
+    if path.is_dir() {
+        bail!(
+            "--output {} is a directory; give a file name",
+            path.display()
+        );
+    }
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    if !dir.is_dir() {
+        bail!(
+            "--output {}: the directory {} does not exist",
+            path.display(),
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// The largest initial-condition factor accepted (catchup: the leader
+/// starts up to 10^6 h* behind; slowdown: speeds up to 10^6 v*), so that
+/// every reward stays finite.
+const MAX_INIT_FACTOR: f64 = 1e6;
+
+/// The most evaluation episodes in one call.
+const MAX_EPISODES: usize = 1_000_000;
+
 fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
+    if let Some(out) = &a.output {
+        check_output(out)?;
+    }
     let run = RunDir::open(&a.run)?;
     let mut cfg = run.config.clone();
     if let Some(r) = &a.init_range {
@@ -330,10 +364,21 @@ fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
             bail!("--init-range takes two numbers LO,HI, got {}", r.len());
         };
         validate_init_range("--init-range", [lo, hi])?;
+        if hi > MAX_INIT_FACTOR {
+            bail!(
+                "--init-range {lo},{hi} is out of range: allowed factors up to {MAX_INIT_FACTOR:e}"
+            );
+        }
         cfg.env.init_range = [lo, hi];
     }
-    if a.episodes == 0 && a.seeds.is_none() {
-        bail!("--episodes must be >= 1");
+    if a.seeds.is_none() && !(1..=MAX_EPISODES).contains(&a.episodes) {
+        bail!(
+            "--episodes {} is out of range: allowed 1..={MAX_EPISODES}",
+            a.episodes
+        );
+    }
+    if a.seeds.as_ref().is_some_and(|s| s.len() > MAX_EPISODES) {
+        bail!("--seeds gives more than {MAX_EPISODES} seeds");
     }
     let seeds = a
         .seeds
@@ -349,6 +394,12 @@ fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
     let mut team = load_team(&run, &env)?;
     let report = eval::evaluate(&mut env, &mut *team, &seeds)?;
     let s = &report.summary;
+    if !s.reward.is_finite() {
+        bail!(
+            "the evaluation reward is not finite ({}): the initial conditions are outside what the platoon model can represent",
+            s.reward
+        );
+    }
     let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
     println!(
         "{:<10} {:<9} {:>10} {:>12} {:>13} {:>11}",
@@ -371,12 +422,13 @@ fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
 }
 
 fn cmd_simulate(a: &SimulateArgs) -> Result<()> {
-    if !(a.init_factor.is_finite() && a.init_factor > 0.0) {
+    if !(a.init_factor.is_finite() && a.init_factor > 0.0 && a.init_factor <= MAX_INIT_FACTOR) {
         bail!(
-            "--init-factor {} is out of range: allowed a finite number > 0",
+            "--init-factor {} is out of range: allowed a number in (0, {MAX_INIT_FACTOR:e}]",
             a.init_factor
         );
     }
+    check_output(&a.output)?;
     let traj = match (&a.actions, &a.policy) {
         (Some(path), _) => {
             let cfg = a.env.resolve()?;
@@ -385,7 +437,16 @@ fn cmd_simulate(a: &SimulateArgs) -> Result<()> {
                 .with_context(|| format!("in {}", path.display()))?;
             let mut env = CaccEnv::new(&cfg.env);
             env.reset_with_factor(a.init_factor);
-            simulate::run_actions(&mut env, &actions)?
+            let traj = simulate::run_actions(&mut env, &actions)?;
+            let used = traj.len() - 1;
+            if used < actions.len() {
+                eprintln!(
+                    "note: the episode ended after {used} steps; the last {} of the {} action lines were not used",
+                    actions.len() - used,
+                    actions.len()
+                );
+            }
+            traj
         }
         (None, Some(dir)) => {
             let run = RunDir::open(dir)?;

@@ -20,6 +20,9 @@ pub struct RunDir {
 impl RunDir {
     /// Open `dir`, reading and validating its `config.toml`.
     pub fn open(dir: &Path) -> Result<Self> {
+        if dir.exists() && !dir.is_dir() {
+            bail!("{} is a file, not a run directory", dir.display());
+        }
         if !dir.is_dir() {
             bail!("run directory {} does not exist", dir.display());
         }

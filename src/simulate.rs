@@ -34,10 +34,10 @@ pub fn parse_actions(text: &str, n: usize) -> Result<Vec<Vec<usize>>> {
         }
         let mut row = Vec::with_capacity(n);
         for f in fields {
-            match f.parse::<usize>() {
-                Ok(a) if a < N_ACTIONS => row.push(a),
+            match parse_action(f) {
+                Some(a) if a < N_ACTIONS => row.push(a),
                 _ => bail!(
-                    "actions line {lineno}: `{f}` is not an action: allowed integers 0..={}",
+                    "actions line {lineno}: {f:?} is not an action: allowed integers 0..={} (plain digits)",
                     N_ACTIONS - 1
                 ),
             }
@@ -45,6 +45,14 @@ pub fn parse_actions(text: &str, n: usize) -> Result<Vec<Vec<usize>>> {
         out.push(row);
     }
     Ok(out)
+}
+
+/// An action written as plain decimal digits without a sign or leading
+/// zeros (`0`, `3`; not `+1` or `007`).
+pub fn parse_action(f: &str) -> Option<usize> {
+    let plain =
+        !f.is_empty() && f.bytes().all(|b| b.is_ascii_digit()) && (f == "0" || !f.starts_with('0'));
+    if plain { f.parse().ok() } else { None }
 }
 
 /// Append `x` in shortest round-trip form: Rust's `Display`/`LowerExp`
@@ -214,6 +222,11 @@ mod tests {
         assert!(e("0,1\n0,4\n").contains("line 2"));
         assert!(e("0,-1\n").contains("line 1"));
         assert!(e("0,x\n").contains("allowed"));
+        assert!(e("0,+1\n").contains("\"+1\""));
+        assert!(e("007,1\n").contains("\"007\""));
+        // Invisible characters are shown escaped.
+        assert!(e("\u{feff}1,1\n").contains("\\u{feff}"));
+        assert!(e("1,\u{0}1\n").contains("\\0"));
         assert!(e("0,1\n\n0,1\n").contains("line 2"));
         assert!(e("0,\n").contains("line 1"));
         assert!(e("").contains("no action lines"));
