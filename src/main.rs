@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use macacc::algo::Algorithm;
 use macacc::config::{Config, validate_init_range};
+use macacc::env::atsc::simulate::{self as atsc_simulate, EnvKind};
 use macacc::env::cacc::{CaccEnv, Scenario};
 use macacc::eval;
 use macacc::io::write_atomic;
@@ -116,9 +117,21 @@ struct SimulateArgs {
     env: EnvArgs,
     /// Initial-condition factor: catchup a (leader headway h* a) or slowdown
     /// b (all speeds v* b); finite and > 0.
-    #[arg(long, value_name = "F", allow_negative_numbers = true)]
-    init_factor: f64,
-    /// Actions file: one line per step, N comma-separated integers in 0..=3.
+    #[arg(
+        long,
+        value_name = "F",
+        allow_negative_numbers = true,
+        required_if_eq("env_kind", "cacc")
+    )]
+    init_factor: Option<f64>,
+    /// Environment: the platoon (cacc) or the 5x5 traffic-signal grid in SUMO (atsc).
+    #[arg(long = "env", value_enum, default_value_t = EnvKind::Cacc)]
+    env_kind: EnvKind,
+    /// SUMO's seed (atsc only), 0..=2147483647.
+    #[arg(long, required_if_eq("env_kind", "atsc"))]
+    seed: Option<u64>,
+    /// Actions file: one line per step, N comma-separated integers in 0..=3
+    /// (atsc: 25 phases in 0..=4 per 5 s step).
     #[arg(long, value_name = "FILE", required_unless_present = "policy")]
     actions: Option<PathBuf>,
     /// A trained run directory whose greedy policy chooses the actions.
@@ -357,11 +370,15 @@ fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
 }
 
 fn cmd_simulate(a: &SimulateArgs) -> Result<()> {
-    if !(a.init_factor.is_finite() && a.init_factor > 0.0) {
-        bail!(
-            "--init-factor {} is out of range: allowed a finite number > 0",
-            a.init_factor
-        );
+    if a.env_kind == EnvKind::Atsc {
+        let (Some(seed), Some(actions)) = (a.seed, &a.actions) else {
+            bail!("--env atsc needs --seed S and --actions FILE");
+        };
+        return atsc_simulate::cmd(&Default::default(), seed, actions, &a.output);
+    }
+    let init_factor = a.init_factor.context("--init-factor is required")?;
+    if !(init_factor.is_finite() && init_factor > 0.0) {
+        bail!("--init-factor {init_factor} is out of range: allowed a finite number > 0");
     }
     let traj = match (&a.actions, &a.policy) {
         (Some(path), _) => {
@@ -370,7 +387,7 @@ fn cmd_simulate(a: &SimulateArgs) -> Result<()> {
             let actions = simulate::parse_actions(&text, cfg.env.vehicles)
                 .with_context(|| format!("in {}", path.display()))?;
             let mut env = CaccEnv::new(&cfg.env);
-            env.reset_with_factor(a.init_factor);
+            env.reset_with_factor(init_factor);
             simulate::run_actions(&mut env, &actions)?
         }
         (None, Some(dir)) => {
@@ -387,7 +404,7 @@ fn cmd_simulate(a: &SimulateArgs) -> Result<()> {
             }
             let mut env = CaccEnv::new(&cfg.env);
             let mut team = load_team(&run, &env)?;
-            env.reset_with_factor(a.init_factor);
+            env.reset_with_factor(init_factor);
             team.reset();
             simulate::run(&mut env, true, |e, acts| {
                 team.choose(e, acts);

@@ -6,6 +6,7 @@
 //! section 1; [`obs`] builds each algorithm's agent input (SPEC section 2);
 //! [`reward`] the spatially discounted training reward (SPEC section 3).
 
+pub mod atsc;
 pub mod cacc;
 pub mod obs;
 pub mod reward;

@@ -1,0 +1,785 @@
+//! Adaptive traffic-signal control (ATSC, SPEC section 9): the 5x5 grid of
+//! signalised intersections in SUMO, one agent per intersection.
+//!
+//! [`network`] writes and builds the SUMO network (cached), [`process`]
+//! runs SUMO, [`traci`] talks to it, [`simulate`] is
+//! `macacc simulate --env atsc`. [`AtscEnv`] is the [`MultiAgentEnv`]:
+//! agent `i` is intersection `nt{i+1}`, 5 actions (the phases of
+//! [`PHASES`]), 12 observations (the waves of its controlled lanes), reward
+//! minus the halting vehicles on them. Each step costs two TraCI round
+//! trips (yellow part, green part): the 25 set commands travel in the same
+//! message as the simulation step and the 150 detectors are subscribed.
+
+pub mod network;
+pub mod process;
+pub mod simulate;
+pub mod traci;
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+use thiserror::Error;
+
+use crate::config::ConfigError;
+use crate::env::{EnvError, MultiAgentEnv, check_actions};
+use network::{BuiltNetwork, NetworkSettings};
+use process::{Sumo, SumoOptions};
+use traci::{SubId, cmd, var};
+
+/// The five phases (signal states of the 12 links: N r/s/l, E, S, W).
+pub const PHASES: [&str; 5] = [
+    "GGgrrrGGgrrr",
+    "rrrGrGrrrGrG",
+    "rrrGGrrrrGGr",
+    "rrrGGGrrrrrr",
+    "rrrrrrrrrGGG",
+];
+/// Actions per agent.
+pub const N_ACTIONS: usize = PHASES.len();
+/// Observation length per agent (signal links of an intersection).
+pub const OBS_DIM: usize = 12;
+/// Agents (intersections).
+pub const N_AGENTS: usize = network::N * network::N;
+
+/// Errors of the ATSC environment (wrapped in [`EnvError::Simulator`] at
+/// the trait boundary).
+#[derive(Debug, Error)]
+pub enum AtscError {
+    #[error(
+        "`{0}` was not found on PATH: the traffic-signal environment needs SUMO \
+         (on Debian/Ubuntu: `apt-get install sumo`, which provides sumo and netconvert)"
+    )]
+    Missing(String),
+    #[error("{0}")]
+    Tool(String),
+    #[error("SUMO's seed {0} is out of range: allowed 0..=2147483647 (SUMO takes a 32-bit int)")]
+    Seed(u64),
+    #[error(
+        "SUMO exited ({status}) before accepting the TraCI connection; its log {log} ends with:\n{tail}"
+    )]
+    Exited {
+        status: String,
+        log: PathBuf,
+        tail: String,
+    },
+    #[error("{source}; SUMO's log {log} ends with:\n{tail}")]
+    Traci {
+        source: traci::TraciError,
+        log: PathBuf,
+        tail: String,
+    },
+    #[error("SUMO's network is not the expected grid: {0}")]
+    Network(String),
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+}
+
+impl From<AtscError> for EnvError {
+    fn from(e: AtscError) -> Self {
+        EnvError::Simulator(Box::new(e))
+    }
+}
+
+/// Settings of the traffic-signal environment (SPEC section 9 defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AtscConfig {
+    /// Intersections per side (only the paper's 5 is built).
+    pub grid: usize,
+    /// Control interval [s] (one agent step).
+    pub control_interval_s: u32,
+    /// Yellow time at the start of a step that turns a green link red [s].
+    pub yellow_s: u32,
+    /// Episode length [steps] (720 = 3600 s).
+    pub episode_steps: usize,
+    /// Wave normalisation (vehicles per lane divided by this).
+    pub norm_wave: f64,
+    /// Clip of the normalised wave.
+    pub clip_wave: f64,
+    /// Peak of flow group 1 [veh/h].
+    pub peak_flow1: f64,
+    /// Peak of flow group 2 [veh/h].
+    pub peak_flow2: f64,
+    /// SUMO's `--time-to-teleport` [s].
+    pub time_to_teleport_s: i64,
+    /// The SUMO binary (a name on PATH or a path).
+    pub sumo: String,
+    /// The netconvert binary.
+    pub netconvert: String,
+    /// Seconds to wait for SUMO to accept the TraCI connection.
+    pub connect_timeout_s: f64,
+    /// Seconds any TraCI read may wait.
+    pub read_timeout_s: f64,
+    /// Start attempts with a fresh port when SUMO finds its port taken.
+    pub port_attempts: usize,
+    /// Where built networks are cached; absent = the caller's choice (the
+    /// run directory or `$XDG_CACHE_HOME/macacc/atsc`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cache_dir: Option<PathBuf>,
+}
+
+impl Default for AtscConfig {
+    fn default() -> Self {
+        Self {
+            grid: 5,
+            control_interval_s: 5,
+            yellow_s: 2,
+            episode_steps: 720,
+            norm_wave: 5.0,
+            clip_wave: 2.0,
+            peak_flow1: 1100.0,
+            peak_flow2: 925.0,
+            time_to_teleport_s: 600,
+            sumo: "sumo".into(),
+            netconvert: "netconvert".into(),
+            connect_timeout_s: 30.0,
+            read_timeout_s: 120.0,
+            port_attempts: 5,
+            cache_dir: None,
+        }
+    }
+}
+
+fn range(key: &'static str, value: impl std::fmt::Display, allowed: &'static str) -> ConfigError {
+    ConfigError::Range {
+        key,
+        value: value.to_string(),
+        allowed,
+    }
+}
+
+impl AtscConfig {
+    /// Reject out-of-range values, naming the key and the allowed range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.grid != 5 {
+            return Err(range("atsc.grid", self.grid, "5 (the paper's 5x5 grid)"));
+        }
+        if !(1..=3600).contains(&self.control_interval_s) {
+            return Err(range(
+                "atsc.control_interval_s",
+                self.control_interval_s,
+                "an integer in 1..=3600",
+            ));
+        }
+        if self.yellow_s >= self.control_interval_s {
+            return Err(range(
+                "atsc.yellow_s",
+                self.yellow_s,
+                "an integer in 0..control_interval_s",
+            ));
+        }
+        if self.episode_steps == 0
+            || self.episode_steps as u64 * u64::from(self.control_interval_s) > 1_000_000_000
+        {
+            return Err(range(
+                "atsc.episode_steps",
+                self.episode_steps,
+                "an integer >= 1 (episode up to 1e9 s)",
+            ));
+        }
+        for (k, v) in [
+            ("atsc.norm_wave", self.norm_wave),
+            ("atsc.clip_wave", self.clip_wave),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(range(k, v, "a finite number > 0"));
+            }
+        }
+        for (k, v) in [
+            ("atsc.peak_flow1", self.peak_flow1),
+            ("atsc.peak_flow2", self.peak_flow2),
+        ] {
+            if !(v.is_finite() && (0.0..=1e6).contains(&v)) {
+                return Err(range(k, v, "a number in 0..=1e6 [veh/h]"));
+            }
+        }
+        if self.time_to_teleport_s < -1 || self.time_to_teleport_s > i64::from(i32::MAX) {
+            return Err(range(
+                "atsc.time_to_teleport_s",
+                self.time_to_teleport_s,
+                "-1 (never) or an integer in 0..=2147483647",
+            ));
+        }
+        for (k, v) in [
+            ("atsc.connect_timeout_s", self.connect_timeout_s),
+            ("atsc.read_timeout_s", self.read_timeout_s),
+        ] {
+            if !(v.is_finite() && (0.01..=86_400.0).contains(&v)) {
+                return Err(range(k, v, "seconds in 0.01..=86400"));
+            }
+        }
+        if !(1..=100).contains(&self.port_attempts) {
+            return Err(range(
+                "atsc.port_attempts",
+                self.port_attempts,
+                "an integer in 1..=100",
+            ));
+        }
+        if self.sumo.is_empty() {
+            return Err(range("atsc.sumo", "\"\"", "a binary name or path"));
+        }
+        if self.netconvert.is_empty() {
+            return Err(range("atsc.netconvert", "\"\"", "a binary name or path"));
+        }
+        Ok(())
+    }
+
+    /// Simulated seconds of one episode.
+    pub fn episode_s(&self) -> u64 {
+        self.episode_steps as u64 * u64::from(self.control_interval_s)
+    }
+}
+
+/// The default network cache: `$XDG_CACHE_HOME/macacc/atsc`, else
+/// `~/.cache/macacc/atsc`, else the temporary directory.
+pub fn default_cache_dir() -> PathBuf {
+    if let Some(x) = std::env::var_os("XDG_CACHE_HOME").filter(|x| !x.is_empty()) {
+        return PathBuf::from(x).join("macacc/atsc");
+    }
+    if let Some(h) = std::env::var_os("HOME").filter(|x| !x.is_empty()) {
+        return PathBuf::from(h).join(".cache/macacc/atsc");
+    }
+    std::env::temp_dir().join("macacc-atsc-cache")
+}
+
+/// Traffic measures of one episode (recorded when
+/// [`AtscEnv::set_record_metrics`] is on), as the reference evaluates.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeMetrics {
+    /// Simulated seconds sampled.
+    pub seconds: usize,
+    /// Mean over seconds of the mean halting vehicles per controlled-lane
+    /// entry (the 300 entries of the 25 intersections, whole lanes).
+    pub avg_queue: f64,
+    /// Mean over seconds of the vehicles' mean waiting time [s].
+    pub avg_wait_s: f64,
+    /// Vehicles that arrived (trip information).
+    pub arrived: usize,
+    /// Mean trip duration of the arrived vehicles [s].
+    pub avg_trip_duration_s: f64,
+    /// Mean trip time loss (delay against free flow) [s].
+    pub avg_trip_delay_s: f64,
+    /// Mean trip waiting time [s].
+    pub avg_trip_wait_s: f64,
+}
+
+/// A temporary directory removed on drop (SUMO's log, trip information).
+struct EpisodeDir(PathBuf);
+
+impl EpisodeDir {
+    fn new() -> Result<Self, AtscError> {
+        use std::sync::atomic::{AtomicU64, Ordering};
+        static N: AtomicU64 = AtomicU64::new(0);
+        let p = std::env::temp_dir().join(format!(
+            "macacc-sumo-{}-{}",
+            std::process::id(),
+            N.fetch_add(1, Ordering::Relaxed)
+        ));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p)
+            .map_err(|e| AtscError::Tool(format!("cannot create {}: {e}", p.display())))?;
+        Ok(Self(p))
+    }
+}
+
+impl Drop for EpisodeDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Metric subscriptions and accumulators of a recorded episode.
+struct Recorder {
+    lane_halt: SubId,
+    all_lanes: SubId,
+    seconds: usize,
+    queue_sum: f64,
+    wait_sum: f64,
+}
+
+/// The traffic-signal environment on a real SUMO.
+pub struct AtscEnv {
+    cfg: AtscConfig,
+    net: BuiltNetwork,
+    tls: Vec<String>,
+    neighbors: Vec<Vec<usize>>,
+    /// `step_state[prev * 5 + a]`: the first (yellow) part's state.
+    yellow_state: Vec<String>,
+    /// Per agent, its 12 entries as indices into `det_ids`.
+    entries: Vec<[usize; OBS_DIM]>,
+    det_ids: Vec<String>,
+    sumo: Option<Sumo>,
+    dir: Option<EpisodeDir>,
+    det_sub: Option<SubId>,
+    recorder: Option<Recorder>,
+    record: bool,
+    prev: Vec<usize>,
+    obs: Vec<f64>,
+    t: usize,
+    sim_s: u64,
+}
+
+/// The first part of a step from phase `prev` to `next`: the links that
+/// turn from green to red show yellow and those turning red to green stay
+/// red; no such link (or the same phase) means the new phase directly.
+fn yellow_state(prev: &str, next: &str) -> String {
+    let turns_red = prev
+        .bytes()
+        .zip(next.bytes())
+        .any(|(p, n)| matches!(p, b'G' | b'g') && n == b'r');
+    if prev == next || !turns_red {
+        return next.to_string();
+    }
+    prev.bytes()
+        .zip(next.bytes())
+        .map(|(p, n)| match (p, n) {
+            (b'G' | b'g', b'r') => 'y',
+            (b'r', b'G' | b'g') => 'r',
+            (_, n) => n as char,
+        })
+        .collect()
+}
+
+impl AtscEnv {
+    /// Build (or find in `cache_dir`) the network; SUMO starts at
+    /// [`MultiAgentEnv::reset`].
+    pub fn new(cfg: &AtscConfig, cache_dir: &Path) -> Result<Self, AtscError> {
+        cfg.validate()?;
+        let settings = NetworkSettings {
+            peak_flow1: cfg.peak_flow1,
+            peak_flow2: cfg.peak_flow2,
+            end_s: 3600,
+        };
+        let dir = cfg.cache_dir.as_deref().unwrap_or(cache_dir);
+        let net = network::build(dir, &settings, &cfg.netconvert)?;
+        let n = network::N;
+        let tls: Vec<String> = (1..=N_AGENTS).map(|k| format!("nt{k}")).collect();
+        let neighbors = (0..N_AGENTS)
+            .map(|i| {
+                let (r, c) = (i / n, i % n);
+                let mut v = Vec::with_capacity(4);
+                if r > 0 {
+                    v.push(i - n);
+                }
+                if c > 0 {
+                    v.push(i - 1);
+                }
+                if c + 1 < n {
+                    v.push(i + 1);
+                }
+                if r + 1 < n {
+                    v.push(i + n);
+                }
+                v
+            })
+            .collect();
+        let yellow = (0..N_ACTIONS * N_ACTIONS)
+            .map(|k| yellow_state(PHASES[k / N_ACTIONS], PHASES[k % N_ACTIONS]))
+            .collect();
+        Ok(Self {
+            cfg: cfg.clone(),
+            net,
+            tls,
+            neighbors,
+            yellow_state: yellow,
+            entries: Vec::new(),
+            det_ids: Vec::new(),
+            sumo: None,
+            dir: None,
+            det_sub: None,
+            recorder: None,
+            record: false,
+            prev: vec![0; N_AGENTS],
+            obs: vec![0.0; N_AGENTS * OBS_DIM],
+            t: 0,
+            sim_s: 0,
+        })
+    }
+
+    /// The built network (its directory holds `exp.sumocfg`).
+    pub fn network(&self) -> &BuiltNetwork {
+        &self.net
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &AtscConfig {
+        &self.cfg
+    }
+
+    /// Record traffic metrics and trip information from the next reset on
+    /// (steps then run second by second: 5 round trips instead of 2).
+    pub fn set_record_metrics(&mut self, on: bool) {
+        self.record = on;
+    }
+
+    /// The running SUMO's process id.
+    pub fn sumo_pid(&self) -> Option<u32> {
+        self.sumo.as_ref().and_then(Sumo::pid)
+    }
+
+    /// SUMO's version text (after a reset).
+    pub fn sumo_version(&self) -> Option<&str> {
+        self.sumo.as_ref().map(|s| s.version.as_str())
+    }
+
+    /// End the episode's SUMO (TraCI close) and, if metrics were recorded,
+    /// return them (trip information read from SUMO's output).
+    pub fn finish_episode(&mut self) -> Result<Option<EpisodeMetrics>, EnvError> {
+        let Some(sumo) = self.sumo.take() else {
+            return Ok(None);
+        };
+        sumo.close()?;
+        let rec = self.recorder.take();
+        let dir = self.dir.take();
+        let (Some(rec), Some(dir)) = (rec, dir) else {
+            return Ok(None);
+        };
+        let path = dir.0.join("tripinfo.xml");
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            AtscError::Tool(format!(
+                "cannot read SUMO's trip information {}: {e}",
+                path.display()
+            ))
+        })?;
+        let trips = parse_tripinfo(&text)?;
+        let n = trips.len();
+        let mean = |f: fn(&Trip) -> f64| {
+            if n == 0 {
+                0.0
+            } else {
+                trips.iter().map(f).sum::<f64>() / n as f64
+            }
+        };
+        let secs = rec.seconds.max(1) as f64;
+        Ok(Some(EpisodeMetrics {
+            seconds: rec.seconds,
+            avg_queue: rec.queue_sum / secs,
+            avg_wait_s: rec.wait_sum / secs,
+            arrived: n,
+            avg_trip_duration_s: mean(|t| t.duration),
+            avg_trip_delay_s: mean(|t| t.time_loss),
+            avg_trip_wait_s: mean(|t| t.waiting),
+        }))
+    }
+
+    fn start(&mut self, seed: u64) -> Result<(), AtscError> {
+        self.sumo = None;
+        self.recorder = None;
+        self.dir = None;
+        let dir = EpisodeDir::new()?;
+        let opts = SumoOptions {
+            binary: self.cfg.sumo.clone(),
+            sumocfg: self.net.sumocfg(),
+            seed,
+            time_to_teleport: self.cfg.time_to_teleport_s,
+            end_s: self.cfg.episode_s(),
+            tripinfo: self.record.then(|| dir.0.join("tripinfo.xml")),
+            log: dir.0.join("sumo.log"),
+            connect_timeout: Duration::from_secs_f64(self.cfg.connect_timeout_s),
+            read_timeout: Duration::from_secs_f64(self.cfg.read_timeout_s),
+            port_attempts: self.cfg.port_attempts,
+        };
+        let mut sumo = Sumo::start(&opts)?;
+        self.dir = Some(dir);
+        let r = self.connect(&mut sumo);
+        let r = r.map_err(|e| sumo.traci_error(e));
+        self.sumo = Some(sumo);
+        r
+    }
+
+    /// Learn the controlled lanes (first episode) and subscribe.
+    fn connect(&mut self, sumo: &mut Sumo) -> Result<(), traci::TraciError> {
+        if self.entries.is_empty() {
+            let mut entries = Vec::with_capacity(N_AGENTS);
+            let mut ids: Vec<String> = Vec::new();
+            for tl in &self.tls {
+                let lanes = sumo.client.controlled_lanes(tl)?;
+                if lanes.len() != OBS_DIM {
+                    return Err(traci::TraciError::Malformed(format!(
+                        "{tl} controls {} links, expected {OBS_DIM}",
+                        lanes.len()
+                    )));
+                }
+                let mut e = [0; OBS_DIM];
+                for (k, l) in lanes.into_iter().enumerate() {
+                    e[k] = match ids.iter().position(|x| *x == l) {
+                        Some(p) => p,
+                        None => {
+                            ids.push(l);
+                            ids.len() - 1
+                        }
+                    };
+                }
+                entries.push(e);
+            }
+            self.entries = entries;
+            self.det_ids = ids;
+        }
+        self.det_sub = Some(sumo.client.subscribe(
+            cmd::SUBSCRIBE_LANEAREA,
+            self.det_ids.clone(),
+            vec![var::LAST_STEP_VEHICLE_NUMBER, var::LAST_STEP_HALTING_NUMBER],
+        )?);
+        if self.record {
+            let lane_halt = sumo.client.subscribe(
+                cmd::SUBSCRIBE_LANE,
+                self.det_ids.clone(),
+                vec![var::LAST_STEP_HALTING_NUMBER],
+            )?;
+            let all = sumo.client.id_list(cmd::GET_LANE)?;
+            let all_lanes = sumo.client.subscribe(
+                cmd::SUBSCRIBE_LANE,
+                all,
+                vec![var::WAITING_TIME, var::LAST_STEP_VEHICLE_NUMBER],
+            )?;
+            self.recorder = Some(Recorder {
+                lane_halt,
+                all_lanes,
+                seconds: 0,
+                queue_sum: 0.0,
+                wait_sum: 0.0,
+            });
+        }
+        Ok(())
+    }
+
+    /// Simulate `secs` seconds (one command, or one per second when
+    /// recording metrics).
+    fn advance(&mut self, secs: u64) -> Result<(), EnvError> {
+        if secs == 0 {
+            return Ok(());
+        }
+        let Some(sumo) = self.sumo.as_mut() else {
+            return Err(EnvError::EpisodeOver);
+        };
+        // The queued set commands go with a one-second step (see
+        // `Client::step`); the rest of the interval in one more command,
+        // or second by second when recording metrics.
+        let per_second = self.recorder.is_some();
+        let calls = if per_second { secs } else { secs.min(2) };
+        for k in 1..=calls {
+            let s = if per_second || k == 1 { k } else { secs };
+            if let Err(e) = sumo.client.step((self.sim_s + s) as f64) {
+                return Err(sumo.traci_error(e).into());
+            }
+            if let Some(rec) = self.recorder.as_mut() {
+                let halt = sumo.client.subscription(rec.lane_halt);
+                let mut q = 0.0;
+                for e in &self.entries {
+                    q += e.iter().map(|&d| halt.get(d, 0)).sum::<f64>();
+                }
+                rec.queue_sum += q / (self.entries.len() * OBS_DIM) as f64;
+                let all = sumo.client.subscription(rec.all_lanes);
+                let (mut w, mut n) = (0.0, 0.0);
+                for o in 0..all.ids.len() {
+                    w += all.get(o, 0);
+                    n += all.get(o, 1);
+                }
+                rec.wait_sum += if n > 0.0 { w / n } else { 0.0 };
+                rec.seconds += 1;
+            }
+        }
+        self.sim_s += secs;
+        Ok(())
+    }
+
+    fn read_observation(&mut self, rewards: Option<&mut [f64]>) {
+        let (Some(sumo), Some(sub)) = (self.sumo.as_ref(), self.det_sub) else {
+            return;
+        };
+        let d = sumo.client.subscription(sub);
+        let (norm, clip) = (self.cfg.norm_wave, self.cfg.clip_wave);
+        for (i, e) in self.entries.iter().enumerate() {
+            for (k, &det) in e.iter().enumerate() {
+                self.obs[i * OBS_DIM + k] = (d.get(det, 0) / norm).clamp(0.0, clip);
+            }
+        }
+        if let Some(r) = rewards {
+            for (i, e) in self.entries.iter().enumerate() {
+                // 0 - x, not -x: no negative zero for an empty queue.
+                r[i] = 0.0 - e.iter().map(|&det| d.get(det, 1)).sum::<f64>();
+            }
+        }
+    }
+}
+
+impl MultiAgentEnv for AtscEnv {
+    fn n_agents(&self) -> usize {
+        N_AGENTS
+    }
+    fn n_actions(&self, _i: usize) -> usize {
+        N_ACTIONS
+    }
+    fn obs_dim(&self, _i: usize) -> usize {
+        OBS_DIM
+    }
+    fn neighbors(&self, i: usize) -> &[usize] {
+        &self.neighbors[i]
+    }
+    fn distance(&self, i: usize, j: usize) -> usize {
+        let n = network::N;
+        (i / n).abs_diff(j / n) + (i % n).abs_diff(j % n)
+    }
+    fn episode_steps(&self) -> usize {
+        self.cfg.episode_steps
+    }
+    fn t(&self) -> usize {
+        self.t
+    }
+    /// Start a fresh SUMO seeded with `seed` (SUMO restarts every episode;
+    /// seeds above 2147483647 are rejected).
+    fn reset(&mut self, seed: u64) -> Result<(), EnvError> {
+        self.t = 0;
+        self.sim_s = 0;
+        self.prev.fill(0);
+        self.obs.fill(0.0);
+        self.start(seed)?;
+        // The first observation: the detectors before any step.
+        self.read_observation(None);
+        Ok(())
+    }
+    /// The ATSC reward is the same in training and test.
+    fn set_train_mode(&mut self, _train: bool) {}
+    fn step(&mut self, actions: &[usize], rewards: &mut [f64]) -> Result<bool, EnvError> {
+        check_actions(self, actions)?;
+        if rewards.len() != N_AGENTS {
+            return Err(EnvError::ActionCount {
+                expected: N_AGENTS,
+                got: rewards.len(),
+            });
+        }
+        if self.t >= self.cfg.episode_steps || self.sumo.is_none() {
+            return Err(EnvError::EpisodeOver);
+        }
+        let yellow = u64::from(self.cfg.yellow_s);
+        let green = u64::from(self.cfg.control_interval_s) - yellow;
+        if let Some(sumo) = self.sumo.as_mut() {
+            for (i, &a) in actions.iter().enumerate() {
+                let p = std::mem::replace(&mut self.prev[i], a);
+                sumo.client
+                    .set_tl_state(&self.tls[i], &self.yellow_state[p * N_ACTIONS + a]);
+                sumo.client.set_phase_duration(&self.tls[i], yellow as f64);
+            }
+        }
+        self.advance(yellow)?;
+        if let Some(sumo) = self.sumo.as_mut() {
+            for (i, &a) in actions.iter().enumerate() {
+                sumo.client.set_tl_state(&self.tls[i], PHASES[a]);
+                sumo.client.set_phase_duration(&self.tls[i], green as f64);
+            }
+        }
+        self.advance(green)?;
+        self.read_observation(Some(rewards));
+        self.t += 1;
+        Ok(self.t >= self.cfg.episode_steps)
+    }
+    fn observe(&self, i: usize, out: &mut [f64]) {
+        out.copy_from_slice(&self.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+    }
+}
+
+/// One arrived vehicle of SUMO's trip information.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trip {
+    pub duration: f64,
+    pub time_loss: f64,
+    pub waiting: f64,
+}
+
+/// Read the `<tripinfo .../>` elements of a `--tripinfo-output` file.
+pub fn parse_tripinfo(text: &str) -> Result<Vec<Trip>, AtscError> {
+    let mut out = Vec::new();
+    let mut rest = text;
+    while let Some(p) = rest.find("<tripinfo ") {
+        rest = &rest[p + 10..];
+        let end = rest.find('>').ok_or_else(|| {
+            AtscError::Tool("SUMO's trip information ends inside a <tripinfo> element".into())
+        })?;
+        let elem = &rest[..end];
+        let attr = |name: &str| -> Result<f64, AtscError> {
+            let key = format!(" {name}=\"");
+            let s = format!(" {elem}");
+            let v = s
+                .find(&key)
+                .and_then(|i| s[i + key.len()..].split('"').next().map(str::to_owned))
+                .ok_or_else(|| AtscError::Tool(format!("a <tripinfo> lacks `{name}`")))?;
+            v.parse::<f64>().map_err(|_| {
+                AtscError::Tool(format!("<tripinfo> `{name}`=\"{v}\" is not a number"))
+            })
+        };
+        out.push(Trip {
+            duration: attr("duration")?,
+            time_loss: attr("timeLoss")?,
+            waiting: attr("waitingTime")?,
+        });
+        rest = &rest[end..];
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn yellow_only_when_a_green_link_turns_red() {
+        // Same phase: no yellow.
+        assert_eq!(yellow_state(PHASES[0], PHASES[0]), PHASES[0]);
+        // Phase 0 -> 1: N/S links 0,1,2 and 6,7,8 turn red (yellow); E/W
+        // links 3,5,9,11 turn green (stay red during the yellow).
+        assert_eq!(yellow_state(PHASES[0], PHASES[1]), "yyyrrryyyrrr");
+        // 1 -> 3 (rrrGrGrrrGrG -> rrrGGGrrrrrr): links 9, 11 turn red,
+        // link 4 turns green, link 3 and 5 stay green.
+        assert_eq!(yellow_state(PHASES[1], PHASES[3]), "rrrGrGrrryry");
+        // Every change between two different phases turns a link red.
+        for p in 0..5 {
+            for a in 0..5 {
+                assert_eq!(yellow_state(PHASES[p], PHASES[a]).contains('y'), p != a);
+            }
+        }
+    }
+
+    #[test]
+    fn config_validation_names_the_key() {
+        assert!(AtscConfig::default().validate().is_ok());
+        let c = AtscConfig {
+            yellow_s: 5,
+            ..Default::default()
+        };
+        let e = c.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("atsc.yellow_s") && e.contains("0..control_interval_s"),
+            "{e}"
+        );
+        let c = AtscConfig {
+            grid: 4,
+            ..Default::default()
+        };
+        assert!(c.validate().unwrap_err().to_string().contains("atsc.grid"));
+        let t: Result<AtscConfig, _> = toml::from_str("episode_step = 3");
+        assert!(t.unwrap_err().to_string().contains("episode_step"));
+        let t: AtscConfig = toml::from_str("episode_steps = 12").unwrap();
+        assert_eq!(t.episode_steps, 12);
+        assert_eq!(t.episode_s(), 60);
+    }
+
+    #[test]
+    fn tripinfo_attributes() {
+        let x = r#"<tripinfos>
+    <tripinfo id="f0_0.0" depart="3.00" departLane="np12_nt24_0" arrival="120.00" duration="117.00" routeLength="1034.40" waitingTime="12.00" waitingCount="2" stopTime="0.00" timeLoss="24.57" rerouteNo="0" devices="tripinfo_f0_0.0" vType="type1" speedFactor="1.02" vaporized=""/>
+    <tripinfo id="f0_1.0" depart="5.00" duration="100.00" waitingTime="0.00" timeLoss="3.50"/>
+</tripinfos>"#;
+        let t = parse_tripinfo(x).unwrap();
+        assert_eq!(t.len(), 2);
+        assert_eq!(
+            t[0],
+            Trip {
+                duration: 117.0,
+                time_loss: 24.57,
+                waiting: 12.0
+            }
+        );
+        assert_eq!(t[1].time_loss, 3.5);
+        assert!(parse_tripinfo("<tripinfo id=\"x\" duration=\"1\"/>").is_err());
+    }
+}
