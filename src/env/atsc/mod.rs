@@ -290,7 +290,8 @@ impl Drop for EpisodeDir {
 
 /// Metric subscriptions and accumulators of a recorded episode.
 struct Recorder {
-    lane_halt: SubId,
+    /// Position of each detector's lane in the `all_lanes` subscription.
+    det_lane: Vec<usize>,
     all_lanes: SubId,
     seconds: usize,
     queue_sum: f64,
@@ -417,6 +418,25 @@ impl AtscEnv {
         self.sumo.as_ref().and_then(Sumo::pid)
     }
 
+    /// The lane of each of agent `i`'s 12 signal links (after a reset).
+    pub fn controlled_lanes(&self, i: usize) -> Vec<&str> {
+        self.entries
+            .get(i)
+            .map(|e| e.iter().map(|&d| self.det_ids[d].as_str()).collect())
+            .unwrap_or_default()
+    }
+
+    /// Agent `i`'s signal state as SUMO reports it now (one round trip).
+    pub fn tl_state(&mut self, i: usize) -> Result<String, EnvError> {
+        let Some(sumo) = self.sumo.as_mut() else {
+            return Err(EnvError::EpisodeOver);
+        };
+        let tl = &self.tls[i];
+        sumo.client
+            .tl_state(tl)
+            .map_err(|e| sumo.traci_error(e).into())
+    }
+
     /// SUMO's version text (after a reset).
     pub fn sumo_version(&self) -> Option<&str> {
         self.sumo.as_ref().map(|s| s.version.as_str())
@@ -521,19 +541,30 @@ impl AtscEnv {
             vec![var::LAST_STEP_VEHICLE_NUMBER, var::LAST_STEP_HALTING_NUMBER],
         )?);
         if self.record {
-            let lane_halt = sumo.client.subscribe(
-                cmd::SUBSCRIBE_LANE,
-                self.det_ids.clone(),
-                vec![var::LAST_STEP_HALTING_NUMBER],
-            )?;
+            // One subscription per lane (SUMO merges subscriptions of the
+            // same object): all lanes, internal ones included, so the
+            // waiting time covers every vehicle on the network.
             let all = sumo.client.id_list(cmd::GET_LANE)?;
+            let det_lane = self
+                .det_ids
+                .iter()
+                .map(|d| {
+                    all.iter().position(|l| l == d).ok_or_else(|| {
+                        traci::TraciError::Malformed(format!("lane {d} is not in SUMO's lane list"))
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()?;
             let all_lanes = sumo.client.subscribe(
                 cmd::SUBSCRIBE_LANE,
                 all,
-                vec![var::WAITING_TIME, var::LAST_STEP_VEHICLE_NUMBER],
+                vec![
+                    var::LAST_STEP_HALTING_NUMBER,
+                    var::WAITING_TIME,
+                    var::LAST_STEP_VEHICLE_NUMBER,
+                ],
             )?;
             self.recorder = Some(Recorder {
-                lane_halt,
+                det_lane,
                 all_lanes,
                 seconds: 0,
                 queue_sum: 0.0,
@@ -563,17 +594,16 @@ impl AtscEnv {
                 return Err(sumo.traci_error(e).into());
             }
             if let Some(rec) = self.recorder.as_mut() {
-                let halt = sumo.client.subscription(rec.lane_halt);
+                let all = sumo.client.subscription(rec.all_lanes);
                 let mut q = 0.0;
                 for e in &self.entries {
-                    q += e.iter().map(|&d| halt.get(d, 0)).sum::<f64>();
+                    q += e.iter().map(|&d| all.get(rec.det_lane[d], 0)).sum::<f64>();
                 }
                 rec.queue_sum += q / (self.entries.len() * OBS_DIM) as f64;
-                let all = sumo.client.subscription(rec.all_lanes);
                 let (mut w, mut n) = (0.0, 0.0);
                 for o in 0..all.ids.len() {
-                    w += all.get(o, 0);
-                    n += all.get(o, 1);
+                    w += all.get(o, 1);
+                    n += all.get(o, 2);
                 }
                 rec.wait_sum += if n > 0.0 { w / n } else { 0.0 };
                 rec.seconds += 1;
@@ -732,9 +762,9 @@ mod tests {
         // link 4 turns green, link 3 and 5 stay green.
         assert_eq!(yellow_state(PHASES[1], PHASES[3]), "rrrGrGrrryry");
         // Every change between two different phases turns a link red.
-        for p in 0..5 {
-            for a in 0..5 {
-                assert_eq!(yellow_state(PHASES[p], PHASES[a]).contains('y'), p != a);
+        for (p, from) in PHASES.iter().enumerate() {
+            for (a, to) in PHASES.iter().enumerate() {
+                assert_eq!(yellow_state(from, to).contains('y'), p != a);
             }
         }
     }

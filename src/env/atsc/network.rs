@@ -303,6 +303,10 @@ fn boundary_edge(k: usize, inbound: bool) -> String {
     }
 }
 
+/// A flow group: origin boundary nodes, destination boundary nodes, peak
+/// flow [veh/h], ratio per 5-minute bin.
+type FlowGroup<'a> = ([usize; 3], [usize; 3], f64, &'a [f64; 7]);
+
 /// The demand: four flow groups in 5-minute bins (SPEC section 9), flow ids
 /// `f{bin}_{k}`, `vehsPerHour` truncated to an integer as the reference
 /// prints it.
@@ -310,7 +314,7 @@ fn routes_xml(peak1: f64, peak2: f64) -> String {
     const RATIOS1: [f64; 7] = [0.4, 0.7, 0.9, 1.0, 0.75, 0.5, 0.25];
     const RATIOS2: [f64; 7] = [0.3, 0.8, 0.9, 1.0, 0.8, 0.6, 0.2];
     // (origins, destinations, peak, ratios) of the four groups.
-    let groups: [([usize; 3], [usize; 3], f64, &[f64; 7]); 4] = [
+    let groups: [FlowGroup; 4] = [
         ([12, 13, 14], [2, 3, 4], peak1 * 0.6, &RATIOS1),
         ([16, 18, 20], [6, 8, 10], peak1, &RATIOS1),
         ([2, 3, 4], [14, 13, 12], peak2 * 0.6, &RATIOS2),

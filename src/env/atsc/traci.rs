@@ -529,6 +529,25 @@ impl Client {
         parse_string_list_response(&mut r, get_cmd, variable)
     }
 
+    /// `trafficlight.getRedYellowGreenState(tls)`.
+    pub fn tl_state(&mut self, tls: &str) -> Result<String, TraciError> {
+        self.payload.clear();
+        self.payload.push(var::TL_STATE);
+        push_str(&mut self.payload, tls);
+        self.queue(cmd::GET_TL);
+        self.exchange()?;
+        let (mut r, _) = self.check_queued()?;
+        r.status(cmd::GET_TL)?;
+        let (id, mut body) = r.command()?;
+        if id != cmd::GET_TL + cmd::RESPONSE_OFFSET || body.u8()? != var::TL_STATE {
+            return Err(TraciError::Malformed(format!(
+                "unexpected answer 0x{id:02x} to getRedYellowGreenState"
+            )));
+        }
+        let _obj = body.str()?;
+        Ok(body.typed_string()?.to_owned())
+    }
+
     /// `trafficlight.getControlledLanes(tls)`: the lane of each signal link.
     pub fn controlled_lanes(&mut self, tls: &str) -> Result<Vec<String>, TraciError> {
         self.get_string_list(cmd::GET_TL, var::TL_CONTROLLED_LANES, tls)
