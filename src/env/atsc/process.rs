@@ -127,6 +127,11 @@ impl Sumo {
         if let Some(t) = &o.tripinfo {
             cmd.arg("--tripinfo-output").arg(t);
         }
+        // Debian's SUMO keeps its XML schemas in /usr/share/sumo; without
+        // SUMO_HOME it warns and skips the local validation.
+        if std::env::var_os("SUMO_HOME").is_none() && Path::new("/usr/share/sumo").is_dir() {
+            cmd.env("SUMO_HOME", "/usr/share/sumo");
+        }
         cmd.stdin(Stdio::null())
             .stdout(Stdio::from(log))
             .stderr(Stdio::from(log2));
