@@ -14,4 +14,4 @@ if [ -z "${SUMO_HOME:-}" ] && [ -d /usr/share/sumo ]; then
   SUMO_HOME=/usr/share/sumo
   export SUMO_HOME
 fi
-sumo --version | head -n 1
+sumo --version | sed -n 1p
