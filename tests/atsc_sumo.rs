@@ -289,3 +289,90 @@ fn errors_for_missing_binaries_and_big_seeds() {
     assert!(e.contains("2147483647"), "{e}");
     env.reset(i32::MAX as u64).unwrap();
 }
+
+#[test]
+fn simulate_command_writes_the_csv_layout() {
+    if !sumo_present("simulate_command_writes_the_csv_layout") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let actions = dir.path().join("a.txt");
+    let line = |p: usize| vec![p.to_string(); N_AGENTS].join(",");
+    std::fs::write(&actions, format!("{}\n{}\n{}\n", line(0), line(1), line(1))).unwrap();
+    let out = dir.path().join("out.csv");
+    let cache_home = Path::new(env!("CARGO_TARGET_TMPDIR")).join("atsc-xdg");
+    let run = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_macacc"))
+            .args(args)
+            .env("XDG_CACHE_HOME", &cache_home)
+            .output()
+            .unwrap()
+    };
+    let a = actions.to_str().unwrap();
+    let o = out.to_str().unwrap();
+    let r = run(&[
+        "simulate",
+        "--env",
+        "atsc",
+        "--seed",
+        "12",
+        "--actions",
+        a,
+        "--output",
+        o,
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let csv = std::fs::read_to_string(&out).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 1 + 4);
+    let head: Vec<&str> = rows[0].split(',').collect();
+    assert_eq!(head.len(), 1 + N_AGENTS + N_AGENTS * OBS_DIM);
+    assert_eq!(
+        (head[1], head[25], head[26], head[37], head[38]),
+        ("r_1", "r_25", "o_1_1", "o_1_12", "o_2_1")
+    );
+    assert_eq!(*head.last().unwrap(), "o_25_12");
+    // Row 0: the observation before any step, rewards 0.
+    let row0: Vec<&str> = rows[1].split(',').collect();
+    assert_eq!(row0[0], "0");
+    assert!(row0[1..].iter().all(|x| *x == "0"), "{}", rows[1]);
+    assert!(rows[4].starts_with("3,"));
+    // A bad phase names its line; a seed SUMO cannot take is refused.
+    std::fs::write(
+        &actions,
+        format!("{}\n{}5\n", line(0), &line(0)[..line(0).len() - 1]),
+    )
+    .unwrap();
+    let r = run(&[
+        "simulate",
+        "--env",
+        "atsc",
+        "--seed",
+        "12",
+        "--actions",
+        a,
+        "--output",
+        o,
+    ]);
+    let e = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        !r.status.success() && e.contains("line 2") && e.contains("0..=4"),
+        "{e}"
+    );
+    std::fs::write(&actions, format!("{}\n", line(2))).unwrap();
+    let r = run(&[
+        "simulate",
+        "--env",
+        "atsc",
+        "--seed",
+        "3000000000",
+        "--actions",
+        a,
+        "--output",
+        o,
+    ]);
+    let e = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success() && e.contains("2147483647"), "{e}");
+    let r = run(&["simulate", "--env", "atsc", "--actions", a, "--output", o]);
+    assert!(!r.status.success() && String::from_utf8_lossy(&r.stderr).contains("--seed"));
+}
