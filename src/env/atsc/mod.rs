@@ -242,6 +242,51 @@ pub fn default_cache_dir() -> PathBuf {
     std::env::temp_dir().join("macacc-atsc-cache")
 }
 
+/// Run plain `sumo` (no TraCI, the static signal programs of the network
+/// file) for one episode of `cfg` on the same network, routes, seed and
+/// flags, and return its wall time: the baseline of the speed target
+/// (an environment episode should cost at most 1.15x this).
+pub fn time_plain_sumo(
+    cfg: &AtscConfig,
+    cache_dir: &Path,
+    seed: u64,
+) -> Result<Duration, AtscError> {
+    cfg.validate()?;
+    let seed = i32::try_from(seed).map_err(|_| AtscError::Seed(seed))?;
+    let net = network::build(
+        cfg.cache_dir.as_deref().unwrap_or(cache_dir),
+        &NetworkSettings {
+            peak_flow1: cfg.peak_flow1,
+            peak_flow2: cfg.peak_flow2,
+            end_s: 3600,
+        },
+        &cfg.netconvert,
+    )?;
+    let start = std::time::Instant::now();
+    let out = network::tool_command(&cfg.sumo)?
+        .arg("-c")
+        .arg(net.sumocfg())
+        .args(["--seed", &seed.to_string()])
+        .args(["--no-step-log", "True"])
+        .args(["--time-to-teleport", &cfg.time_to_teleport_s.to_string()])
+        .args(["--no-warnings", "True"])
+        .args(["--duration-log.disable", "True"])
+        .args(["--end", &cfg.episode_s().to_string()])
+        .stdin(std::process::Stdio::null())
+        .output()
+        .map_err(|e| AtscError::Tool(format!("cannot run {}: {e}", cfg.sumo)))?;
+    let t = start.elapsed();
+    if !out.status.success() {
+        return Err(AtscError::Tool(format!(
+            "plain `{}` failed ({}): {}",
+            cfg.sumo,
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        )));
+    }
+    Ok(t)
+}
+
 /// Traffic measures of one episode (recorded when
 /// [`AtscEnv::set_record_metrics`] is on), as the reference evaluates.
 #[derive(Debug, Clone, PartialEq, Serialize)]
