@@ -6,9 +6,12 @@
 //! `macacc simulate --env atsc`. [`AtscEnv`] is the [`MultiAgentEnv`]:
 //! agent `i` is intersection `nt{i+1}`, 5 actions (the phases of
 //! [`PHASES`]), 12 observations (the waves of its controlled lanes), reward
-//! minus the halting vehicles on them. Each step costs two TraCI round
-//! trips (yellow part, green part): the 25 set commands travel in the same
-//! message as the simulation step and the 150 detectors are subscribed.
+//! minus the halting vehicles on them. The 50 set commands of a step part
+//! (yellow, green) travel in one message with a one-second simulation step,
+//! the rest of the part is one more step command, and the 150 detectors are
+//! subscribed: four round trips per 5 s step, none per detector. (One
+//! message cannot carry a longer step: SUMO 1.15 then drops the answers of
+//! the commands before it, see [`traci::Client::step`].)
 
 pub mod network;
 pub mod process;
@@ -718,10 +721,13 @@ impl MultiAgentEnv for AtscEnv {
     fn step(&mut self, actions: &[usize], rewards: &mut [f64]) -> Result<bool, EnvError> {
         check_actions(self, actions)?;
         if rewards.len() != N_AGENTS {
-            return Err(EnvError::ActionCount {
-                expected: N_AGENTS,
-                got: rewards.len(),
-            });
+            return Err(EnvError::Simulator(
+                format!(
+                    "the rewards buffer has {} entries, expected {N_AGENTS}",
+                    rewards.len()
+                )
+                .into(),
+            ));
         }
         if self.t >= self.cfg.episode_steps || self.sumo.is_none() {
             return Err(EnvError::EpisodeOver);
