@@ -220,9 +220,20 @@ fn yellow_part_is_sent_with_a_one_second_step() {
     assert!(s.client.step(5.0).is_err());
     s.client.step(4.0).unwrap();
     assert_eq!(s.client.tl_state("nt1").unwrap(), PHASES[2]);
+    // A multi-second step with queued commands: SUMO drops their answers
+    // (even an error's), which is why the environment checks the
+    // subscribed signal states instead.
+    let tl = s
+        .client
+        .subscribe(0xd2, vec!["nt1".into()], vec![0x20])
+        .unwrap();
+    s.client.set_tl_state("nt1", PHASES[3]);
+    s.client.set_tl_state("nt99", PHASES[3]);
+    s.client.step_unconfirmed(7.0).unwrap();
+    assert_eq!(s.client.subscription(tl).text(0, 0), PHASES[3]);
     // An unknown signal is SUMO's error, with its message.
     s.client.set_tl_state("nt99", PHASES[0]);
-    let e = s.client.step(5.0).unwrap_err().to_string();
+    let e = s.client.step(8.0).unwrap_err().to_string();
     assert!(e.contains("nt99"), "{e}");
     drop(s);
 }

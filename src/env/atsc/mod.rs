@@ -360,6 +360,10 @@ pub struct AtscEnv {
     sumo: Option<Sumo>,
     dir: Option<EpisodeDir>,
     det_sub: Option<SubId>,
+    /// The signal states, subscribed: they confirm the set commands.
+    tl_sub: Option<SubId>,
+    /// Per agent, the state it must show: an index into `yellow_state`.
+    expect: Vec<usize>,
     recorder: Option<Recorder>,
     record: bool,
     prev: Vec<usize>,
@@ -436,6 +440,8 @@ impl AtscEnv {
             sumo: None,
             dir: None,
             det_sub: None,
+            tl_sub: None,
+            expect: vec![0; N_AGENTS],
             recorder: None,
             record: false,
             prev: vec![0; N_AGENTS],
@@ -588,6 +594,11 @@ impl AtscEnv {
             self.det_ids.clone(),
             vec![var::LAST_STEP_VEHICLE_NUMBER, var::LAST_STEP_HALTING_NUMBER],
         )?);
+        self.tl_sub = Some(sumo.client.subscribe(
+            cmd::SUBSCRIBE_TL,
+            self.tls.clone(),
+            vec![var::TL_STATE],
+        )?);
         if self.record {
             // One subscription per lane (SUMO merges subscriptions of the
             // same object): all lanes, internal ones included, so the
@@ -622,8 +633,11 @@ impl AtscEnv {
         Ok(())
     }
 
-    /// Simulate `secs` seconds (one command, or one per second when
-    /// recording metrics).
+    /// Simulate `secs` seconds after the queued set commands: one step
+    /// command, or one per second when recording metrics (the first one
+    /// carries the commands and gets their answers). Then check that every
+    /// signal shows the state it was set to (subscribed), which confirms
+    /// the set commands whose answers SUMO drops on a multi-second step.
     fn advance(&mut self, secs: u64) -> Result<(), EnvError> {
         if secs == 0 {
             return Ok(());
@@ -631,14 +645,11 @@ impl AtscEnv {
         let Some(sumo) = self.sumo.as_mut() else {
             return Err(EnvError::EpisodeOver);
         };
-        // The queued set commands go with a one-second step (see
-        // `Client::step`); the rest of the interval in one more command,
-        // or second by second when recording metrics.
         let per_second = self.recorder.is_some();
-        let calls = if per_second { secs } else { secs.min(2) };
+        let calls = if per_second { secs } else { 1 };
         for k in 1..=calls {
-            let s = if per_second || k == 1 { k } else { secs };
-            if let Err(e) = sumo.client.step((self.sim_s + s) as f64) {
+            let s = if per_second { k } else { secs };
+            if let Err(e) = sumo.client.step_unconfirmed((self.sim_s + s) as f64) {
                 return Err(sumo.traci_error(e).into());
             }
             if let Some(rec) = self.recorder.as_mut() {
@@ -658,6 +669,21 @@ impl AtscEnv {
             }
         }
         self.sim_s += secs;
+        if let Some(tl) = self.tl_sub {
+            let states = sumo.client.subscription(tl);
+            for (i, &e) in self.expect.iter().enumerate() {
+                let want = &self.yellow_state[e];
+                if states.text(i, 0) != want {
+                    return Err(AtscError::Tool(format!(
+                        "SUMO did not apply the signal state of {}: it shows `{}`, macacc set `{want}` (at {} s)",
+                        self.tls[i],
+                        states.text(i, 0),
+                        self.sim_s
+                    ))
+                    .into());
+                }
+            }
+        }
         Ok(())
     }
 
@@ -737,6 +763,7 @@ impl MultiAgentEnv for AtscEnv {
         if let Some(sumo) = self.sumo.as_mut() {
             for (i, &a) in actions.iter().enumerate() {
                 let p = std::mem::replace(&mut self.prev[i], a);
+                self.expect[i] = p * N_ACTIONS + a;
                 sumo.client
                     .set_tl_state(&self.tls[i], &self.yellow_state[p * N_ACTIONS + a]);
                 sumo.client.set_phase_duration(&self.tls[i], yellow as f64);
@@ -745,6 +772,8 @@ impl MultiAgentEnv for AtscEnv {
         self.advance(yellow)?;
         if let Some(sumo) = self.sumo.as_mut() {
             for (i, &a) in actions.iter().enumerate() {
+                // `yellow_state[a * 5 + a]` is phase a itself.
+                self.expect[i] = a * N_ACTIONS + a;
                 sumo.client.set_tl_state(&self.tls[i], PHASES[a]);
                 sumo.client.set_phase_duration(&self.tls[i], green as f64);
             }

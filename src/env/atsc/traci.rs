@@ -32,6 +32,7 @@ pub mod cmd {
     pub const SIM_STEP: u8 = 0x02;
     pub const CLOSE: u8 = 0x7f;
     pub const GET_TL: u8 = 0xa2;
+    pub const SUBSCRIBE_TL: u8 = 0xd2;
     pub const SET_TL: u8 = 0xc2;
     pub const GET_LANE: u8 = 0xa3;
     pub const SUBSCRIBE_LANE: u8 = 0xd3;
@@ -259,8 +260,10 @@ pub struct Subscription {
     pub vars: Vec<u8>,
     pub ids: Vec<String>,
     index: HashMap<String, usize>,
-    /// Row-major: `values[obj * vars.len() + k]`.
+    /// Row-major: `values[obj * vars.len() + k]` (NaN for string values).
     pub values: Vec<f64>,
+    /// String values, same layout (empty for numbers).
+    pub texts: Vec<String>,
 }
 
 impl Subscription {
@@ -271,17 +274,23 @@ impl Subscription {
             .map(|(i, s)| (s.clone(), i))
             .collect();
         let values = vec![0.0; ids.len() * vars.len()];
+        let texts = vec![String::new(); ids.len() * vars.len()];
         Self {
             cmd,
             vars,
             ids,
             index,
             values,
+            texts,
         }
     }
     /// Value of variable number `k` (in subscription order) of object `obj`.
     pub fn get(&self, obj: usize, k: usize) -> f64 {
         self.values[obj * self.vars.len() + k]
+    }
+    /// String value of variable number `k` of object `obj`.
+    pub fn text(&self, obj: usize, k: usize) -> &str {
+        &self.texts[obj * self.vars.len() + k]
     }
 }
 
@@ -334,7 +343,15 @@ fn apply_subscription(
                 message: format!("`{obj}` variable 0x{v:02x}: {msg}"),
             });
         }
-        sub.values[o * nv + k] = body.typed_number()?;
+        let at = o * nv + k;
+        if body.buf.get(body.pos) == Some(&ty::STRING) {
+            let t = body.typed_string()?;
+            sub.texts[at].clear();
+            sub.texts[at].push_str(t);
+            sub.values[at] = f64::NAN;
+        } else {
+            sub.values[at] = body.typed_number()?;
+        }
     }
     Ok(())
 }
@@ -647,6 +664,33 @@ impl Client {
         let mut r = Reader::new(&self.inbuf);
         let last = self.queued.len() - 1;
         for &id in &self.queued[..last] {
+            r.status(id)?;
+        }
+        self.queued.clear();
+        parse_step_response(&mut self.subs, &mut r)?;
+        self.time = self.time.max(target);
+        Ok(())
+    }
+
+    /// Like [`Client::step`], but the target may lie several simulation
+    /// steps ahead of queued commands. SUMO 1.15 then drops the commands'
+    /// status answers (they are checked when present): the caller must
+    /// confirm their effect otherwise, e.g. through a subscription of the
+    /// state it set. Saves a round trip per multi-second step.
+    pub fn step_unconfirmed(&mut self, target: f64) -> Result<(), TraciError> {
+        let one_step = target <= self.time + Self::STEP_LENGTH + 1e-9;
+        self.payload.clear();
+        self.payload.extend_from_slice(&target.to_be_bytes());
+        self.queue(cmd::SIM_STEP);
+        self.exchange()?;
+        let mut r = Reader::new(&self.inbuf);
+        let last = self.queued.len() - 1;
+        for &id in &self.queued[..last] {
+            // The step's own status first: the others were dropped.
+            let mut peek = r.clone();
+            if !one_step && matches!(peek.command(), Ok((cmd::SIM_STEP, _))) {
+                break;
+            }
             r.status(id)?;
         }
         self.queued.clear();
