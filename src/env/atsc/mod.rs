@@ -6,12 +6,12 @@
 //! `macacc simulate --env atsc`. [`AtscEnv`] is the [`MultiAgentEnv`]:
 //! agent `i` is intersection `nt{i+1}`, 5 actions (the phases of
 //! [`PHASES`]), 12 observations (the waves of its controlled lanes), reward
-//! minus the halting vehicles on them. The 50 set commands of a step part
-//! (yellow, green) travel in one message with a one-second simulation step,
-//! the rest of the part is one more step command, and the 150 detectors are
-//! subscribed: four round trips per 5 s step, none per detector. (One
-//! message cannot carry a longer step: SUMO 1.15 then drops the answers of
-//! the commands before it, see [`traci::Client::step`].)
+//! minus the halting vehicles on them. A step is two TraCI round trips:
+//! each part (yellow, green) is one message carrying the 50 set commands
+//! and a multi-second simulation step, and the step's answer carries the
+//! subscribed detectors (150) and signal states (25). SUMO 1.15 drops the
+//! answers of commands sent with a multi-second step, so the subscribed
+//! signal states confirm that every set state took effect.
 
 pub mod network;
 pub mod process;
