@@ -6,6 +6,7 @@
 //! section 1; [`reward`] the spatially discounted training reward (SPEC
 //! section 3) over any environment's graph distances.
 
+pub mod atsc;
 pub mod cacc;
 pub mod reward;
 
