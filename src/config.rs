@@ -25,6 +25,20 @@ pub enum ConfigError {
     Parse { origin: String, message: String },
     #[error(transparent)]
     Range(#[from] RangeError),
+    #[error(
+        "the run would need about {} MB of memory and this machine has {} MB available: reduce env.vehicles, train.n_fc, train.n_lstm or env.n_step",
+        need / 1_000_000,
+        have / 1_000_000
+    )]
+    Memory { need: u64, have: u64 },
+}
+
+/// The memory this machine has available now (`MemAvailable`), if known.
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 /// The whole configuration.
@@ -189,6 +203,12 @@ impl TrainConfig {
         positive("train.max_grad_norm", self.max_grad_norm)?;
         at_least_one("train.n_fc", self.n_fc as u64)?;
         at_least_one("train.n_lstm", self.n_lstm as u64)?;
+        if self.n_fc > MAX_WIDTH {
+            return Err(range_err("train.n_fc", self.n_fc, "an integer in 1..=4096").into());
+        }
+        if self.n_lstm > MAX_WIDTH {
+            return Err(range_err("train.n_lstm", self.n_lstm, "an integer in 1..=4096").into());
+        }
         if let Some(g) = self.coop_gamma {
             unit_interval("train.coop_gamma", g)?;
         }
@@ -200,6 +220,9 @@ impl TrainConfig {
         Ok(())
     }
 }
+
+/// The widest layer accepted (`train.n_fc`, `train.n_lstm`).
+pub const MAX_WIDTH: usize = 4096;
 
 /// The reference code's settings of one algorithm on the platoon (SPEC
 /// sections 3 and 6): what a run uses where its configuration is silent.
@@ -261,11 +284,34 @@ impl Config {
         Self::from_toml(&text, &path.display().to_string())
     }
 
-    /// Reject out-of-range values anywhere in the configuration.
+    /// Reject out-of-range values anywhere in the configuration, and a
+    /// run that would not fit in memory (estimated before allocating).
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.env.validate()?;
         self.train.validate()?;
-        self.consensus.validate()
+        self.consensus.validate()?;
+        let need = self.memory_estimate();
+        if let Some(have) = available_memory()
+            && need > have
+        {
+            return Err(ConfigError::Memory { need, have });
+        }
+        Ok(())
+    }
+
+    /// An upper estimate of a training run's memory in bytes: per agent its
+    /// parameters (with gradients, RMSprop moments, step copies and the
+    /// greedy testers' snapshots) and its batch buffers (the LSTM caches
+    /// of `n_step` steps), times the agents.
+    pub fn memory_estimate(&self) -> u64 {
+        let (t, e) = (&self.train, &self.env);
+        let (f, h) = (t.n_fc as u64, t.n_lstm as u64);
+        // The widest input: own + two neighbours' states and fingerprints.
+        let n_in = 3 * 5 + 2 * 4;
+        let trunk = f * (n_in + 1) + 4 * h * (3 * f + h + 2) + h * 8;
+        let params = 2 * trunk;
+        let per_agent = 4 * (params * 16 + e.n_step as u64 * (4 * h * 12 + 3 * f * 4));
+        e.vehicles as u64 * per_agent + 16 * (e.episode_steps as u64 + 1)
     }
 
     /// The rollout (batch) length of the configured environment.

@@ -138,9 +138,30 @@ impl CaccConfig {
     /// Reject out-of-range values, naming the key.
     pub fn validate(&self) -> Result<(), RangeError> {
         at_least_one("env.vehicles", self.vehicles as u64)?;
+        if self.vehicles > MAX_VEHICLES {
+            return Err(range_err(
+                "env.vehicles",
+                self.vehicles,
+                "an integer in 1..=4096",
+            ));
+        }
         positive("env.dt", self.dt)?;
         at_least_one("env.episode_steps", self.episode_steps as u64)?;
+        if self.episode_steps > MAX_EPISODE_STEPS {
+            return Err(range_err(
+                "env.episode_steps",
+                self.episode_steps,
+                "an integer in 1..=10000000",
+            ));
+        }
         at_least_one("env.n_step", self.n_step as u64)?;
+        if self.n_step > self.episode_steps {
+            return Err(range_err(
+                "env.n_step",
+                self.n_step,
+                "an integer in 1..=env.episode_steps",
+            ));
+        }
         non_negative("env.h_min", self.h_min)?;
         non_negative("env.h_st", self.h_st)?;
         finite("env.h_go", self.h_go)?;
@@ -158,6 +179,10 @@ impl CaccConfig {
             return Err(range_err("env.u_max", self.u_max, "a number > 0"));
         }
         positive("env.h_star", self.h_star)?;
+        if self.h_min >= self.h_star {
+            // The platoon starts at h*: every step would be a collision.
+            return Err(range_err("env.h_min", self.h_min, "a number < env.h_star"));
+        }
         positive("env.v_star", self.v_star)?;
         non_negative("env.w_v", self.w_v)?;
         non_negative("env.w_u", self.w_u)?;
@@ -167,6 +192,11 @@ impl CaccConfig {
         validate_init_range("env.init_range", self.init_range)
     }
 }
+
+/// The largest platoon accepted (memory grows linearly, ~5 MB per agent).
+pub const MAX_VEHICLES: usize = 4096;
+/// The longest episode accepted.
+pub const MAX_EPISODE_STEPS: usize = 10_000_000;
 
 /// OVM desired speed of SPEC section 1:
 /// `vh(h) = 0` for `h <= h_st`, a raised-cosine ramp up to `v_max` on
