@@ -155,13 +155,6 @@ impl CaccConfig {
             ));
         }
         at_least_one("env.n_step", self.n_step as u64)?;
-        if self.n_step > self.episode_steps {
-            return Err(range_err(
-                "env.n_step",
-                self.n_step,
-                "an integer in 1..=env.episode_steps",
-            ));
-        }
         non_negative("env.h_min", self.h_min)?;
         non_negative("env.h_st", self.h_st)?;
         finite("env.h_go", self.h_go)?;
