@@ -11,7 +11,28 @@ use thiserror::Error;
 
 use crate::algo::Algorithm;
 use crate::check::{RangeError, at_least_one, non_negative, positive, range_err, unit_interval};
+use crate::env::atsc::AtscConfig;
 use crate::env::cacc::{CaccConfig, Scenario};
+
+/// Which environment a run trains in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Environment {
+    /// The platoon (SPEC sections 1-8).
+    #[default]
+    Cacc,
+    /// The 5x5 traffic-signal grid in SUMO (SPEC section 9).
+    Atsc,
+}
+
+impl std::fmt::Display for Environment {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Environment::Cacc => "cacc",
+            Environment::Atsc => "atsc",
+        })
+    }
+}
 
 /// A configuration error: which key, what was wrong, what is allowed.
 #[derive(Debug, Error)]
@@ -45,11 +66,18 @@ fn available_memory() -> Option<u64> {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
+    /// The environment of the run (absent in files of earlier versions:
+    /// the platoon).
+    pub environment: Environment,
     /// The platoon (SPEC section 1); the TOML table keeps its historical
     /// name `[env]`, so run directories of earlier versions still load.
     pub env: CaccConfig,
     pub train: TrainConfig,
     pub consensus: ConsensusConfig,
+    /// The traffic-signal grid (SPEC section 9); written only for
+    /// `environment = "atsc"`, so platoon files keep their form.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub atsc: Option<AtscConfig>,
 }
 
 /// The communication graph of the consensus algorithms.
@@ -81,8 +109,10 @@ pub struct ConsensusConfig {
     pub fixed_range: Option<f64>,
     /// Packing of quantized payloads on the wire.
     pub coding: crate::comm::Coding,
-    /// Who talks to whom.
-    pub graph: GraphKind,
+    /// Who talks to whom; absent = the environment's default (the chain
+    /// on the platoon, the neighbour graph on ATSC).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub graph: Option<GraphKind>,
     /// Link weight w_ij of every link.
     pub weight: f64,
 }
@@ -94,7 +124,7 @@ impl Default for ConsensusConfig {
             quantize: 0,
             fixed_range: None,
             coding: crate::comm::Coding::default(),
-            graph: GraphKind::Chain,
+            graph: None,
             weight: 1.0,
         }
     }
@@ -137,8 +167,10 @@ pub struct TrainConfig {
     pub lr: f64,
     pub rmsprop_alpha: f64,
     pub rmsprop_eps: f64,
-    /// Entropy and value loss coefficients.
-    pub entropy_coef: f64,
+    /// Entropy and value loss coefficients; an absent entropy coefficient
+    /// is the environment's reference value (0.05 platoon, 0.01 ATSC).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub entropy_coef: Option<f64>,
     pub value_coef: f64,
     /// Gradient-norm clip.
     pub max_grad_norm: f64,
@@ -170,7 +202,7 @@ impl Default for TrainConfig {
             lr: 5e-4,
             rmsprop_alpha: 0.99,
             rmsprop_eps: 1e-5,
-            entropy_coef: 0.05,
+            entropy_coef: None,
             value_coef: 0.5,
             max_grad_norm: 40.0,
             n_fc: 64,
@@ -198,7 +230,9 @@ impl TrainConfig {
             .into());
         }
         positive("train.rmsprop_eps", self.rmsprop_eps)?;
-        non_negative("train.entropy_coef", self.entropy_coef)?;
+        if let Some(e) = self.entropy_coef {
+            non_negative("train.entropy_coef", e)?;
+        }
         non_negative("train.value_coef", self.value_coef)?;
         positive("train.max_grad_norm", self.max_grad_norm)?;
         at_least_one("train.n_fc", self.n_fc as u64)?;
@@ -209,9 +243,7 @@ impl TrainConfig {
         if self.n_lstm > MAX_WIDTH {
             return Err(range_err("train.n_lstm", self.n_lstm, "an integer in 1..=4096").into());
         }
-        if let Some(g) = self.coop_gamma {
-            unit_interval("train.coop_gamma", g)?;
-        }
+        // coop_gamma is checked by `Config::validate` (-1 is allowed on ATSC).
         if let Some(n) = self.reward_norm {
             positive("train.reward_norm", n)?;
         }
@@ -237,6 +269,31 @@ pub struct Reference {
 }
 
 impl Reference {
+    /// The reference settings of `algorithm` in the run's environment.
+    pub fn of_config(cfg: &Config) -> Self {
+        match cfg.environment {
+            Environment::Cacc => Self::of(cfg.train.algorithm, cfg.env.scenario),
+            Environment::Atsc => Self::atsc(cfg.train.algorithm),
+        }
+    }
+
+    /// SPEC section 9 on the traffic grid: reward_norm 100 or 2000,
+    /// coop_gamma 0.9 / 0.95 / -1 (every agent gets the global sum).
+    /// MACACC: the paper gives no eps_c for ATSC; we use 1e-3 (SPEC 9).
+    pub fn atsc(algorithm: Algorithm) -> Self {
+        use Algorithm::*;
+        let (coop_gamma, reward_norm) = match algorithm {
+            Ia2c | Consensus | Macacc => (0.9, 100.0),
+            Fprint => (0.95, 100.0),
+            Neurcomm | Commnet | Dial => (-1.0, 2000.0),
+        };
+        Reference {
+            coop_gamma,
+            reward_norm,
+            eps_c: (algorithm == Macacc).then_some(1e-3),
+        }
+    }
+
     /// SPEC section 3's table and section 6's eps_c.
     pub fn of(algorithm: Algorithm, scenario: Scenario) -> Self {
         use Algorithm::*;
@@ -287,8 +344,23 @@ impl Config {
     /// Reject out-of-range values anywhere in the configuration, and a
     /// run that would not fit in memory (estimated before allocating).
     pub fn validate(&self) -> Result<(), ConfigError> {
-        self.env.validate()?;
+        match self.environment {
+            Environment::Cacc => self.env.validate()?,
+            Environment::Atsc => self.validate_atsc()?,
+        }
         self.train.validate()?;
+        if let Some(g) = self.train.coop_gamma {
+            let global = self.environment == Environment::Atsc && g == -1.0;
+            if !global && !(0.0..=1.0).contains(&g) {
+                let allowed = match self.environment {
+                    Environment::Cacc => "a number in [0, 1]",
+                    Environment::Atsc => {
+                        "a number in [0, 1], or -1 (every agent gets the global sum)"
+                    }
+                };
+                return Err(range_err("train.coop_gamma", g, allowed).into());
+            }
+        }
         self.consensus.validate()?;
         let need = self.memory_estimate();
         if let Some(have) = available_memory()
@@ -299,12 +371,94 @@ impl Config {
         Ok(())
     }
 
+    /// The ATSC table's settings and the seeds they imply: SUMO takes a
+    /// 32-bit seed, and training episode k runs on `train.seed + k`.
+    fn validate_atsc(&self) -> Result<(), ConfigError> {
+        let a = self.atsc_config();
+        a.validate()?;
+        at_least_one("atsc.n_step", a.n_step as u64)?;
+        if a.n_step > a.episode_steps {
+            return Err(range_err(
+                "atsc.n_step",
+                a.n_step,
+                "an integer in 1..=atsc.episode_steps",
+            )
+            .into());
+        }
+        let episodes = self.train.steps.div_ceil(a.episode_steps as u64);
+        let max = i32::MAX as u64;
+        if self
+            .train
+            .seed
+            .checked_add(episodes)
+            .is_none_or(|last| last > max)
+        {
+            return Err(range_err(
+                "train.seed",
+                self.train.seed,
+                "on ATSC an integer such that train.seed + episodes <= 2147483647 (SUMO's seed is a 32-bit int)",
+            )
+            .into());
+        }
+        Ok(())
+    }
+
+    /// The ATSC settings (the table, or its defaults).
+    pub fn atsc_config(&self) -> AtscConfig {
+        self.atsc.clone().unwrap_or_default()
+    }
+
+    /// Steps of one episode in the configured environment.
+    pub fn episode_steps(&self) -> usize {
+        match self.environment {
+            Environment::Cacc => self.env.episode_steps,
+            Environment::Atsc => self.atsc_config().episode_steps,
+        }
+    }
+
+    /// The entropy coefficient (absent: the environment's reference value).
+    pub fn entropy_coef(&self) -> f64 {
+        self.train.entropy_coef.unwrap_or(match self.environment {
+            Environment::Cacc => 0.05,
+            Environment::Atsc => 0.01,
+        })
+    }
+
+    /// The consensus graph (absent: the environment's default).
+    pub fn graph(&self) -> GraphKind {
+        self.consensus.graph.unwrap_or(match self.environment {
+            Environment::Cacc => GraphKind::Chain,
+            Environment::Atsc => GraphKind::Neighbours,
+        })
+    }
+
+    /// Environment seed of training episode `k` (0-based): the platoon's
+    /// [`crate::train::training_seed`] (above 2^63), on ATSC the
+    /// reference's `train.seed + k` (SUMO's seed is a 32-bit int; the
+    /// evaluation seeds 10000, 20000, ... are far from 12, 13, ...).
+    pub fn training_seed(&self, k: u64) -> u64 {
+        match self.environment {
+            Environment::Cacc => crate::train::training_seed(self.train.seed, k),
+            Environment::Atsc => self.train.seed + k,
+        }
+    }
+
     /// An upper estimate of a training run's memory in bytes: per agent its
     /// parameters (with gradients, RMSprop moments, step copies and the
     /// greedy testers' snapshots) and its batch buffers (the LSTM caches
     /// of `n_step` steps), times the agents.
     pub fn memory_estimate(&self) -> u64 {
         let (t, e) = (&self.train, &self.env);
+        if self.environment == Environment::Atsc {
+            // 25 agents; the widest input is own + four neighbours' waves
+            // and policies.
+            let a = self.atsc_config();
+            let (f, h) = (t.n_fc as u64, t.n_lstm as u64);
+            let n_in = 5 * 12 + 4 * 5;
+            let trunk = f * (n_in + 1) + 4 * h * (3 * f + h + 2) + h * 8;
+            let per_agent = 4 * (2 * trunk * 16 + a.n_step as u64 * (4 * h * 12 + 3 * f * 4));
+            return 25 * per_agent + 16 * (a.episode_steps as u64 + 1);
+        }
         let (f, h) = (t.n_fc as u64, t.n_lstm as u64);
         // The widest input: own + two neighbours' states and fingerprints.
         let n_in = 3 * 5 + 2 * 4;
@@ -316,20 +470,40 @@ impl Config {
 
     /// The rollout (batch) length of the configured environment.
     pub fn n_step(&self) -> usize {
-        self.env.n_step
+        match self.environment {
+            Environment::Cacc => self.env.n_step,
+            Environment::Atsc => self.atsc_config().n_step,
+        }
     }
 
     /// The algorithm's reference settings (gamma_c and reward_norm of SPEC
     /// section 3, MACACC's eps_c of section 6) where the file left them
     /// out, so the run's `config.toml` records every value it used.
-    pub fn resolved(mut self) -> Self {
-        let r = Reference::of(self.train.algorithm, self.env.scenario);
+    pub fn resolved(self) -> Self {
+        let mut s = self.with_env_defaults();
+        s.fill_reference();
+        s
+    }
+
+    /// The environment's defaults written out: the entropy coefficient,
+    /// the consensus graph and (ATSC only) the `[atsc]` table.
+    pub fn with_env_defaults(mut self) -> Self {
+        self.train.entropy_coef = Some(self.entropy_coef());
+        self.consensus.graph = Some(self.graph());
+        self.atsc = match self.environment {
+            Environment::Cacc => None,
+            Environment::Atsc => Some(self.atsc_config()),
+        };
+        self
+    }
+
+    fn fill_reference(&mut self) {
+        let r = Reference::of_config(self);
         self.train.coop_gamma.get_or_insert(r.coop_gamma);
         self.train.reward_norm.get_or_insert(r.reward_norm);
         if let Some(e) = r.eps_c {
             self.consensus.eps_c.get_or_insert(e);
         }
-        self
     }
 
     /// The configuration as TOML text.
@@ -360,7 +534,7 @@ mod tests {
         assert_eq!(c.env.init_range, [1.5, 2.5]);
         assert_eq!((c.train.gamma, c.train.lr), (0.99, 5e-4));
         assert_eq!((c.train.rmsprop_alpha, c.train.rmsprop_eps), (0.99, 1e-5));
-        assert_eq!((c.train.entropy_coef, c.train.value_coef), (0.05, 0.5));
+        assert_eq!((c.entropy_coef(), c.train.value_coef), (0.05, 0.5));
         assert_eq!(c.train.max_grad_norm, 40.0);
         assert_eq!(c.train.steps, 1_000_000);
         c.validate().unwrap();

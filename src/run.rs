@@ -8,7 +8,7 @@ use crate::algo::team::Policy;
 use crate::config::Config;
 use crate::env::MultiAgentEnv;
 use crate::model::load_model;
-use crate::train::{CONFIG_FILE, CURVE_FILE, MODEL_FILE, new_team, training_seed};
+use crate::train::{CONFIG_FILE, CURVE_FILE, MODEL_FILE, new_team};
 
 /// A run directory: its configuration and where its model is.
 #[derive(Debug, Clone)]
@@ -44,8 +44,7 @@ impl RunDir {
     pub fn overlapping_training_seed(&self, seeds: &[u64]) -> Option<u64> {
         let text = std::fs::read_to_string(self.dir.join(CURVE_FILE)).ok()?;
         let episodes = text.lines().count().saturating_sub(1) as u64;
-        let seed = self.config.train.seed;
-        let first = training_seed(seed, 0);
+        let first = self.config.training_seed(0);
         seeds
             .iter()
             .copied()

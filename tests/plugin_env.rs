@@ -147,7 +147,7 @@ fn every_algorithm_learns_the_matching_game() {
         cfg.train.steps = 20_000;
         cfg.train.seed = 1;
         cfg.train.lr = 5e-3;
-        cfg.train.entropy_coef = 0.01;
+        cfg.train.entropy_coef = Some(0.01);
         cfg.train.n_fc = 16;
         cfg.train.n_lstm = 16;
         cfg.train.coop_gamma = Some(0.0);

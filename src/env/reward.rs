@@ -20,8 +20,14 @@ impl SpatialReward {
         for i in 0..n {
             for j in 0..n {
                 let d = env.distance(i, j);
-                // powi(0) is 1 even for gamma_c = 0, as SPEC's 0^0 = 1.
-                weights[i * n + j] = gamma_c.powi(d as i32) / reward_norm;
+                // powi(0) is 1 even for gamma_c = 0, as SPEC's 0^0 = 1;
+                // gamma_c < 0 (ATSC, SPEC 9): every agent gets the global sum.
+                let w = if gamma_c < 0.0 {
+                    1.0
+                } else {
+                    gamma_c.powi(d as i32)
+                };
+                weights[i * n + j] = w / reward_norm;
             }
         }
         Self { n, weights }

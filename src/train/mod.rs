@@ -26,7 +26,7 @@ pub use curve::{EpisodeRow, curve_csv};
 use rollout::{Rollout, TrainedEpisode};
 pub use rundir::{
     CHECKPOINT_FILE, COMM_FILE, CONFIG_FILE, CURVE_FILE, EVENTS_FILE, MODEL_FILE, Observer,
-    RunOptions, train_cacc,
+    RunOptions, atsc_cache_dir, new_trainer, train_cacc, train_run,
 };
 use tester::{TestPool, Tester};
 
@@ -43,7 +43,7 @@ pub fn team_spec(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<TeamSpec> {
     let c = &cfg.consensus;
     let n = env.n_agents();
     let w = c.weight as f32;
-    let graph = match c.graph {
+    let graph = match cfg.graph() {
         GraphKind::Chain => CommGraph::of_neighbours(n, w, |i| {
             [i.checked_sub(1), (i + 1 < n).then_some(i + 1)]
                 .into_iter()
@@ -64,14 +64,11 @@ pub fn team_spec(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<TeamSpec> {
             Some(Quantizer::with_range(levels, range)?)
         }
     };
-    let eps_c = c
-        .eps_c
-        .or(Reference::of(t.algorithm, cfg.env.scenario).eps_c)
-        .unwrap_or(0.0);
+    let eps_c = c.eps_c.or(Reference::of_config(cfg).eps_c).unwrap_or(0.0);
     Ok(TeamSpec {
         n_fc: t.n_fc,
         n_lstm: t.n_lstm,
-        n_step: cfg.env.n_step,
+        n_step: cfg.n_step(),
         opt: RmsPropConfig {
             lr: t.lr,
             alpha: t.rmsprop_alpha,
@@ -80,7 +77,7 @@ pub fn team_spec(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<TeamSpec> {
         update: UpdateConfig {
             gamma: t.gamma as f32,
             coefs: A2cCoefs {
-                entropy: t.entropy_coef,
+                entropy: cfg.entropy_coef(),
                 value: t.value_coef,
             },
             max_grad_norm: t.max_grad_norm as f32,
@@ -152,7 +149,7 @@ impl Trainer {
     /// episodes' own reward (the reference's ATSC curve, SPEC section 9).
     pub fn without_tests(cfg: Config, env: Box<dyn MultiAgentEnv + Send>) -> Result<Self> {
         let t = &cfg.train;
-        let r = Reference::of(t.algorithm, cfg.env.scenario);
+        let r = Reference::of_config(&cfg);
         let mixer = SpatialReward::new(
             &*env,
             t.coop_gamma.unwrap_or(r.coop_gamma),
@@ -237,9 +234,9 @@ impl Trainer {
     /// completed since the last call, in episode order (tests run on
     /// whichever thread is free; see `train/tester.rs`).
     pub fn advance(&mut self) -> Result<Vec<EpisodeRow>> {
-        let seed = training_seed(self.cfg.train.seed, self.episode);
+        let seed = self.cfg.training_seed(self.episode);
         let step0 = self.step;
-        let n_step = self.cfg.env.n_step;
+        let n_step = self.cfg.n_step();
         let (env, team, mixer, rollout) = (
             &mut *self.env,
             &mut *self.team,

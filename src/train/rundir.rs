@@ -20,6 +20,9 @@ use std::time::Instant;
 use super::Trainer;
 use super::curve::{EpisodeRow, curve_csv};
 use crate::config::Config;
+use crate::config::Environment;
+use crate::env::atsc::episodes::TrainingEnv;
+use crate::env::atsc::{AtscEnv, default_cache_dir};
 use crate::env::cacc::CaccEnv;
 use crate::io::{DirLock, remove_stale_temporaries, write_atomic};
 use crate::model::save_model;
@@ -215,9 +218,49 @@ fn open_run(cfg: Option<Config>, opts: &RunOptions) -> Result<OpenRun> {
     })
 }
 
-/// Train on the CACC platoon into a run directory: a new run from `cfg`
-/// (validated), or with `opts.resume` the run already in `opts.dir`.
+/// The trainer of a (resolved) configuration in its environment: the
+/// platoon with its greedy test episodes, or the traffic grid without
+/// (the curve is the training episodes', as the reference logs ATSC),
+/// its networks cached in `cache_dir`.
+pub fn new_trainer(cfg: Config, cache_dir: &Path) -> Result<Trainer> {
+    match cfg.environment {
+        Environment::Cacc => {
+            let env = CaccEnv::new(&cfg.env);
+            Trainer::new(cfg, env)
+        }
+        Environment::Atsc => {
+            let env = AtscEnv::new(&cfg.atsc_config(), cache_dir)?;
+            Trainer::without_tests(cfg, Box::new(TrainingEnv::new(env)))
+        }
+    }
+}
+
+/// The network cache of ATSC runs in `dir`: its parent directory (shared
+/// by the runs beside it), else the user's cache.
+pub fn atsc_cache_dir(dir: &Path) -> PathBuf {
+    match std::fs::canonicalize(dir)
+        .ok()
+        .and_then(|d| d.parent().map(Path::to_path_buf))
+    {
+        Some(p) => p,
+        None => default_cache_dir(),
+    }
+}
+
+/// Train on the CACC platoon: [`train_run`] (kept under this name for the
+/// Python package).
 pub fn train_cacc(
+    cfg: Option<Config>,
+    opts: &RunOptions,
+    observer: &mut dyn Observer,
+) -> Result<Trainer> {
+    train_run(cfg, opts, observer)
+}
+
+/// Train into a run directory in the configuration's environment: a new
+/// run from `cfg` (validated), or with `opts.resume` the run already in
+/// `opts.dir`.
+pub fn train_run(
     cfg: Option<Config>,
     opts: &RunOptions,
     observer: &mut dyn Observer,
@@ -226,8 +269,7 @@ pub fn train_cacc(
     let run = open_run(cfg, opts)?;
     let cfg = run.cfg.clone();
     write_atomic(&dir.join(CONFIG_FILE), cfg.to_toml().as_bytes())?;
-    let env = CaccEnv::new(&cfg.env);
-    let mut t = Trainer::new(cfg, env)?;
+    let mut t = new_trainer(cfg, &atsc_cache_dir(dir))?;
     if let Some(f) = &run.checkpoint {
         t.restore(f).with_context(|| {
             format!("cannot resume from {}", dir.join(CHECKPOINT_FILE).display())

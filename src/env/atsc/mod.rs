@@ -13,6 +13,7 @@
 //! answers of commands sent with a multi-second step, so the subscribed
 //! signal states confirm that every set state took effect.
 
+pub mod episodes;
 pub mod network;
 pub mod process;
 pub mod simulate;
@@ -95,6 +96,9 @@ pub struct AtscConfig {
     pub yellow_s: u32,
     /// Episode length [steps] (720 = 3600 s).
     pub episode_steps: usize,
+    /// Training batch length n_step (SPEC section 9: 120); used by the
+    /// learner, not by the simulation.
+    pub n_step: usize,
     /// Wave normalisation (vehicles per lane divided by this).
     pub norm_wave: f64,
     /// Clip of the normalised wave.
@@ -128,6 +132,7 @@ impl Default for AtscConfig {
             control_interval_s: 5,
             yellow_s: 2,
             episode_steps: 720,
+            n_step: 120,
             norm_wave: 5.0,
             clip_wave: 2.0,
             peak_flow1: 1100.0,
