@@ -3,6 +3,8 @@
 //! over collision-free episodes the average headway (vehicles 2..N) and
 //! velocity (all vehicles), over every recorded step (t = 0 included).
 
+pub mod atsc;
+
 use serde::Serialize;
 
 use crate::algo::team::{Policy, greedy_episode};

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use macacc::algo::Algorithm;
-use macacc::config::Config;
+use macacc::config::{Config, Environment};
 use macacc::env::atsc::simulate::{self as atsc_simulate, EnvKind};
 use macacc::env::cacc::validate_init_range;
 use macacc::env::cacc::{CaccEnv, Scenario};
@@ -62,9 +62,12 @@ struct EnvArgs {
     vehicles: Option<usize>,
 }
 
-/// Training settings shared by `train` and `bench`.
+/// Training settings shared by `train`, `bench` and `config`.
 #[derive(Args)]
 struct AlgoArgs {
+    /// Environment: the platoon (cacc, the default) or the 5x5 traffic-signal grid in SUMO (atsc).
+    #[arg(long = "env", value_enum)]
+    environment: Option<Environment>,
     /// Learning algorithm.
     #[arg(long, value_parser = parse_algorithm)]
     algorithm: Option<Algorithm>,
@@ -99,9 +102,13 @@ struct EvaluateArgs {
     /// Run directory (written by `macacc train`).
     #[arg(long, value_name = "DIR")]
     run: PathBuf,
-    /// Number of episodes (seeds 2000, 2010, ...).
-    #[arg(long, default_value_t = 50)]
-    episodes: usize,
+    /// Number of episodes (platoon: seeds 2000, 2010, ..., default 50;
+    /// atsc: seeds 10000, 20000, ..., default 10).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// ATSC: greedy actions instead of sampled ones (the reference samples).
+    #[arg(long)]
+    greedy: bool,
     /// Explicit comma-separated seeds (overrides --episodes).
     #[arg(long, value_delimiter = ',', value_name = "S1,S2,...")]
     seeds: Option<Vec<u64>>,
@@ -201,6 +208,9 @@ impl EnvArgs {
 
 impl AlgoArgs {
     fn apply(&self, cfg: &mut Config) {
+        if let Some(e) = self.environment {
+            cfg.environment = e;
+        }
         if let Some(a) = self.algorithm {
             cfg.train.algorithm = a;
         }
@@ -219,6 +229,11 @@ impl AlgoArgs {
 fn full_config(env: &EnvArgs, algo: &AlgoArgs) -> Result<Config> {
     let mut cfg = env.load()?;
     algo.apply(&mut cfg);
+    if cfg.environment == Environment::Atsc && (env.scenario.is_some() || env.vehicles.is_some()) {
+        bail!(
+            "--scenario and --vehicles are platoon settings; the traffic grid (--env atsc) has 25 intersections (set its [atsc] table with --config)"
+        );
+    }
     cfg.validate()?;
     Ok(cfg)
 }
@@ -230,20 +245,26 @@ fn read_text(path: &Path, what: &str) -> Result<String> {
 /// Progress of a training run: a bar on a terminal, log lines otherwise.
 struct Progress {
     bar: Option<indicatif::ProgressBar>,
+    /// ATSC: steps and simulated seconds of one episode (the bar then
+    /// shows episodes and simulated time).
+    atsc: Option<(u64, u64)>,
     start: Instant,
     next_log: u64,
     log_every: u64,
 }
 
 impl Progress {
-    fn new(total: u64, done: u64) -> Self {
+    fn new(total: u64, done: u64, atsc: Option<(u64, u64)>) -> Self {
+        let template = if atsc.is_some() {
+            "{bar:40} {msg}  eta {eta}"
+        } else {
+            "{bar:40} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}"
+        };
         let bar = std::io::stderr().is_terminal().then(|| {
             let b = indicatif::ProgressBar::new(total);
             b.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "{bar:40} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
-                )
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+                indicatif::ProgressStyle::with_template(template)
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
             );
             b.set_position(done);
             b
@@ -251,6 +272,7 @@ impl Progress {
         let log_every = (total / 20).max(1);
         Progress {
             bar,
+            atsc,
             start: Instant::now(),
             next_log: done + log_every,
             log_every,
@@ -260,15 +282,25 @@ impl Progress {
 
 impl Observer for Progress {
     fn episode(&mut self, row: &EpisodeRow, total: u64) {
+        let msg = match self.atsc {
+            Some((steps, secs)) => format!(
+                "episode {}/{}  simulated {:.1} h  train reward {:.2}",
+                row.episode,
+                total.div_ceil(steps.max(1)),
+                (row.episode * secs) as f64 / 3600.0,
+                row.reward
+            ),
+            None => format!("test reward {:.2}", row.reward),
+        };
         if let Some(b) = &self.bar {
             b.set_length(total);
             b.set_position(row.step.min(total));
-            b.set_message(format!("test reward {:.2}", row.reward));
+            b.set_message(msg);
         } else if row.step >= self.next_log || row.step >= total {
             let secs = self.start.elapsed().as_secs_f64();
             eprintln!(
-                "step {}/{} episode {} test reward {:.2} ({:.0} s)",
-                row.step, total, row.episode, row.reward, secs
+                "step {}/{} episode {} {} ({:.0} s)",
+                row.step, total, row.episode, msg, secs
             );
             self.next_log = row.step + self.log_every;
         }
@@ -286,6 +318,7 @@ fn cmd_train(a: &TrainArgs) -> Result<()> {
                 ("--algorithm", a.algo.algorithm.is_some()),
                 ("--seed", a.algo.seed.is_some()),
                 ("--quantize", a.algo.quantize.is_some()),
+                ("--env", a.algo.environment.is_some()),
             ]
             .into_iter()
             .filter_map(|(flag, on)| on.then_some(flag))
@@ -316,15 +349,30 @@ fn cmd_train(a: &TrainArgs) -> Result<()> {
     let total = cfg
         .as_ref()
         .map_or(a.algo.steps.unwrap_or(0), |c| c.train.steps);
-    let mut progress = Progress::new(total, 0);
-    let t = train::train_cacc(cfg, &opts, &mut progress)?;
+    // The environment of a resumed run is its config.toml's.
+    let run_cfg = match &cfg {
+        Some(c) => Some(c.clone()),
+        None => Config::load(&opts.dir.join(train::CONFIG_FILE)).ok(),
+    };
+    let atsc = run_cfg
+        .filter(|c| c.environment == Environment::Atsc)
+        .map(|c| {
+            let a = c.atsc_config();
+            (a.episode_steps as u64, a.episode_s())
+        });
+    let mut progress = Progress::new(total, 0, atsc);
+    let t = train::train_run(cfg, &opts, &mut progress)?;
     if let Some(b) = &progress.bar {
         b.finish_and_clear();
     }
     let secs = start.elapsed().as_secs_f64();
     let last = t.rows().last().map_or(f64::NAN, |r| r.reward);
+    let kind = match t.config().environment {
+        Environment::Cacc => "test",
+        Environment::Atsc => "training",
+    };
     eprintln!(
-        "trained {} for {} steps ({} episodes) in {:.1} s; last test reward {:.2}; run in {}",
+        "trained {} for {} steps ({} episodes) in {:.1} s; last {kind} reward {:.2}; run in {}",
         t.config().train.algorithm,
         t.step(),
         t.episode(),
@@ -371,6 +419,13 @@ fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
         check_output(out)?;
     }
     let run = RunDir::open(&a.run)?;
+    if run.config.environment == Environment::Atsc {
+        return evaluate_atsc(a, &run);
+    }
+    if a.greedy {
+        bail!("--greedy is for the traffic grid; the platoon's evaluation is always greedy");
+    }
+    let episodes = a.episodes.unwrap_or(50);
     let mut cfg = run.config.clone();
     if let Some(r) = &a.init_range {
         let [lo, hi] = r[..] else {
@@ -384,25 +439,12 @@ fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
         }
         cfg.env.init_range = [lo, hi];
     }
-    if a.seeds.is_none() && !(1..=MAX_EPISODES).contains(&a.episodes) {
-        bail!(
-            "--episodes {} is out of range: allowed 1..={MAX_EPISODES}",
-            a.episodes
-        );
-    }
-    if a.seeds.as_ref().is_some_and(|s| s.len() > MAX_EPISODES) {
-        bail!("--seeds gives more than {MAX_EPISODES} seeds");
-    }
+    check_episodes(a, episodes)?;
     let seeds = a
         .seeds
         .clone()
-        .unwrap_or_else(|| eval::default_seeds(a.episodes));
-    if seeds.is_empty() {
-        bail!("--seeds needs at least one seed");
-    }
-    if let Some(s) = run.overlapping_training_seed(&seeds) {
-        eprintln!("warning: evaluation seed {s} was also a training seed of this run");
-    }
+        .unwrap_or_else(|| eval::default_seeds(episodes));
+    check_seeds(&run, &seeds)?;
     let mut env = CaccEnv::new(&cfg.env);
     let mut team = load_team(&run, &env)?;
     let report = eval::evaluate(&mut env, &mut *team, &seeds)?;
@@ -434,12 +476,80 @@ fn cmd_evaluate(a: &EvaluateArgs) -> Result<()> {
     Ok(())
 }
 
+/// `--episodes` within bounds (when no explicit seeds are given).
+fn check_episodes(a: &EvaluateArgs, episodes: usize) -> Result<()> {
+    if a.seeds.is_none() && !(1..=MAX_EPISODES).contains(&episodes) {
+        bail!("--episodes {episodes} is out of range: allowed 1..={MAX_EPISODES}");
+    }
+    if a.seeds.as_ref().is_some_and(|s| s.len() > MAX_EPISODES) {
+        bail!("--seeds gives more than {MAX_EPISODES} seeds");
+    }
+    Ok(())
+}
+
+/// At least one seed; a warning for seeds the run trained on.
+fn check_seeds(run: &RunDir, seeds: &[u64]) -> Result<()> {
+    if seeds.is_empty() {
+        bail!("--seeds needs at least one seed");
+    }
+    if let Some(s) = run.overlapping_training_seed(seeds) {
+        eprintln!("warning: evaluation seed {s} was also a training seed of this run");
+    }
+    Ok(())
+}
+
+/// `macacc evaluate` of a traffic-grid run: seeds 10000, 20000, ...,
+/// sampled actions unless `--greedy`, traffic metrics from SUMO.
+fn evaluate_atsc(a: &EvaluateArgs, run: &RunDir) -> Result<()> {
+    use macacc::env::atsc::AtscEnv;
+    if a.init_range.is_some() {
+        bail!("--init-range is a platoon setting; this run is on the traffic grid (atsc)");
+    }
+    let episodes = a.episodes.unwrap_or(10);
+    check_episodes(a, episodes)?;
+    let seeds = a
+        .seeds
+        .clone()
+        .unwrap_or_else(|| eval::atsc::default_seeds(episodes));
+    if let Some(&s) = seeds.iter().find(|&&s| s > i32::MAX as u64) {
+        bail!("seed {s} is out of range: SUMO takes seeds in 0..=2147483647");
+    }
+    check_seeds(run, &seeds)?;
+    let cfg = &run.config;
+    let mut env = AtscEnv::new(&cfg.atsc_config(), &train::atsc_cache_dir(&run.dir))?;
+    let policy = load_team(run, &env)?;
+    let report = eval::atsc::evaluate(&mut env, policy, &seeds, a.greedy)?;
+    let s = &report.summary;
+    println!(
+        "{:<10} {:>8} {:>10} {:>10} {:>11} {:>14} {:>9}",
+        "algorithm", "actions", "reward", "avg_queue", "avg_wait_s", "trip_delay_s", "arrived"
+    );
+    println!(
+        "{:<10} {:>8} {:>10.2} {:>10.3} {:>11.2} {:>14.2} {:>9.1}",
+        cfg.train.algorithm.name(),
+        if s.sampled { "sampled" } else { "greedy" },
+        s.reward,
+        s.avg_queue,
+        s.avg_wait_s,
+        s.avg_trip_delay_s,
+        s.arrived
+    );
+    if let Some(out) = &a.output {
+        write_atomic(out, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    }
+    Ok(())
+}
+
 fn cmd_simulate(a: &SimulateArgs) -> Result<()> {
     if a.env_kind == EnvKind::Atsc {
         let (Some(seed), Some(actions)) = (a.seed, &a.actions) else {
             bail!("--env atsc needs --seed S and --actions FILE");
         };
-        return atsc_simulate::cmd(&Default::default(), seed, actions, &a.output);
+        let atsc = match &a.env.config {
+            Some(p) => Config::load(p)?.atsc_config(),
+            None => Default::default(),
+        };
+        return atsc_simulate::cmd(&atsc, seed, actions, &a.output);
     }
     let init_factor = a.init_factor.context("--init-factor is required")?;
     if !(init_factor.is_finite() && init_factor > 0.0 && init_factor <= MAX_INIT_FACTOR) {
@@ -502,6 +612,9 @@ fn cmd_bench(a: &BenchArgs) -> Result<()> {
     if a.repeats == 0 {
         bail!("--repeats must be >= 1");
     }
+    if cfg.environment == Environment::Atsc {
+        return bench_atsc(cfg, a.repeats);
+    }
     let cfg = cfg.resolved();
     let mut rates = Vec::with_capacity(a.repeats);
     for r in 0..a.repeats {
@@ -540,6 +653,57 @@ fn cmd_bench(a: &BenchArgs) -> Result<()> {
     Ok(())
 }
 
+fn median(xs: &mut [f64]) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
+}
+
+/// `macacc bench --env atsc`: per repeat one training episode (the
+/// learner on the SUMO grid) and plain `sumo` for the same simulated time
+/// and seed; the medians of both, their ratio and the learner's share of
+/// the episode (the time outside SUMO and TraCI).
+fn bench_atsc(cfg: Config, repeats: usize) -> Result<()> {
+    use macacc::env::atsc::episodes::TrainingEnv;
+    use macacc::env::atsc::{AtscEnv, default_cache_dir, time_plain_sumo};
+    use std::sync::atomic::Ordering;
+    let mut cfg = cfg.resolved();
+    let atsc = cfg.atsc_config();
+    cfg.train.steps = atsc.episode_steps as u64;
+    let cache = default_cache_dir();
+    let seed = cfg.training_seed(0);
+    let (mut episode, mut plain, mut share) = (Vec::new(), Vec::new(), Vec::new());
+    for r in 0..repeats {
+        let env = TrainingEnv::new(AtscEnv::new(&atsc, &cache)?);
+        let nanos = env.env_nanos();
+        let mut t = train::Trainer::without_tests(cfg.clone(), Box::new(env))?;
+        let start = Instant::now();
+        t.advance()?;
+        let secs = start.elapsed().as_secs_f64();
+        let env_secs = nanos.load(Ordering::Relaxed) as f64 / 1e9;
+        let sumo = time_plain_sumo(&atsc, &cache, seed)?.as_secs_f64();
+        let learner = ((secs - env_secs) / secs).max(0.0);
+        eprintln!(
+            "run {}: training episode {secs:.2} s (environment {env_secs:.2} s, learner {:.1}%), plain sumo {sumo:.2} s",
+            r + 1,
+            100.0 * learner
+        );
+        episode.push(secs);
+        plain.push(sumo);
+        share.push(learner);
+    }
+    let (e, p, l) = (median(&mut episode), median(&mut plain), median(&mut share));
+    println!(
+        "{} atsc {} s simulated, {} steps, threads={}: median training episode {e:.2} s, plain sumo {p:.2} s, ratio {:.3} (target <= 1.15); learner share {:.1}% (target < 10%)",
+        cfg.train.algorithm,
+        atsc.episode_s(),
+        atsc.episode_steps,
+        rayon::current_num_threads(),
+        e / p,
+        100.0 * l
+    );
+    Ok(())
+}
+
 fn main() {
     let cli = Cli::parse();
     let result = match &cli.command {
@@ -551,6 +715,12 @@ fn main() {
         Command::Reproduce(a) => macacc::sweep::reproduce(a),
         Command::Report(a) => macacc::report::run(a),
         Command::Config(a) => full_config(&a.env, &a.algo).map(|c| {
+            // The traffic grid's reference settings (SPEC 9) in full; the
+            // platoon's as before, with the per-algorithm values omitted.
+            let c = match c.environment {
+                Environment::Atsc => c.resolved(),
+                Environment::Cacc => c.with_env_defaults(),
+            };
             print!("{}", c.to_toml());
             if c.train.coop_gamma.is_none() && c.train.reward_norm.is_none() {
                 println!(

@@ -364,4 +364,8 @@ impl Policy for IndependentPolicy {
             g.set_params(p);
         }
     }
+
+    fn probs(&self, i: usize) -> Option<&[f32]> {
+        self.agents.get(i).map(GreedyAgent::probs)
+    }
 }

@@ -574,6 +574,10 @@ pub struct MessagePolicy<A> {
 }
 
 impl<A: MessageAlgo> Policy for MessagePolicy<A> {
+    fn probs(&self, i: usize) -> Option<&[f32]> {
+        self.bodies.get(i).map(|b| b.probs.as_slice())
+    }
+
     fn set_params(&mut self, params: &[&[f32]]) {
         for ((p, src), b) in self.params.iter_mut().zip(params).zip(&mut self.bodies) {
             p.copy_from_slice(src);

@@ -100,6 +100,65 @@ pub trait Policy: Send + Sync {
     fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]);
     /// Load new parameters of the same shapes (one slice per agent).
     fn set_params(&mut self, params: &[&[f32]]);
+    /// Agent `i`'s action probabilities of the last [`Policy::choose`]
+    /// (`None` where a policy does not expose them).
+    fn probs(&self, _i: usize) -> Option<&[f32]> {
+        None
+    }
+}
+
+/// A policy whose actions are sampled from the wrapped greedy policy's
+/// probabilities (the reference's ATSC evaluation), with its own RNG
+/// seeded per episode. The wrapped policy's inner state (recurrent
+/// state, fingerprints, messages) evolves as it does greedily; only the
+/// chosen actions differ.
+pub struct SampledPolicy {
+    inner: Box<dyn Policy>,
+    rng: rand_xoshiro::Xoshiro256PlusPlus,
+}
+
+impl SampledPolicy {
+    /// Sample from `inner`'s probabilities.
+    pub fn new(inner: Box<dyn Policy>) -> Self {
+        use rand::SeedableRng;
+        Self {
+            inner,
+            rng: rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0),
+        }
+    }
+
+    /// The wrapped policy (for greedy episodes).
+    pub fn inner_mut(&mut self) -> &mut dyn Policy {
+        &mut *self.inner
+    }
+
+    /// Seed the sampling RNG (call with the episode seed before it).
+    pub fn seed(&mut self, seed: u64) {
+        use rand::SeedableRng;
+        self.rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
+    }
+}
+
+impl Policy for SampledPolicy {
+    fn reset(&mut self) {
+        self.inner.reset();
+    }
+    fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
+        use rand::RngExt;
+        self.inner.choose(env, actions);
+        for (i, a) in actions.iter_mut().enumerate() {
+            if let Some(p) = self.inner.probs(i) {
+                let u: f64 = self.rng.random();
+                *a = crate::nn::categorical::sample(p, u);
+            }
+        }
+    }
+    fn set_params(&mut self, params: &[&[f32]]) {
+        self.inner.set_params(params);
+    }
+    fn probs(&self, i: usize) -> Option<&[f32]> {
+        self.inner.probs(i)
+    }
 }
 
 /// Write the actions of `nbrs` (in neighbour order) into `out`.

@@ -473,7 +473,11 @@ pub fn build(
         AtscError::Tool(format!("cannot {what} {}: {e}", p.display()))
     };
     std::fs::create_dir_all(cache_dir).map_err(|e| io("create", cache_dir, e))?;
-    let tmp = cache_dir.join(format!(".tmp-net-{h:016x}-{}", std::process::id()));
+    // Unique per call too: two builds in one process (threads) must not
+    // share a temporary directory.
+    static BUILDS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let k = BUILDS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = cache_dir.join(format!(".tmp-net-{h:016x}-{}-{k}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir(&tmp).map_err(|e| io("create", &tmp, e))?;
     let result = (|| {
