@@ -555,6 +555,61 @@ mod tests {
     }
 
     #[test]
+    fn environment_key_and_atsc_reference_settings() {
+        // Files of earlier versions have no key: the platoon.
+        let old = Config::from_toml("[train]\nsteps = 5\n", "test").unwrap();
+        assert_eq!(old.environment, Environment::Cacc);
+        let r = old.clone().resolved();
+        assert_eq!(r.train.entropy_coef, Some(0.05));
+        assert_eq!(r.consensus.graph, Some(GraphKind::Chain));
+        assert!(r.atsc.is_none() && !r.to_toml().contains("[atsc]"));
+        assert_eq!(r.n_step(), 60);
+        let atsc = |alg: &str| {
+            let text = format!("environment = \"atsc\"\n[train]\nalgorithm = \"{alg}\"\n");
+            Config::from_toml(&text, "test").unwrap().resolved()
+        };
+        for (alg, gamma, norm) in [
+            ("ia2c", 0.9, 100.0),
+            ("consensus", 0.9, 100.0),
+            ("macacc", 0.9, 100.0),
+            ("fprint", 0.95, 100.0),
+            ("neurcomm", -1.0, 2000.0),
+            ("commnet", -1.0, 2000.0),
+            ("dial", -1.0, 2000.0),
+        ] {
+            let c = atsc(alg);
+            assert_eq!(c.train.coop_gamma, Some(gamma), "{alg}");
+            assert_eq!(c.train.reward_norm, Some(norm), "{alg}");
+            assert_eq!(c.train.entropy_coef, Some(0.01), "{alg}");
+            assert_eq!(c.consensus.graph, Some(GraphKind::Neighbours));
+            assert_eq!(c.n_step(), 120);
+            // The resolved file reads back to itself.
+            assert_eq!(Config::from_toml(&c.to_toml(), "back").unwrap(), c);
+        }
+        assert_eq!(atsc("macacc").consensus.eps_c, Some(1e-3));
+        assert_eq!(atsc("ia2c").consensus.eps_c, None);
+        let c = atsc("macacc");
+        assert_eq!((c.training_seed(0), c.training_seed(3)), (12, 15));
+    }
+
+    #[test]
+    fn global_sum_only_on_atsc_and_seeds_fit_sumo() {
+        let e = err("[train]\ncoop_gamma = -1.0\n");
+        assert!(
+            e.contains("train.coop_gamma") && e.contains("[0, 1]"),
+            "{e}"
+        );
+        Config::from_toml("environment = \"atsc\"\n[train]\ncoop_gamma = -1.0\n", "t").unwrap();
+        let e = err("environment = \"atsc\"\n[train]\ncoop_gamma = -0.5\n");
+        assert!(e.contains("-1"), "{e}");
+        let e = err("environment = \"atsc\"\n[train]\nseed = 2147483647\n");
+        assert!(e.contains("train.seed"), "{e}");
+        let e = err("environment = \"atsc\"\n[atsc]\nepisode_steps = 10\n");
+        assert!(e.contains("atsc.n_step"), "{e}");
+        assert!(err("environment = \"highway\"\n").contains("highway"));
+    }
+
+    #[test]
     fn rejects_unknown_keys_and_wrong_types() {
         assert!(err("[env]\nvehicle = 3\n").contains("vehicle"));
         assert!(err("[bogus]\nx = 1\n").contains("bogus"));
