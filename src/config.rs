@@ -253,6 +253,14 @@ impl TrainConfig {
     }
 }
 
+/// The platoon's environment seed of training episode `k`: it increments
+/// every episode, as the reference's does, but lives above 2^63, so it can
+/// never coincide with an evaluation seed (those are below 2^63, e.g.
+/// 2000, 2010, ...).
+pub fn platoon_training_seed(run_seed: u64, k: u64) -> u64 {
+    (1 << 63) | ((run_seed << 32).wrapping_add(k) & !(1 << 63))
+}
+
 /// The widest layer accepted (`train.n_fc`, `train.n_lstm`).
 pub const MAX_WIDTH: usize = 4096;
 
@@ -433,12 +441,12 @@ impl Config {
     }
 
     /// Environment seed of training episode `k` (0-based): the platoon's
-    /// [`crate::train::training_seed`] (above 2^63), on ATSC the
+    /// [`platoon_training_seed`] (above 2^63), on ATSC the
     /// reference's `train.seed + k` (SUMO's seed is a 32-bit int; the
     /// evaluation seeds 10000, 20000, ... are far from 12, 13, ...).
     pub fn training_seed(&self, k: u64) -> u64 {
         match self.environment {
-            Environment::Cacc => crate::train::training_seed(self.train.seed, k),
+            Environment::Cacc => platoon_training_seed(self.train.seed, k),
             Environment::Atsc => self.train.seed + k,
         }
     }

@@ -298,10 +298,14 @@ impl Observer for Progress {
             b.set_message(msg);
         } else if row.step >= self.next_log || row.step >= total {
             let secs = self.start.elapsed().as_secs_f64();
-            eprintln!(
-                "step {}/{} episode {} {} ({:.0} s)",
-                row.step, total, row.episode, msg, secs
-            );
+            if self.atsc.is_some() {
+                eprintln!("step {}/{} {msg} ({secs:.0} s)", row.step, total);
+            } else {
+                eprintln!(
+                    "step {}/{} episode {} {msg} ({secs:.0} s)",
+                    row.step, total, row.episode
+                );
+            }
             self.next_log = row.step + self.log_every;
         }
     }

@@ -33,8 +33,10 @@ use tester::{TestPool, Tester};
 /// Environment seed of training episode `k`: it increments every episode,
 /// as the reference's does, but lives above 2^63, so it can never coincide
 /// with an evaluation seed (those are below 2^63, e.g. 2000, 2010, ...).
+/// (The platoon's scheme; [`Config::training_seed`] gives each
+/// environment's.)
 pub fn training_seed(run_seed: u64, k: u64) -> u64 {
-    (1 << 63) | ((run_seed << 32).wrapping_add(k) & !(1 << 63))
+    crate::config::platoon_training_seed(run_seed, k)
 }
 
 /// The team settings of a (validated, resolved) configuration in `env`.
