@@ -59,9 +59,17 @@ impl SpatialReward {
                 runs
             })
             .collect();
-        // powi(0) is 1 even for gamma_c = 0, as SPEC's 0^0 = 1.
+        // powi(0) is 1 even for gamma_c = 0, as SPEC's 0^0 = 1;
+        // gamma_c < 0 (ATSC, SPEC 9): every agent gets the global sum.
         let by_distance = (0..=max_d)
-            .map(|d| gamma_c.powi(d as i32) / reward_norm)
+            .map(|d| {
+                let w = if gamma_c < 0.0 {
+                    1.0
+                } else {
+                    gamma_c.powi(d as i32)
+                };
+                w / reward_norm
+            })
             .collect();
         Self { by_distance, runs }
     }
