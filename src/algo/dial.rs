@@ -8,7 +8,7 @@
 //! its own `n_h` slice of the gradient. The rest is the A2C core trained
 //! through the messages ([`super::msgnet`], [`super::msgteam`]).
 
-use super::msgnet::{MessageAlgo, MsgNet, StepInput};
+use super::msgnet::{MessageAlgo, MsgNet, StepInput, concat_hidden};
 use crate::nn::Scalar;
 
 /// DIAL.
@@ -32,12 +32,9 @@ impl MessageAlgo for Dial {
         0
     }
 
+    /// The neighbours' hidden states concatenated in neighbour order.
     fn gather_hidden<'a>(m: &mut [f32], hidden: impl Iterator<Item = &'a [f32]>) {
-        let mut at = 0;
-        for h in hidden {
-            m[at..at + h.len()].copy_from_slice(h);
-            at += h.len();
-        }
+        concat_hidden(m, hidden)
     }
 
     /// `em` unused without neighbours.

@@ -70,6 +70,16 @@ pub trait MessageAlgo: Copy + Send + Sync + std::fmt::Debug + 'static {
     }
 }
 
+/// `m` = the hidden states one after another (the concatenating
+/// algorithms' [`MessageAlgo::gather_hidden`]).
+pub fn concat_hidden<'a>(m: &mut [f32], hidden: impl Iterator<Item = &'a [f32]>) {
+    let mut at = 0;
+    for h in hidden {
+        m[at..at + h.len()].copy_from_slice(h);
+        at += h.len();
+    }
+}
+
 /// Sizes of one agent's network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct MsgShape {
