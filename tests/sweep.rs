@@ -427,6 +427,12 @@ fn a_killed_run_resumes_to_the_uninterrupted_result_and_a_finished_one_is_skippe
         serde_json::from_slice(&read(&ra.join("sweep-state.json"))).unwrap();
     assert_eq!(state["attempts"], 2);
     assert_eq!(state["phase"], "done");
+    // Each stage's wall time is recorded (the killed runner's first
+    // attempt could not record its own).
+    for stage in ["train", "eval-reference", "eval-unseen"] {
+        let secs = state["seconds"][stage].as_f64().unwrap_or(-1.0);
+        assert!(secs > 0.0 && secs < 600.0, "{stage}: {secs} s in {state}");
+    }
 
     // Finished: nothing reruns. A deleted evaluation is redone alone.
     let model_time = std::fs::metadata(ra.join("model.safetensors"))

@@ -164,14 +164,33 @@ pub struct Eval {
     pub episodes: Vec<EvalEpisode>,
 }
 
-/// The table row of an evaluation.
+/// The table row of an evaluation (the platoon's or the traffic grid's
+/// fields; those of the other environment are absent).
 #[derive(Debug, Clone, Deserialize)]
 pub struct EvalSummary {
     pub reward: f64,
-    pub avg_headway: Option<f64>,
-    pub avg_velocity: Option<f64>,
-    pub collisions: usize,
     pub episodes: usize,
+    #[serde(default)]
+    pub avg_headway: Option<f64>,
+    #[serde(default)]
+    pub avg_velocity: Option<f64>,
+    #[serde(default)]
+    pub collisions: usize,
+    /// Traffic grid: average queue per lane entry [vehicles].
+    #[serde(default)]
+    pub avg_queue: Option<f64>,
+    /// Traffic grid: average intersection waiting time [s].
+    #[serde(default)]
+    pub avg_wait_s: Option<f64>,
+    /// Traffic grid: average trip delay [s].
+    #[serde(default)]
+    pub avg_trip_delay_s: Option<f64>,
+    /// Traffic grid: arrived vehicles per episode.
+    #[serde(default)]
+    pub arrived: Option<f64>,
+    /// Traffic grid: actions sampled (the reference's evaluation).
+    #[serde(default)]
+    pub sampled: Option<bool>,
 }
 
 /// One evaluation episode.
@@ -179,6 +198,7 @@ pub struct EvalSummary {
 pub struct EvalEpisode {
     pub seed: u64,
     pub reward: f64,
+    #[serde(default)]
     pub collided: bool,
 }
 
@@ -284,6 +304,9 @@ pub struct Run {
     /// Evaluations by name (`test`, `unseen`, ...).
     pub evals: BTreeMap<String, Eval>,
     pub comm: Option<Comm>,
+    /// Wall seconds of training, from a sweep's `sweep-state.json` (summed
+    /// over attempts); None outside sweeps.
+    pub train_seconds: Option<f64>,
 }
 
 /// What loading found: the runs, and notes on what was skipped.
@@ -393,12 +416,17 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
         },
         Err(_) => None,
     };
+    let train_seconds = std::fs::read_to_string(dir.join("sweep-state.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("seconds")?.get("train")?.as_f64());
     Ok(Run {
         dir: dir.to_path_buf(),
         config,
         curve,
         evals,
         comm,
+        train_seconds,
     })
 }
 

@@ -27,13 +27,18 @@ use crate::io::write_atomic;
 /// `macacc report` flags.
 #[derive(Debug, Args)]
 pub struct ReportArgs {
-    /// Directory holding run directories (searched recursively; a run is a
-    /// directory with a config.toml).
-    #[arg(value_name = "DIR")]
-    pub dir: PathBuf,
+    /// Directories holding run directories (each searched recursively; a
+    /// run is a directory with a config.toml), e.g. a CACC sweep and an
+    /// ATSC sweep.
+    #[arg(value_name = "DIR", required = true, num_args = 1..)]
+    pub dirs: Vec<PathBuf>,
     /// Output directory (created; its report files are replaced).
     #[arg(long, value_name = "OUT")]
     pub output: PathBuf,
+    /// Also write the report as FILE (the project's RESULTS.md), its
+    /// figure and table links pointing into OUT.
+    #[arg(long, value_name = "FILE")]
+    pub results: Option<PathBuf>,
 }
 
 /// What [`write_report`] wrote.
@@ -47,7 +52,36 @@ pub struct Written {
 
 /// Read the runs under `dir` and write the report into `out`.
 pub fn write_report(dir: &Path, out: &Path) -> Result<Written> {
-    let loaded = load::load_runs(dir)?;
+    write_report_from(&[dir], out, None)
+}
+
+/// The path of `target` as a link from a file in `from_dir`: relative when
+/// `target` lies under it, else absolute (both canonicalised).
+fn link_path(from_dir: &Path, target: &Path) -> String {
+    let canon = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
+    let (from, to) = (canon(from_dir), canon(target));
+    match to.strip_prefix(&from) {
+        Ok(rel) if rel.as_os_str().is_empty() => String::new(),
+        Ok(rel) => format!("{}/", rel.display()),
+        Err(_) => format!("{}/", to.display()),
+    }
+}
+
+/// Read the runs under every directory of `dirs` and write the report into
+/// `out`; with `results`, also the Markdown as that file (links into `out`).
+pub fn write_report_from(dirs: &[&Path], out: &Path, results: Option<&Path>) -> Result<Written> {
+    let mut loaded = load::Loaded::default();
+    for dir in dirs {
+        let l = load::load_runs(dir)?;
+        loaded.runs.extend(l.runs);
+        loaded.notes.extend(l.notes);
+    }
+    let dir = dirs
+        .iter()
+        .map(|d| d.display().to_string())
+        .collect::<Vec<_>>()
+        .join("`, `");
+    let dir = Path::new(&dir);
     let data = tables::Data::new(&loaded.runs);
     let tabs = tables::build(&data);
     let figs = plots::build(&data);
@@ -79,16 +113,25 @@ pub fn write_report(dir: &Path, out: &Path) -> Result<Written> {
         write_atomic(&out.join("figures").join(format!("{}.png", f.id)), &png)?;
         rendered.push((f, svg));
     }
-    let doc = write::Doc {
+    let mut doc = write::Doc {
         source: dir.display().to_string(),
         runs: loaded.runs.len(),
         groups: data.groups.len(),
         notes: &notes,
         tables: &tabs,
         figures: &rendered,
+        link_prefix: String::new(),
     };
     write_atomic(&out.join("report.md"), write::markdown(&doc).as_bytes())?;
     write_atomic(&out.join("report.html"), write::html(&doc).as_bytes())?;
+    if let Some(file) = results {
+        let parent = match file.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => Path::new("."),
+        };
+        doc.link_prefix = link_path(parent, out);
+        write_atomic(file, write::results_markdown(&doc).as_bytes())?;
+    }
     Ok(Written {
         runs: loaded.runs.len(),
         tables: tabs.len(),
@@ -99,7 +142,8 @@ pub fn write_report(dir: &Path, out: &Path) -> Result<Written> {
 
 /// The `macacc report` command.
 pub fn run(args: &ReportArgs) -> Result<()> {
-    let w = write_report(&args.dir, &args.output)?;
+    let dirs: Vec<&Path> = args.dirs.iter().map(PathBuf::as_path).collect();
+    let w = write_report_from(&dirs, &args.output, args.results.as_deref())?;
     for n in &w.notes {
         eprintln!("note: {n}");
     }
@@ -110,5 +154,8 @@ pub fn run(args: &ReportArgs) -> Result<()> {
         w.figures,
         args.output.display()
     );
+    if let Some(f) = &args.results {
+        println!("and {}", f.display());
+    }
     Ok(())
 }

@@ -86,6 +86,29 @@ pub const QUANT_PERCENT: &[(&str, u32, f64)] = &[("catchup", 1, 98.63), ("slowdo
 /// i.e. 4 of 32 bits per parameter: `(n, fraction)`.
 pub const QUANT_BIT_FRACTION: &[(u32, f64)] = &[(1, 0.125)];
 
+/// The reference's ATSC training curves at 1M steps (SPEC section 9, read
+/// off its plot; SUMO 1.2): mean per-step training reward. None is given
+/// for MACACC or QMACACC(n).
+pub const ATSC_CURVE_1M: &[(&str, f64)] = &[
+    ("IA2C", -520.0),
+    ("FPrint", -620.0),
+    ("ConseNet", -650.0),
+    ("NeurComm", -390.0),
+    ("CommNet", -420.0),
+    ("DIAL", -490.0),
+];
+
+/// Where the reference's ATSC curves start (SPEC section 9).
+pub const ATSC_CURVE_START: f64 = -700.0;
+
+/// The reference's 1M-step ATSC curve value of `algorithm`.
+pub fn find_atsc_curve(algorithm: &str) -> Option<f64> {
+    ATSC_CURVE_1M
+        .iter()
+        .find(|(a, _)| *a == algorithm)
+        .map(|t| t.1)
+}
+
 /// The paper's algorithm order (Table I columns).
 pub const ALGORITHMS: [&str; 7] = [
     "IA2C", "FPrint", "ConseNet", "NeurComm", "CommNet", "DIAL", "MACACC",

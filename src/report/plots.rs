@@ -153,7 +153,22 @@ pub fn build(data: &Data) -> Vec<Figure> {
             .filter_map(|l| data.main_group(&env, &sc, v, l))
             .collect();
         let stem = slug(&format!("{env}-{sc}"));
-        let stem = if env == "cacc" { slug(&sc) } else { stem };
+        let stem = if env == "cacc" || env == sc {
+            slug(&sc)
+        } else {
+            stem
+        };
+        // The platoon's curve is the greedy test episode after each training
+        // episode; the traffic grid's is the training episode itself
+        // (SPEC section 9, as the reference logs it).
+        let (what, y_label) = if env == "cacc" {
+            ("Test reward after each training episode", "Test reward")
+        } else {
+            (
+                "Training episode reward (mean per-step global reward)",
+                "Training reward",
+            )
+        };
         // Training curves: the paper's algorithms (Fig. 3), then MACACC
         // against QMACACC(n) (Fig. 5).
         let base: Vec<Series> = groups
@@ -166,13 +181,13 @@ pub fn build(data: &Data) -> Vec<Figure> {
                 id: format!("train-{stem}"),
                 title: format!("Training curves: {sc}{}", veh(v)),
                 caption: format!(
-                    "Test reward after each training episode against training steps, smoothed by a trailing \
+                    "{what} against training steps, smoothed by a trailing \
                      {SMOOTH_WINDOW}-episode moving average (as the reference's plots), mean over seeds with a \
                      band of ± one standard deviation. Scenario {sc}{}.",
                     veh(v)
                 ),
                 x_label: "Training step".into(),
-                y_label: "Test reward".into(),
+                y_label: y_label.into(),
                 kind: Kind::Curves { series: base },
             });
         }
@@ -190,7 +205,7 @@ pub fn build(data: &Data) -> Vec<Figure> {
                     veh(v)
                 ),
                 x_label: "Training step".into(),
-                y_label: "Test reward".into(),
+                y_label: y_label.into(),
                 kind: Kind::Curves { series: quant },
             });
         }

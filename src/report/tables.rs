@@ -304,6 +304,15 @@ fn main_configs(data: &Data) -> Vec<(String, String, Option<usize>)> {
         .collect()
 }
 
+/// The platoon's (scenario, main size) pairs that have runs: the paper's
+/// CACC tables (the traffic grid has its own, [`atsc_table`]).
+fn platoon_configs(data: &Data) -> Vec<(String, String, Option<usize>)> {
+    main_configs(data)
+        .into_iter()
+        .filter(|(e, ..)| e == "cacc")
+        .collect()
+}
+
 /// The algorithms a paper table has values for in `scenario`.
 fn paper_labels_for(
     table: &[(&'static str, &'static str, f64)],
@@ -327,7 +336,7 @@ fn reward_table(
     caption: &str,
 ) -> Table {
     let mut rows = Vec::new();
-    for (env, sc, veh) in main_configs(data) {
+    for (env, sc, veh) in platoon_configs(data) {
         let labels = row_labels(
             data,
             &env,
@@ -387,7 +396,7 @@ fn metrics_table(
     caption: &str,
 ) -> Table {
     let mut rows = Vec::new();
-    for (env, sc, veh) in main_configs(data) {
+    for (env, sc, veh) in platoon_configs(data) {
         let paper_labels: Vec<&str> = paper_t.iter().filter(|r| r.0 == sc).map(|r| r.1).collect();
         for label in row_labels(data, &env, &sc, veh, &paper_labels, include_q) {
             let m = data
@@ -460,7 +469,7 @@ fn platoon_table(data: &Data) -> Table {
             sizes.insert(v);
         }
     }
-    for (env, sc) in data.scenarios() {
+    for (env, sc) in data.scenarios().into_iter().filter(|(e, _)| e == "cacc") {
         let mut labels: Vec<(usize, String)> = data
             .in_scenario(&env, &sc)
             .map(|g| (g.key.order, g.key.label.clone()))
@@ -660,6 +669,110 @@ fn comm_table(data: &Data) -> Table {
     }
 }
 
+/// Mean of `f` over the group's runs that give a value.
+fn run_mean(g: &Group, f: impl Fn(&Run) -> Option<f64>) -> Option<f64> {
+    let v: Vec<f64> = g.runs.iter().filter_map(|r| f(r)).collect();
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+/// Mean training reward of a run's first or last `k` episodes.
+fn curve_mean(r: &Run, k: usize, last: bool) -> Option<f64> {
+    let c = &r.curve;
+    let k = k.min(c.len());
+    let part = if last { &c[c.len() - k..] } else { &c[..k] };
+    (k > 0).then(|| part.iter().map(|p| p.reward).sum::<f64>() / k as f64)
+}
+
+/// Episodes averaged at each end of an ATSC training curve.
+pub const ATSC_CURVE_WINDOW: usize = 10;
+
+/// The traffic grid (SPEC section 9): training curve ends beside the
+/// reference's 1M-step values, and the evaluation's traffic metrics.
+fn atsc_table(data: &Data) -> Table {
+    let mut rows = Vec::new();
+    let env = "atsc";
+    // Like the paper's tables: rows (with the reference's values) only
+    // once there is a run of the environment.
+    let any = data.groups.iter().any(|g| g.key.environment == env);
+    let labels = if any {
+        row_labels(data, env, env, None, &paper::ALGORITHMS, true)
+    } else {
+        Vec::new()
+    };
+    for label in labels {
+        let reference = paper::find_atsc_curve(&label);
+        let g = data.main_group(env, env, None, &label);
+        let Some(g) = g else {
+            if let Some(r) = reference {
+                let mut row = vec![label, "0".into()];
+                row.extend(std::iter::repeat_n("-".to_string(), 4));
+                row.push(f2(Some(r)));
+                row.extend(std::iter::repeat_n("-".to_string(), 7));
+                rows.push(row);
+            }
+            continue;
+        };
+        let ev = |f: &dyn Fn(&super::load::EvalSummary) -> Option<f64>| {
+            run_mean(g, |r| r.evals.get("test").and_then(|e| f(&e.summary)))
+        };
+        let sampled: BTreeSet<bool> = g
+            .runs
+            .iter()
+            .filter_map(|r| r.evals.get("test").and_then(|e| e.summary.sampled))
+            .collect();
+        let hours = run_mean(g, |r| r.train_seconds).map(|s| s / 3600.0);
+        rows.push(vec![
+            label,
+            g.runs.len().to_string(),
+            run_mean(g, |r| r.curve.last().map(|p| p.step as f64))
+                .map_or_else(|| "-".to_string(), |s| format!("{s:.0}")),
+            run_mean(g, |r| Some(r.curve.len() as f64))
+                .map_or_else(|| "-".to_string(), |s| format!("{s:.0}")),
+            f2(run_mean(g, |r| curve_mean(r, ATSC_CURVE_WINDOW, false))),
+            f2(run_mean(g, |r| curve_mean(r, ATSC_CURVE_WINDOW, true))),
+            f2(reference),
+            f2(ev(&|s| Some(s.reward))),
+            match (sampled.contains(&true), sampled.contains(&false)) {
+                (true, false) => "sampled".into(),
+                (false, true) => "greedy".into(),
+                (true, true) => "mixed".into(),
+                (false, false) => "-".into(),
+            },
+            f2(ev(&|s| s.avg_queue)),
+            f2(ev(&|s| s.avg_wait_s)),
+            f2(ev(&|s| s.avg_trip_delay_s)),
+            f2(ev(&|s| s.arrived)),
+            f2(hours),
+        ]);
+    }
+    Table {
+        id: "atsc".into(),
+        title: "Traffic-signal control (ATSC, 5x5 SUMO grid)".into(),
+        caption: format!(
+            "Training curve: mean per-step global training reward of the first and the last {w} training              episodes (720 steps each), mean over seeds; the reference's value is read off its plot at 1M              steps (SPEC section 9, SUMO 1.2; all its curves start near {start}; it gives none for MACACC              or QMACACC(n)). Evaluation (eval-test): mean per-step global reward, average queue per lane              entry [vehicles], intersection waiting time [s], trip delay [s] and arrived vehicles per              episode, on seeds 10000, 20000, ...; actions sampled as the reference evaluates unless noted.              Training wall time from the sweep's state (all attempts).",
+            w = ATSC_CURVE_WINDOW,
+            start = paper::ATSC_CURVE_START
+        ),
+        header: header(&[
+            "Algorithm",
+            "Seeds",
+            "Steps",
+            "Episodes",
+            "Train reward, first episodes",
+            "Train reward, last episodes",
+            "Reference at 1M",
+            "Eval reward",
+            "Eval actions",
+            "Avg queue",
+            "Avg wait [s]",
+            "Trip delay [s]",
+            "Arrived",
+            "Train wall time [h]",
+        ]),
+        rows,
+    }
+}
+
 /// Every group, whatever its configuration (ablations, ATSC, ...).
 fn all_groups_table(data: &Data) -> Table {
     let mut rows = Vec::new();
@@ -759,6 +872,7 @@ pub fn build(data: &Data) -> Vec<Table> {
         platoon_table(data),
         quant_table(data),
         comm_table(data),
+        atsc_table(data),
         all_groups_table(data),
     ]
 }

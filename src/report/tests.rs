@@ -479,3 +479,114 @@ fn chromium_renders_the_html() {
         "screenshot is blank: {non_white} non-white pixels"
     );
 }
+
+/// An ATSC run: 30 training episodes with reward -700 + k (k = 1..30),
+/// a sampled evaluation and a sweep state with the training time.
+fn write_atsc_run(root: &Path, dir: &str, algorithm: &str, seed: u64, offset: f64) {
+    let d = root.join(dir);
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(
+        d.join("config.toml"),
+        format!(
+            "environment = \"atsc\"\n\n[train]\nalgorithm = \"{algorithm}\"\nsteps = 21600\nseed = {seed}\n\n[consensus]\neps_c = 0.001\n\n[atsc]\nepisode_steps = 720\n"
+        ),
+    )
+    .unwrap();
+    let mut csv =
+        String::from("step,episode,seed,reward,test_collided,train_reward,train_collided\n");
+    for k in 1..=30u64 {
+        let r = -700.0 + k as f64 + offset;
+        csv.push_str(&format!("{},{k},{},{r},0,{r},0\n", 720 * k, seed + k - 1));
+    }
+    std::fs::write(d.join("train.csv"), csv).unwrap();
+    std::fs::write(
+        d.join("eval-test.json"),
+        format!(
+            r#"{{"summary": {{"reward": {}, "avg_queue": 2.5, "avg_wait_s": 40.0, "avg_trip_delay_s": {},
+                 "avg_trip_duration_s": 300.0, "arrived": 1000.0, "episodes": 2, "sampled": true}},
+               "episodes": [{{"seed": 10000, "reward": -500.0, "steps": 720, "seconds": 3600, "avg_queue": 2.5,
+                 "avg_wait_s": 40.0, "arrived": 1000, "avg_trip_duration_s": 300.0, "avg_trip_delay_s": 100.0,
+                 "avg_trip_wait_s": 50.0}}]}}"#,
+            -500.0 + offset,
+            100.0 + offset
+        ),
+    )
+    .unwrap();
+    std::fs::write(
+        d.join("sweep-state.json"),
+        format!(
+            r#"{{"phase": "done", "stage": "done", "train_done": true, "attempts": 2, "host": "h", "pid": 1,
+               "updated": 0, "seconds": {{"train": {}, "eval-test": 30.0}}}}"#,
+            3600.0 + 1800.0 * offset
+        ),
+    )
+    .unwrap();
+}
+
+#[test]
+fn the_atsc_table_has_curve_ends_metrics_and_the_references() {
+    let runs = tempfile::tempdir().unwrap();
+    write_atsc_run(runs.path(), "atsc/ia2c-1", "ia2c", 1, 0.0);
+    write_atsc_run(runs.path(), "atsc/ia2c-2", "ia2c", 2, 2.0);
+    write_atsc_run(runs.path(), "atsc/macacc-1", "macacc", 1, 0.0);
+    let out = tempfile::tempdir().unwrap();
+    let w = write_report(runs.path(), out.path()).unwrap();
+    assert_eq!(w.runs, 3);
+    let csv = std::fs::read_to_string(out.path().join("tables/atsc.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
+    let row = |label: &str| {
+        rows.iter()
+            .find(|r| r[0] == label)
+            .unwrap_or_else(|| panic!("{label} missing from\n{csv}"))
+            .clone()
+    };
+    // IA2C: seeds 1 and 2 (offsets 0 and 2). First 10 episodes: mean of
+    // -699..-690 = -694.5, then +1 for the mean over the two seeds; last
+    // 10: mean of -679..-670 = -674.5, +1. Reference: -520. Eval reward
+    // (-500 + -498) / 2; trip delay (100 + 102) / 2; wall time
+    // (3600 + 7200) / 2 s = 1.5 h.
+    assert_eq!(
+        row("IA2C"),
+        [
+            "IA2C", "2", "21600", "30", "-693.50", "-673.50", "-520.00", "-499.00", "sampled",
+            "2.50", "40.00", "101.00", "1000.00", "1.50"
+        ]
+    );
+    // MACACC: no reference value.
+    let m = row("MACACC");
+    assert_eq!(
+        (m[1], m[4], m[5], m[6], m[13]),
+        ("1", "-694.50", "-674.50", "-", "1.00")
+    );
+    // Algorithms with a reference but no run still show it.
+    assert_eq!(row("NeurComm")[1..7], ["0", "-", "-", "-", "-", "-390.00"]);
+    // The platoon's tables stay free of grid runs.
+    let t1 = std::fs::read_to_string(out.path().join("tables/table1-reward.csv")).unwrap();
+    assert!(!t1.contains("atsc"), "{t1}");
+    // The training curve figure of the grid exists.
+    assert!(out.path().join("figures/train-atsc.png").is_file());
+}
+
+#[test]
+fn results_markdown_links_into_the_report_directory() {
+    let runs = tempfile::tempdir().unwrap();
+    fixture(runs.path());
+    write_atsc_run(runs.path(), "atsc/ia2c-1", "ia2c", 1, 0.0);
+    let repo = tempfile::tempdir().unwrap();
+    let out = repo.path().join("results");
+    let atsc_only = runs.path().join("atsc");
+    let results = repo.path().join("RESULTS.md");
+    write_report_from(&[runs.path(), &atsc_only], &out, Some(&results)).unwrap();
+    let md = std::fs::read_to_string(&results).unwrap();
+    assert!(md.starts_with("# Results\n"), "{}", &md[..80]);
+    assert!(md.contains("(results/figures/train-catchup.png)"));
+    assert!(md.contains("(`results/tables/atsc.csv`)"));
+    assert!(!md.contains("](figures/"));
+    // The body is report.md's, with the links moved.
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let body = |s: &str| s.split_once("Made by").unwrap().1.replace("results/", "");
+    assert_eq!(body(&md), body(&report));
+    // The run found under both directories counts twice (the caller's
+    // choice), and both sources are named.
+    assert!(md.contains(&atsc_only.display().to_string()));
+}

@@ -164,7 +164,9 @@ fn step(
     st.stage = stage.to_string();
     st.write(run_dir)?;
     let log_path = run_dir.join(format!("{stage}.log"));
+    let t0 = Instant::now();
     let outcome = run_child(&runner.exe, args, runner.threads, &log_path)?;
+    *st.seconds.entry(stage.to_string()).or_default() += t0.elapsed().as_secs_f64();
     match &outcome {
         Outcome::Done => {}
         Outcome::Failed(msg) => {

@@ -3,6 +3,7 @@
 //! and the run directory's files.
 
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::manifest::Entry;
@@ -47,6 +48,10 @@ pub struct RunState {
     /// The failing child's stderr tail.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+    /// Wall seconds spent in each stage (`train`, `eval-<name>`), summed
+    /// over attempts (a resumed run's time adds up).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub seconds: BTreeMap<String, f64>,
 }
 
 impl RunState {
@@ -61,6 +66,7 @@ impl RunState {
             pid: std::process::id(),
             updated: now(),
             error: None,
+            seconds: BTreeMap::new(),
         }
     }
 
