@@ -110,8 +110,11 @@ pub trait Policy: Send + Sync {
 /// A policy whose actions are sampled from the wrapped greedy policy's
 /// probabilities (the reference's ATSC evaluation), with its own RNG
 /// seeded per episode. The wrapped policy's inner state (recurrent
-/// state, fingerprints, messages) evolves as it does greedily; only the
-/// chosen actions differ.
+/// state, fingerprints, messages) evolves as it does greedily, which is
+/// also how it evolves in the reference's sampled evaluation: no
+/// algorithm's state depends on the executed action (fingerprints are
+/// probabilities, messages hidden states, and DIAL's own-action input is
+/// `argmax p`, SPEC section 4), so only the chosen actions differ.
 pub struct SampledPolicy {
     inner: Box<dyn Policy>,
     rng: rand_xoshiro::Xoshiro256PlusPlus,

@@ -26,7 +26,7 @@ pub use curve::{EpisodeRow, curve_csv};
 use rollout::{Rollout, TrainedEpisode};
 pub use rundir::{
     CHECKPOINT_FILE, COMM_FILE, CONFIG_FILE, CURVE_FILE, EVENTS_FILE, MODEL_FILE, Observer,
-    RunOptions, atsc_cache_dir, new_trainer, train_cacc, train_run,
+    RunOptions, Stopped, atsc_cache_dir, new_trainer, train_cacc, train_run,
 };
 use tester::{TestPool, Tester};
 

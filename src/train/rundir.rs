@@ -76,6 +76,21 @@ pub struct RunOptions {
 /// Called after every episode (progress display).
 pub trait Observer {
     fn episode(&mut self, row: &EpisodeRow, total_steps: u64);
+    /// Asked after every batch of episodes: `true` stops the run there,
+    /// after a checkpoint, with the error [`Stopped`] (`--resume`
+    /// continues it with the same result as an uninterrupted run).
+    fn stop(&mut self) -> bool {
+        false
+    }
+}
+
+/// A run stopped by its [`Observer`] (a Python callback that raised, or
+/// Ctrl-C seen by one); its checkpoint is current.
+#[derive(Debug, thiserror::Error)]
+#[error("training stopped at step {step} on request; `macacc train --resume {}` continues it", dir.display())]
+pub struct Stopped {
+    pub step: u64,
+    pub dir: PathBuf,
 }
 
 impl Observer for () {
@@ -303,6 +318,15 @@ pub fn train_run(
             write_checkpoint(&mut t, dir)?;
             last_ckpt = Some(t.step());
             last_time = Instant::now();
+        }
+        if !t.finished() && observer.stop() {
+            t.flush()?.iter().for_each(|r| observer.episode(r, total));
+            write_checkpoint(&mut t, dir)?;
+            return Err(Stopped {
+                step: t.step(),
+                dir: dir.clone(),
+            }
+            .into());
         }
     }
     t.flush()?.iter().for_each(|r| observer.episode(r, total));

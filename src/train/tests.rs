@@ -304,3 +304,56 @@ for e in acc.Scalars("test/reward"):
     assert!(!t.rows().is_empty());
     assert_eq!(String::from_utf8(out.stdout).unwrap(), want);
 }
+
+/// An observer that stops the run after `after` episodes.
+struct StopAfter {
+    after: usize,
+    seen: usize,
+}
+
+impl Observer for StopAfter {
+    fn episode(&mut self, _: &EpisodeRow, _: u64) {
+        self.seen += 1;
+    }
+    fn stop(&mut self) -> bool {
+        self.seen >= self.after
+    }
+}
+
+/// A run its observer stops ends with [`Stopped`] and a current
+/// checkpoint; resuming it gives the uninterrupted run's files, byte for
+/// byte.
+#[test]
+fn an_observer_stops_a_run_that_then_resumes_to_the_same_bits() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = |name: &str, resume: bool| RunOptions {
+        dir: dir.path().join(name),
+        resume,
+        steps: None,
+    };
+    let cfg = small(Algorithm::Macacc, 3, 2400);
+    train_cacc(Some(cfg.clone()), &opts("whole", false), &mut ()).unwrap();
+    let mut obs = StopAfter { after: 2, seen: 0 };
+    let err = train_cacc(Some(cfg), &opts("stopped", false), &mut obs)
+        .err()
+        .expect("the observer stops the run");
+    let stopped = err.downcast_ref::<Stopped>().expect("a Stopped error");
+    // Episodes of the small platoon are 600 steps: stopped at an episode
+    // boundary once two rows were seen (test rows may lag a batch).
+    assert!(
+        (1200..2400).contains(&stopped.step) && stopped.step.is_multiple_of(600),
+        "stopped at {}",
+        stopped.step
+    );
+    assert!(err.to_string().contains("--resume"), "{err}");
+    let part = dir.path().join("stopped");
+    assert!(part.join(CHECKPOINT_FILE).is_file() && !part.join(MODEL_FILE).exists());
+    train_cacc(None, &opts("stopped", true), &mut ()).unwrap();
+    for f in [MODEL_FILE, CURVE_FILE, COMM_FILE] {
+        assert_eq!(
+            std::fs::read(dir.path().join("whole").join(f)).unwrap(),
+            std::fs::read(part.join(f)).unwrap(),
+            "{f} differs"
+        );
+    }
+}
