@@ -1,8 +1,12 @@
-"""macacc from Python: the CACC platoon as a PettingZoo environment, and
-macacc's trainer, evaluation and trained policies.
+"""macacc from Python: the CACC platoon and the SUMO traffic grid as
+PettingZoo environments, and macacc's trainer, evaluation and trained
+policies.
 
 - :func:`macacc.cacc_v0.parallel_env` -- the platoon of SPEC section 1 as a
   PettingZoo ``ParallelEnv`` (one agent per vehicle, ``vehicle_1`` leads).
+- :func:`macacc.atsc_v0.parallel_env` -- the 5x5 traffic-signal grid of
+  SPEC section 9 on a real SUMO (one agent per intersection, ``nt1`` ..
+  ``nt25``); the env owns its SUMO process.
 - :func:`load_policy` -- a trained run's greedy joint policy (the actions of
   ``macacc simulate --policy DIR``).
 - :func:`train`, :func:`evaluate` -- ``macacc train`` / ``macacc evaluate``
@@ -10,22 +14,18 @@ macacc's trainer, evaluation and trained policies.
 
 Everything runs in the Rust library (``macacc._core``); a Rust error arrives
 as ``ValueError`` (a bad argument) or ``RuntimeError`` with the Rust message.
-
-TODO(issue 15): ``macacc.atsc_v0``, the SUMO traffic-signal grid of SPEC
-section 9 as a ParallelEnv owning its SUMO process, once the Rust
-environment exists.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from typing import Any, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Mapping, Optional, Sequence, Union
 
 from . import _core
-from . import cacc_v0
+from . import atsc_v0, cacc_v0
 
-__all__ = ["cacc_v0", "load_policy", "Policy", "train", "evaluate"]
+__all__ = ["atsc_v0", "cacc_v0", "load_policy", "Policy", "train", "evaluate"]
 __version__ = _core.__version__
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -35,9 +35,10 @@ class Policy:
     """The greedy joint policy of a trained run (see :func:`load_policy`).
 
     ``act`` chooses every agent's argmax action from a PettingZoo
-    observation dict of :mod:`macacc.cacc_v0` (any ``inputs=``: the policy
-    reads each agent's own observation, the first 5 values, and builds the
-    run algorithm's inputs itself). The policies' recurrent states,
+    observation dict of :mod:`macacc.cacc_v0` or, for a run on the traffic
+    grid, :mod:`macacc.atsc_v0` (any ``inputs=``: the policy reads each
+    agent's own observation, the first 5 values on the platoon and 12 on the
+    grid, and builds the run algorithm's inputs itself). The policies' recurrent states,
     fingerprints and messages live in this object: call :meth:`reset` at
     every episode start and :meth:`act` once per step, in order.
     """
@@ -47,10 +48,24 @@ class Policy:
         #: The run's resolved configuration (``config.toml`` as a dict).
         self.config: dict = json.loads(self._core.config_json())
 
+    @property
+    def environment(self) -> str:
+        """The run's environment: ``"cacc"`` or ``"atsc"``."""
+        return self.config.get("environment", "cacc")
+
     def env_kwargs(self) -> dict:
-        """Keyword arguments of :func:`macacc.cacc_v0.parallel_env` for the
-        run's own platoon."""
+        """Keyword arguments of :func:`macacc.cacc_v0.parallel_env` (or,
+        for a traffic-grid run, :func:`macacc.atsc_v0.parallel_env`) for the
+        run's own environment."""
+        if self.environment == "atsc":
+            return dict(self.config.get("atsc") or {})
         return dict(self.config["env"])
+
+    def make_env(self, **kwargs: Any):
+        """The run's own environment as a PettingZoo ``ParallelEnv``
+        (``kwargs`` override :meth:`env_kwargs`)."""
+        module = atsc_v0 if self.environment == "atsc" else cacc_v0
+        return module.parallel_env(**{**self.env_kwargs(), **kwargs})
 
     def reset(self) -> None:
         """Episode start."""
@@ -80,6 +95,7 @@ def train(
     *,
     resume: bool = False,
     steps: Optional[int] = None,
+    progress: Optional[Callable[[dict], Any]] = None,
 ) -> dict:
     """Train a team as ``macacc train`` does, into the run directory
     ``output`` (config.toml, train.csv, checkpoint, model, comm.json).
@@ -89,8 +105,15 @@ def train(
     defaults) or the path of a TOML file. ``resume=True`` continues the run
     in ``output`` (``steps`` may raise its total). Returns the run's
     resolved configuration. The GIL is released while training (other
-    Python threads run; Ctrl-C is seen only when training returns, and a
-    run stopped otherwise resumes from its last checkpoint).
+    Python threads run).
+
+    ``progress(row)``, if given, is called after every training episode
+    with a dict: ``step``, ``total_steps``, ``episode``, ``seed``,
+    ``reward`` (the curve's value), ``train_reward``, ``test_collided``,
+    ``train_collided``. If it raises, or on Ctrl-C, the run stops after
+    writing a checkpoint and the exception propagates; ``train(output=...,
+    resume=True)`` then continues to the same result as an uninterrupted
+    run. A run killed otherwise resumes from its last checkpoint.
     """
     cfg_json = cfg_path = None
     if isinstance(config, Mapping):
@@ -103,22 +126,27 @@ def train(
         config_path=cfg_path,
         resume=resume,
         steps=steps,
+        progress=progress,
     )
     return json.loads(out)
 
 
 def evaluate(
     run_dir: PathLike,
-    episodes: int = 50,
+    episodes: Optional[int] = None,
     *,
     seeds: Optional[Sequence[int]] = None,
     init_range: Optional[Sequence[float]] = None,
     output: Optional[PathLike] = None,
+    greedy: Optional[bool] = None,
 ) -> dict:
-    """Evaluate a run as ``macacc evaluate`` does (greedy, test-mode
-    reward, seeds 2000, 2010, ... unless ``seeds`` is given; ``init_range``
-    for the unseen scenarios). Writes the report to ``output`` if given.
-    Returns ``{"summary": ..., "episodes": [...],
+    """Evaluate a run as ``macacc evaluate`` does. The platoon: greedy,
+    test-mode reward, ``episodes`` (default 50) seeds 2000, 2010, ...
+    unless ``seeds`` is given, ``init_range`` for the unseen scenarios. The
+    traffic grid: actions sampled as the reference evaluates
+    (``greedy=True`` for argmax actions), ``episodes`` (default 10) seeds
+    10000, 20000, ..., with SUMO's traffic metrics. Writes the report to
+    ``output`` if given. Returns ``{"summary": ..., "episodes": [...],
     "overlapping_training_seed": ...}``. The GIL is released meanwhile.
     """
     import warnings
@@ -130,6 +158,7 @@ def evaluate(
             seeds=None if seeds is None else list(seeds),
             init_range=None if init_range is None else list(init_range),
             output=None if output is None else os.fspath(output),
+            greedy=greedy,
         )
     )
     s = out.get("overlapping_training_seed")

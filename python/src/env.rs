@@ -4,34 +4,17 @@
 //! (the five dicts, one observation array per agent, the reward floats and
 //! the info dicts).
 
-use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1};
+use numpy::{PyArray1, PyArrayMethods};
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyList, PyString, PyTuple};
+use pyo3::types::{PyDict, PyList, PyTuple};
 use std::fmt::Write;
 
-use macacc::algo::Algorithm;
-use macacc::algo::inputs::{InputKind, input_dim, write_input};
 use macacc::env::cacc::CaccConfig as EnvConfig;
 use macacc::env::cacc::CaccEnv;
 use macacc::env::{EnvError, MultiAgentEnv};
 
+use crate::agents::{Agents, parse_inputs};
 use crate::{guard, runtime_err, value_err};
-
-/// The names `inputs=` accepts, besides the algorithm names.
-const INPUT_NAMES: &str = "own, neighbours, fingerprints, or an algorithm name (macacc, ia2c, fprint, consensus, neurcomm, commnet, dial)";
-
-/// `inputs=` -> the agent input of SPEC section 2.
-fn parse_inputs(s: &str) -> Result<InputKind, String> {
-    match s {
-        "own" => Ok(InputKind::Own),
-        "neighbours" | "neighbors" => Ok(InputKind::WithNeighbours),
-        "fingerprints" => Ok(InputKind::WithFingerprints),
-        _ => s
-            .parse::<Algorithm>()
-            .map(macacc::algo::input_kind)
-            .map_err(|_| format!("unknown inputs `{s}`: allowed {INPUT_NAMES}")),
-    }
-}
 
 /// `init_factor` check, worded as the CLI's `--init-factor`.
 fn check_factor(f: f64) -> PyResult<f64> {
@@ -48,18 +31,8 @@ fn check_factor(f: f64) -> PyResult<f64> {
 #[pyclass(module = "macacc._core")]
 pub struct CaccCore {
     env: CaccEnv,
-    kind: InputKind,
-    /// Interned agent names, "vehicle_1".."vehicle_N".
-    names: Vec<Py<PyString>>,
-    /// Each agent's input length.
-    dims: Vec<usize>,
-    /// Each agent's fingerprint (previous action probabilities) for
-    /// `InputKind::WithFingerprints`; uniform at every reset.
-    fingerprints: Vec<Vec<f64>>,
-    actions: Vec<usize>,
-    rewards: Vec<f64>,
-    /// Scratch for one agent's input row.
-    row: Vec<f64>,
+    /// Names ("vehicle_1".."vehicle_N"), inputs and step buffers.
+    agents: Agents,
     /// A fixed initial-condition factor for every reset (None: seeded draw).
     fixed_factor: Option<f64>,
     /// Seed of the next `reset(seed=None)`.
@@ -68,63 +41,10 @@ pub struct CaccCore {
     over: bool,
 }
 
-impl CaccCore {
-    fn reset_fingerprints(&mut self) {
-        for f in &mut self.fingerprints {
-            let u = 1.0 / f.len() as f64;
-            f.fill(u);
-        }
-    }
-
-    /// One dict `name -> new float64 array` of every agent's input.
-    fn observations<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let obs = PyDict::new(py);
-        for (i, name) in self.names.iter().enumerate() {
-            let row = &mut self.row[..self.dims[i]];
-            write_input(&self.env, i, self.kind, &self.fingerprints, row);
-            obs.set_item(name.bind(py), PyArray1::from_slice(py, row))?;
-        }
-        Ok(obs)
-    }
-
-    /// Read the joint action from `actions` (one int per agent name).
-    fn read_actions(&mut self, actions: &Bound<'_, PyDict>) -> PyResult<()> {
-        let py = actions.py();
-        let n = self.names.len();
-        if actions.len() != n {
-            return Err(value_err(EnvError::ActionCount {
-                expected: n,
-                got: actions.len(),
-            }));
-        }
-        for (i, name) in self.names.iter().enumerate() {
-            let name = name.bind(py);
-            let Some(a) = actions.get_item(name)? else {
-                return Err(value_err(format!(
-                    "no action for agent `{name}`: give one action per agent of env.agents"
-                )));
-            };
-            let a: i64 = a.extract().map_err(|_| {
-                value_err(format!(
-                    "the action of agent `{name}` is {a}: allowed integers 0..={}",
-                    self.env.n_actions(i) - 1
-                ))
-            })?;
-            self.actions[i] = usize::try_from(a).map_err(|_| {
-                value_err(format!(
-                    "action {a} of agent {i} (`{name}`) is out of range: allowed 0..={}",
-                    self.env.n_actions(i) - 1
-                ))
-            })?;
-        }
-        Ok(())
-    }
-}
-
 #[pymethods]
 impl CaccCore {
     /// `config_json`: an object of `EnvConfig` keys (missing keys take
-    /// SPEC's defaults); `inputs`: the agent input (see `INPUT_NAMES`).
+    /// SPEC's defaults); `inputs`: the agent input (see [`parse_inputs`]).
     #[new]
     #[pyo3(signature = (config_json, inputs="own", train_reward=false, init_factor=None))]
     fn new(
@@ -142,19 +62,10 @@ impl CaccCore {
             let fixed_factor = init_factor.map(check_factor).transpose()?;
             let mut env = CaccEnv::new(&cfg);
             env.set_train_mode(train_reward);
-            let n = env.n_agents();
-            let dims: Vec<usize> = (0..n).map(|i| input_dim(&env, i, kind)).collect();
+            let agents = Agents::new(py, &env, kind, |i| format!("vehicle_{}", i + 1));
             Ok(CaccCore {
-                names: (1..=n)
-                    .map(|i| PyString::intern(py, &format!("vehicle_{i}")).unbind())
-                    .collect(),
-                row: vec![0.0; dims.iter().copied().max().unwrap_or(0)],
-                fingerprints: (0..n).map(|i| vec![0.0; env.n_actions(i)]).collect(),
-                dims,
-                actions: vec![0; n],
-                rewards: vec![0.0; n],
                 env,
-                kind,
+                agents,
                 fixed_factor,
                 next_seed: 0,
                 over: true,
@@ -165,13 +76,13 @@ impl CaccCore {
     /// The agent names, in platoon order (vehicle_1 leads).
     #[getter]
     fn agent_names<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
-        PyList::new(py, self.names.iter().map(|n| n.bind(py)))
+        self.agents.name_list(py)
     }
 
     /// Each agent's input length.
     #[getter]
     fn input_dims(&self) -> Vec<usize> {
-        self.dims.clone()
+        self.agents.dims().to_vec()
     }
 
     /// Discrete actions per agent.
@@ -243,12 +154,12 @@ impl CaccCore {
                 Some(f) => self.env.reset_with_factor(f),
                 None => self.env.reset(seed).map_err(runtime_err)?,
             }
-            self.reset_fingerprints();
+            self.agents.reset_fingerprints();
             self.over = false;
-            let obs = self.observations(py)?;
+            let obs = self.agents.observations(py, &self.env)?;
             let infos = PyDict::new(py);
             let factor = self.env.init_factor();
-            for name in &self.names {
+            for name in self.agents.names() {
                 let info = PyDict::new(py);
                 info.set_item(pyo3::intern!(py, "init_factor"), factor)?;
                 infos.set_item(name.bind(py), info)?;
@@ -269,27 +180,21 @@ impl CaccCore {
             if self.over {
                 return Err(runtime_err(EnvError::EpisodeOver));
             }
-            self.read_actions(actions)?;
+            self.agents.read_actions(&self.env, actions)?;
+            let a = &mut self.agents;
             self.env
-                .step(&self.actions, &mut self.rewards)
-                .map_err(|e| match e {
-                    EnvError::ActionRange { agent, .. } => value_err(format!(
-                        "{e} (agent {agent} is `{}`)",
-                        self.names[agent].bind(py)
-                    )),
-                    EnvError::ActionCount { .. } => value_err(e),
-                    _ => runtime_err(e),
-                })?;
+                .step(&a.actions, &mut a.rewards)
+                .map_err(|e| a.step_error(py, e))?;
             let collided = self.env.collided();
             let truncated = !collided && self.env.t() >= self.env.episode_steps();
             self.over = collided || truncated;
-            let obs = self.observations(py)?;
+            let obs = self.agents.observations(py, &self.env)?;
             let rewards = PyDict::new(py);
             let terms = PyDict::new(py);
             let truncs = PyDict::new(py);
             let infos = PyDict::new(py);
             let key = pyo3::intern!(py, "collided");
-            for (name, &r) in self.names.iter().zip(&self.rewards) {
+            for (name, &r) in self.agents.names().iter().zip(&self.agents.rewards) {
                 let name = name.bind(py);
                 rewards.set_item(name, r)?;
                 terms.set_item(name, collided)?;
@@ -315,38 +220,7 @@ impl CaccCore {
     /// "fingerprints"/"fprint"): `probs[name]` is that agent's action
     /// probabilities at this step; agents left out keep theirs.
     fn set_fingerprints(&mut self, probs: &Bound<'_, PyDict>) -> PyResult<()> {
-        guard(|| {
-            for (k, v) in probs.iter() {
-                let name: String = k.extract()?;
-                let n = self.names.len();
-                let Some(i) = name
-                    .strip_prefix("vehicle_")
-                    .and_then(|k| k.parse::<usize>().ok())
-                    .filter(|k| (1..=n).contains(k))
-                    .map(|k| k - 1)
-                else {
-                    return Err(value_err(format!(
-                        "unknown agent `{name}`: allowed vehicle_1..vehicle_{n}"
-                    )));
-                };
-                let p: PyReadonlyArray1<f64> = v.extract().map_err(|_| {
-                    value_err(format!(
-                        "the fingerprint of `{name}` must be a 1-d float64 array"
-                    ))
-                })?;
-                let p = p.as_slice().map_err(value_err)?;
-                let f = &mut self.fingerprints[i];
-                if p.len() != f.len() {
-                    return Err(value_err(format!(
-                        "the fingerprint of `{name}` has {} values: expected {} (one per action)",
-                        p.len(),
-                        f.len()
-                    )));
-                }
-                f.copy_from_slice(p);
-            }
-            Ok(())
-        })
+        guard(|| self.agents.set_fingerprints(probs))
     }
 
     /// The global state: headways h_1..h_N [m], speeds v_1..v_N [m/s] and

@@ -1,7 +1,8 @@
 //! `macacc._core`: the Rust side of the `macacc` Python package.
 //!
 //! [`env`] exposes the CACC platoon to the PettingZoo wrapper in
-//! `macacc/cacc_v0.py`; [`api`] is the only file that names macacc's
+//! `macacc/cacc_v0.py`, [`atsc`] the SUMO traffic grid to
+//! `macacc/atsc_v0.py` (both through [`agents`]); [`api`] is the only file that names macacc's
 //! run-directory, team, training and evaluation types (the parts of the
 //! library that are being restructured), so adapting to a new library API
 //! touches that file alone.
@@ -14,7 +15,9 @@ use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
+mod agents;
 mod api;
+mod atsc;
 mod env;
 mod policy;
 
@@ -64,6 +67,7 @@ pub(crate) fn guard<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<env::CaccCore>()?;
+    m.add_class::<atsc::AtscCore>()?;
     m.add_class::<policy::PolicyCore>()?;
     m.add_function(wrap_pyfunction!(api::train, m)?)?;
     m.add_function(wrap_pyfunction!(api::evaluate, m)?)?;

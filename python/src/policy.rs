@@ -3,15 +3,15 @@
 //!
 //! The team reads observations from an environment; here that environment
 //! is an [`ObsMirror`], which holds the observations the caller passes (each
-//! agent's own 5 values, the first 5 of its input whatever `inputs=` the env
-//! uses) and the platoon's graph. Since the team sees exactly the numbers
+//! agent's own observation: the first 5 values of its input on the platoon,
+//! the first 12 on the traffic grid, whatever `inputs=` the env uses) and
+//! the environment's graph. Since the team sees exactly the numbers
 //! `simulate --policy` shows it, the actions are the same.
 
 use numpy::PyReadonlyArray1;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyString};
 
-use macacc::env::cacc::CaccEnv;
 use macacc::env::{EnvError, MultiAgentEnv};
 
 use crate::api::Greedy;
@@ -30,7 +30,7 @@ pub struct ObsMirror {
 
 impl ObsMirror {
     /// A mirror of `env`'s agents and graph (observations zero).
-    pub fn of(env: &CaccEnv) -> Self {
+    pub fn of<E: MultiAgentEnv + ?Sized>(env: &E) -> Self {
         let n = env.n_agents();
         let obs_dims: Vec<usize> = (0..n).map(|i| env.obs_dim(i)).collect();
         let offsets = obs_dims
@@ -71,6 +71,8 @@ impl MultiAgentEnv for ObsMirror {
     fn neighbors(&self, i: usize) -> &[usize] {
         &self.neighbors[i]
     }
+    /// Graph distances shape training rewards only; a greedy team never
+    /// asks (this is the chain's, not the environment's).
     fn distance(&self, i: usize, j: usize) -> usize {
         i.abs_diff(j)
     }
@@ -108,12 +110,13 @@ impl PolicyCore {
     #[new]
     fn new(py: Python<'_>, run_dir: std::path::PathBuf) -> PyResult<Self> {
         guard(|| {
-            let greedy = Greedy::load(&run_dir)?;
+            let greedy = Greedy::load(py, &run_dir)?;
             let n = greedy.mirror.n_agents();
+            let name = greedy.agent_name;
             Ok(PolicyCore {
                 greedy,
-                names: (1..=n)
-                    .map(|i| PyString::intern(py, &format!("vehicle_{i}")).unbind())
+                names: (0..n)
+                    .map(|i| PyString::intern(py, &name(i)).unbind())
                     .collect(),
                 actions: vec![0; n],
             })
@@ -139,7 +142,7 @@ impl PolicyCore {
             let n = self.names.len();
             if obs.len() != n {
                 return Err(value_err(format!(
-                    "expected the observations of {n} agents (the run's platoon), got {}",
+                    "expected the observations of {n} agents (the run's environment), got {}",
                     obs.len()
                 )));
             }

@@ -82,6 +82,48 @@ def test_train_resume_and_config_file(tmp_path):
     assert lines[-1].split(",")[0] == "1200"
 
 
+def test_train_progress_sees_every_episode(tmp_path, runs):
+    rows = []
+    cfg = {"env": {"vehicles": 4}, "train": {"algorithm": "commnet", "steps": STEPS, "seed": 5}}
+    macacc.train(cfg, output=tmp_path / "p", progress=rows.append)
+    # The rows are train.csv's, in order (the run is the fixture's commnet).
+    assert (tmp_path / "p" / "train.csv").read_bytes() == (runs["commnet"] / "train.csv").read_bytes()
+    want = read_csv(tmp_path / "p" / "train.csv")
+    assert [r["step"] for r in rows] == [int(w["step"]) for w in want] == [600, 1200]
+    assert [r["reward"] for r in rows] == [float(w["reward"]) for w in want]
+    assert all(r["total_steps"] == STEPS for r in rows)
+
+
+def test_an_exception_in_progress_stops_a_run_that_resumes(tmp_path):
+    class Enough(Exception):
+        pass
+
+    def stop_after_first(row):
+        if row["episode"] == 1:
+            raise Enough(row["step"])
+
+    # Five episodes: the stop comes at an episode boundary before the end
+    # (the rows of the greedy test episodes may arrive a batch late).
+    cfg = {"env": {"vehicles": 4}, "train": {"algorithm": "macacc", "steps": 5 * 600, "seed": 5}}
+    macacc.train(cfg, output=tmp_path / "whole")
+    with pytest.raises(Enough):
+        macacc.train(cfg, output=tmp_path / "s", progress=stop_after_first)
+    assert (tmp_path / "s" / "checkpoint.safetensors").is_file()
+    assert not (tmp_path / "s" / "model.safetensors").exists()
+    macacc.train(output=tmp_path / "s", resume=True)
+    for name in ["train.csv", "model.safetensors", "comm.json"]:
+        assert (tmp_path / "s" / name).read_bytes() == (tmp_path / "whole" / name).read_bytes(), name
+
+    # An exception with the last rows (the run complete) still propagates.
+    def fail_at_the_end(row):
+        if row["step"] == STEPS:
+            raise Enough(row["step"])
+
+    with pytest.raises(Enough):
+        macacc.train({**cfg, "train": {**cfg["train"], "steps": STEPS}}, output=tmp_path / "e", progress=fail_at_the_end)
+    assert (tmp_path / "e" / "model.safetensors").is_file()
+
+
 def test_evaluate_equals_the_cli(tmp_path, macacc_bin, runs):
     cli = tmp_path / "cli.json"
     run_cli(macacc_bin, "evaluate", "--run", str(runs["macacc"]), "--episodes", "3", "--output", str(cli))

@@ -1,0 +1,199 @@
+"""The traffic-signal grid (SPEC section 9) as a PettingZoo ``ParallelEnv``:
+25 signalised intersections of a 5x5 grid in a real SUMO, one agent each.
+
+Example::
+
+    from macacc import atsc_v0
+    env = atsc_v0.parallel_env()
+    obs, infos = env.reset(seed=1)
+    while env.agents:
+        actions = {a: env.action_space(a).sample() for a in env.agents}
+        obs, rewards, terminations, truncations, infos = env.step(actions)
+    env.close()
+
+SUMO (``sumo`` and ``netconvert``, 1.15 as Debian packages it) must be
+installed: ``apt-get install sumo`` on Debian/Ubuntu.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, Optional
+
+import gymnasium
+import numpy as np
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from . import _core
+
+__all__ = ["parallel_env", "env", "AtscParallelEnv", "PHASES"]
+
+#: The five phases an agent chooses from: the signal states of its 12
+#: links (north, east, south, west approach; right, straight, left).
+PHASES = (
+    "GGgrrrGGgrrr",
+    "rrrGrGrrrGrG",
+    "rrrGGrrrrGGr",
+    "rrrGGGrrrrrr",
+    "rrrrrrrrrGGG",
+)
+
+
+class AtscParallelEnv(ParallelEnv):
+    """Adaptive traffic-signal control on the paper's 5x5 SUMO grid.
+
+    Agent ``ntK`` (K = 1..25, row by row) is an intersection; its action is
+    one of the 5 phases of :data:`PHASES`, held for a 5 s step (the first 2 s
+    yellow when a green link turns red). Its observation is the wave
+    (vehicles within 50 m) of its 12 incoming-lane entries, divided by 5 and
+    clipped at 2; its reward is minus the halting vehicles on them. An
+    episode is 720 steps (3600 s of traffic with the four time-varying flow
+    groups); its end is a truncation, nothing terminates.
+
+    Arguments:
+        inputs: each agent's observation (SPEC section 2): ``"own"`` (its
+            12 waves), ``"neighbours"`` (then each grid neighbour's 12),
+            ``"fingerprints"`` (as neighbours, then each neighbour's
+            previous action probabilities, set with
+            :meth:`set_fingerprints`; uniform after reset), or an
+            algorithm name for that algorithm's input.
+        record_metrics: record the traffic metrics of every episode
+            (average queue, waiting time, trip delay and duration,
+            arrivals), available from :attr:`episode_metrics` after the
+            last step and in the last step's infos; SUMO then steps second
+            by second, a little slower.
+        cache_dir: where the network built by ``netconvert`` is cached
+            (default ``$XDG_CACHE_HOME/macacc/atsc``); it is built once per
+            setting.
+        render_mode: ``None`` or ``"ansi"``; :meth:`render` returns text.
+        **config: any other key of ``macacc config --env atsc``'s
+            ``[atsc]`` table (``episode_steps``, ``peak_flow1``,
+            ``peak_flow2``, ``sumo``, ``netconvert``, ``read_timeout_s``,
+            ...).
+
+    SUMO. Each ``reset(seed=s)`` starts a fresh SUMO seeded with ``s`` (the
+    episode ``macacc simulate --env atsc --seed s`` runs); it is closed at
+    the episode's last step, by :meth:`close`, at the next reset, and when
+    the env is garbage-collected. A step is one call into Rust (two TraCI
+    round trips), and it releases the GIL while SUMO simulates.
+    """
+
+    metadata = {"name": "atsc_v0", "render_modes": ["ansi"], "is_parallelizable": True}
+
+    def __init__(
+        self,
+        inputs: str = "own",
+        record_metrics: bool = False,
+        cache_dir: Optional[str] = None,
+        render_mode: Optional[str] = None,
+        **config: Any,
+    ):
+        if render_mode not in (None, "ansi"):
+            raise ValueError(f"unknown render_mode {render_mode!r}: allowed None, 'ansi'")
+        self._core = _core.AtscCore(
+            json.dumps(config),
+            inputs,
+            bool(record_metrics),
+            None if cache_dir is None else os.fspath(cache_dir),
+        )
+        self.render_mode = render_mode
+        self.possible_agents = list(self._core.agent_names)
+        self.agents = []
+        #: The resolved environment configuration.
+        self.config = json.loads(self._core.config_json())
+        self.max_cycles = self._core.episode_steps
+        #: Each agent's grid neighbours (agent names).
+        self.neighbours = {
+            a: [self.possible_agents[j] for j in nbrs]
+            for a, nbrs in zip(self.possible_agents, self._core.neighbours)
+        }
+        n_actions = self._core.n_actions
+        # Waves are >= 0 and clipped at clip_wave; fingerprints are in [0, 1].
+        high = max(float(self.config["clip_wave"]), 1.0)
+        self.observation_spaces = {
+            a: gymnasium.spaces.Box(0.0, high, shape=(d,), dtype=np.float64)
+            for a, d in zip(self.possible_agents, self._core.input_dims)
+        }
+        self.action_spaces = {a: gymnasium.spaces.Discrete(n_actions) for a in self.possible_agents}
+        n = len(self.possible_agents)
+        self.state_space = gymnasium.spaces.Box(
+            0.0, float(self.config["clip_wave"]), shape=(12 * n,), dtype=np.float64
+        )
+        self._step = self._core.step
+
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Discrete:
+        return self.action_spaces[agent]
+
+    def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
+        # No option is read; PettingZoo's api test passes one.
+        obs, infos = self._core.reset(seed)
+        self.agents = self.possible_agents[:]
+        return obs, infos
+
+    def step(self, actions: dict):
+        obs, rewards, terms, truncs, infos = self._step(actions)
+        if self._core.over:
+            self.agents = []
+            metrics = self.episode_metrics
+            if metrics is not None:
+                for info in infos.values():
+                    info["episode_metrics"] = metrics
+        return obs, rewards, terms, truncs, infos
+
+    @property
+    def episode_metrics(self) -> Optional[dict]:
+        """The traffic metrics of the last finished episode (with
+        ``record_metrics=True``): ``avg_queue`` (vehicles per lane entry),
+        ``avg_wait_s``, ``arrived``, ``avg_trip_duration_s``,
+        ``avg_trip_delay_s``, ``avg_trip_wait_s``, ``seconds``."""
+        m = self._core.metrics_json()
+        return None if m is None else json.loads(m)
+
+    def set_fingerprints(self, probs: dict) -> None:
+        """Each agent's action probabilities at this step (a float64 array
+        of 5 values per agent), shown to its neighbours in the next
+        observation when ``inputs`` includes fingerprints."""
+        self._core.set_fingerprints(probs)
+
+    def state(self) -> np.ndarray:
+        """Global state: every intersection's 12 normalised waves, nt1 first."""
+        return self._core.state()
+
+    def render(self) -> str:
+        """Each intersection's phase and halting vehicles, as text."""
+        return self._core.render()
+
+    def close(self) -> None:
+        """Stop the episode's SUMO (the env can be reset again)."""
+        self._core.close()
+        self.agents = []
+
+    @property
+    def t(self) -> int:
+        """Steps taken in the current episode."""
+        return self._core.t
+
+    @property
+    def sumo_pid(self) -> Optional[int]:
+        """The process id of the running SUMO (None between episodes)."""
+        return self._core.sumo_pid
+
+    @property
+    def network_dir(self) -> str:
+        """The directory of the built network (``exp.sumocfg``)."""
+        return os.fspath(self._core.network_dir)
+
+
+def parallel_env(*args: Any, **kwargs: Any) -> AtscParallelEnv:
+    """The traffic grid as a ``ParallelEnv`` (arguments: :class:`AtscParallelEnv`)."""
+    return AtscParallelEnv(*args, **kwargs)
+
+
+def env(**kwargs: Any):
+    """The traffic grid as an AEC env (PettingZoo's conversion of :func:`parallel_env`)."""
+    return parallel_to_aec(parallel_env(**kwargs))
