@@ -1,6 +1,6 @@
 //! The `macacc` command line.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, Parser, Subcommand};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -663,41 +663,62 @@ fn median(xs: &mut [f64]) -> f64 {
 }
 
 /// `macacc bench --env atsc`: per repeat one training episode (the
-/// learner on the SUMO grid) and plain `sumo` for the same simulated time
-/// and seed; the medians of both, their ratio and the learner's share of
-/// the episode (the time outside SUMO and TraCI).
+/// learner on the SUMO grid), then plain `sumo` for the same simulated
+/// time and seed twice: with static programs replaying the episode's
+/// signal timings (the same simulation: the speed target's baseline) and
+/// with the network's own programs; the medians, the ratio and the
+/// learner's share of the episode (the time outside SUMO and TraCI).
 fn bench_atsc(cfg: Config, repeats: usize) -> Result<()> {
     use macacc::env::atsc::episodes::TrainingEnv;
-    use macacc::env::atsc::{AtscEnv, default_cache_dir, time_plain_sumo};
+    use macacc::env::atsc::{
+        AtscEnv, default_cache_dir, replay_programs, time_plain_sumo, time_plain_sumo_with,
+    };
     use std::sync::atomic::Ordering;
     let mut cfg = cfg.resolved();
     let atsc = cfg.atsc_config();
     cfg.train.steps = atsc.episode_steps as u64;
     let cache = default_cache_dir();
     let seed = cfg.training_seed(0);
-    let (mut episode, mut plain, mut share) = (Vec::new(), Vec::new(), Vec::new());
+    let programs = std::env::temp_dir().join(format!("macacc-replay-{}.xml", std::process::id()));
+    let (mut episode, mut replay, mut own, mut share) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for r in 0..repeats {
-        let env = TrainingEnv::new(AtscEnv::new(&atsc, &cache)?);
+        let mut env = TrainingEnv::new(AtscEnv::new(&atsc, &cache)?);
         let nanos = env.env_nanos();
+        let log = env.action_log();
         let mut t = train::Trainer::without_tests(cfg.clone(), Box::new(env))?;
         let start = Instant::now();
         t.advance()?;
         let secs = start.elapsed().as_secs_f64();
         let env_secs = nanos.load(Ordering::Relaxed) as f64 / 1e9;
+        let actions = log
+            .lock()
+            .map_err(|_| anyhow!("the action log is poisoned"))?;
+        std::fs::write(&programs, replay_programs(&atsc, &actions)?)
+            .with_context(|| format!("cannot write {}", programs.display()))?;
+        let same = time_plain_sumo_with(&atsc, &cache, seed, Some(&programs), None);
+        let _ = std::fs::remove_file(&programs);
+        let same = same?.as_secs_f64();
         let sumo = time_plain_sumo(&atsc, &cache, seed)?.as_secs_f64();
         let learner = ((secs - env_secs) / secs).max(0.0);
         eprintln!(
-            "run {}: training episode {secs:.2} s (environment {env_secs:.2} s, learner {:.1}%), plain sumo {sumo:.2} s",
+            "run {}: training episode {secs:.2} s (environment {env_secs:.2} s, learner {:.1}%), plain sumo with the episode's timings {same:.2} s, with the network's own programs {sumo:.2} s",
             r + 1,
             100.0 * learner
         );
         episode.push(secs);
-        plain.push(sumo);
+        replay.push(same);
+        own.push(sumo);
         share.push(learner);
     }
-    let (e, p, l) = (median(&mut episode), median(&mut plain), median(&mut share));
+    let (e, p, o, l) = (
+        median(&mut episode),
+        median(&mut replay),
+        median(&mut own),
+        median(&mut share),
+    );
     println!(
-        "{} atsc {} s simulated, {} steps, threads={}: median training episode {e:.2} s, plain sumo {p:.2} s, ratio {:.3} (target <= 1.15); learner share {:.1}% (target < 10%)",
+        "{} atsc {} s simulated, {} steps, threads={}: median training episode {e:.2} s, plain sumo with its signal timings {p:.2} s, ratio {:.3} (target <= 1.15); learner share {:.1}% (target < 10%); plain sumo with the network's own programs {o:.2} s",
         cfg.train.algorithm,
         atsc.episode_s(),
         atsc.episode_steps,

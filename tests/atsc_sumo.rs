@@ -387,3 +387,54 @@ fn simulate_command_writes_the_csv_layout() {
     let r = run(&["simulate", "--env", "atsc", "--actions", a, "--output", o]);
     assert!(!r.status.success() && String::from_utf8_lossy(&r.stderr).contains("--seed"));
 }
+
+/// Plain `sumo` with the programs `replay_programs` writes for an
+/// episode's actions simulates that episode: the same vehicles arrive with
+/// the same trip durations and delays (SUMO's trip information), so the
+/// speed target's baseline runs the same signal timings.
+#[test]
+fn replay_programs_reproduce_an_episode_in_plain_sumo() {
+    use macacc::env::atsc::{parse_tripinfo, replay_programs, time_plain_sumo_with};
+    if !sumo_present("replay_programs_reproduce_an_episode_in_plain_sumo") {
+        return;
+    }
+    let cfg = short(60);
+    let mut env = AtscEnv::new(&cfg, &cache()).unwrap();
+    env.set_record_metrics(true);
+    // Phases that change often (yellows) and sometimes hold (none).
+    let phase = |t: usize, i: usize| ((t / 3) * 7 + i * 3 + (t % 2) * (i % 2)) % 5;
+    let mut actions = Vec::new();
+    env.reset(31).unwrap();
+    let mut r = vec![0.0; N_AGENTS];
+    for t in 0..60 {
+        let a: Vec<usize> = (0..N_AGENTS).map(|i| phase(t, i)).collect();
+        env.step(&a, &mut r).unwrap();
+        actions.push(a);
+    }
+    let m = env.finish_episode().unwrap().unwrap();
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("replay");
+    std::fs::create_dir_all(&dir).unwrap();
+    let programs = dir.join("replay.xml");
+    std::fs::write(&programs, replay_programs(&cfg, &actions).unwrap()).unwrap();
+    let trips_path = dir.join("tripinfo.xml");
+    time_plain_sumo_with(&cfg, &cache(), 31, Some(&programs), Some(&trips_path)).unwrap();
+    let trips = parse_tripinfo(&std::fs::read_to_string(&trips_path).unwrap()).unwrap();
+    assert!(m.arrived > 20, "too little traffic to compare: {m:?}");
+    assert_eq!(trips.len(), m.arrived);
+    let mean = |f: &dyn Fn(&macacc::env::atsc::Trip) -> f64| {
+        trips.iter().map(f).sum::<f64>() / trips.len() as f64
+    };
+    assert_eq!(mean(&|t| t.duration), m.avg_trip_duration_s);
+    assert_eq!(mean(&|t| t.time_loss), m.avg_trip_delay_s);
+    // The network's own programs give another simulation.
+    let own = dir.join("own.xml");
+    time_plain_sumo_with(&cfg, &cache(), 31, None, Some(&own)).unwrap();
+    let own = parse_tripinfo(&std::fs::read_to_string(&own).unwrap()).unwrap();
+    assert_ne!(
+        own.iter().map(|t| t.time_loss).sum::<f64>(),
+        trips.iter().map(|t| t.time_loss).sum::<f64>()
+    );
+    // A bad joint action is refused.
+    assert!(replay_programs(&cfg, &[vec![5; N_AGENTS]]).is_err());
+    assert!(replay_programs(&cfg, &[vec![0; 3]]).is_err());
+}

@@ -3,8 +3,8 @@
 //! and the time spent in the environment is counted, so that `macacc bench
 //! --env atsc` can give the learner's share of an episode.
 
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use super::AtscEnv;
@@ -15,6 +15,9 @@ use crate::env::{EnvError, MultiAgentEnv};
 pub struct TrainingEnv {
     env: AtscEnv,
     nanos: Arc<AtomicU64>,
+    /// The joint actions of the current episode, when asked for
+    /// ([`TrainingEnv::action_log`]).
+    log: Option<Arc<Mutex<Vec<Vec<usize>>>>>,
 }
 
 impl TrainingEnv {
@@ -23,7 +26,16 @@ impl TrainingEnv {
         Self {
             env,
             nanos: Arc::new(AtomicU64::new(0)),
+            log: None,
         }
+    }
+
+    /// Record every joint action of the current episode (cleared at each
+    /// reset) into the returned log, readable while a trainer owns the
+    /// environment: what [`super::replay_programs`] turns into plain
+    /// SUMO's signal programs.
+    pub fn action_log(&mut self) -> Arc<Mutex<Vec<Vec<usize>>>> {
+        Arc::clone(self.log.get_or_insert_with(Default::default))
     }
 
     /// The counter of nanoseconds spent in the environment (shared, so it
@@ -64,6 +76,9 @@ impl MultiAgentEnv for TrainingEnv {
         let start = Instant::now();
         let r = self.env.reset(seed);
         self.count(start);
+        if let Some(log) = &self.log {
+            log.lock().unwrap_or_else(|e| e.into_inner()).clear();
+        }
         r
     }
     fn set_train_mode(&mut self, train: bool) {
@@ -72,6 +87,11 @@ impl MultiAgentEnv for TrainingEnv {
     fn step(&mut self, actions: &[usize], rewards: &mut [f64]) -> Result<bool, EnvError> {
         let start = Instant::now();
         let done = self.env.step(actions, rewards)?;
+        if let Some(log) = &self.log {
+            log.lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .push(actions.to_vec());
+        }
         if done {
             // The observation after the last step stays readable.
             self.env.finish_episode()?;

@@ -255,6 +255,19 @@ pub fn time_plain_sumo(
     cache_dir: &Path,
     seed: u64,
 ) -> Result<Duration, AtscError> {
+    time_plain_sumo_with(cfg, cache_dir, seed, None, None)
+}
+
+/// [`time_plain_sumo`] with the signal programs of the additional file
+/// `programs` (e.g. [`replay_programs`]) in place of the network's own,
+/// and SUMO's trip information written to `tripinfo` if given.
+pub fn time_plain_sumo_with(
+    cfg: &AtscConfig,
+    cache_dir: &Path,
+    seed: u64,
+    programs: Option<&Path>,
+    tripinfo: Option<&Path>,
+) -> Result<Duration, AtscError> {
     cfg.validate()?;
     let seed = i32::try_from(seed).map_err(|_| AtscError::Seed(seed))?;
     let net = network::build(
@@ -266,9 +279,8 @@ pub fn time_plain_sumo(
         },
         &cfg.netconvert,
     )?;
-    let start = std::time::Instant::now();
-    let out = network::tool_command(&cfg.sumo)?
-        .arg("-c")
+    let mut cmd = network::tool_command(&cfg.sumo)?;
+    cmd.arg("-c")
         .arg(net.sumocfg())
         .args(["--seed", &seed.to_string()])
         .args(["--no-step-log", "True"])
@@ -276,7 +288,18 @@ pub fn time_plain_sumo(
         .args(["--no-warnings", "True"])
         .args(["--duration-log.disable", "True"])
         .args(["--end", &cfg.episode_s().to_string()])
-        .stdin(std::process::Stdio::null())
+        .stdin(std::process::Stdio::null());
+    if let Some(p) = programs {
+        // The network's detectors, then the programs (loaded last, so
+        // they are the ones that run).
+        let files = format!("{},{}", net.dir.join("exp.add.xml").display(), p.display());
+        cmd.arg("--additional-files").arg(files);
+    }
+    if let Some(t) = tripinfo {
+        cmd.arg("--tripinfo-output").arg(t);
+    }
+    let start = std::time::Instant::now();
+    let out = cmd
         .output()
         .map_err(|e| AtscError::Tool(format!("cannot run {}: {e}", cfg.sumo)))?;
     let t = start.elapsed();
@@ -289,6 +312,56 @@ pub fn time_plain_sumo(
         )));
     }
     Ok(t)
+}
+
+/// Static signal programs (a SUMO additional file) that replay `actions`,
+/// one joint action per control step from the reset on, with the
+/// environment's timings: each step shows its yellow part (when a green
+/// link turns red, [`yellow_state`]) for `yellow_s`, then the phase, as
+/// [`AtscEnv`]'s step sets them over TraCI. Plain `sumo` with these
+/// programs simulates what the environment's episode simulated, so it is
+/// the baseline of the speed target with the same signal timings.
+pub fn replay_programs(cfg: &AtscConfig, actions: &[Vec<usize>]) -> Result<String, AtscError> {
+    use std::fmt::Write as _;
+    let (dt, yellow) = (cfg.control_interval_s, cfg.yellow_s);
+    let mut s = String::from("<additional>\n");
+    for i in 0..N_AGENTS {
+        let _ = writeln!(
+            s,
+            "  <tlLogic id=\"nt{}\" programID=\"replay\" offset=\"0\" type=\"static\">",
+            i + 1
+        );
+        let mut prev = 0;
+        for (t, joint) in actions.iter().enumerate() {
+            let a = match joint.get(i) {
+                Some(&a) if a < N_ACTIONS && joint.len() == N_AGENTS => a,
+                _ => {
+                    return Err(AtscError::Tool(format!(
+                        "replay: step {t} is not a joint action of {N_AGENTS} phases in 0..{N_ACTIONS}"
+                    )));
+                }
+            };
+            let y = yellow_state(PHASES[prev], PHASES[a]);
+            if y != PHASES[a] && yellow > 0 {
+                let _ = writeln!(s, "    <phase duration=\"{yellow}\" state=\"{y}\"/>");
+                let _ = writeln!(
+                    s,
+                    "    <phase duration=\"{}\" state=\"{}\"/>",
+                    dt - yellow,
+                    PHASES[a]
+                );
+            } else {
+                let _ = writeln!(s, "    <phase duration=\"{dt}\" state=\"{}\"/>", PHASES[a]);
+            }
+            prev = a;
+        }
+        if actions.is_empty() {
+            let _ = writeln!(s, "    <phase duration=\"{dt}\" state=\"{}\"/>", PHASES[0]);
+        }
+        s.push_str("  </tlLogic>\n");
+    }
+    s.push_str("</additional>\n");
+    Ok(s)
 }
 
 /// Traffic measures of one episode (recorded when
