@@ -84,9 +84,16 @@ pub fn parse_config(text: &str) -> Result<RunConfig> {
             .to_string(),
         None => "cacc".to_string(),
     };
-    // The environment's own table: [cacc] / [atsc] in the new layout, [env]
-    // in the old one.
-    let env_keys = |field: &str| vec![format!("{environment}.{field}"), format!("env.{field}")];
+    // The environment's own table: [cacc] / [atsc] in the new layout;
+    // [env] is the platoon's (a traffic-grid run's config.toml has one
+    // too, holding the unused platoon defaults).
+    let env_keys = |field: &str| {
+        let mut keys = vec![format!("{environment}.{field}")];
+        if environment == "cacc" {
+            keys.push(format!("env.{field}"));
+        }
+        keys
+    };
     let scenario = match first(&t, &env_keys("scenario")) {
         Some((v, k)) => v
             .as_str()

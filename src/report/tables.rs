@@ -530,7 +530,9 @@ pub fn percent_of(reward: f64, reference: f64) -> Option<f64> {
 /// QMACACC(n) against MACACC of the same scenario and size.
 fn quant_table(data: &Data) -> Table {
     let mut rows = Vec::new();
-    for (env, sc, veh) in main_configs(data) {
+    // The paper's percentages are the platoon's; QMACACC(n) on the traffic
+    // grid is in the ATSC table.
+    for (env, sc, veh) in platoon_configs(data) {
         let mut levels: BTreeSet<u32> = [0].into_iter().chain(paper::QUANT_LEVELS).collect();
         for g in data.in_scenario(&env, &sc) {
             if let Some(n) = g
@@ -749,7 +751,13 @@ fn atsc_table(data: &Data) -> Table {
         id: "atsc".into(),
         title: "Traffic-signal control (ATSC, 5x5 SUMO grid)".into(),
         caption: format!(
-            "Training curve: mean per-step global training reward of the first and the last {w} training              episodes (720 steps each), mean over seeds; the reference's value is read off its plot at 1M              steps (SPEC section 9, SUMO 1.2; all its curves start near {start}; it gives none for MACACC              or QMACACC(n)). Evaluation (eval-test): mean per-step global reward, average queue per lane              entry [vehicles], intersection waiting time [s], trip delay [s] and arrived vehicles per              episode, on seeds 10000, 20000, ...; actions sampled as the reference evaluates unless noted.              Training wall time from the sweep's state (all attempts).",
+            "Training curve: mean per-step global training reward of the first and the last {w} training \
+            episodes (720 steps each), mean over seeds; the reference's value is read off its plot at 1M \
+            steps (SPEC section 9, SUMO 1.2; all its curves start near {start}; it gives none for MACACC \
+            or QMACACC(n)). Evaluation (eval-test): mean per-step global reward, average queue per lane \
+            entry [vehicles], intersection waiting time [s], trip delay [s] and arrived vehicles per \
+            episode, on seeds 10000, 20000, ...; actions sampled as the reference evaluates unless \
+            noted. Training wall time from the sweep's state (all attempts).",
             w = ATSC_CURVE_WINDOW,
             start = paper::ATSC_CURVE_START
         ),

@@ -488,7 +488,7 @@ fn write_atsc_run(root: &Path, dir: &str, algorithm: &str, seed: u64, offset: f6
     std::fs::write(
         d.join("config.toml"),
         format!(
-            "environment = \"atsc\"\n\n[train]\nalgorithm = \"{algorithm}\"\nsteps = 21600\nseed = {seed}\n\n[consensus]\neps_c = 0.001\n\n[atsc]\nepisode_steps = 720\n"
+            "environment = \"atsc\"\n\n[env]\nscenario = \"catchup\"\nvehicles = 8\n\n[train]\nalgorithm = \"{algorithm}\"\nsteps = 21600\nseed = {seed}\n\n[consensus]\neps_c = 0.001\n\n[atsc]\nepisode_steps = 720\n"
         ),
     )
     .unwrap();
