@@ -281,3 +281,31 @@ fn negative_coop_gamma_gives_everyone_the_global_sum() {
     SpatialReward::new(&Line, 0.5, 1.0).apply(&r, &mut out);
     assert_eq!(out, [-3.0, -4.5, -5.25]);
 }
+
+/// QMACACC(1) on the grid: the consensus messages are quantized (about a
+/// bit per parameter, far below 32) over the grid's 40 neighbour links,
+/// and the quantized run differs from full-precision MACACC's.
+#[test]
+fn quantized_macacc_trains_on_the_grid() {
+    if !sumo_present("quantized_macacc_trains_on_the_grid") {
+        return;
+    }
+    let mut cfg = short(Algorithm::Macacc, 2);
+    cfg.consensus.quantize = 1;
+    let q = fresh("qmacacc");
+    train_run(Some(cfg.clone()), &new_run(&q), &mut ()).unwrap();
+    let comm: serde_json::Value = serde_json::from_slice(&read(&q.join("comm.json"))).unwrap();
+    let bits = comm["bits_per_parameter"].as_f64().unwrap();
+    assert!(bits > 0.0 && bits < 4.0, "bits per parameter {bits}");
+    // A 5x5 grid has 2 * 5 * 4 = 40 edges, 80 directed links.
+    assert_eq!(comm["per_link"].as_array().unwrap().len(), 80);
+    cfg.consensus.quantize = 0;
+    let f = fresh("macacc-full");
+    train_run(Some(cfg), &new_run(&f), &mut ()).unwrap();
+    let full: serde_json::Value = serde_json::from_slice(&read(&f.join("comm.json"))).unwrap();
+    assert!(full["bits_per_parameter"].as_f64().unwrap() > 31.0);
+    assert_ne!(
+        read(&q.join("model.safetensors")),
+        read(&f.join("model.safetensors"))
+    );
+}
