@@ -292,7 +292,7 @@ fn quantized_macacc_trains_on_the_grid() {
     }
     let mut cfg = short(Algorithm::Macacc, 2);
     cfg.consensus.quantize = 1;
-    let q = fresh("qmacacc");
+    let q = fresh("qmacacc-quantized");
     train_run(Some(cfg.clone()), &new_run(&q), &mut ()).unwrap();
     let comm: serde_json::Value = serde_json::from_slice(&read(&q.join("comm.json"))).unwrap();
     let bits = comm["bits_per_parameter"].as_f64().unwrap();
@@ -300,7 +300,8 @@ fn quantized_macacc_trains_on_the_grid() {
     // A 5x5 grid has 2 * 5 * 4 = 40 edges, 80 directed links.
     assert_eq!(comm["per_link"].as_array().unwrap().len(), 80);
     cfg.consensus.quantize = 0;
-    let f = fresh("macacc-full");
+    // Its own directory: the tests of this file run in parallel.
+    let f = fresh("qmacacc-unquantized");
     train_run(Some(cfg), &new_run(&f), &mut ()).unwrap();
     let full: serde_json::Value = serde_json::from_slice(&read(&f.join("comm.json"))).unwrap();
     assert!(full["bits_per_parameter"].as_f64().unwrap() > 31.0);
