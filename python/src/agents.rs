@@ -6,7 +6,7 @@
 
 use numpy::{PyArray1, PyReadonlyArray1};
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyList, PyString};
+use pyo3::types::{PyDict, PyList, PyString, PyTuple};
 
 use macacc::algo::Algorithm;
 use macacc::algo::inputs::{InputKind, input_dim, write_input};
@@ -164,6 +164,44 @@ impl Agents {
             EnvError::ActionCount { .. } => value_err(e),
             _ => runtime_err(e),
         }
+    }
+
+    /// The PettingZoo step tuple `(obs, rewards, terminations,
+    /// truncations, infos)`: each agent's reward from [`Agents::rewards`],
+    /// the same termination and truncation flags for every agent, and per
+    /// agent an info dict holding `key: value`.
+    pub fn step_tuple<'py, V: IntoPyObject<'py> + Copy>(
+        &self,
+        obs: Bound<'py, PyDict>,
+        terminated: bool,
+        truncated: bool,
+        key: &Bound<'py, PyString>,
+        value: V,
+    ) -> PyResult<Bound<'py, PyTuple>> {
+        let py = obs.py();
+        let rewards = PyDict::new(py);
+        let terms = PyDict::new(py);
+        let truncs = PyDict::new(py);
+        let infos = PyDict::new(py);
+        for (name, &r) in self.names.iter().zip(&self.rewards) {
+            let name = name.bind(py);
+            rewards.set_item(name, r)?;
+            terms.set_item(name, terminated)?;
+            truncs.set_item(name, truncated)?;
+            let info = PyDict::new(py);
+            info.set_item(key, value)?;
+            infos.set_item(name, info)?;
+        }
+        PyTuple::new(
+            py,
+            [
+                obs.into_any(),
+                rewards.into_any(),
+                terms.into_any(),
+                truncs.into_any(),
+                infos.into_any(),
+            ],
+        )
     }
 
     /// The fingerprints the next observation carries (inputs

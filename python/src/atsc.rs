@@ -246,31 +246,9 @@ impl AtscCore {
                 self.metrics = finished.map_err(runtime_err)?;
             }
             let obs = self.agents.observations(py, &self.env)?;
-            let rewards = PyDict::new(py);
-            let terms = PyDict::new(py);
-            let truncs = PyDict::new(py);
-            let infos = PyDict::new(py);
             let t = self.env.t();
-            let key = pyo3::intern!(py, "t");
-            for (name, &r) in self.agents.names().iter().zip(&self.agents.rewards) {
-                let name = name.bind(py);
-                rewards.set_item(name, r)?;
-                terms.set_item(name, false)?;
-                truncs.set_item(name, done)?;
-                let info = PyDict::new(py);
-                info.set_item(key, t)?;
-                infos.set_item(name, info)?;
-            }
-            PyTuple::new(
-                py,
-                [
-                    obs.into_any(),
-                    rewards.into_any(),
-                    terms.into_any(),
-                    truncs.into_any(),
-                    infos.into_any(),
-                ],
-            )
+            self.agents
+                .step_tuple(obs, false, done, pyo3::intern!(py, "t"), t)
         })
     }
 

@@ -189,29 +189,12 @@ impl CaccCore {
             let truncated = !collided && self.env.t() >= self.env.episode_steps();
             self.over = collided || truncated;
             let obs = self.agents.observations(py, &self.env)?;
-            let rewards = PyDict::new(py);
-            let terms = PyDict::new(py);
-            let truncs = PyDict::new(py);
-            let infos = PyDict::new(py);
-            let key = pyo3::intern!(py, "collided");
-            for (name, &r) in self.agents.names().iter().zip(&self.agents.rewards) {
-                let name = name.bind(py);
-                rewards.set_item(name, r)?;
-                terms.set_item(name, collided)?;
-                truncs.set_item(name, truncated)?;
-                let info = PyDict::new(py);
-                info.set_item(key, collided)?;
-                infos.set_item(name, info)?;
-            }
-            PyTuple::new(
-                py,
-                [
-                    obs.into_any(),
-                    rewards.into_any(),
-                    terms.into_any(),
-                    truncs.into_any(),
-                    infos.into_any(),
-                ],
+            self.agents.step_tuple(
+                obs,
+                collided,
+                truncated,
+                pyo3::intern!(py, "collided"),
+                collided,
             )
         })
     }
