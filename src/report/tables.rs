@@ -218,12 +218,7 @@ pub fn eval_metrics(g: &Group, eval: &str) -> Option<(Option<Stat>, Option<Stat>
 
 /// Mean of a communication quantity over the runs that have `comm.json`.
 pub fn comm_mean(g: &Group, f: impl Fn(&Comm) -> f64) -> Option<f64> {
-    let v: Vec<f64> = g
-        .runs
-        .iter()
-        .filter_map(|r| r.comm.as_ref().map(&f))
-        .collect();
-    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    run_mean(g, |r| r.comm.as_ref().map(&f))
 }
 
 /// One table of the report, as text cells.
