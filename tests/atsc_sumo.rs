@@ -198,6 +198,7 @@ fn yellow_part_is_sent_with_a_one_second_step() {
         time_to_teleport: 600,
         end_s: 3600,
         tripinfo: None,
+        additional: Vec::new(),
         log: dir.path().join("sumo.log"),
         connect_timeout: Duration::from_secs(30),
         read_timeout: Duration::from_secs(30),

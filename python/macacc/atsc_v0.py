@@ -76,8 +76,8 @@ class AtscParallelEnv(ParallelEnv):
     SUMO. Each ``reset(seed=s)`` starts a fresh SUMO seeded with ``s`` (the
     episode ``macacc simulate --env atsc --seed s`` runs); it is closed at
     the episode's last step, by :meth:`close`, at the next reset, and when
-    the env is garbage-collected. A step is one call into Rust (two TraCI
-    round trips), and it releases the GIL while SUMO simulates.
+    the env is garbage-collected. A step is one call into Rust (one TraCI
+    round trip), and it releases the GIL while SUMO simulates.
     """
 
     metadata = {"name": "atsc_v0", "render_modes": ["ansi"], "is_parallelizable": True}

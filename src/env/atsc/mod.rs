@@ -6,12 +6,18 @@
 //! `macacc simulate --env atsc`. [`AtscEnv`] is the [`MultiAgentEnv`]:
 //! agent `i` is intersection `nt{i+1}`, 5 actions (the phases of
 //! [`PHASES`]), 12 observations (the waves of its controlled lanes), reward
-//! minus the halting vehicles on them. A step is two TraCI round trips:
-//! each part (yellow, green) is one message carrying the 50 set commands
-//! and a multi-second simulation step, and the step's answer carries the
-//! subscribed detectors (150) and signal states (25). SUMO 1.15 drops the
-//! answers of commands sent with a multi-second step, so the subscribed
-//! signal states confirm that every set state took effect.
+//! minus the halting vehicles on them. A step is one TraCI round trip:
+//! every signal runs a static program of ours ([`control_programs`]) in
+//! which each change of phase is a yellow phase of `yellow_s` followed by
+//! the new green, so SUMO itself switches from yellow to green, and the
+//! step's one message carries a `setPhase` per changed signal and a 5 s
+//! simulation step; its answer carries the subscribed detectors (150) and
+//! the signals' phase indices and states (25). SUMO 1.15 drops the answers
+//! of commands sent with a multi-second step, so the subscribed phase
+//! indices confirm that every jump took effect. This simulates exactly
+//! what setting the two parts' states over TraCI simulates (what the
+//! reference does), with half the round trips and a quarter of the
+//! commands at most.
 
 pub mod episodes;
 pub mod network;
@@ -292,8 +298,9 @@ pub fn time_plain_sumo_with(
     if let Some(p) = programs {
         // The network's detectors, then the programs (loaded last, so
         // they are the ones that run).
-        let files = format!("{},{}", net.dir.join("exp.add.xml").display(), p.display());
-        cmd.arg("--additional-files").arg(files);
+        let files = [net.dir.join("exp.add.xml"), p.to_path_buf()];
+        cmd.arg("--additional-files")
+            .arg(process::additional_files(&files));
     }
     if let Some(t) = tripinfo {
         cmd.arg("--tripinfo-output").arg(t);
@@ -314,11 +321,52 @@ pub fn time_plain_sumo_with(
     Ok(t)
 }
 
+/// The environment's signal programs (a SUMO additional file, program
+/// `macacc` of every signal) and the phase index a change of phase jumps
+/// to, `jump[prev * 5 + a]`. Phases 0..5 are [`PHASES`]; every change
+/// from `prev` to `a` in which a green link turns red gets its own yellow
+/// phase ([`yellow_state`], `yellow_s` long) followed by a copy of phase
+/// `a`, so that SUMO switches from yellow to green by itself, at the same
+/// second at which the reference's second TraCI command would. Green
+/// phases last longer than an episode: a held phase is simply not touched.
+pub fn control_programs(cfg: &AtscConfig) -> (String, Vec<i32>) {
+    use std::fmt::Write as _;
+    let hold = cfg.episode_s() + u64::from(cfg.control_interval_s);
+    let mut phases: Vec<(u64, String)> = PHASES.iter().map(|p| (hold, p.to_string())).collect();
+    let mut jump = vec![0; N_ACTIONS * N_ACTIONS];
+    for p in 0..N_ACTIONS {
+        for a in 0..N_ACTIONS {
+            let y = yellow_state(PHASES[p], PHASES[a]);
+            jump[p * N_ACTIONS + a] = if y != PHASES[a] && cfg.yellow_s > 0 {
+                phases.push((u64::from(cfg.yellow_s), y));
+                phases.push((hold, PHASES[a].to_string()));
+                (phases.len() - 2) as i32
+            } else {
+                a as i32
+            };
+        }
+    }
+    let mut s = String::from("<additional>\n");
+    for i in 0..N_AGENTS {
+        let _ = writeln!(
+            s,
+            "  <tlLogic id=\"nt{}\" programID=\"macacc\" offset=\"0\" type=\"static\">",
+            i + 1
+        );
+        for (d, state) in &phases {
+            let _ = writeln!(s, "    <phase duration=\"{d}\" state=\"{state}\"/>");
+        }
+        s.push_str("  </tlLogic>\n");
+    }
+    s.push_str("</additional>\n");
+    (s, jump)
+}
+
 /// Static signal programs (a SUMO additional file) that replay `actions`,
 /// one joint action per control step from the reset on, with the
 /// environment's timings: each step shows its yellow part (when a green
 /// link turns red, [`yellow_state`]) for `yellow_s`, then the phase, as
-/// [`AtscEnv`]'s step sets them over TraCI. Plain `sumo` with these
+/// [`AtscEnv`]'s step runs them, but with no TraCI at all. Plain `sumo` with these
 /// programs simulates what the environment's episode simulated, so it is
 /// the baseline of the speed target with the same signal timings.
 pub fn replay_programs(cfg: &AtscConfig, actions: &[Vec<usize>]) -> Result<String, AtscError> {
@@ -426,18 +474,22 @@ pub struct AtscEnv {
     net: BuiltNetwork,
     tls: Vec<String>,
     neighbors: Vec<Vec<usize>>,
-    /// `step_state[prev * 5 + a]`: the first (yellow) part's state.
-    yellow_state: Vec<String>,
+    /// [`control_programs`]' additional file.
+    programs: String,
+    /// `jump[prev * 5 + a]`: the phase index a change from phase `prev`
+    /// to `a` jumps to (its yellow, or `a` itself when no link turns red).
+    jump: Vec<i32>,
     /// Per agent, its 12 entries as indices into `det_ids`.
     entries: Vec<[usize; OBS_DIM]>,
     det_ids: Vec<String>,
     sumo: Option<Sumo>,
     dir: Option<EpisodeDir>,
     det_sub: Option<SubId>,
-    /// The signal states, subscribed: they confirm the set commands.
+    /// The signals' phase indices and states, subscribed: they confirm the
+    /// jumps.
     tl_sub: Option<SubId>,
-    /// Per agent, the state it must show: an index into `yellow_state`.
-    expect: Vec<usize>,
+    /// Per agent, the phase index it must show after the step.
+    expect: Vec<i32>,
     recorder: Option<Recorder>,
     record: bool,
     prev: Vec<usize>,
@@ -500,15 +552,14 @@ impl AtscEnv {
                 v
             })
             .collect();
-        let yellow = (0..N_ACTIONS * N_ACTIONS)
-            .map(|k| yellow_state(PHASES[k / N_ACTIONS], PHASES[k % N_ACTIONS]))
-            .collect();
+        let (programs, jump) = control_programs(cfg);
         Ok(Self {
             cfg: cfg.clone(),
             net,
             tls,
             neighbors,
-            yellow_state: yellow,
+            programs,
+            jump,
             entries: Vec::new(),
             det_ids: Vec::new(),
             sumo: None,
@@ -536,7 +587,7 @@ impl AtscEnv {
     }
 
     /// Record traffic metrics and trip information from the next reset on
-    /// (steps then run second by second: 5 round trips instead of 2).
+    /// (steps then run second by second: 5 round trips instead of 1).
     pub fn set_record_metrics(&mut self, on: bool) {
         self.record = on;
     }
@@ -615,6 +666,9 @@ impl AtscEnv {
         self.recorder = None;
         self.dir = None;
         let dir = EpisodeDir::new()?;
+        let programs = dir.0.join("programs.xml");
+        std::fs::write(&programs, &self.programs)
+            .map_err(|e| AtscError::Tool(format!("cannot write {}: {e}", programs.display())))?;
         let opts = SumoOptions {
             binary: self.cfg.sumo.clone(),
             sumocfg: self.net.sumocfg(),
@@ -622,6 +676,9 @@ impl AtscEnv {
             time_to_teleport: self.cfg.time_to_teleport_s,
             end_s: self.cfg.episode_s(),
             tripinfo: self.record.then(|| dir.0.join("tripinfo.xml")),
+            // The detectors, then our programs (loaded last, so they run
+            // from time 0 in phase 0, as the reset assumes).
+            additional: vec![self.net.dir.join("exp.add.xml"), programs],
             log: dir.0.join("sumo.log"),
             connect_timeout: Duration::from_secs_f64(self.cfg.connect_timeout_s),
             read_timeout: Duration::from_secs_f64(self.cfg.read_timeout_s),
@@ -671,7 +728,7 @@ impl AtscEnv {
         self.tl_sub = Some(sumo.client.subscribe(
             cmd::SUBSCRIBE_TL,
             self.tls.clone(),
-            vec![var::TL_STATE],
+            vec![var::TL_CURRENT_PHASE, var::TL_STATE],
         )?);
         if self.record {
             // One subscription per lane (SUMO merges subscriptions of the
@@ -707,11 +764,11 @@ impl AtscEnv {
         Ok(())
     }
 
-    /// Simulate `secs` seconds after the queued set commands: one step
-    /// command, or one per second when recording metrics (the first one
-    /// carries the commands and gets their answers). Then check that every
-    /// signal shows the state it was set to (subscribed), which confirms
-    /// the set commands whose answers SUMO drops on a multi-second step.
+    /// Simulate `secs` seconds after the queued jumps: one step command,
+    /// or one per second when recording metrics (the first one carries the
+    /// commands and gets their answers). Then check that every signal is in
+    /// the phase it must be in and shows its state (subscribed), which
+    /// confirms the jumps whose answers SUMO drops on a multi-second step.
     fn advance(&mut self, secs: u64) -> Result<(), EnvError> {
         if secs == 0 {
             return Ok(());
@@ -746,12 +803,13 @@ impl AtscEnv {
         if let Some(tl) = self.tl_sub {
             let states = sumo.client.subscription(tl);
             for (i, &e) in self.expect.iter().enumerate() {
-                let want = &self.yellow_state[e];
-                if states.text(i, 0) != want {
+                let want = PHASES[self.prev[i]];
+                if states.get(i, 0) != f64::from(e) || states.text(i, 1) != want {
                     return Err(AtscError::Tool(format!(
-                        "SUMO did not apply the signal state of {}: it shows `{}`, macacc set `{want}` (at {} s)",
+                        "SUMO did not apply the signal program of {}: it shows phase {} `{}`, macacc expects phase {e} `{want}` (at {} s)",
                         self.tls[i],
-                        states.text(i, 0),
+                        states.get(i, 0),
+                        states.text(i, 1),
                         self.sim_s
                     ))
                     .into());
@@ -810,6 +868,7 @@ impl MultiAgentEnv for AtscEnv {
         self.t = 0;
         self.sim_s = 0;
         self.prev.fill(0);
+        self.expect.fill(0);
         self.obs.fill(0.0);
         self.start(seed)?;
         // The first observation: the detectors before any step.
@@ -832,27 +891,19 @@ impl MultiAgentEnv for AtscEnv {
         if self.t >= self.cfg.episode_steps || self.sumo.is_none() {
             return Err(EnvError::EpisodeOver);
         }
-        let yellow = u64::from(self.cfg.yellow_s);
-        let green = u64::from(self.cfg.control_interval_s) - yellow;
         if let Some(sumo) = self.sumo.as_mut() {
             for (i, &a) in actions.iter().enumerate() {
                 let p = std::mem::replace(&mut self.prev[i], a);
-                self.expect[i] = p * N_ACTIONS + a;
-                sumo.client
-                    .set_tl_state(&self.tls[i], &self.yellow_state[p * N_ACTIONS + a]);
-                sumo.client.set_phase_duration(&self.tls[i], yellow as f64);
+                if a != p {
+                    // The yellow part (if any), then phase a: SPEC 9's
+                    // control, run by the signal's program.
+                    let j = self.jump[p * N_ACTIONS + a];
+                    sumo.client.set_phase(&self.tls[i], j);
+                    self.expect[i] = if j == a as i32 { j } else { j + 1 };
+                }
             }
         }
-        self.advance(yellow)?;
-        if let Some(sumo) = self.sumo.as_mut() {
-            for (i, &a) in actions.iter().enumerate() {
-                // `yellow_state[a * 5 + a]` is phase a itself.
-                self.expect[i] = a * N_ACTIONS + a;
-                sumo.client.set_tl_state(&self.tls[i], PHASES[a]);
-                sumo.client.set_phase_duration(&self.tls[i], green as f64);
-            }
-        }
-        self.advance(green)?;
+        self.advance(u64::from(self.cfg.control_interval_s))?;
         self.read_observation(Some(rewards));
         self.t += 1;
         Ok(self.t >= self.cfg.episode_steps)
@@ -921,6 +972,61 @@ mod tests {
                 assert_eq!(yellow_state(from, to).contains('y'), p != a);
             }
         }
+    }
+
+    /// (duration, state) of every phase of signal `id`'s program.
+    fn program_of(xml: &str, id: &str) -> Vec<(u64, String)> {
+        let head = format!("<tlLogic id=\"{id}\" programID=\"macacc\"");
+        let start = xml.find(&head).unwrap();
+        let body = &xml[start..start + xml[start..].find("</tlLogic>").unwrap()];
+        body.lines()
+            .filter(|l| l.trim_start().starts_with("<phase "))
+            .map(|l| {
+                let attr = |k: &str| {
+                    let i = l.find(&format!("{k}=\"")).unwrap() + k.len() + 2;
+                    l[i..i + l[i..].find('"').unwrap()].to_string()
+                };
+                (attr("duration").parse().unwrap(), attr("state"))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn control_programs_put_each_change_behind_its_yellow() {
+        let cfg = AtscConfig::default();
+        let (xml, jump) = control_programs(&cfg);
+        let hold = 3600 + 5;
+        let prog = program_of(&xml, "nt1");
+        // The 5 phases, then a yellow + green pair for each of the 20
+        // changes (every change turns a link red).
+        assert_eq!(prog.len(), 5 + 2 * 20);
+        for (a, p) in PHASES.iter().enumerate() {
+            assert_eq!(prog[a], (hold, p.to_string()));
+            assert_eq!(jump[a * N_ACTIONS + a], a as i32);
+        }
+        // 0 -> 1 by hand: N/S links yellow for 2 s, then phase 1.
+        let j = jump[1] as usize;
+        assert_eq!(prog[j], (2, "yyyrrryyyrrr".to_string()));
+        assert_eq!(prog[j + 1], (hold, PHASES[1].to_string()));
+        let mut seen = std::collections::BTreeSet::new();
+        for p in 0..N_ACTIONS {
+            for a in (0..N_ACTIONS).filter(|&a| a != p) {
+                let j = jump[p * N_ACTIONS + a] as usize;
+                assert!(seen.insert(j), "two changes share phase {j}");
+                assert_eq!(prog[j], (2, yellow_state(PHASES[p], PHASES[a])));
+                assert_eq!(prog[j + 1], (hold, PHASES[a].to_string()));
+            }
+        }
+        // Every signal runs the same program.
+        assert_eq!(xml.matches("<tlLogic ").count(), N_AGENTS);
+        assert_eq!(program_of(&xml, "nt25"), prog);
+        // No yellow: the five phases, and a change jumps to its phase.
+        let (xml, jump) = control_programs(&AtscConfig {
+            yellow_s: 0,
+            ..Default::default()
+        });
+        assert_eq!(program_of(&xml, "nt7").len(), 5);
+        assert!((0..25).all(|k| jump[k] == (k % N_ACTIONS) as i32));
     }
 
     #[test]

@@ -30,6 +30,9 @@ pub struct SumoOptions {
     pub end_s: u64,
     /// `--tripinfo-output` file, if any.
     pub tripinfo: Option<PathBuf>,
+    /// `--additional-files` in this order (replacing the configuration
+    /// file's list when not empty).
+    pub additional: Vec<PathBuf>,
     /// SUMO's stdout and stderr go here.
     pub log: PathBuf,
     /// Give up connecting after this long.
@@ -72,6 +75,18 @@ fn free_port() -> Result<u16, AtscError> {
     l.local_addr()
         .map(|a| a.port())
         .map_err(|e| AtscError::Tool(format!("cannot find a free loopback port: {e}")))
+}
+
+/// SUMO's `--additional-files` value: the paths joined by commas.
+pub fn additional_files(paths: &[PathBuf]) -> std::ffi::OsString {
+    let mut v = std::ffi::OsString::new();
+    for (k, p) in paths.iter().enumerate() {
+        if k > 0 {
+            v.push(",");
+        }
+        v.push(p);
+    }
+    v
 }
 
 fn kill(child: &mut Child) {
@@ -126,6 +141,10 @@ impl Sumo {
             .args(["--end", &o.end_s.to_string()]);
         if let Some(t) = &o.tripinfo {
             cmd.arg("--tripinfo-output").arg(t);
+        }
+        if !o.additional.is_empty() {
+            cmd.arg("--additional-files")
+                .arg(additional_files(&o.additional));
         }
         // Debian's SUMO keeps its XML schemas in /usr/share/sumo; without
         // SUMO_HOME it warns and skips the local validation.

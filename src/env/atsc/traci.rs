@@ -51,6 +51,10 @@ pub mod var {
     pub const WAITING_TIME: u8 = 0x7a;
     pub const TL_STATE: u8 = 0x20;
     pub const TL_PHASE_DURATION: u8 = 0x24;
+    /// Set: jump to a phase of the running program (an int index).
+    pub const TL_PHASE_INDEX: u8 = 0x22;
+    /// Get / subscribe: the running program's phase index.
+    pub const TL_CURRENT_PHASE: u8 = 0x28;
     pub const TL_CONTROLLED_LANES: u8 = 0x26;
     pub const ARRIVED_NUMBER: u8 = 0x79;
     pub const DEPARTED_NUMBER: u8 = 0x73;
@@ -630,6 +634,17 @@ impl Client {
         self.queue(cmd::SET_TL);
     }
 
+    /// Queue `trafficlight.setPhase(tls, index)`: the running program
+    /// jumps to its phase `index`, which starts now.
+    pub fn set_phase(&mut self, tls: &str, index: i32) {
+        self.payload.clear();
+        self.payload.push(var::TL_PHASE_INDEX);
+        push_str(&mut self.payload, tls);
+        self.payload.push(ty::INT);
+        self.payload.extend_from_slice(&index.to_be_bytes());
+        self.queue(cmd::SET_TL);
+    }
+
     /// Queue `trafficlight.setPhaseDuration(tls, seconds)`.
     pub fn set_phase_duration(&mut self, tls: &str, seconds: f64) {
         self.payload.clear();
@@ -839,6 +854,46 @@ mod tests {
         ]
         .concat();
         assert_eq!(out, want);
+    }
+
+    #[test]
+    fn set_phase_travels_with_the_step_in_one_message() {
+        // A fake SUMO on loopback: record the client's message, answer the
+        // step (status OK, no subscriptions).
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = l.local_addr().unwrap();
+        let server = std::thread::spawn(move || {
+            let (mut s, _) = l.accept().unwrap();
+            let mut len = [0u8; 4];
+            s.read_exact(&mut len).unwrap();
+            let mut rest = vec![0u8; u32::from_be_bytes(len) as usize - 4];
+            s.read_exact(&mut rest).unwrap();
+            let mut answer = status(0x02, 0x00, "");
+            answer.extend_from_slice(&be32(0));
+            s.write_all(&((answer.len() + 4) as u32).to_be_bytes())
+                .unwrap();
+            s.write_all(&answer).unwrap();
+            [&len[..], &rest].concat()
+        });
+        let stream = TcpStream::connect(addr).unwrap();
+        let mut c = Client::new(stream, Duration::from_secs(10)).unwrap();
+        c.set_phase("nt1", 7);
+        c.step_unconfirmed(5.0).unwrap();
+        // The documentation's layouts: setPhase = [15][0xc2][0x22]["nt1"]
+        // [int 0x09][7]; simulationStep = [10][0x02][double 5.0]; the
+        // message length 4 + 15 + 10.
+        let want: Vec<u8> = [
+            &be32(29)[..],
+            &[15, 0xc2, 0x22],
+            &be32(3),
+            b"nt1",
+            &[0x09],
+            &be32(7),
+            &[10, 0x02],
+            &5.0f64.to_be_bytes(),
+        ]
+        .concat();
+        assert_eq!(server.join().unwrap(), want);
     }
 
     #[test]
