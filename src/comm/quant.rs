@@ -76,14 +76,20 @@ pub struct QuantizedTensor {
 
 /// Infinity norm `max_i |x_i|` (0 for an empty slice); errors on NaN/inf.
 pub fn inf_norm(x: &[f32]) -> Result<f32, QuantError> {
-    let mut r = 0.0f32;
-    for (index, &v) in x.iter().enumerate() {
-        if !v.is_finite() {
-            return Err(QuantError::NonFinite { index, value: v });
+    // On the bit patterns with the sign cleared, the order of non-negative
+    // floats is the integers' order, and every non-finite value lies at or
+    // above the infinity's pattern: one branch-free maximum (which
+    // vectorises) finds the norm and tells whether all values are finite.
+    const ABS: u32 = 0x7fff_ffff;
+    const INF: u32 = 0x7f80_0000;
+    let m = crate::nn::simd::dispatch(|| x.iter().fold(0u32, |m, v| m.max(v.to_bits() & ABS)));
+    if m >= INF {
+        // The first offending value, for the error.
+        if let Some((index, &value)) = x.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(QuantError::NonFinite { index, value });
         }
-        r = r.max(v.abs());
     }
-    Ok(r)
+    Ok(f32::from_bits(m))
 }
 
 impl Quantizer {
@@ -485,6 +491,41 @@ mod tests {
         for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
             let e = q.quantize(&[0.1, bad], &mut rng(0)).unwrap_err();
             assert!(matches!(e, QuantError::NonFinite { index: 1, .. }));
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn inf_norm_is_the_largest_magnitude(
+            x in prop::collection::vec(prop_oneof![
+                -1e30f32..1e30f32,
+                -1e-38f32..1e-38f32,
+                Just(-0.0f32),
+                Just(f32::MIN_POSITIVE / 4.0),
+            ], 0..300),
+            bad in prop::option::of((0usize..300, prop_oneof![
+                Just(f32::NAN),
+                Just(-f32::NAN),
+                Just(f32::INFINITY),
+                Just(f32::NEG_INFINITY),
+            ])),
+        ) {
+            let mut x = x;
+            let want = x.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            match bad {
+                Some((at, v)) if !x.is_empty() => {
+                    let at = at % x.len();
+                    x[at] = v;
+                    // The first non-finite value is named (one at `at`).
+                    let first = x.iter().position(|v| !v.is_finite()).unwrap();
+                    let got = match inf_norm(&x) {
+                        Err(QuantError::NonFinite { index, .. }) => Some(index),
+                        _ => None,
+                    };
+                    prop_assert_eq!(got, Some(first));
+                }
+                _ => prop_assert_eq!(inf_norm(&x).unwrap().to_bits(), want.to_bits()),
+            }
         }
     }
 

@@ -36,7 +36,7 @@ pub mod linear;
 pub mod lstm;
 pub mod optim;
 pub mod params;
-mod simd;
+pub(crate) mod simd;
 
 #[cfg(test)]
 mod bench;
