@@ -311,8 +311,9 @@ pub struct Run {
     /// Evaluations by name (`test`, `unseen`, ...).
     pub evals: BTreeMap<String, Eval>,
     pub comm: Option<Comm>,
-    /// Wall seconds of training, from a sweep's `sweep-state.json` (summed
-    /// over attempts); None outside sweeps.
+    /// Wall seconds of training up to the last checkpoint over all
+    /// attempts (`timing.json`), else from a sweep's `sweep-state.json`
+    /// (attempts that ended in a recorded way); None when neither has it.
     pub train_seconds: Option<f64>,
 }
 
@@ -423,10 +424,32 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
         },
         Err(_) => None,
     };
-    let train_seconds = std::fs::read_to_string(dir.join("sweep-state.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v.get("seconds")?.get("train")?.as_f64());
+    let json = |file: &str| {
+        std::fs::read_to_string(dir.join(file))
+            .ok()
+            .map(|t| serde_json::from_str::<serde_json::Value>(&t))
+    };
+    let timing = match json("timing.json") {
+        Some(Ok(v)) => match v.get("train_seconds").and_then(serde_json::Value::as_f64) {
+            Some(s) if s.is_finite() && s >= 0.0 => Some(s),
+            _ => {
+                notes.push(format!(
+                    "{name}: timing.json has no train_seconds >= 0; ignored"
+                ));
+                None
+            }
+        },
+        Some(Err(e)) => {
+            notes.push(format!("{name}: timing.json unreadable ({e}); ignored"));
+            None
+        }
+        None => None,
+    };
+    let train_seconds = timing.or_else(|| {
+        json("sweep-state.json")
+            .and_then(Result::ok)
+            .and_then(|v| v.get("seconds")?.get("train")?.as_f64())
+    });
     Ok(Run {
         dir: dir.to_path_buf(),
         config,

@@ -752,7 +752,7 @@ fn atsc_table(data: &Data) -> Table {
             or QMACACC(n)). Evaluation (eval-test): mean per-step global reward, average queue per lane \
             entry [vehicles], intersection waiting time [s], trip delay [s] and arrived vehicles per \
             episode, on seeds 10000, 20000, ...; actions sampled as the reference evaluates unless \
-            noted. Training wall time from the sweep's state (all attempts).",
+            noted. Training wall time: up to the last checkpoint, summed over the run's attempts (`timing.json`; older runs: the sweep's state, which misses attempts killed without a trace).",
             w = ATSC_CURVE_WINDOW,
             start = paper::ATSC_CURVE_START
         ),

@@ -529,6 +529,16 @@ fn the_atsc_table_has_curve_ends_metrics_and_the_references() {
     write_atsc_run(runs.path(), "atsc/ia2c-1", "ia2c", 1, 0.0);
     write_atsc_run(runs.path(), "atsc/ia2c-2", "ia2c", 2, 2.0);
     write_atsc_run(runs.path(), "atsc/macacc-1", "macacc", 1, 0.0);
+    // The training's own timing file wins over the sweep's state (3600 s
+    // here); a damaged one is ignored (IA2C seed 2 keeps its 7200 s).
+    let timing = |run: &str, text: &str| {
+        std::fs::write(runs.path().join(run).join("timing.json"), text).unwrap()
+    };
+    timing(
+        "atsc/macacc-1",
+        r#"{"step": 21600, "train_seconds": 5400.0}"#,
+    );
+    timing("atsc/ia2c-2", "{not json");
     let out = tempfile::tempdir().unwrap();
     let w = write_report(runs.path(), out.path()).unwrap();
     assert_eq!(w.runs, 3);
@@ -552,11 +562,11 @@ fn the_atsc_table_has_curve_ends_metrics_and_the_references() {
             "2.50", "40.00", "101.00", "1000.00", "1.50"
         ]
     );
-    // MACACC: no reference value.
+    // MACACC: no reference value; 5400 s = 1.5 h from timing.json.
     let m = row("MACACC");
     assert_eq!(
         (m[1], m[4], m[5], m[6], m[13]),
-        ("1", "-694.50", "-674.50", "-", "1.00")
+        ("1", "-694.50", "-674.50", "-", "1.50")
     );
     // Algorithms with a reference but no run still show it.
     assert_eq!(row("NeurComm")[1..7], ["0", "-", "-", "-", "-", "-390.00"]);

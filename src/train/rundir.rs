@@ -8,6 +8,7 @@
 //! | `model.safetensors` | the final model (reference `state_dict` names) |
 //! | `comm.json` | the communication accounting |
 //! | `events.out.tfevents.0.macacc` | the curve as TensorBoard scalars (live view) |
+//! | `timing.json` | the training wall time up to the checkpoint, over all attempts |
 //!
 //! Every file is written atomically (temporary file, then rename), the
 //! curve and its TensorBoard copy at every checkpoint, so that they always
@@ -36,6 +37,60 @@ pub const MODEL_FILE: &str = "model.safetensors";
 pub const COMM_FILE: &str = "comm.json";
 /// The TensorBoard event file (the name TensorBoard looks for).
 pub const EVENTS_FILE: &str = "events.out.tfevents.0.macacc";
+pub const TIMING_FILE: &str = "timing.json";
+
+/// `timing.json`: the wall seconds of training that led to the checkpoint
+/// at `step`, summed over the run's attempts (a killed attempt counts up
+/// to its last checkpoint: the work after it is redone and counted then).
+/// Kept apart from the checkpoint, whose bits do not depend on time.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Timing {
+    pub step: u64,
+    pub train_seconds: f64,
+}
+
+impl Timing {
+    /// Read and check `dir`'s timing file; `None` when absent.
+    pub fn load(dir: &Path) -> Result<Option<Self>> {
+        let path = dir.join(TIMING_FILE);
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+        };
+        let t: Timing = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a macacc timing file", path.display()))?;
+        if !(t.train_seconds.is_finite() && t.train_seconds >= 0.0) {
+            bail!(
+                "{}: train_seconds is {}, expected a finite number >= 0",
+                path.display(),
+                t.train_seconds
+            );
+        }
+        Ok(Some(t))
+    }
+}
+
+/// The wall clock of a run's training: what earlier attempts counted plus
+/// this attempt's time.
+struct Clock {
+    base: f64,
+    start: Instant,
+}
+
+impl Clock {
+    fn write(&self, dir: &Path, step: u64) -> Result<()> {
+        let t = Timing {
+            step,
+            train_seconds: self.base + self.start.elapsed().as_secs_f64(),
+        };
+        write_atomic(
+            &dir.join(TIMING_FILE),
+            serde_json::to_string(&t)?.as_bytes(),
+        )
+    }
+}
 
 /// The curve as a TensorBoard event file: per row `test/reward` (the
 /// curve), `train/reward`, `test/collided` and `train/collided` at its
@@ -100,10 +155,11 @@ impl Observer for () {
 /// The curve first, then the checkpoint: a kill between the two leaves a
 /// curve ahead of the checkpoint, which the next open rewrites from the
 /// checkpoint (the checkpoint is the run's state; see [`open_run`]).
-fn write_checkpoint(t: &mut Trainer, dir: &Path) -> Result<()> {
+fn write_checkpoint(t: &mut Trainer, dir: &Path, clock: &Clock) -> Result<()> {
     let f = t.checkpoint()?;
     write_curve(t, dir)?;
-    f.save(&dir.join(CHECKPOINT_FILE))
+    f.save(&dir.join(CHECKPOINT_FILE))?;
+    clock.write(dir, t.step())
 }
 
 /// `train.csv` and its TensorBoard copy.
@@ -282,6 +338,22 @@ pub fn train_run(
 ) -> Result<Trainer> {
     let dir = &opts.dir;
     let run = open_run(cfg, opts)?;
+    // A resumed run adds to its earlier attempts' time; a new one starts
+    // from 0.
+    let base = match run.checkpoint.as_ref().map(|_| Timing::load(dir)) {
+        Some(Ok(t)) => t.map_or(0.0, |t| t.train_seconds),
+        // The time is informative only: a damaged file does not stop a
+        // resume, the count restarts.
+        Some(Err(e)) => {
+            tracing::warn!("{e:#}; the training time restarts from 0");
+            0.0
+        }
+        None => 0.0,
+    };
+    let clock = Clock {
+        base,
+        start: Instant::now(),
+    };
     let cfg = run.cfg.clone();
     write_atomic(&dir.join(CONFIG_FILE), cfg.to_toml().as_bytes())?;
     let mut t = new_trainer(cfg, &atsc_cache_dir(dir))?;
@@ -315,13 +387,13 @@ pub fn train_run(
         let due = since >= every || last_time.elapsed().as_secs_f64() >= every_secs;
         if due && !t.finished() {
             t.flush()?.iter().for_each(|r| observer.episode(r, total));
-            write_checkpoint(&mut t, dir)?;
+            write_checkpoint(&mut t, dir, &clock)?;
             last_ckpt = Some(t.step());
             last_time = Instant::now();
         }
         if !t.finished() && observer.stop() {
             t.flush()?.iter().for_each(|r| observer.episode(r, total));
-            write_checkpoint(&mut t, dir)?;
+            write_checkpoint(&mut t, dir, &clock)?;
             return Err(Stopped {
                 step: t.step(),
                 dir: dir.clone(),
@@ -341,6 +413,6 @@ pub fn train_run(
         &dir.join(COMM_FILE),
         serde_json::to_string_pretty(&t.comm_file())?.as_bytes(),
     )?;
-    write_checkpoint(&mut t, dir)?;
+    write_checkpoint(&mut t, dir, &clock)?;
     Ok(t)
 }

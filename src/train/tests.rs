@@ -357,3 +357,60 @@ fn an_observer_stops_a_run_that_then_resumes_to_the_same_bits() {
         );
     }
 }
+
+#[test]
+fn timing_counts_every_attempt_up_to_its_checkpoint() {
+    use super::rundir::{TIMING_FILE, Timing};
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let opts = |resume: bool| RunOptions {
+        dir: run.clone(),
+        resume,
+        steps: None,
+    };
+    let cfg = small(Algorithm::Ia2c, 3, 2400);
+    let t0 = std::time::Instant::now();
+    let err = train_cacc(
+        Some(cfg),
+        &opts(false),
+        &mut StopAfter { after: 2, seen: 0 },
+    )
+    .err();
+    let first = t0.elapsed().as_secs_f64();
+    let stopped = err.unwrap().downcast::<Stopped>().unwrap().step;
+    // Written with the checkpoint: its step, and no more than the attempt.
+    let t = Timing::load(&run).unwrap().unwrap();
+    assert_eq!(t.step, stopped);
+    assert!(t.train_seconds > 0.0 && t.train_seconds <= first, "{t:?}");
+    // Pretend the earlier attempts took 1000 s: the resume adds its own.
+    let fake = Timing {
+        step: stopped,
+        train_seconds: 1000.0,
+    };
+    std::fs::write(run.join(TIMING_FILE), serde_json::to_string(&fake).unwrap()).unwrap();
+    let t1 = std::time::Instant::now();
+    train_cacc(None, &opts(true), &mut ()).unwrap();
+    let second = t1.elapsed().as_secs_f64();
+    let t = Timing::load(&run).unwrap().unwrap();
+    assert_eq!(t.step, 2400);
+    assert!(
+        t.train_seconds > 1000.0 && t.train_seconds <= 1000.0 + second,
+        "{t:?}"
+    );
+    // A damaged file is an error on load, naming the file and the rule...
+    std::fs::write(run.join(TIMING_FILE), r#"{"step": 1, "train_seconds": -3}"#).unwrap();
+    let e = format!("{:#}", Timing::load(&run).unwrap_err());
+    assert!(e.contains(TIMING_FILE) && e.contains(">= 0"), "{e}");
+    std::fs::write(run.join(TIMING_FILE), "not json").unwrap();
+    assert!(Timing::load(&run).is_err());
+    // ... but does not stop a resume (here: more steps), which counts anew.
+    let more = RunOptions {
+        steps: Some(3000),
+        ..opts(true)
+    };
+    let t2 = std::time::Instant::now();
+    train_cacc(None, &more, &mut ()).unwrap();
+    let t = Timing::load(&run).unwrap().unwrap();
+    assert_eq!(t.step, 3000);
+    assert!(t.train_seconds <= t2.elapsed().as_secs_f64(), "{t:?}");
+}
