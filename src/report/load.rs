@@ -315,6 +315,11 @@ pub struct Run {
     /// attempts (`timing.json`), else from a sweep's `sweep-state.json`
     /// (attempts that ended in a recorded way); None when neither has it.
     pub train_seconds: Option<f64>,
+    /// The step `timing.json` began counting at: 0 when it counted every
+    /// attempt; > 0 for a run begun before timing files, whose time then
+    /// covers only the steps from here (a lower bound: the larger of it and
+    /// the sweep's state is taken).
+    pub train_from_step: u64,
 }
 
 /// What loading found: the runs, and notes on what was skipped.
@@ -431,7 +436,12 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
     };
     let timing = match json("timing.json") {
         Some(Ok(v)) => match v.get("train_seconds").and_then(serde_json::Value::as_f64) {
-            Some(s) if s.is_finite() && s >= 0.0 => Some(s),
+            Some(s) if s.is_finite() && s >= 0.0 => Some((
+                s,
+                v.get("from_step")
+                    .and_then(serde_json::Value::as_u64)
+                    .unwrap_or(0),
+            )),
             _ => {
                 notes.push(format!(
                     "{name}: timing.json has no train_seconds >= 0; ignored"
@@ -445,11 +455,17 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
         }
         None => None,
     };
-    let train_seconds = timing.or_else(|| {
+    let swept = || {
         json("sweep-state.json")
             .and_then(Result::ok)
             .and_then(|v| v.get("seconds")?.get("train")?.as_f64())
-    });
+    };
+    let (train_seconds, train_from_step) = match timing {
+        Some((s, 0)) => (Some(s), 0),
+        // Both are lower bounds then: the larger is the better one.
+        Some((s, from)) => (Some(swept().map_or(s, |w| w.max(s))), from),
+        None => (swept(), 0),
+    };
     Ok(Run {
         dir: dir.to_path_buf(),
         config,
@@ -457,6 +473,7 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
         evals,
         comm,
         train_seconds,
+        train_from_step,
     })
 }
 

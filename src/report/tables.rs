@@ -704,7 +704,7 @@ fn atsc_table(data: &Data) -> Table {
                 let mut row = vec![label, "0".into()];
                 row.extend(std::iter::repeat_n("-".to_string(), 4));
                 row.push(f2(Some(r)));
-                row.extend(std::iter::repeat_n("-".to_string(), 7));
+                row.extend(std::iter::repeat_n("-".to_string(), 8));
                 rows.push(row);
             }
             continue;
@@ -740,6 +740,12 @@ fn atsc_table(data: &Data) -> Table {
             f2(ev(&|s| s.avg_trip_delay_s)),
             f2(ev(&|s| s.arrived)),
             f2(hours),
+            g.runs
+                .iter()
+                .map(|r| r.train_from_step)
+                .max()
+                .unwrap_or(0)
+                .to_string(),
         ]);
     }
     Table {
@@ -752,7 +758,11 @@ fn atsc_table(data: &Data) -> Table {
             or QMACACC(n)). Evaluation (eval-test): mean per-step global reward, average queue per lane \
             entry [vehicles], intersection waiting time [s], trip delay [s] and arrived vehicles per \
             episode, on seeds 10000, 20000, ...; actions sampled as the reference evaluates unless \
-            noted. Training wall time: up to the last checkpoint, summed over the run's attempts (`timing.json`; older runs: the sweep's state, which misses attempts killed without a trace).",
+            noted. Training wall time: up to the last checkpoint, summed over the run's attempts \
+            (`timing.json`; older runs: the sweep's state, which misses attempts killed without a \
+            trace). Counted from step: 0 when every attempt was timed; otherwise the time covers only \
+            the training from that step on (a run begun before timing files; the larger of that and \
+            the sweep's state is shown), a lower bound.",
             w = ATSC_CURVE_WINDOW,
             start = paper::ATSC_CURVE_START
         ),
@@ -771,6 +781,7 @@ fn atsc_table(data: &Data) -> Table {
             "Trip delay [s]",
             "Arrived",
             "Train wall time [h]",
+            "Wall time counted from step",
         ]),
         rows,
     }

@@ -539,9 +539,16 @@ fn the_atsc_table_has_curve_ends_metrics_and_the_references() {
         r#"{"step": 21600, "train_seconds": 5400.0}"#,
     );
     timing("atsc/ia2c-2", "{not json");
+    // A run timed only from step 14400 on: 1000 s, below the sweep's 3600 s,
+    // which is then shown; the step is named.
+    write_atsc_run(runs.path(), "atsc/dial-1", "dial", 1, 0.0);
+    timing(
+        "atsc/dial-1",
+        r#"{"step": 21600, "train_seconds": 1000.0, "from_step": 14400}"#,
+    );
     let out = tempfile::tempdir().unwrap();
     let w = write_report(runs.path(), out.path()).unwrap();
-    assert_eq!(w.runs, 3);
+    assert_eq!(w.runs, 4);
     let csv = std::fs::read_to_string(out.path().join("tables/atsc.csv")).unwrap();
     let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
     let row = |label: &str| {
@@ -559,9 +566,11 @@ fn the_atsc_table_has_curve_ends_metrics_and_the_references() {
         row("IA2C"),
         [
             "IA2C", "2", "21600", "30", "-693.50", "-673.50", "-520.00", "-499.00", "sampled",
-            "2.50", "40.00", "101.00", "1000.00", "1.50"
+            "2.50", "40.00", "101.00", "1000.00", "1.50", "0"
         ]
     );
+    let d = row("DIAL");
+    assert_eq!((d[13], d[14]), ("1.00", "14400"));
     // MACACC: no reference value; 5400 s = 1.5 h from timing.json.
     let m = row("MACACC");
     assert_eq!(
@@ -570,6 +579,7 @@ fn the_atsc_table_has_curve_ends_metrics_and_the_references() {
     );
     // Algorithms with a reference but no run still show it.
     assert_eq!(row("NeurComm")[1..7], ["0", "-", "-", "-", "-", "-390.00"]);
+    assert_eq!(row("NeurComm").len(), 15);
     // The platoon's tables stay free of grid runs.
     let t1 = std::fs::read_to_string(out.path().join("tables/table1-reward.csv")).unwrap();
     assert!(!t1.contains("atsc"), "{t1}");

@@ -48,6 +48,12 @@ pub const TIMING_FILE: &str = "timing.json";
 pub struct Timing {
     pub step: u64,
     pub train_seconds: f64,
+    /// The step the count began at: 0 when every attempt was counted; the
+    /// checkpoint's step when a resume found no timing file (a run begun
+    /// before they existed) or a damaged one. Then `train_seconds` covers
+    /// only the steps from here to `step`: a lower bound of the run's time.
+    #[serde(default)]
+    pub from_step: u64,
 }
 
 impl Timing {
@@ -76,6 +82,7 @@ impl Timing {
 /// this attempt's time.
 struct Clock {
     base: f64,
+    from_step: u64,
     start: Instant,
 }
 
@@ -84,6 +91,7 @@ impl Clock {
         let t = Timing {
             step,
             train_seconds: self.base + self.start.elapsed().as_secs_f64(),
+            from_step: self.from_step,
         };
         write_atomic(
             &dir.join(TIMING_FILE),
@@ -339,21 +347,19 @@ pub fn train_run(
     let dir = &opts.dir;
     let run = open_run(cfg, opts)?;
     // A resumed run adds to its earlier attempts' time; a new one starts
-    // from 0.
-    let base = match run.checkpoint.as_ref().map(|_| Timing::load(dir)) {
-        Some(Ok(t)) => t.map_or(0.0, |t| t.train_seconds),
+    // from 0. Without a usable file the count starts at the checkpoint's
+    // step (known once it is restored), which the file then says.
+    let earlier = match run.checkpoint.as_ref().map(|_| Timing::load(dir)) {
+        Some(Ok(t)) => t,
         // The time is informative only: a damaged file does not stop a
         // resume, the count restarts.
         Some(Err(e)) => {
-            tracing::warn!("{e:#}; the training time restarts from 0");
-            0.0
+            tracing::warn!("{e:#}; the training time restarts from the checkpoint");
+            None
         }
-        None => 0.0,
+        None => None,
     };
-    let clock = Clock {
-        base,
-        start: Instant::now(),
-    };
+    let start = Instant::now();
     let cfg = run.cfg.clone();
     write_atomic(&dir.join(CONFIG_FILE), cfg.to_toml().as_bytes())?;
     let mut t = new_trainer(cfg, &atsc_cache_dir(dir))?;
@@ -364,6 +370,18 @@ pub fn train_run(
         // The curve as the checkpoint has it (a kill may have left it ahead).
         write_curve(&t, dir)?;
     }
+    let clock = match earlier {
+        Some(e) => Clock {
+            base: e.train_seconds,
+            from_step: e.from_step,
+            start,
+        },
+        None => Clock {
+            base: 0.0,
+            from_step: t.step(),
+            start,
+        },
+    };
     let every = t.config().train.checkpoint_every;
     let every_secs = t.config().train.checkpoint_seconds;
     let total = t.config().train.steps;

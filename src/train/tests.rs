@@ -381,11 +381,13 @@ fn timing_counts_every_attempt_up_to_its_checkpoint() {
     // Written with the checkpoint: its step, and no more than the attempt.
     let t = Timing::load(&run).unwrap().unwrap();
     assert_eq!(t.step, stopped);
+    assert_eq!(t.from_step, 0);
     assert!(t.train_seconds > 0.0 && t.train_seconds <= first, "{t:?}");
     // Pretend the earlier attempts took 1000 s: the resume adds its own.
     let fake = Timing {
         step: stopped,
         train_seconds: 1000.0,
+        from_step: 0,
     };
     std::fs::write(run.join(TIMING_FILE), serde_json::to_string(&fake).unwrap()).unwrap();
     let t1 = std::time::Instant::now();
@@ -413,4 +415,30 @@ fn timing_counts_every_attempt_up_to_its_checkpoint() {
     let t = Timing::load(&run).unwrap().unwrap();
     assert_eq!(t.step, 3000);
     assert!(t.train_seconds <= t2.elapsed().as_secs_f64(), "{t:?}");
+    // ... and says from which step it counted: the checkpoint's (2400).
+    assert_eq!(t.from_step, 2400);
+    // So does a resume that finds no file (a run begun before them); a
+    // later resume keeps that step.
+    std::fs::remove_file(run.join(TIMING_FILE)).unwrap();
+    train_cacc(
+        None,
+        &RunOptions {
+            steps: Some(3600),
+            ..opts(true)
+        },
+        &mut (),
+    )
+    .unwrap();
+    assert_eq!(Timing::load(&run).unwrap().unwrap().from_step, 3000);
+    train_cacc(
+        None,
+        &RunOptions {
+            steps: Some(4200),
+            ..opts(true)
+        },
+        &mut (),
+    )
+    .unwrap();
+    let t = Timing::load(&run).unwrap().unwrap();
+    assert_eq!((t.step, t.from_step), (4200, 3000));
 }
