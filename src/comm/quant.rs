@@ -161,13 +161,135 @@ impl Quantizer {
 /// Core of eq. 10 on finite `x` with a given `r >= 0` (values with
 /// `|x_i| >= r` get level `sign(x_i) * n`; `r = 0` gives all zeros).
 /// `levels.len()` must equal `x.len()` (extra entries are left untouched).
+///
+/// The draws come first, a chunk at a time, so that the arithmetic runs as
+/// one branch-free loop that vectorises (the f64 division dominates it);
+/// coordinate i still gets the i-th draw, and every value is computed by
+/// the same operations as [`quantize_levels_scalar`], so the levels are the
+/// same bits.
 fn quantize_levels<R: Rng + ?Sized>(x: &[f32], n: u32, r: f32, rng: &mut R, levels: &mut [i32]) {
     debug_assert_eq!(x.len(), levels.len());
+    const CHUNK: usize = 512;
+    let mut draws = [0u64; CHUNK];
+    for (xs, ls) in x.chunks(CHUNK).zip(levels.chunks_mut(CHUNK)) {
+        let us = &mut draws[..xs.len()];
+        us.iter_mut().for_each(|u| *u = rng.next_u64());
+        if r == 0.0 {
+            ls.fill(0);
+        } else {
+            levels_of_chunk(xs, us, n, r, ls);
+        }
+    }
+}
+
+/// Eq. 10 for one chunk with `r > 0`: eight coordinates at a time with
+/// AVX-512 where the CPU has it, else [`levels_of_chunk_portable`].
+fn levels_of_chunk(xs: &[f32], us: &[u64], n: u32, r: f32, ls: &mut [i32]) {
+    #[cfg(target_arch = "x86_64")]
+    if avx512::available() {
+        let whole = xs.len() / 8 * 8;
+        // SAFETY: the CPU has the features; the slices hold `whole` values.
+        unsafe { avx512::levels(&xs[..whole], &us[..whole], n, r, &mut ls[..whole]) };
+        levels_of_chunk_portable(&xs[whole..], &us[whole..], n, r, &mut ls[whole..]);
+        return;
+    }
+    levels_of_chunk_portable(xs, us, n, r, ls);
+}
+
+/// Eq. 10 for one chunk with `r > 0`, branch-free. For `|x| = 0`, `t = 0`
+/// and the level is 0 (no draw is below 0); for `|x| >= r` the level is
+/// `n` whatever `t` is.
+fn levels_of_chunk_portable(xs: &[f32], us: &[u64], n: u32, r: f32, ls: &mut [i32]) {
+    const SCALE: f64 = 1.0 / (1u64 << 53) as f64;
+    let nf = f64::from(n);
+    let rf = f64::from(r);
+    for ((l, &v), &w) in ls.iter_mut().zip(xs).zip(us) {
+        // The draw in [0, 1), a multiple of 2^-53.
+        let u = (w >> 11) as f64 * SCALE;
+        let a = f64::from(v.abs());
+        // Correctly rounded n|x|/r (a*n is exact); floor by truncation
+        // where it matters (0 <= t < n).
+        let t = a * nf / rf;
+        let m = t as u32;
+        let f = t - f64::from(m);
+        let inner = m.saturating_add(u32::from(u < f)).min(n);
+        let mag = if a >= rf { n } else { inner } as i32;
+        *l = if v < 0.0 { -mag } else { mag };
+    }
+}
+
+/// [`levels_of_chunk_portable`] eight lanes wide: the same IEEE operations
+/// (f64 multiply and divide, floor, compare), so the same levels.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    pub(super) fn available() -> bool {
+        use std::sync::OnceLock;
+        static HAS: OnceLock<bool> = OnceLock::new();
+        *HAS.get_or_init(|| {
+            std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512dq")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+        })
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512 F, DQ and VL; all slices have the same length,
+    /// a multiple of 8; `r > 0`.
+    #[target_feature(enable = "avx512f,avx512dq,avx512vl")]
+    pub(super) unsafe fn levels(xs: &[f32], us: &[u64], n: u32, r: f32, ls: &mut [i32]) {
+        debug_assert!(xs.len() == us.len() && xs.len() == ls.len() && xs.len().is_multiple_of(8));
+        let scale = _mm512_set1_pd(1.0 / (1u64 << 53) as f64);
+        let nf = _mm512_set1_pd(f64::from(n));
+        let rf = _mm512_set1_pd(f64::from(r));
+        let one = _mm512_set1_pd(1.0);
+        let abs = _mm256_set1_epi32(0x7fff_ffff);
+        let zero = _mm256_setzero_si256();
+        for k in (0..xs.len()).step_by(8) {
+            // SAFETY: k + 8 <= len for all three slices.
+            let (v, w) = unsafe {
+                (
+                    _mm256_loadu_ps(xs.as_ptr().add(k)),
+                    _mm512_loadu_si512(us.as_ptr().add(k).cast()),
+                )
+            };
+            // u = (w >> 11) * 2^-53, exact (below 2^53).
+            let u = _mm512_mul_pd(_mm512_cvtepi64_pd(_mm512_srli_epi64::<11>(w)), scale);
+            let a = _mm512_cvtps_pd(_mm256_castsi256_ps(_mm256_and_si256(
+                _mm256_castps_si256(v),
+                abs,
+            )));
+            let t = _mm512_div_pd(_mm512_mul_pd(a, nf), rf);
+            // floor, as truncation is for t >= 0.
+            let m = _mm512_roundscale_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(t);
+            let f = _mm512_sub_pd(t, m);
+            let up = _mm512_cmp_pd_mask::<_CMP_LT_OQ>(u, f);
+            let inner = _mm512_min_pd(_mm512_mask_add_pd(m, up, m, one), nf);
+            let clipped = _mm512_cmp_pd_mask::<_CMP_GE_OQ>(a, rf);
+            let mag = _mm512_cvttpd_epi32(_mm512_mask_blend_pd(clipped, inner, nf));
+            let neg = _mm256_cmp_ps_mask::<_CMP_LT_OQ>(v, _mm256_setzero_ps());
+            let lv = _mm256_mask_sub_epi32(mag, neg, zero, mag);
+            // SAFETY: k + 8 <= ls.len().
+            unsafe { _mm256_storeu_si256(ls.as_mut_ptr().add(k).cast(), lv) };
+        }
+    }
+}
+
+/// The coordinate-at-a-time form of eq. 10 that [`quantize_levels`]
+/// must reproduce bit for bit (kept as the tests' reference).
+#[cfg(test)]
+fn quantize_levels_scalar<R: Rng + ?Sized>(
+    x: &[f32],
+    n: u32,
+    r: f32,
+    rng: &mut R,
+    levels: &mut [i32],
+) {
     const SCALE: f64 = 1.0 / (1u64 << 53) as f64;
     let nf = f64::from(n);
     let rf = f64::from(r);
     for (l, &v) in levels.iter_mut().zip(x) {
-        // One uniform draw in [0, 1) per coordinate, multiples of 2^-53.
         let u = (rng.next_u64() >> 11) as f64 * SCALE;
         let a = f64::from(v.abs());
         let mag = if r == 0.0 || a == 0.0 {
@@ -175,9 +297,6 @@ fn quantize_levels<R: Rng + ?Sized>(x: &[f32], n: u32, r: f32, rng: &mut R, leve
         } else if a >= rf {
             n
         } else {
-            // a*n is exact in f64 (24-bit mantissa times <= 17 bits), so t is
-            // the correctly rounded n|x|/r: exactly integral on a level.
-            // 0 <= t < n here, so truncation is floor.
             let t = a * nf / rf;
             let m = t as u32;
             let f = t - f64::from(m);
@@ -496,6 +615,41 @@ mod tests {
 
     proptest! {
         #[test]
+        fn chunked_levels_equal_the_coordinate_at_a_time_form(
+            x in prop::collection::vec(prop_oneof![
+                -2.0f32..2.0,
+                -1e-38f32..1e-38f32,
+                Just(0.0f32),
+                Just(-0.0f32),
+                Just(1.0f32),
+                Just(-1.0f32),
+            ], 0..1400),
+            n in prop_oneof![Just(1u32), Just(2), Just(4), 1u32..70_000],
+            r in prop_oneof![Just(0.0f32), Just(1.0), 1e-3f32..3.0, Just(f32::MIN_POSITIVE)],
+            seed in 0u64..1000,
+        ) {
+            // Lengths up to 1400 cross the chunks' ends; r below some |x|
+            // is the fixed range's clipping.
+            let n = n.min(MAX_LEVELS);
+            let (mut fast, mut slow) = (rng(seed), rng(seed));
+            let mut a = vec![7i32; x.len()];
+            let mut b = vec![-7i32; x.len()];
+            quantize_levels(&x, n, r, &mut fast, &mut a);
+            quantize_levels_scalar(&x, n, r, &mut slow, &mut b);
+            prop_assert_eq!(&a, &b);
+            // Both took one draw per coordinate.
+            prop_assert_eq!(fast.next_u64(), slow.next_u64());
+            // The portable form alone (the CPUs without AVX-512) too.
+            if r > 0.0 {
+                let mut g = rng(seed);
+                let draws: Vec<u64> = x.iter().map(|_| g.next_u64()).collect();
+                let mut c = vec![9i32; x.len()];
+                levels_of_chunk_portable(&x, &draws, n, r, &mut c);
+                prop_assert_eq!(&c, &b);
+            }
+        }
+
+        #[test]
         fn inf_norm_is_the_largest_magnitude(
             x in prop::collection::vec(prop_oneof![
                 -1e30f32..1e30f32,
@@ -584,6 +738,51 @@ mod tests {
                 // |q - x| < r/n: Q only picks the two neighbouring levels.
                 let err = (f64::from(v) - f64::from(xi)).abs();
                 prop_assert!(err <= f64::from(t.r) / f64::from(n) * (1.0 + 1e-6));
+            }
+        }
+    }
+}
+
+/// Micro-benchmark of the quantizer (not a test: no timing assertions).
+/// `cargo test --release comm::quant::bench -- --ignored --nocapture`.
+#[cfg(test)]
+mod bench {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_xoshiro::Xoshiro256PlusPlus;
+    use std::time::Instant;
+
+    #[test]
+    #[ignore]
+    fn bench_quantize_levels() {
+        // One critic LSTM block (SPEC section 6: 33,280 parameters).
+        let mut g = Xoshiro256PlusPlus::seed_from_u64(3);
+        let x: Vec<f32> = (0..33_280)
+            .map(|_| (g.next_u64() >> 40) as f32 / (1u64 << 24) as f32 - 0.5)
+            .collect();
+        let r = inf_norm(&x).unwrap_or(1.0);
+        let mut levels = vec![0i32; x.len()];
+        let mut time = |f: &mut dyn FnMut(&mut Xoshiro256PlusPlus, &mut [i32])| {
+            let mut t: Vec<f64> = (0..15)
+                .map(|_| {
+                    let s = Instant::now();
+                    for _ in 0..200 {
+                        f(&mut g, &mut levels);
+                    }
+                    s.elapsed().as_secs_f64() * 1e6 / 200.0
+                })
+                .collect();
+            t.sort_by(f64::total_cmp);
+            (t[0], t[7], t[14])
+        };
+        for n in [1u32, 4] {
+            for _ in 0..3 {
+                let c = time(&mut |g, l| quantize_levels(&x, n, r, g, l));
+                let s = time(&mut |g, l| quantize_levels_scalar(&x, n, r, g, l));
+                println!(
+                    "n={n}: chunked {:.1}/{:.1}/{:.1} us, scalar {:.1}/{:.1}/{:.1} us (min/median/max)",
+                    c.0, c.1, c.2, s.0, s.1, s.2
+                );
             }
         }
     }
