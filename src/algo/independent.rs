@@ -13,7 +13,9 @@ use super::agent::{Agent, GreedyAgent};
 use super::consensus::{Consensus, ConsensusError, Member, Rule, Settings};
 use super::inputs::{InputKind, JointInputs, input_dim};
 use super::net::{AgentNet, LayerNames, NetShape};
-use super::team::{Policy, Team, TeamComm, TeamError, TeamSpec, agent_seed, neighbour_actions};
+use super::team::{
+    Alternate, Policy, Team, TeamComm, TeamError, TeamSpec, agent_seed, neighbour_actions,
+};
 use crate::comm::{Delivery, StepTraffic};
 use crate::env::MultiAgentEnv;
 use crate::nn::ParamLayout;
@@ -121,6 +123,7 @@ pub struct IndependentTeam<A: Independent> {
     /// values each link carries.
     traffic: StepTraffic,
     link_floats: Vec<usize>,
+    order: Alternate,
 }
 
 impl<A: Independent> IndependentTeam<A> {
@@ -165,6 +168,7 @@ impl<A: Independent> IndependentTeam<A> {
             update: spec.update,
             traffic,
             link_floats,
+            order: Alternate::default(),
         }
     }
 }
@@ -188,11 +192,15 @@ impl<A: Independent> Team for IndependentTeam<A> {
         // Agents act in parallel: each touches only its own state. The
         // critics run over the whole batch in the update (no step of the
         // rollout reads a value).
+        // In alternating order (see `Alternate`; one thread runs them in it).
         let inputs = &self.inputs;
-        self.agents
-            .par_iter_mut()
-            .zip(actions.par_iter_mut())
-            .for_each(|(agent, a)| *a = agent.act(inputs.row(agent.id())));
+        let work = |(agent, a): (&mut Agent, &mut usize)| *a = agent.act(inputs.row(agent.id()));
+        let pairs = self.agents.par_iter_mut().zip(actions.par_iter_mut());
+        if self.order.flip() {
+            pairs.rev().for_each(work);
+        } else {
+            pairs.for_each(work);
+        }
         for (nbrs, nb) in self.neighbors.iter().zip(self.nbr_actions.iter_mut()) {
             neighbour_actions(nbrs, actions, nb);
         }
@@ -309,6 +317,7 @@ impl<A: Independent> Team for IndependentTeam<A> {
         Box::new(IndependentPolicy {
             agents,
             inputs: self.inputs.clone(),
+            order: Alternate::default(),
         })
     }
 
@@ -341,6 +350,7 @@ impl<A: Independent> Team for IndependentTeam<A> {
 pub struct IndependentPolicy {
     agents: Vec<GreedyAgent>,
     inputs: JointInputs,
+    order: Alternate,
 }
 
 impl Policy for IndependentPolicy {
@@ -351,8 +361,8 @@ impl Policy for IndependentPolicy {
 
     fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
         self.inputs.observe(env);
-        for (i, (agent, a)) in self.agents.iter_mut().zip(actions.iter_mut()).enumerate() {
-            *a = agent.act(self.inputs.row(i));
+        for i in self.order.order(self.agents.len()) {
+            actions[i] = self.agents[i].act(self.inputs.row(i));
         }
         for (i, agent) in self.agents.iter().enumerate() {
             self.inputs.set_fingerprint(i, agent.probs());

@@ -21,7 +21,9 @@ use super::a2c::{AgentCheckpoint, Rollout, UpdateConfig};
 use super::msgnet::{
     JointMember, MessageAlgo, MsgBatch, MsgNet, MsgShape, MsgWs, StepInput, joint_backward,
 };
-use super::team::{Policy, Team, TeamComm, TeamError, TeamSpec, agent_seed, neighbour_actions};
+use super::team::{
+    Alternate, Policy, Team, TeamComm, TeamError, TeamSpec, agent_seed, neighbour_actions,
+};
 use crate::comm::StepTraffic;
 use crate::env::MultiAgentEnv;
 use crate::nn::categorical::{argmax, sample};
@@ -276,6 +278,7 @@ pub struct MessageTeam<A> {
     next_actions: Vec<usize>,
     update: UpdateConfig,
     traffic: StepTraffic,
+    order: Alternate,
 }
 
 /// Every agent's body (network, buffers, neighbours' message layouts).
@@ -333,6 +336,7 @@ impl<A: MessageAlgo> MessageTeam<A> {
             next_actions: vec![0; n],
             update: spec.update,
             traffic,
+            order: Alternate::default(),
         })
     }
 
@@ -371,16 +375,20 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
     /// own RNG), then the critics' values with the neighbours' actions.
     fn act(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
         self.post(env, true);
+        // In alternating order (see `Alternate`; one thread runs them in it).
         let outboxes = &self.outboxes;
-        self.agents
-            .par_iter_mut()
-            .zip(actions.par_iter_mut())
-            .for_each(|(a, act)| {
-                a.body.forward(&a.params, outboxes);
-                let probs = std::mem::take(&mut a.body.probs);
-                *act = a.sample(&probs);
-                a.body.probs = probs;
-            });
+        let work = |(a, act): (&mut MsgAgent<A>, &mut usize)| {
+            a.body.forward(&a.params, outboxes);
+            let probs = std::mem::take(&mut a.body.probs);
+            *act = a.sample(&probs);
+            a.body.probs = probs;
+        };
+        let pairs = self.agents.par_iter_mut().zip(actions.par_iter_mut());
+        if self.order.flip() {
+            pairs.rev().for_each(work);
+        } else {
+            pairs.for_each(work);
+        }
         for (i, nb) in self.nbrs.iter().enumerate() {
             for &j in nb {
                 self.traffic.forward(i, j, 1);
@@ -547,6 +555,7 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
                 .collect(),
             outboxes: vec![Vec::new(); self.agents.len()],
             obs: self.obs.clone(),
+            order: Alternate::default(),
         })
     }
 
@@ -571,6 +580,7 @@ pub struct MessagePolicy<A> {
     params: Vec<AlignedParams>,
     outboxes: Vec<Vec<f32>>,
     obs: Vec<f64>,
+    order: Alternate,
 }
 
 impl<A: MessageAlgo> Policy for MessagePolicy<A> {
@@ -594,14 +604,10 @@ impl<A: MessageAlgo> Policy for MessagePolicy<A> {
             b.begin_batch();
             b.write_message(env, &mut self.obs, out);
         }
-        for ((b, p), a) in self
-            .bodies
-            .iter_mut()
-            .zip(&self.params)
-            .zip(actions.iter_mut())
-        {
-            b.forward(p, &self.outboxes);
-            *a = argmax(&b.probs);
+        for i in self.order.order(self.bodies.len()) {
+            let b = &mut self.bodies[i];
+            b.forward(&self.params[i], &self.outboxes);
+            actions[i] = argmax(&b.probs);
         }
         self.bodies.iter_mut().for_each(Body::commit);
     }
