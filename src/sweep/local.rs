@@ -18,9 +18,10 @@ pub fn run_local(dir: &Path, jobs: usize, runner: &Runner) -> Result<()> {
         bail!("-j must be >= 1");
     }
     let m = Manifest::read(dir)?;
-    let todo: Vec<usize> = (0..m.entries.len())
+    let mut todo: Vec<usize> = (0..m.entries.len())
         .filter(|&i| status(&Manifest::run_dir(dir, &m.entries[i]), &m.entries[i]) != Status::Done)
         .collect();
+    longest_first(&mut todo, &m.entries);
     let n = m.entries.len();
     if todo.is_empty() {
         eprintln!("all {n} entries are done");
@@ -107,4 +108,71 @@ pub fn run_local(dir: &Path, jobs: usize, runner: &Runner) -> Result<()> {
     }
     eprintln!("all {n} entries are done");
     Ok(())
+}
+
+/// Put the longest entries first (manifest order among equals): the last
+/// runs to start are then the short ones, so no slot idles long while
+/// another finishes a long run. The order changes no result.
+fn longest_first(todo: &mut [usize], entries: &[super::manifest::Entry]) {
+    let work: Vec<f64> = entries.iter().map(|e| estimated_work(&e.config)).collect();
+    todo.sort_by(|&a, &b| work[b].total_cmp(&work[a]));
+}
+
+/// A run's expected cost, for ordering only: training steps times agents,
+/// and twice that for quantized consensus (its messages cost about as much
+/// as the learning on the platoon). 0 when the configuration does not read.
+fn estimated_work(config_toml: &str) -> f64 {
+    use crate::config::{Config, Environment};
+    let Ok(cfg) = Config::from_toml(config_toml, "of a sweep entry") else {
+        return 0.0;
+    };
+    let agents = match cfg.environment {
+        Environment::Cacc => cfg.env.vehicles as f64,
+        // The grid's 25 signals, and SUMO's time besides.
+        Environment::Atsc => 25.0 * 4.0,
+    };
+    let quantized = if cfg.consensus.quantize > 0 { 2.0 } else { 1.0 };
+    cfg.train.steps as f64 * agents * quantized
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{estimated_work, longest_first};
+    use crate::sweep::manifest::Entry;
+
+    #[test]
+    fn bigger_platoons_and_quantized_runs_are_estimated_longer() {
+        let w = |s: &str| estimated_work(s);
+        let base = w("[env]\nvehicles = 8\n[train]\nsteps = 1000\n");
+        assert_eq!(base, 8000.0);
+        assert_eq!(w("[env]\nvehicles = 12\n[train]\nsteps = 1000\n"), 12_000.0);
+        assert_eq!(
+            w("[env]\nvehicles = 8\n[train]\nsteps = 1000\n[consensus]\nquantize = 1\n"),
+            16_000.0
+        );
+        assert_eq!(w("not toml ["), 0.0);
+    }
+
+    #[test]
+    fn the_longest_entries_run_first_and_equals_keep_their_order() {
+        let entry = |vehicles: u32, quantize: u32| Entry {
+            id: format!("v{vehicles}q{quantize}"),
+            values: Default::default(),
+            config: format!(
+                "[env]\nvehicles = {vehicles}\n[train]\nsteps = 100\n[consensus]\nquantize = {quantize}\n"
+            ),
+            evaluations: Vec::new(),
+        };
+        let entries = [
+            entry(8, 0),
+            entry(2, 0),
+            entry(12, 0),
+            entry(8, 1),
+            entry(8, 0),
+        ];
+        let mut todo = vec![0, 1, 2, 3, 4];
+        longest_first(&mut todo, &entries);
+        // 8x2 = 16 (quantized), 12, then the two 8s in manifest order, 2.
+        assert_eq!(todo, [3, 2, 0, 4, 1]);
+    }
 }
