@@ -434,26 +434,13 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
             .ok()
             .map(|t| serde_json::from_str::<serde_json::Value>(&t))
     };
-    let timing = match json("timing.json") {
-        Some(Ok(v)) => match v.get("train_seconds").and_then(serde_json::Value::as_f64) {
-            Some(s) if s.is_finite() && s >= 0.0 => Some((
-                s,
-                v.get("from_step")
-                    .and_then(serde_json::Value::as_u64)
-                    .unwrap_or(0),
-            )),
-            _ => {
-                notes.push(format!(
-                    "{name}: timing.json has no train_seconds >= 0; ignored"
-                ));
-                None
-            }
-        },
-        Some(Err(e)) => {
-            notes.push(format!("{name}: timing.json unreadable ({e}); ignored"));
+    // The training's own file, read and checked by its owner.
+    let timing = match crate::train::rundir::Timing::load(dir) {
+        Ok(t) => t.map(|t| (t.train_seconds, t.from_step)),
+        Err(e) => {
+            notes.push(format!("{name}: {e:#}; ignored"));
             None
         }
-        None => None,
     };
     let swept = || {
         json("sweep-state.json")
