@@ -2,6 +2,9 @@
 //! (index from the environment, skipping finished runs, resuming killed
 //! ones bit for bit, recording failures) and `macacc reproduce`'s plan.
 
+mod common;
+
+use common::{bin, small_sweep, wait_for};
 use macacc::algo::Algorithm;
 use macacc::sweep::manifest::Manifest;
 use macacc::sweep::spec::{PlannedRun, expand};
@@ -9,45 +12,11 @@ use std::collections::HashSet;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
-use std::time::{Duration, Instant};
-
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_macacc"));
-    c.env_remove("SLURM_ARRAY_TASK_ID")
-        .env_remove("JOB_COMPLETION_INDEX");
-    c
-}
 
 fn ok(out: Output) -> String {
     let err = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "failed: {err}");
     err
-}
-
-/// A sweep of 2 algorithms x 2 seeds on a 3-vehicle platoon.
-fn small_sweep(steps: u64, every: u64) -> String {
-    format!(
-        r#"
-[base]
-"train.steps" = {steps}
-"train.checkpoint_every" = {every}
-"env.vehicles" = 3
-
-[grid]
-"train.algorithm" = ["macacc", "ia2c"]
-"train.seed" = [1, 2]
-
-[[evaluation]]
-name = "reference"
-episodes = 3
-
-[[evaluation]]
-name = "unseen"
-episodes = 2
-init_range = [2.5, 3.5]
-when = {{ "train.algorithm" = "macacc" }}
-"#
-    )
 }
 
 fn plan(text: &str, dir: &Path) -> Manifest {
@@ -339,18 +308,6 @@ fn index_comes_from_slurm_or_kubernetes_and_blocks_cover_entries() {
         text.contains("4 entries: 3 done, 0 running, 0 failed, 1 pending"),
         "{text}"
     );
-}
-
-/// Wait until `f` holds, at most `secs` seconds.
-fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
-    let t = Instant::now();
-    while !f() {
-        assert!(
-            t.elapsed() < Duration::from_secs(secs),
-            "timed out after {secs} s waiting for {what}"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
 }
 
 fn read(p: &Path) -> Vec<u8> {

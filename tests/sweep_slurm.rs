@@ -6,28 +6,13 @@
 //! Under CI=true (or MACACC_SLURM=1, exported by the component script) a
 //! missing cluster fails the test; otherwise it is skipped.
 
+mod common;
+
+use common::{assert_equals_sweep_local, bin, ok_stdout as ok, plan_sweep, small_sweep, wait_for};
 use macacc::sweep::manifest::Manifest;
 use std::path::Path;
-use std::process::{Command, Output};
-use std::time::{Duration, Instant};
-
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_macacc"));
-    c.env_remove("SLURM_ARRAY_TASK_ID")
-        .env_remove("JOB_COMPLETION_INDEX");
-    c
-}
-
-fn ok(what: &str, out: std::io::Result<Output>) -> String {
-    let out = out.unwrap_or_else(|e| panic!("cannot run {what}: {e}"));
-    assert!(
-        out.status.success(),
-        "{what} failed: {}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
+use std::process::Command;
+use std::time::Instant;
 
 fn slurm_answers() -> bool {
     // `scontrol ping` fails at once when no controller is up.
@@ -35,18 +20,6 @@ fn slurm_answers() -> bool {
         .arg("ping")
         .output()
         .is_ok_and(|o| o.status.success())
-}
-
-/// Wait until `f` holds, at most `secs` seconds.
-fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
-    let t = Instant::now();
-    while !f() {
-        assert!(
-            t.elapsed() < Duration::from_secs(secs),
-            "timed out after {secs} s waiting for {what}"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
 }
 
 /// Cancels the submitted jobs if the test ends early.
@@ -59,40 +32,8 @@ impl Drop for Cancel {
     }
 }
 
-const SWEEP: &str = r#"
-[base]
-"train.steps" = 60000
-"train.checkpoint_every" = 3000
-"env.vehicles" = 3
-
-[grid]
-"train.algorithm" = ["macacc", "ia2c"]
-"train.seed" = [1, 2]
-
-[[evaluation]]
-name = "reference"
-episodes = 3
-
-[[evaluation]]
-name = "unseen"
-episodes = 2
-init_range = [2.5, 3.5]
-when = { "train.algorithm" = "macacc" }
-"#;
-
 fn plan(dir: &Path) -> Manifest {
-    let file = dir.join("sweep.toml");
-    std::fs::write(&file, SWEEP).unwrap();
-    ok(
-        "sweep plan",
-        bin()
-            .args(["sweep", "plan"])
-            .arg(&file)
-            .arg("--output")
-            .arg(dir)
-            .output(),
-    );
-    Manifest::read(dir).unwrap()
+    plan_sweep(&small_sweep(60_000, 3000), dir)
 }
 
 #[test]
@@ -178,30 +119,7 @@ fn a_slurm_sweep_with_a_requeued_task_equals_sweep_local() {
     );
     let slurm_secs = start.elapsed().as_secs_f64();
 
-    ok(
-        "sweep local",
-        bin()
-            .args(["sweep", "local", "-j", "2"])
-            .arg(b.path())
-            .output(),
-    );
-    for e in &m.entries {
-        let (ra, rb) = (
-            Manifest::run_dir(a.path(), e),
-            Manifest::run_dir(b.path(), e),
-        );
-        let mut files = vec!["model.safetensors".to_string(), "train.csv".to_string()];
-        files.extend(
-            e.evaluations
-                .iter()
-                .map(|v| format!("eval-{}.json", v.name)),
-        );
-        for f in files {
-            let (x, y) = (std::fs::read(ra.join(&f)), std::fs::read(rb.join(&f)));
-            let (x, y) = (x.unwrap(), y.unwrap());
-            assert!(x == y, "{}/{f}: Slurm and local runs differ", e.id);
-        }
-    }
+    assert_equals_sweep_local(a.path(), b.path(), &m, "Slurm and local runs");
     eprintln!(
         "slurm sweep with a requeue: {slurm_secs:.1} s; whole test {:.1} s",
         start.elapsed().as_secs_f64()

@@ -6,9 +6,11 @@
 //! one entry (`macacc sweep run`: train, resume or skip, then evaluate) as
 //! child processes of this binary; [`state`] is the per-run state file and
 //! the status derived from it; [`local`] and [`slurm`] run the whole
-//! manifest; [`reproduce`] is the paper's sweep.
+//! manifest; [`kubernetes`] writes it as an Indexed Job; [`reproduce`] is
+//! the paper's sweep.
 
 pub mod exec;
+pub mod kubernetes;
 pub mod local;
 pub mod manifest;
 pub mod reproduce;
@@ -78,6 +80,12 @@ pub enum SweepCommand {
         dir: PathBuf,
         #[command(flatten)]
         opts: slurm::SlurmOptions,
+    },
+    /// Write a Kubernetes Indexed Job and an aggregation Job (not applied).
+    Kubernetes {
+        dir: PathBuf,
+        #[command(flatten)]
+        opts: kubernetes::KubernetesOptions,
     },
 }
 
@@ -186,6 +194,7 @@ pub fn run(a: &SweepArgs) -> Result<()> {
             local::run_local(dir, *jobs, &Runner::current(*threads)?)
         }
         SweepCommand::Slurm { dir, opts } => slurm::submit(dir, opts).map(|_| ()),
+        SweepCommand::Kubernetes { dir, opts } => kubernetes::write(dir, opts).map(|_| ()),
     }
 }
 
