@@ -224,14 +224,11 @@ fn levels_of_chunk_portable(xs: &[f32], us: &[u64], n: u32, r: f32, ls: &mut [i3
 mod avx512 {
     use std::arch::x86_64::*;
 
+    /// std caches the CPUID query: a load and a bit test per feature.
     pub(super) fn available() -> bool {
-        use std::sync::OnceLock;
-        static HAS: OnceLock<bool> = OnceLock::new();
-        *HAS.get_or_init(|| {
-            std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("avx512dq")
-                && std::arch::is_x86_feature_detected!("avx512vl")
-        })
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512dq")
+            && std::arch::is_x86_feature_detected!("avx512vl")
     }
 
     /// # Safety

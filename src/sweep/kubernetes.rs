@@ -14,7 +14,7 @@
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use super::manifest::Manifest;
 use crate::io::write_atomic;
@@ -263,37 +263,25 @@ pub fn aggregate_yaml(o: &KubernetesOptions) -> String {
     s
 }
 
-/// The files written and what to run.
-#[derive(Debug)]
-pub struct Written {
-    pub job: PathBuf,
-    pub aggregate: PathBuf,
-    pub tasks: usize,
-}
-
 /// Write both manifests for the sweep in `dir`.
-pub fn write(dir: &Path, o: &KubernetesOptions) -> Result<Written> {
+pub fn write(dir: &Path, o: &KubernetesOptions) -> Result<()> {
     o.check()?;
     let m = Manifest::read(dir)?;
     let tasks = m.indices(o.block);
     let kdir = dir.join("kubernetes");
     std::fs::create_dir_all(&kdir).with_context(|| format!("cannot create {}", kdir.display()))?;
-    let w = Written {
-        job: kdir.join("job.yaml"),
-        aggregate: kdir.join("aggregate.yaml"),
-        tasks,
-    };
-    write_atomic(&w.job, job_yaml(o, tasks, m.entries.len()).as_bytes())?;
-    write_atomic(&w.aggregate, aggregate_yaml(o).as_bytes())?;
+    let (job, aggregate) = (kdir.join("job.yaml"), kdir.join("aggregate.yaml"));
+    write_atomic(&job, job_yaml(o, tasks, m.entries.len()).as_bytes())?;
+    write_atomic(&aggregate, aggregate_yaml(o).as_bytes())?;
     let ns = o
         .namespace
         .as_ref()
         .map_or(String::new(), |n| format!(" -n {n}"));
     println!(
         "wrote {} ({tasks} index(es) over {} entries) and {}",
-        w.job.display(),
+        job.display(),
         m.entries.len(),
-        w.aggregate.display()
+        aggregate.display()
     );
     println!(
         "1. put {} at the root of the volume of claim {} (the pods see it at {})",
@@ -301,15 +289,15 @@ pub fn write(dir: &Path, o: &KubernetesOptions) -> Result<Written> {
         o.claim,
         o.mount
     );
-    println!("2. kubectl{ns} apply -f {}", w.job.display());
+    println!("2. kubectl{ns} apply -f {}", job.display());
     println!(
         "3. when job/{} has ended (kubectl{ns} get job {}: Complete or Failed), \
          kubectl{ns} apply -f {}",
         o.name,
         o.name,
-        w.aggregate.display()
+        aggregate.display()
     );
-    Ok(w)
+    Ok(())
 }
 
 #[cfg(test)]

@@ -194,7 +194,7 @@ pub fn run(a: &SweepArgs) -> Result<()> {
             local::run_local(dir, *jobs, &Runner::current(*threads)?)
         }
         SweepCommand::Slurm { dir, opts } => slurm::submit(dir, opts).map(|_| ()),
-        SweepCommand::Kubernetes { dir, opts } => kubernetes::write(dir, opts).map(|_| ()),
+        SweepCommand::Kubernetes { dir, opts } => kubernetes::write(dir, opts),
     }
 }
 
