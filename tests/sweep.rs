@@ -1,6 +1,7 @@
 //! Sweeps: planning (ids, grid expansion, bad files), `macacc sweep run`
 //! (index from the environment, skipping finished runs, resuming killed
-//! ones bit for bit, recording failures) and `macacc reproduce`'s plan.
+//! ones bit for bit, recording failures) and `macacc reproduce`: its plan,
+//! and the whole grid at a few hundred steps through to the report.
 
 mod common;
 
@@ -615,4 +616,222 @@ fn sweep_slurm_dry_run_writes_the_scripts_without_submitting() {
         assert!(syntax.success(), "{s} is not valid bash");
     }
     assert!(!d.join("slurm/jobs.json").exists());
+}
+
+/// The label the report gives a run's algorithm (QMACACC(n) for n > 0).
+fn label(c: &macacc::config::Config) -> String {
+    let q = c.consensus.quantize;
+    match c.train.algorithm {
+        Algorithm::Ia2c => "IA2C".into(),
+        Algorithm::Fprint => "FPrint".into(),
+        Algorithm::Consensus => "ConseNet".into(),
+        Algorithm::Neurcomm => "NeurComm".into(),
+        Algorithm::Commnet => "CommNet".into(),
+        Algorithm::Dial => "DIAL".into(),
+        Algorithm::Macacc if q > 0 => format!("QMACACC({q})"),
+        Algorithm::Macacc => "MACACC".into(),
+    }
+}
+
+/// The rows of a report table, by header.
+fn table(dir: &Path, name: &str) -> Vec<std::collections::HashMap<String, String>> {
+    let path = dir.join("report/tables").join(format!("{name}.csv"));
+    let mut r = csv::Reader::from_path(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+    let head: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
+    r.records()
+        .map(|rec| {
+            let rec = rec.unwrap();
+            head.iter()
+                .cloned()
+                .zip(rec.iter().map(String::from))
+                .collect()
+        })
+        .collect()
+}
+
+/// The mean episode reward of an evaluation file, from its episodes.
+fn mean_episode_reward(path: &Path) -> (f64, Vec<serde_json::Value>) {
+    let j: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(path).unwrap_or_else(|e| panic!("{path:?}: {e}")))
+            .unwrap();
+    let eps = j["episodes"].as_array().unwrap().clone();
+    let sum: f64 = eps.iter().map(|e| e["reward"].as_f64().unwrap()).sum();
+    (sum / eps.len() as f64, eps)
+}
+
+fn close(cell: &str, want: f64, what: &str) {
+    let got: f64 = cell.parse().unwrap_or_else(|_| panic!("{what}: {cell:?}"));
+    assert!(
+        (got - want).abs() <= 0.0051,
+        "{what}: table {got}, runs {want}"
+    );
+}
+
+/// `macacc reproduce` end to end at a few hundred steps: it runs the whole
+/// grid and every table of the report is filled from those runs (values
+/// recomputed here from the runs' own evaluation episodes and comm.json),
+/// beside the paper's values of SPEC section 8.
+#[test]
+fn reproduce_runs_the_grid_and_reports_every_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().join("paper");
+    let err = ok(bin()
+        .args([
+            "reproduce",
+            "--seeds",
+            "1",
+            "--steps",
+            "240",
+            "--local",
+            "-j",
+            "2",
+        ])
+        .arg("--output")
+        .arg(&d)
+        .output()
+        .unwrap());
+    assert!(err.contains("all 32 entries are done"), "{err}");
+    let m = Manifest::read(&d).unwrap();
+    let runs: Vec<(macacc::config::Config, PathBuf)> = m
+        .entries
+        .iter()
+        .map(|e| {
+            let c = macacc::config::Config::from_toml(&e.config, "t").unwrap();
+            (c, Manifest::run_dir(&d, e))
+        })
+        .collect();
+    let find = |scenario: &str, alg: &str, n: usize| -> &PathBuf {
+        let hits: Vec<_> = runs
+            .iter()
+            .filter(|(c, _)| {
+                c.env.scenario.to_string() == scenario && label(c) == alg && c.env.vehicles == n
+            })
+            .collect();
+        assert_eq!(hits.len(), 1, "{scenario} {alg} N={n}");
+        &hits[0].1
+    };
+
+    // Table I: every algorithm on both scenarios; the reward is the mean of
+    // the 50 reference episodes (seeds 2000, 2010, ..., 2490).
+    let paper: [(&str, [f64; 7]); 2] = [
+        (
+            "catchup",
+            [-241.38, -198.93, -94.67, -301.41, -397.55, -227.68, -50.44],
+        ),
+        (
+            "slowdown",
+            [
+                -2103.38, -1470.41, -1746.43, -1912.23, -2590.72, -1933.27, -492.30,
+            ],
+        ),
+    ];
+    let algs = [
+        "IA2C", "FPrint", "ConseNet", "NeurComm", "CommNet", "DIAL", "MACACC",
+    ];
+    let t1 = table(&d, "table1-reward");
+    assert_eq!(t1.len(), 14);
+    for (scenario, refs) in paper {
+        for (alg, want) in algs.iter().zip(refs) {
+            let row = t1
+                .iter()
+                .find(|r| r["Scenario"] == scenario && r["Algorithm"] == *alg)
+                .unwrap_or_else(|| panic!("Table I has no {scenario} {alg}"));
+            let (mean, eps) = mean_episode_reward(&find(scenario, alg, 8).join("eval-test.json"));
+            let seeds: Vec<u64> = eps.iter().map(|e| e["seed"].as_u64().unwrap()).collect();
+            assert_eq!(seeds, (0..50).map(|k| 2000 + 10 * k).collect::<Vec<_>>());
+            close(&row["Reward (mean)"], mean, &format!("{scenario} {alg}"));
+            close(&row["Paper"], want, &format!("{scenario} {alg} paper"));
+            assert_eq!(row["Seeds"], "1");
+        }
+    }
+
+    // Table III: the four compared algorithms on the unseen ranges, whose
+    // initial conditions must lie in those ranges.
+    let t3 = table(&d, "table3-unseen");
+    assert_eq!(t3.len(), 8);
+    for (scenario, lo, hi) in [("catchup", 2.5, 3.5), ("slowdown", 0.5, 1.5)] {
+        for alg in ["FPrint", "ConseNet", "MACACC", "QMACACC(1)"] {
+            let row = t3
+                .iter()
+                .find(|r| r["Scenario"] == scenario && r["Algorithm"] == alg)
+                .unwrap_or_else(|| panic!("Table III has no {scenario} {alg}"));
+            let (mean, eps) = mean_episode_reward(&find(scenario, alg, 8).join("eval-unseen.json"));
+            assert_eq!(eps.len(), 50);
+            for e in &eps {
+                let f = e["init_factor"].as_f64().unwrap();
+                assert!((lo..=hi).contains(&f), "{scenario} {alg}: init factor {f}");
+            }
+            close(
+                &row["Reward (mean)"],
+                mean,
+                &format!("unseen {scenario} {alg}"),
+            );
+        }
+    }
+
+    // Quantization: n = 0, 1, 2, 4 with the bits each run's comm.json counted.
+    let tq = table(&d, "quantization");
+    assert_eq!(tq.len(), 8);
+    for row in &tq {
+        let n: usize = row["n"].parse().unwrap();
+        let alg = if n == 0 {
+            "MACACC".to_string()
+        } else {
+            format!("QMACACC({n})")
+        };
+        assert_eq!(row["Algorithm"], alg);
+        let comm: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(find(&row["Scenario"], &alg, 8).join("comm.json")).unwrap(),
+        )
+        .unwrap();
+        let bits = comm["bits_per_parameter"].as_f64().unwrap();
+        close(&row["Bits/parameter"], bits, &format!("bits of {alg}"));
+        // Full precision is 32 bits plus headers; n levels need at most
+        // log2(2n + 1) bits plus headers (SPEC section 6).
+        if n == 0 {
+            assert!((32.0..32.5).contains(&bits), "{bits}");
+        } else {
+            assert!(bits < ((2 * n + 1) as f64).log2() + 0.1, "n = {n}: {bits}");
+        }
+    }
+
+    // Platoon size: 2, 8 and 12 vehicles for the three compared algorithms.
+    let tp = table(&d, "platoon-size");
+    for scenario in ["catchup", "slowdown"] {
+        for alg in ["MACACC", "FPrint", "QMACACC(1)"] {
+            let row = tp
+                .iter()
+                .find(|r| r["Scenario"] == scenario && r["Algorithm"] == alg)
+                .unwrap_or_else(|| panic!("platoon-size has no {scenario} {alg}"));
+            for n in [2, 8, 12] {
+                let (mean, _) = mean_episode_reward(&find(scenario, alg, n).join("eval-test.json"));
+                let cell = &row[&format!("N = {n}")];
+                let value = cell.split(' ').next().unwrap();
+                close(value, mean, &format!("{scenario} {alg} N={n}"));
+            }
+        }
+    }
+
+    // Communication: all ten settings of 8 vehicles on both scenarios.
+    let tc = table(&d, "communication");
+    assert_eq!(tc.len(), 20);
+
+    // Figures and the self-contained page.
+    let figures: Vec<PathBuf> = std::fs::read_dir(d.join("report/figures"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    let pngs: Vec<&PathBuf> = figures
+        .iter()
+        .filter(|p| p.extension().is_some_and(|x| x == "png"))
+        .collect();
+    assert_eq!(pngs.len(), 10, "{figures:?}");
+    for p in &pngs {
+        let bytes = std::fs::read(p).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n"), "{p:?}");
+        assert!(p.with_extension("svg").exists(), "{p:?} has no SVG");
+    }
+    let html = std::fs::read_to_string(d.join("report/report.html")).unwrap();
+    assert_eq!(html.matches("<svg").count(), 10);
+    assert!(!html.contains("<script") && !html.contains("src=\"http"));
 }

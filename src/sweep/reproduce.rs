@@ -13,7 +13,7 @@
 use anyhow::{Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 
 use super::exec::Runner;
 use super::slurm::SlurmOptions;
@@ -112,26 +112,9 @@ pub fn paper_sweep(seeds: u64, steps: Option<u64>) -> String {
     t
 }
 
-/// Whether this binary has the `report` subcommand.
-pub fn has_report(exe: &Path) -> bool {
-    Command::new(exe)
-        .args(["report", "--help"])
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success())
-}
-
-/// Run `macacc report DIR --output DIR/report` when the binary has it.
-pub fn report(exe: &Path, dir: &Path) -> Result<()> {
-    if !has_report(exe) {
-        eprintln!(
-            "this macacc has no `report` command: the runs are in {}/runs (eval-*.json, train.csv, comm.json)",
-            dir.display()
-        );
-        return Ok(());
-    }
+/// Run `macacc report DIR --output DIR/report` (a separate process, as the
+/// Slurm aggregation job runs it: sweeps do not link the report).
+fn report(exe: &Path, dir: &Path) -> Result<()> {
     let out = dir.join("report");
     let status = Command::new(exe)
         .arg("report")
