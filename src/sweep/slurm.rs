@@ -94,8 +94,8 @@ fn common_directives(o: &SlurmOptions) -> String {
     s
 }
 
-/// The aggregation script: the sweep's status, then the report when this
-/// build has `macacc report`.
+/// The aggregation script: the sweep's status, then the report (the job
+/// fails when either does).
 pub fn aggregate_script(exe: &Path, dir: &Path, o: &SlurmOptions) -> String {
     let d = dir.display();
     let exe = sh(&exe.display().to_string());
@@ -108,7 +108,7 @@ pub fn aggregate_script(exe: &Path, dir: &Path, o: &SlurmOptions) -> String {
     s += &common_directives(o);
     s += &format!("{exe} sweep status {q}\nstatus=$?\n");
     s += &format!(
-        "if {exe} report --help >/dev/null 2>&1; then\n  {exe} report {q} --output {}\nelse\n  echo 'this macacc has no report command; the runs are in {d}/runs'\nfi\nexit $status\n",
+        "{exe} report {q} --output {} || status=$?\nexit $status\n",
         sh(&format!("{d}/report"))
     );
     s
@@ -229,13 +229,13 @@ mod tests {
     }
 
     #[test]
-    fn aggregate_script_runs_status_then_report_if_present() {
+    fn aggregate_script_runs_status_then_report() {
         let s = aggregate_script(Path::new("/bin/m"), Path::new("/sw"), &opts());
         let st = s.find("'/bin/m' sweep status '/sw'").unwrap();
         let rep = s
             .find("'/bin/m' report '/sw' --output '/sw/report'")
             .unwrap();
         assert!(st < rep);
-        assert!(s.contains("report --help"));
+        assert!(s.ends_with("|| status=$?\nexit $status\n"), "{s}");
     }
 }
