@@ -10,8 +10,13 @@
 //! Then the aggregation Job's containers run in order. Every run's model,
 //! curve and evaluations must equal, byte for byte, those of `sweep local`.
 //!
+//!
+//! A second test builds the image from the project's Containerfile with
+//! podman and runs the same Job in it, each pod a container of the image.
+//!
 //! Under CI=true the validator's Python (MACACC_PYTHON, with
-//! kubernetes-validate) must be present; otherwise the test is skipped.
+//! kubernetes-validate) and, for the image, podman (MACACC_PODMAN) must be
+//! present; otherwise the tests are skipped.
 
 mod common;
 
@@ -325,5 +330,247 @@ fn an_indexed_job_with_an_evicted_pod_equals_sweep_local() {
     eprintln!(
         "indexed job with an eviction: {job_secs:.1} s; whole test {:.1} s",
         start.elapsed().as_secs_f64()
+    );
+}
+
+/// The container tool (`MACACC_PODMAN`, set with the stand-in base images
+/// by scripts/components/50-container.sh), or None when the test is to be
+/// skipped.
+fn podman() -> Option<String> {
+    match std::env::var("MACACC_PODMAN") {
+        Ok(p) => Some(p),
+        Err(_) => {
+            assert!(
+                std::env::var("CI").as_deref() != Ok("true"),
+                "MACACC_PODMAN is not set under CI=true: scripts/components/50-container.sh installs podman"
+            );
+            eprintln!(
+                "skipped: MACACC_PODMAN is not set (source scripts/components/50-container.sh)"
+            );
+            None
+        }
+    }
+}
+
+fn env(name: &str) -> String {
+    std::env::var(name).unwrap_or_else(|_| panic!("{name} is not set (50-container.sh sets it)"))
+}
+
+/// A pod of the Job as a container of the image: the claim is the sweep
+/// directory mounted at the manifest's path, the index is in the
+/// environment, and the command and arguments are the manifest's.
+struct ContainerPod {
+    index: usize,
+    attempt: usize,
+    name: String,
+    child: Child,
+    log: PathBuf,
+}
+
+impl ContainerPod {
+    #[allow(clippy::too_many_arguments)]
+    fn start(
+        podman: &str,
+        image: &str,
+        c: &Value,
+        dir: &Path,
+        logs: &Path,
+        index: Option<usize>,
+        attempt: usize,
+    ) -> ContainerPod {
+        let mount = c["volumeMounts"][0]["mountPath"].as_str().unwrap();
+        let tag = index.map_or("aggregate".to_string(), |i| i.to_string());
+        let name = format!("macacc-test-{}-{tag}-{attempt}", std::process::id());
+        let log = logs.join(format!("{name}.log"));
+        let out = std::fs::File::create(&log).unwrap();
+        let mut cmd = Command::new(podman);
+        cmd.args(["run", "--rm", "--network", "none", "--name", &name])
+            .arg("-v")
+            .arg(format!("{}:{mount}", dir.display()));
+        if let Some(i) = index {
+            cmd.args(["-e", &format!("JOB_COMPLETION_INDEX={i}")]);
+        }
+        for e in c["env"].as_array().into_iter().flatten() {
+            cmd.args([
+                "-e",
+                &format!(
+                    "{}={}",
+                    e["name"].as_str().unwrap(),
+                    e["value"].as_str().unwrap()
+                ),
+            ]);
+        }
+        let child = cmd
+            .arg(image)
+            .args(strings(&c["command"]))
+            .args(c.get("args").map(strings).unwrap_or_default())
+            .stdout(out.try_clone().unwrap())
+            .stderr(out)
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot run {podman}: {e}"));
+        ContainerPod {
+            index: index.unwrap_or(usize::MAX),
+            attempt,
+            name,
+            child,
+            log,
+        }
+    }
+
+    /// The pod's exit status and output.
+    fn finish(mut self) -> (bool, String) {
+        let s = self.child.wait().unwrap();
+        (s.success(), std::fs::read_to_string(&self.log).unwrap())
+    }
+}
+
+impl Drop for ContainerPod {
+    fn drop(&mut self) {
+        if self.child.try_wait().ok().flatten().is_none() {
+            let podman = std::env::var("MACACC_PODMAN").unwrap_or_else(|_| "podman".into());
+            let _ = Command::new(podman).args(["rm", "-f", &self.name]).output();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// The image built from the project's Containerfile runs the Job: every
+/// pod a container of it (the Job's command, the claim mounted, the index
+/// in the environment), one evicted as the kubelet does it (`podman stop`:
+/// SIGTERM to the container's first process, SIGKILL after 30 s) and
+/// rerun, then the aggregation Job's containers. The results must be the
+/// bytes `sweep local` writes on the host.
+#[test]
+fn the_job_runs_in_the_image_built_from_the_containerfile() {
+    let (Some(py), Some(podman)) = (python(), podman()) else {
+        return;
+    };
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let image = "localhost/macacc:test";
+    let t = Instant::now();
+    let mut build = Command::new(&podman);
+    build.args(["build", "--network", "host", "-t", image]);
+    build.arg("-f").arg(root.join("Containerfile"));
+    build.args([
+        "--build-arg",
+        &format!("RUST_IMAGE={}", env("MACACC_RUST_IMAGE")),
+    ]);
+    build.args([
+        "--build-arg",
+        &format!("BASE_IMAGE={}", env("MACACC_BASE_IMAGE")),
+    ]);
+    for m in env("MACACC_RUST_MOUNTS").split_whitespace() {
+        build.args(["-v", m]);
+    }
+    ok("podman build", build.arg(root).output());
+    eprintln!("image built in {:.1} s", t.elapsed().as_secs_f64());
+    let run = |args: &[&str]| {
+        ok(
+            "podman run",
+            Command::new(&podman)
+                .args(["run", "--rm", "--network", "none", image])
+                .args(args)
+                .output(),
+        )
+    };
+    let sumo = run(&["sumo", "--version"]);
+    assert!(
+        sumo.contains("SUMO sumo Version 1.15"),
+        "the image has no SUMO 1.15:\n{sumo}"
+    );
+    let version = run(&["macacc", "--version"]);
+    assert_eq!(
+        version,
+        ok("macacc --version", bin().arg("--version").output())
+    );
+
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let m = plan(a.path());
+    assert_eq!(plan(b.path()), m);
+    ok(
+        "sweep kubernetes",
+        bin()
+            .args(["sweep", "kubernetes", "--image", image])
+            .args([
+                "--claim",
+                "macacc-runs",
+                "--block",
+                "2",
+                "--max-parallel",
+                "2",
+            ])
+            .arg(a.path())
+            .output(),
+    );
+    let kdir = a.path().join("kubernetes");
+    let v = validate(&py, &[kdir.join("job.yaml"), kdir.join("aggregate.yaml")]);
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
+    let parsed: Value = serde_json::from_slice(&v.stdout).unwrap();
+    let (job, agg) = (&parsed["documents"][0], &parsed["documents"][1]);
+    let spec = &job["spec"];
+    let pod = &spec["template"]["spec"]["containers"][0];
+    assert_eq!(pod["image"], image);
+    assert_eq!(spec["completions"], 2);
+    assert_eq!(spec["parallelism"], 2);
+
+    let logs = tempfile::tempdir().unwrap();
+    let start = |i: usize, attempt: usize| {
+        ContainerPod::start(&podman, image, pod, a.path(), logs.path(), Some(i), attempt)
+    };
+    let (first, second) = (start(0, 0), start(1, 0));
+    let r0 = Manifest::run_dir(a.path(), &m.entries[0]);
+    wait_for(300, "index 0's first checkpoint", || {
+        r0.join("checkpoint.safetensors").exists()
+    });
+    assert!(
+        !r0.join("model.safetensors").exists(),
+        "entry 0 finished before the eviction: lengthen its run"
+    );
+    let stop = Command::new(&podman)
+        .args(["stop", "--time", "30", &first.name])
+        .output()
+        .unwrap();
+    assert!(
+        stop.status.success(),
+        "{}",
+        String::from_utf8_lossy(&stop.stderr)
+    );
+    let (success, log) = first.finish();
+    assert!(!success, "an evicted pod must not report success:\n{log}");
+    assert!(
+        log.contains("interrupted"),
+        "the container's macacc did not stop on SIGTERM:\n{log}"
+    );
+    let rerun = start(0, 1);
+    for p in [second, rerun] {
+        let (index, attempt) = (p.index, p.attempt);
+        let (success, log) = p.finish();
+        assert!(success, "pod {index} (attempt {attempt}) failed:\n{log}");
+        if index == 0 {
+            assert!(
+                log.contains("resuming train"),
+                "index 0 did not resume:\n{log}"
+            );
+        }
+    }
+
+    let apod = &agg["spec"]["template"]["spec"];
+    for section in ["initContainers", "containers"] {
+        for c in apod[section].as_array().unwrap() {
+            assert_eq!(c["image"], image);
+            let p = ContainerPod::start(&podman, image, c, a.path(), logs.path(), None, 0);
+            let (success, log) = p.finish();
+            assert!(
+                success,
+                "aggregation container {} failed:\n{log}",
+                c["name"]
+            );
+        }
+    }
+    assert!(a.path().join("report/report.md").exists());
+    assert_equals_sweep_local(a.path(), b.path(), &m, "runs in the image and on the host");
+    eprintln!(
+        "image built and Job run in {:.1} s",
+        t.elapsed().as_secs_f64()
     );
 }
