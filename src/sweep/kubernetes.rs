@@ -284,6 +284,11 @@ pub fn write(dir: &Path, o: &KubernetesOptions) -> Result<()> {
         aggregate.display()
     );
     println!(
+        "0. the image {} must hold this macacc (and SUMO for the atsc grid): the repository's \
+         Containerfile builds one (podman build -t {} -f Containerfile .), then push it",
+        o.image, o.image
+    );
+    println!(
         "1. put {} at the root of the volume of claim {} (the pods see it at {})",
         dir.display(),
         o.claim,
