@@ -11,6 +11,8 @@ ARG RUST_IMAGE=docker.io/library/rust:1-bookworm
 ARG BASE_IMAGE=docker.io/library/debian:bookworm-slim
 
 FROM ${RUST_IMAGE} AS build
+# The stage label lets a rebuild's untagged leftovers be pruned by it.
+LABEL io.macacc.stage=build
 WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY assets assets
@@ -22,6 +24,7 @@ RUN --mount=type=cache,target=/src/target \
     && install -D target/release/macacc /out/macacc
 
 FROM ${BASE_IMAGE}
+LABEL io.macacc.stage=image
 RUN apt-get update \
     && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends sumo \
     && rm -rf /var/lib/apt/lists/*

@@ -463,6 +463,14 @@ fn the_job_runs_in_the_image_built_from_the_containerfile() {
         build.args(["-v", m]);
     }
     ok("podman build", build.arg(root).output());
+    // What a rebuild left untagged goes: the previous image and the first
+    // stages (the compiled dependencies stay in the build cache).
+    ok(
+        "podman image prune",
+        Command::new(&podman)
+            .args(["image", "prune", "-f", "--filter", "label=io.macacc.stage"])
+            .output(),
+    );
     eprintln!("image built in {:.1} s", t.elapsed().as_secs_f64());
     let run = |args: &[&str]| {
         ok(
@@ -483,6 +491,41 @@ fn the_job_runs_in_the_image_built_from_the_containerfile() {
         version,
         ok("macacc --version", bin().arg("--version").output())
     );
+    // The traffic-signal grid in the image: three 5 s steps of SUMO through
+    // macacc's TraCI client give the host's trajectory, byte for byte.
+    let grid = tempfile::tempdir().unwrap();
+    let g = grid.path();
+    std::fs::write(
+        g.join("actions.txt"),
+        format!("{}\n", ["0"; 25].join(",")).repeat(3),
+    )
+    .unwrap();
+    let simulate = ["simulate", "--env", "atsc", "--seed", "7", "--actions"];
+    ok(
+        "podman run macacc simulate",
+        Command::new(&podman)
+            .args(["run", "--rm", "--network", "none", "-v"])
+            .arg(format!("{}:/grid", g.display()))
+            .args([image, "macacc"])
+            .args(simulate)
+            .args(["/grid/actions.txt", "--output", "/grid/image.csv"])
+            .output(),
+    );
+    ok(
+        "macacc simulate",
+        bin()
+            .args(simulate)
+            .arg(g.join("actions.txt"))
+            .arg("--output")
+            .arg(g.join("host.csv"))
+            .output(),
+    );
+    let (image_csv, host_csv) = (
+        std::fs::read(g.join("image.csv")).unwrap(),
+        std::fs::read(g.join("host.csv")).unwrap(),
+    );
+    assert_eq!(String::from_utf8_lossy(&host_csv).lines().count(), 5);
+    assert!(image_csv == host_csv, "the grid differs in the image");
 
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let m = plan(a.path());
