@@ -3,8 +3,12 @@
 //! requeued in the middle of its training, and every run's model, curve and
 //! evaluations must equal, byte for byte, those of `macacc sweep local`.
 //!
+//! `macacc reproduce --slurm` runs the paper's grid (at a few hundred
+//! steps) there too, and its aggregation job's report must hold the same
+//! tables as a local reproduce.
+//!
 //! Under CI=true (or MACACC_SLURM=1, exported by the component script) a
-//! missing cluster fails the test; otherwise it is skipped.
+//! missing cluster fails the tests; otherwise they are skipped.
 
 mod common;
 
@@ -12,7 +16,36 @@ use common::{assert_equals_sweep_local, bin, ok_stdout as ok, plan_sweep, small_
 use macacc::sweep::manifest::Manifest;
 use std::path::Path;
 use std::process::Command;
+use std::sync::Mutex;
 use std::time::Instant;
+
+/// One test at a time on the cluster's two slots (the requeue test waits
+/// on its own task's timing).
+static CLUSTER: Mutex<()> = Mutex::new(());
+
+/// Whether the test may run: a controller answers, or (outside CI) skip.
+fn cluster_or_skip() -> bool {
+    if slurm_answers() {
+        return true;
+    }
+    assert!(
+        std::env::var("CI").as_deref() != Ok("true")
+            && std::env::var("MACACC_SLURM").as_deref() != Ok("1"),
+        "no Slurm controller answers `scontrol ping` under CI=true (or with MACACC_SLURM=1): scripts/components/30-slurm.sh should have started one"
+    );
+    eprintln!("skipped: no Slurm controller answers (scripts/slurm-local.sh start makes one)");
+    false
+}
+
+/// Wait until none of `jobs` is in the queue.
+fn wait_for_jobs(secs: u64, jobs: &[&str]) {
+    wait_for(secs, "the jobs to finish", || {
+        let out = Command::new("squeue")
+            .args(["-h", "-j", &jobs.join(",")])
+            .output();
+        out.is_ok_and(|o| o.status.success() && o.stdout.iter().all(u8::is_ascii_whitespace))
+    });
+}
 
 fn slurm_answers() -> bool {
     // `scontrol ping` fails at once when no controller is up.
@@ -38,15 +71,10 @@ fn plan(dir: &Path) -> Manifest {
 
 #[test]
 fn a_slurm_sweep_with_a_requeued_task_equals_sweep_local() {
-    if !slurm_answers() {
-        assert!(
-            std::env::var("CI").as_deref() != Ok("true")
-                && std::env::var("MACACC_SLURM").as_deref() != Ok("1"),
-            "no Slurm controller answers `scontrol ping` under CI=true (or with MACACC_SLURM=1): scripts/components/30-slurm.sh should have started one"
-        );
-        eprintln!("skipped: no Slurm controller answers (scripts/slurm-local.sh start makes one)");
+    if !cluster_or_skip() {
         return;
     }
+    let _one = CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
     let start = Instant::now();
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let m = plan(a.path());
@@ -96,12 +124,7 @@ fn a_slurm_sweep_with_a_requeued_task_equals_sweep_local() {
         }
         std::fs::read_to_string(&log0_path).is_ok_and(|t| t.contains("restart 1"))
     });
-    wait_for(600, "the array and the aggregation job to finish", || {
-        let out = Command::new("squeue")
-            .args(["-h", "-j", &format!("{array},{aggregate}")])
-            .output();
-        out.is_ok_and(|o| o.status.success() && o.stdout.iter().all(u8::is_ascii_whitespace))
-    });
+    wait_for_jobs(600, &[&array, &aggregate]);
 
     let log0 = std::fs::read_to_string(&log0_path).unwrap();
     assert!(
@@ -124,4 +147,66 @@ fn a_slurm_sweep_with_a_requeued_task_equals_sweep_local() {
         "slurm sweep with a requeue: {slurm_secs:.1} s; whole test {:.1} s",
         start.elapsed().as_secs_f64()
     );
+}
+
+#[test]
+fn reproduce_on_slurm_reports_what_a_local_reproduce_reports() {
+    if !cluster_or_skip() {
+        return;
+    }
+    let _one = CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let args = ["reproduce", "--seeds", "1", "--steps", "240"];
+    ok(
+        "reproduce --slurm",
+        bin()
+            .args(args)
+            .args(["--slurm", "--block", "8", "--max-parallel", "2", "--output"])
+            .arg(a.path())
+            .output(),
+    );
+    let jobs: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.path().join("slurm/jobs.json")).unwrap()).unwrap();
+    assert_eq!(jobs["tasks"], 4, "32 entries at 8 per task");
+    let (array, aggregate) = (
+        jobs["array"].as_str().unwrap().to_string(),
+        jobs["aggregate"].as_str().unwrap().to_string(),
+    );
+    let _cancel = Cancel(vec![array.clone(), aggregate.clone()]);
+    wait_for_jobs(600, &[&array, &aggregate]);
+    let agg = std::fs::read_to_string(a.path().join("slurm/aggregate.out")).unwrap();
+    assert!(
+        agg.contains("32 entries: 32 done, 0 running, 0 failed, 0 pending"),
+        "{agg}"
+    );
+
+    ok(
+        "reproduce --local",
+        bin()
+            .args(args)
+            .args(["--local", "-j", "2", "--output"])
+            .arg(b.path())
+            .output(),
+    );
+    let names = |d: &Path| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(d.join("report/tables"))
+            .unwrap_or_else(|e| panic!("{}: no report tables: {e}", d.display()))
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    let tables = names(a.path());
+    assert_eq!(tables, names(b.path()));
+    assert!(tables.len() >= 9, "{tables:?}");
+    for t in &tables {
+        let (x, y) = (
+            std::fs::read(a.path().join("report/tables").join(t)).unwrap(),
+            std::fs::read(b.path().join("report/tables").join(t)).unwrap(),
+        );
+        assert!(
+            x == y,
+            "{t} differs between the Slurm and the local reproduce"
+        );
+    }
 }
