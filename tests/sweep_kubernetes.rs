@@ -32,19 +32,42 @@ fn plan(dir: &Path) -> Manifest {
     plan_sweep(&small_sweep(60_000, 3000), dir)
 }
 
-/// The validator's Python, or None when the test is to be skipped.
-fn python() -> Option<PathBuf> {
-    match std::env::var_os("MACACC_PYTHON") {
-        Some(p) => Some(PathBuf::from(p)),
-        None => {
+/// The value of `name`, set by a component script (`fix` says which), or
+/// None when the test is to be skipped; under CI=true a missing one fails.
+fn required(name: &str, fix: &str) -> Option<String> {
+    match std::env::var(name) {
+        Ok(v) => Some(v),
+        Err(_) => {
             assert!(
                 std::env::var("CI").as_deref() != Ok("true"),
-                "MACACC_PYTHON is not set under CI=true: scripts/components/10-python.sh makes the venv"
+                "{name} is not set under CI=true: {fix}"
             );
-            eprintln!("skipped: MACACC_PYTHON is not set (source scripts/components/10-python.sh)");
+            eprintln!("skipped: {name} is not set ({fix})");
             None
         }
     }
+}
+
+/// The validator's Python, or None when the test is to be skipped.
+fn python() -> Option<PathBuf> {
+    required(
+        "MACACC_PYTHON",
+        "scripts/components/10-python.sh makes the venv",
+    )
+    .map(PathBuf::from)
+}
+
+/// Wait until entry 0 has checkpointed and not yet finished, so that its
+/// pod can be evicted in the middle of its training.
+fn first_checkpoint(dir: &Path, m: &Manifest) {
+    let r0 = Manifest::run_dir(dir, &m.entries[0]);
+    wait_for(300, "index 0's first checkpoint", || {
+        r0.join("checkpoint.safetensors").exists()
+    });
+    assert!(
+        !r0.join("model.safetensors").exists(),
+        "entry 0 finished before the eviction: lengthen its run"
+    );
 }
 
 fn validate(py: &Path, files: &[PathBuf]) -> Output {
@@ -255,14 +278,7 @@ fn an_indexed_job_with_an_evicted_pod_equals_sweep_local() {
         .collect();
     let mut next = pods.len();
     // Evict index 0 once its first run has checkpointed.
-    let r0 = Manifest::run_dir(a.path(), &m.entries[0]);
-    wait_for(300, "index 0's first checkpoint", || {
-        r0.join("checkpoint.safetensors").exists()
-    });
-    assert!(
-        !r0.join("model.safetensors").exists(),
-        "entry 0 finished before the eviction: lengthen its run"
-    );
+    first_checkpoint(a.path(), &m);
     let at = pods.iter().position(|p| p.index == 0).unwrap();
     let mut evicted = pods.remove(at);
     assert!(!evicted.evict(), "an evicted pod must not report success");
@@ -337,19 +353,10 @@ fn an_indexed_job_with_an_evicted_pod_equals_sweep_local() {
 /// by scripts/components/50-container.sh), or None when the test is to be
 /// skipped.
 fn podman() -> Option<String> {
-    match std::env::var("MACACC_PODMAN") {
-        Ok(p) => Some(p),
-        Err(_) => {
-            assert!(
-                std::env::var("CI").as_deref() != Ok("true"),
-                "MACACC_PODMAN is not set under CI=true: scripts/components/50-container.sh installs podman"
-            );
-            eprintln!(
-                "skipped: MACACC_PODMAN is not set (source scripts/components/50-container.sh)"
-            );
-            None
-        }
-    }
+    required(
+        "MACACC_PODMAN",
+        "scripts/components/50-container.sh installs podman",
+    )
 }
 
 fn env(name: &str) -> String {
@@ -360,6 +367,7 @@ fn env(name: &str) -> String {
 /// directory mounted at the manifest's path, the index is in the
 /// environment, and the command and arguments are the manifest's.
 struct ContainerPod {
+    podman: String,
     index: usize,
     attempt: usize,
     name: String,
@@ -409,6 +417,7 @@ impl ContainerPod {
             .spawn()
             .unwrap_or_else(|e| panic!("cannot run {podman}: {e}"));
         ContainerPod {
+            podman: podman.to_string(),
             index: index.unwrap_or(usize::MAX),
             attempt,
             name,
@@ -427,8 +436,9 @@ impl ContainerPod {
 impl Drop for ContainerPod {
     fn drop(&mut self) {
         if self.child.try_wait().ok().flatten().is_none() {
-            let podman = std::env::var("MACACC_PODMAN").unwrap_or_else(|_| "podman".into());
-            let _ = Command::new(podman).args(["rm", "-f", &self.name]).output();
+            let _ = Command::new(&self.podman)
+                .args(["rm", "-f", &self.name])
+                .output();
             let _ = self.child.wait();
         }
     }
@@ -561,14 +571,7 @@ fn the_job_runs_in_the_image_built_from_the_containerfile() {
         ContainerPod::start(&podman, image, pod, a.path(), logs.path(), Some(i), attempt)
     };
     let (first, second) = (start(0, 0), start(1, 0));
-    let r0 = Manifest::run_dir(a.path(), &m.entries[0]);
-    wait_for(300, "index 0's first checkpoint", || {
-        r0.join("checkpoint.safetensors").exists()
-    });
-    assert!(
-        !r0.join("model.safetensors").exists(),
-        "entry 0 finished before the eviction: lengthen its run"
-    );
+    first_checkpoint(a.path(), &m);
     let stop = Command::new(&podman)
         .args(["stop", "--time", "30", &first.name])
         .output()
