@@ -12,6 +12,7 @@ pub mod figures;
 pub mod load;
 pub mod paper;
 pub mod plots;
+pub mod stats;
 pub mod tables;
 pub mod write;
 
