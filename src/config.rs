@@ -78,6 +78,65 @@ pub struct Config {
     /// `environment = "atsc"`, so platoon files keep their form.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub atsc: Option<AtscConfig>,
+    /// Switches that make the learner behave as the reference code does
+    /// where it departs from the paper (`docs/model.md`, "Departures");
+    /// written only when one is on.
+    #[serde(skip_serializing_if = "ReferenceSwitches::all_off")]
+    pub reference: ReferenceSwitches,
+}
+
+/// The reference code's behaviour where it departs from the paper, each off
+/// by default (the paper's behaviour).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReferenceSwitches {
+    /// One gradient-norm clip over every agent's gradient (the reference's
+    /// `clip_grad_norm_` over all parameters) instead of one per agent.
+    pub global_clip: bool,
+    /// ConseNet's neighbourhood mean computed agent after agent in place,
+    /// so later agents read their predecessors' new blocks (MACACC's
+    /// active reference path is simultaneous: no change there).
+    pub sequential_consensus: bool,
+    /// The reference's rollout: a shared trunk's value from a second
+    /// recurrent step on the same observation, and the bootstrap's steps
+    /// kept, so the recurrent state steps twice on each batch's last
+    /// observation (the update re-runs the batch from the single-stepped
+    /// state).
+    pub rollout_value: bool,
+    /// The reference's quantizer: the upper level drawn with the
+    /// complement of eq. 10's probability, with fixed per-tensor ranges
+    /// (`consensus.ranges`, default the reference's catchup values).
+    pub quantizer: bool,
+}
+
+impl ReferenceSwitches {
+    /// Every switch on.
+    pub const ALL: ReferenceSwitches = ReferenceSwitches {
+        global_clip: true,
+        sequential_consensus: true,
+        rollout_value: true,
+        quantizer: true,
+    };
+
+    /// Whether every switch is off (the paper's behaviour).
+    pub fn all_off(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
+/// The reference code's fixed quantizer ranges of the critic's recurrent
+/// layer (weight_ih, weight_hh, bias_ih, bias_hh), its catchup values.
+pub const REFERENCE_RANGES: [f64; 4] = [0.5, 0.42, 0.3, 0.3];
+
+/// How the learning rate changes over training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrDecay {
+    /// `train.lr` throughout (the paper's).
+    #[default]
+    Constant,
+    /// The reference's linear option: `max(lr_min, lr * (1 - steps / train.steps))`.
+    Linear,
 }
 
 /// The communication graph of the consensus algorithms.
@@ -107,6 +166,11 @@ pub struct ConsensusConfig {
     /// A fixed quantizer range r (absent: each tensor's infinity norm).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fixed_range: Option<f64>,
+    /// Fixed quantizer ranges per tensor of the consensus block
+    /// (weight_ih, weight_hh, bias_ih, bias_hh); absent: `fixed_range`, or
+    /// with `reference.quantizer` the reference's values.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ranges: Option<[f64; 4]>,
     /// Packing of quantized payloads on the wire.
     pub coding: crate::comm::Coding,
     /// Who talks to whom; absent = the environment's default (the chain
@@ -123,6 +187,7 @@ impl Default for ConsensusConfig {
             eps_c: None,
             quantize: 0,
             fixed_range: None,
+            ranges: None,
             coding: crate::comm::Coding::default(),
             graph: None,
             weight: 1.0,
@@ -146,6 +211,11 @@ impl ConsensusConfig {
         }
         if let Some(r) = self.fixed_range {
             positive("consensus.fixed_range", r)?;
+        }
+        if let Some(rs) = self.ranges {
+            for r in rs {
+                positive("consensus.ranges", r)?;
+            }
         }
         Ok(positive("consensus.weight", self.weight)?)
     }
@@ -190,6 +260,28 @@ pub struct TrainConfig {
     /// ...or when this many seconds have passed since the last one, so a
     /// run killed early can still resume.
     pub checkpoint_seconds: f64,
+    /// Learning rate of the parameters only the critic uses (MACACC's
+    /// critic trunk and every critic head); absent: `lr`. The paper states
+    /// 2.5e-4; the reference code uses `lr` for everything.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub critic_lr: Option<f64>,
+    /// Learning-rate schedule, and the linear schedule's floor.
+    #[serde(skip_serializing_if = "is_constant")]
+    pub lr_decay: LrDecay,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lr_min: Option<f64>,
+    /// Record the first this many batch updates of a run in `DIR/trace/`
+    /// (`docs/trace.md`); 0: none.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub trace_updates: u64,
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
+}
+
+fn is_constant(d: &LrDecay) -> bool {
+    *d == LrDecay::Constant
 }
 
 impl Default for TrainConfig {
@@ -211,6 +303,10 @@ impl Default for TrainConfig {
             reward_norm: None,
             checkpoint_every: 100_000,
             checkpoint_seconds: 60.0,
+            critic_lr: None,
+            lr_decay: LrDecay::Constant,
+            lr_min: None,
+            trace_updates: 0,
         }
     }
 }
@@ -221,6 +317,12 @@ impl TrainConfig {
         at_least_one("train.steps", self.steps)?;
         unit_interval("train.gamma", self.gamma)?;
         positive("train.lr", self.lr)?;
+        if let Some(lr) = self.critic_lr {
+            positive("train.critic_lr", lr)?;
+        }
+        if let Some(lr) = self.lr_min {
+            non_negative("train.lr_min", lr)?;
+        }
         if !(0.0..1.0).contains(&self.rmsprop_alpha) {
             return Err(range_err(
                 "train.rmsprop_alpha",
@@ -357,6 +459,22 @@ impl Config {
             Environment::Atsc => self.validate_atsc()?,
         }
         self.train.validate()?;
+        if self.train.critic_lr.is_some() && self.train.algorithm.trains_through_messages() {
+            return Err(range_err(
+                "train.critic_lr",
+                self.train.algorithm,
+                "absent for algorithms trained through their messages (neurcomm, commnet, dial): their critics share every layer",
+            )
+            .into());
+        }
+        if self.reference.rollout_value && self.train.algorithm.trains_through_messages() {
+            return Err(range_err(
+                "reference.rollout_value",
+                self.train.algorithm,
+                "false for neurcomm, commnet and dial (not implemented for teams trained through their messages)",
+            )
+            .into());
+        }
         if let Some(g) = self.train.coop_gamma {
             let global = self.environment == Environment::Atsc && g == -1.0;
             if !global && !(0.0..=1.0).contains(&g) {

@@ -11,6 +11,7 @@ use super::a2c::{AgentCheckpoint, LossStats, Rollout, UpdateConfig};
 use super::consensus::{ConsensusError, Port, Rule, Settings};
 use super::net::{AgentNet, Batch, RecState, Workspace};
 use super::team::TeamError;
+use super::trace::{AgentTrace, quantizer_draws};
 use crate::comm::Delivery;
 use crate::nn::categorical::{argmax, sample};
 use crate::nn::{AlignedParams, RmsProp, RmsPropConfig, clip_grad_norm};
@@ -38,6 +39,18 @@ pub struct Agent {
     /// Message buffers of the critic consensus (MACACC, ConseNet), made on
     /// the first round: the other algorithms never need their ~1 MB.
     port: Option<Port>,
+    /// The record of the next update, when the trainer traces it.
+    trace: Option<Box<AgentTrace>>,
+    /// Parameter ranges with a learning rate of their own (the critic's,
+    /// when `train.critic_lr` differs from `train.lr`); empty: none.
+    lr_segments: Vec<(std::ops::Range<usize>, f64)>,
+    /// The reference's rollout (`ReferenceBehaviour::rollout_value`): the
+    /// acting state `fw`, which steps twice on each batch's last
+    /// observation, apart from `state`, the update's single-stepped chain;
+    /// values are computed and stored as the rollout goes.
+    reference_rollout: bool,
+    fw: RecState<f32>,
+    scratch_probs: Vec<f32>,
 }
 
 impl Agent {
@@ -63,6 +76,11 @@ impl Agent {
             obs: vec![0.0; n_step * s.n_in],
             rollout: Rollout::new(n_step, s.n_nbr),
             port: None,
+            trace: None,
+            lr_segments: Vec::new(),
+            reference_rollout: false,
+            fw: net.new_state(),
+            scratch_probs: vec![0.0; s.n_a],
             params: AlignedParams::from_slice(&params),
             net,
         }
@@ -80,7 +98,52 @@ impl Agent {
             .port
             .get_or_insert_with(|| Port::new(id, net.layout(), net.critic_lstm_range()));
         let block = port.block();
-        port.encode(&self.params[block], round, s, &mut self.rng)
+        if let Some(t) = &mut self.trace {
+            // The quantizer takes one draw per coordinate of the block, in
+            // order: a copy of the RNG gives the same ones.
+            if s.quantizer.is_some() {
+                quantizer_draws(&mut self.rng.clone(), block.len(), &mut t.draws);
+            }
+            t.block = block.clone();
+        }
+        port.encode(&self.params[block], round, s, &mut self.rng)?;
+        if let Some(t) = &mut self.trace {
+            t.sent = port.sent().to_vec();
+        }
+        Ok(port.outbox().as_slice())
+    }
+
+    /// The learning rates: `lr` for the actor (and shared) parameters,
+    /// `critic_lr` for those only the critic uses.
+    pub fn set_learning_rates(&mut self, lr: f64, critic_lr: f64) {
+        self.opt.config_mut().lr = lr;
+        self.lr_segments = if critic_lr == lr {
+            Vec::new()
+        } else {
+            self.net
+                .critic_ranges()
+                .into_iter()
+                .map(|r| (r, critic_lr))
+                .collect()
+        };
+    }
+
+    /// Roll out as the reference code does (see [`Agent`]'s `fw`).
+    pub fn set_reference_rollout(&mut self, on: bool) {
+        self.reference_rollout = on;
+    }
+
+    /// Record the next update (see [`super::trace`]).
+    pub fn arm_trace(&mut self) {
+        self.trace = Some(Box::default());
+    }
+
+    /// The record of the traced update, its parameters after everything
+    /// the update did (`None` when it was not armed).
+    pub fn finish_trace(&mut self) -> Option<AgentTrace> {
+        let mut t = self.trace.take()?;
+        t.after = self.params.to_vec();
+        Some(*t)
     }
 
     /// The buffer holding the last [`Agent::consensus_message`] (`None`
@@ -158,6 +221,7 @@ impl Agent {
     /// Episode start: zero recurrent state (SPEC section 5).
     pub fn begin_episode(&mut self) {
         self.state.zero();
+        self.fw.zero();
         self.rollout.clear();
     }
 
@@ -181,9 +245,44 @@ impl Agent {
     /// action from the categorical with the agent's own RNG.
     pub fn act(&mut self, input: &[f64]) -> usize {
         self.load_input(input);
-        self.net
-            .act_recorded(&self.params[..], &self.x, &mut self.ws, &mut self.probs);
+        if self.reference_rollout {
+            self.net.act(
+                &self.params[..],
+                &self.x,
+                &mut self.fw,
+                &mut self.ws,
+                &mut self.probs,
+            );
+        } else {
+            self.net
+                .act_recorded(&self.params[..], &self.x, &mut self.ws, &mut self.probs);
+        }
         self.sample()
+    }
+
+    /// The reference's rollout value of the current input (after every
+    /// agent acted: the critic reads the neighbours' actions), stored for
+    /// the next [`Agent::record`]. A shared trunk steps a second time on the
+    /// same input from the state [`Agent::act`] left, without keeping it; a
+    /// separate critic trunk steps (and keeps) its own state.
+    pub fn reference_value(&mut self, nbr_actions: &[usize]) {
+        let v = self.value_from_fw(nbr_actions);
+        let t = self.rollout.len();
+        self.rollout.values[t] = v;
+    }
+
+    fn value_from_fw(&mut self, nbr_actions: &[usize]) -> f32 {
+        let (p, x) = (&self.params[..], &self.x);
+        if self.net.has_separate_critic() {
+            self.net
+                .value(p, x, nbr_actions, &mut self.fw, &mut self.ws)
+        } else {
+            self.peek.copy_from(&self.fw);
+            self.net
+                .act(p, x, &mut self.peek, &mut self.ws, &mut self.scratch_probs);
+            self.net
+                .value(p, x, nbr_actions, &mut self.peek, &mut self.ws)
+        }
     }
 
     fn sample(&mut self) -> usize {
@@ -203,6 +302,18 @@ impl Agent {
     /// per observation: SPEC section 10, item 2).
     pub fn peek_act(&mut self, input: &[f64]) -> usize {
         self.load_input(input);
+        if self.reference_rollout {
+            // The reference keeps this step: the next batch's first step
+            // runs on the same observation again.
+            self.net.act(
+                &self.params[..],
+                &self.x,
+                &mut self.fw,
+                &mut self.ws,
+                &mut self.probs,
+            );
+            return self.sample();
+        }
         self.net.recorded_state(&self.ws, &mut self.peek);
         self.net.act(
             &self.params[..],
@@ -218,6 +329,9 @@ impl Agent {
     /// value of that observation with the neighbours' freshly sampled
     /// actions.
     fn peek_value(&mut self, nbr_actions: &[usize]) -> f32 {
+        if self.reference_rollout {
+            return self.value_from_fw(nbr_actions);
+        }
         self.net.recorded_critic_state(&self.ws, &mut self.peek);
         self.net.value(
             &self.params[..],
@@ -239,19 +353,47 @@ impl Agent {
         next: Option<&[usize]>,
         cfg: &UpdateConfig,
     ) -> Result<LossStats<f32>, TeamError> {
+        let stats = self.gradient(next, cfg)?;
+        let norm = clip_grad_norm(&mut self.grads, cfg.max_grad_norm);
+        let scale = clip_scale(f64::from(norm), f64::from(cfg.max_grad_norm));
+        self.apply(stats, f64::from(norm), scale, None)?;
+        Ok(stats)
+    }
+
+    /// The first half of [`Agent::update`]: values, returns and the loss
+    /// gradient of the recorded batch (in the agent's gradient buffer, not
+    /// yet clipped). The bootstrap value is of the observation
+    /// [`Agent::peek_act`] saw, given the neighbours' actions sampled for it
+    /// in `next` (`None`: the episode ended, the value is 0).
+    pub fn gradient(
+        &mut self,
+        next: Option<&[usize]>,
+        cfg: &UpdateConfig,
+    ) -> Result<LossStats<f32>, TeamError> {
         let b = self.rollout.len();
         let n_in = self.net.shape().n_in;
-        self.net.critic_pass_recorded(
-            &self.params[..],
-            &self.obs[..b * n_in],
-            self.rollout.nbr_actions(),
-            &mut self.ws,
-        );
-        self.rollout.values[..b].copy_from_slice(self.net.recorded_values(&self.ws));
+        if let Some(t) = &mut self.trace {
+            t.before = self.params.to_vec();
+            t.opt_before = self.opt.square_avg().to_vec();
+            t.opt_steps = self.opt.steps();
+            t.state = [&self.start.h[..], &self.start.c[..]].concat();
+            t.state_c = [&self.start.h_c[..], &self.start.c_c[..]].concat();
+        }
+        if !self.reference_rollout {
+            self.net.critic_pass_recorded(
+                &self.params[..],
+                &self.obs[..b * n_in],
+                self.rollout.nbr_actions(),
+                &mut self.ws,
+            );
+            self.rollout.values[..b].copy_from_slice(self.net.recorded_values(&self.ws));
+        }
         let bootstrap = next.map_or(0.0, |nb| self.peek_value(nb));
         self.rollout.compute_returns(bootstrap, cfg.gamma);
-        // The state the next batch starts from.
-        self.net.recorded_state(&self.ws, &mut self.state);
+        if !self.reference_rollout {
+            // The state the next batch starts from.
+            self.net.recorded_state(&self.ws, &mut self.state);
+        }
         self.grads.fill(0.0);
         let r = &self.rollout;
         let batch = Batch {
@@ -262,31 +404,103 @@ impl Agent {
             advantages: &r.advantages[..b],
             start: &self.start,
         };
-        let stats = self.net.backward_recorded(
-            &self.params[..],
-            &mut self.grads,
-            &batch,
-            cfg.coefs,
-            &mut self.ws,
-        );
+        let stats = if self.reference_rollout {
+            // The acting states differ from the update's chain: re-run the
+            // batch from the single-stepped state, as the reference does.
+            let st = self.net.loss_backward(
+                &self.params[..],
+                &mut self.grads,
+                &batch,
+                cfg.coefs,
+                &mut self.ws,
+            );
+            self.net.recorded_state(&self.ws, &mut self.state);
+            st
+        } else {
+            self.net.backward_recorded(
+                &self.params[..],
+                &mut self.grads,
+                &batch,
+                cfg.coefs,
+                &mut self.ws,
+            )
+        };
         if !stats.loss.is_finite() {
             return Err(TeamError::NonFinite {
                 agent: self.id,
                 what: "loss",
             });
         }
-        let norm = clip_grad_norm(&mut self.grads, cfg.max_grad_norm);
+        if let Some(t) = &mut self.trace {
+            t.grad = self.grads.clone();
+            t.bootstrap = next.is_some().then_some(bootstrap);
+        }
+        Ok(stats)
+    }
+
+    /// The sum of squares of the (unclipped) gradient, in f64 (for a clip
+    /// over several agents).
+    pub fn gradient_sum_squares(&self) -> f64 {
+        crate::nn::optim::sum_squares(&self.grads)
+    }
+
+    /// The second half of [`Agent::update`]: the RMSprop step with the
+    /// gradient, whose L2 norm before clipping was `norm`, multiplied by
+    /// `scale`; `rescale` multiplies the gradient first (a clip over
+    /// several agents; `None`: the gradient is already clipped).
+    pub fn apply(
+        &mut self,
+        stats: LossStats<f32>,
+        norm: f64,
+        scale: f64,
+        rescale: Option<f64>,
+    ) -> Result<(), TeamError> {
         if !norm.is_finite() {
             return Err(TeamError::NonFinite {
                 agent: self.id,
                 what: "gradient",
             });
         }
+        if let Some(c) = rescale.filter(|&c| c < 1.0) {
+            // As clip_grad_norm scales.
+            let c = c as f32;
+            self.grads.iter_mut().for_each(|g| *g *= c);
+        }
         self.net.params_changed(&mut self.ws);
-        self.opt.step(&mut self.params[..], &self.grads);
+        if self.lr_segments.is_empty() {
+            self.opt.step(&mut self.params[..], &self.grads);
+        } else {
+            self.opt
+                .step_segments(&mut self.params[..], &self.grads, &self.lr_segments);
+        }
+        if let Some(t) = &mut self.trace {
+            let (b, n_in) = (self.rollout.len(), self.net.shape().n_in);
+            let r = &self.rollout;
+            t.loss = stats;
+            t.grad_norm = norm;
+            t.clip_scale = scale;
+            t.stepped = self.params.to_vec();
+            t.n_in = n_in;
+            t.obs = self.obs[..b * n_in].to_vec();
+            t.n_nbr = self.net.shape().n_nbr;
+            t.nbr_actions = r.nbr_actions().to_vec();
+            t.actions = r.actions[..b].to_vec();
+            t.dones = r.dones[..b].to_vec();
+            t.rewards = r.rewards[..b].to_vec();
+            t.values = r.values[..b].to_vec();
+            t.returns = r.returns[..b].to_vec();
+            t.advantages = r.advantages[..b].to_vec();
+        }
         self.rollout.clear();
-        Ok(stats)
+        Ok(())
     }
+}
+
+/// The factor `clip_grad_norm` multiplies a gradient of L2 norm `norm`
+/// by (PyTorch's rule).
+pub fn clip_scale(norm: f64, max_norm: f64) -> f64 {
+    let coef = max_norm / (norm + 1e-6);
+    if coef < 1.0 { coef } else { 1.0 }
 }
 
 /// An inference-only copy of an agent's policy (greedy test episodes,

@@ -58,6 +58,7 @@ impl Independent for ConseNet {
         Some(Settings {
             rule: Mean,
             quantizer: c.quantizer,
+            ranges: c.ranges,
             coding: c.coding,
         })
     }

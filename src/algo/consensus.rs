@@ -43,6 +43,9 @@ pub struct Settings<R> {
     pub rule: R,
     /// `None`: full-precision f32 messages.
     pub quantizer: Option<Quantizer>,
+    /// Fixed quantizer ranges, one per tensor of the block (the reference
+    /// code's hand-set values); `None`: the quantizer's own range rule.
+    pub ranges: Option<[f32; 4]>,
     pub coding: Coding,
 }
 
@@ -165,8 +168,26 @@ impl Port {
             return Ok(&self.out);
         };
         self.out_msg.round = round;
-        for ((r, _), t) in self.tensors.iter().zip(self.out_msg.tensors.iter_mut()) {
+        if s.ranges.is_some() && self.tensors.len() != 4 {
+            return Err(ConsensusError::Mismatch {
+                agent,
+                from: agent,
+                why: "fixed per-tensor ranges need a block of 4 tensors",
+            });
+        }
+        for (ti, ((r, _), t)) in self
+            .tensors
+            .iter()
+            .zip(self.out_msg.tensors.iter_mut())
+            .enumerate()
+        {
             let xs = &x[r.clone()];
+            let q = match s.ranges {
+                Some(rs) => q
+                    .with_range_mode(crate::comm::RangeMode::Fixed(rs[ti]))
+                    .map_err(|source| ConsensusError::Quantize { agent, source })?,
+                None => q,
+            };
             if !matches!(t.payload, Payload::Quantized(_)) {
                 t.payload = Payload::Quantized(Default::default());
             }
@@ -180,6 +201,12 @@ impl Port {
         wire::encode_into(&self.out_msg, s.coding, &mut self.out)
             .map_err(|source| ConsensusError::Encode { agent, source })?;
         Ok(&self.out)
+    }
+
+    /// What the last [`Port::encode`] sent of the block: `Q(x_i)`
+    /// dequantized, or `x_i` at full precision.
+    pub fn sent(&self) -> &[f32] {
+        &self.own
     }
 
     /// The bytes of the last [`Port::encode`], to be handed to the
@@ -388,6 +415,20 @@ impl<R: Rule> Consensus<R> {
         let inbox = self.network.inbox(agent.id())?;
         agent.absorb(self.settings.rule, inbox)
     }
+
+    /// After [`Consensus::absorb`], send the agent's new block again in the
+    /// same round, replacing its message for the agents that have not
+    /// absorbed yet (the reference's sequential in-place consensus; both
+    /// messages are counted).
+    pub fn resend<M: Member>(&mut self, agent: &mut M) -> Result<(), ConsensusError> {
+        let round = self.round.saturating_sub(1);
+        agent.send(round, &self.settings)?;
+        let id = agent.id();
+        if let Some(buf) = agent.outbox() {
+            self.network.broadcast_take(id, buf)?;
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -438,6 +479,7 @@ mod tests {
         let s = Settings {
             rule: Eq8 { eps_c: 0.1 },
             quantizer: None,
+            ranges: None,
             coding: Coding::default(),
         };
         let mut b = blocks();
@@ -464,6 +506,7 @@ mod tests {
         let s = Settings {
             rule: Mean,
             quantizer: None,
+            ranges: None,
             coding: Coding::default(),
         };
         let mut b = blocks();
@@ -486,6 +529,7 @@ mod tests {
         let full = Settings {
             rule: Eq8 { eps_c: 0.5 },
             quantizer: None,
+            ranges: None,
             coding: Coding::default(),
         };
         let mut exact = blocks();
@@ -521,6 +565,7 @@ mod tests {
         let s = Settings {
             rule: Mean,
             quantizer: None,
+            ranges: None,
             coding: Coding::default(),
         };
         let (_, mut ps) = ports();
@@ -545,6 +590,7 @@ mod tests {
             let s = Settings {
                 rule,
                 quantizer: None,
+                ranges: None,
                 coding: Coding::default(),
             };
             let mut x = vec![1.0f32, -2.0, 0.25];

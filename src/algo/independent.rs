@@ -9,13 +9,15 @@
 use rayon::prelude::*;
 
 use super::a2c::{AgentCheckpoint, UpdateConfig};
-use super::agent::{Agent, GreedyAgent};
+use super::agent::{Agent, GreedyAgent, clip_scale};
 use super::consensus::{Consensus, ConsensusError, Member, Rule, Settings};
 use super::inputs::{InputKind, JointInputs, input_dim};
 use super::net::{AgentNet, LayerNames, NetShape};
 use super::team::{
-    Alternate, Policy, Team, TeamComm, TeamError, TeamSpec, agent_seed, neighbour_actions,
+    Alternate, Policy, ReferenceBehaviour, Team, TeamComm, TeamError, TeamSpec, agent_seed,
+    neighbour_actions,
 };
+use super::trace::UpdateTrace;
 use crate::comm::{Delivery, StepTraffic};
 use crate::env::MultiAgentEnv;
 use crate::nn::ParamLayout;
@@ -124,6 +126,10 @@ pub struct IndependentTeam<A: Independent> {
     traffic: StepTraffic,
     link_floats: Vec<usize>,
     order: Alternate,
+    /// Whether the next update is traced, and the last traced one.
+    tracing: bool,
+    trace: Option<UpdateTrace>,
+    reference: ReferenceBehaviour,
 }
 
 impl<A: Independent> IndependentTeam<A> {
@@ -136,7 +142,12 @@ impl<A: Independent> IndependentTeam<A> {
         let agents = (0..n)
             .map(|i| {
                 let net = agent_net(algo, env, i, spec);
-                Agent::new(i, net, agent_seed(spec.seed, i), spec.n_step, spec.opt)
+                let mut a = Agent::new(i, net, agent_seed(spec.seed, i), spec.n_step, spec.opt);
+                if let Some(clr) = spec.critic_lr {
+                    a.set_learning_rates(spec.opt.lr, clr);
+                }
+                a.set_reference_rollout(spec.reference.rollout_value);
+                a
             })
             .collect();
         let what = match kind {
@@ -169,6 +180,9 @@ impl<A: Independent> IndependentTeam<A> {
             traffic,
             link_floats,
             order: Alternate::default(),
+            tracing: false,
+            trace: None,
+            reference: spec.reference,
         }
     }
 }
@@ -204,6 +218,12 @@ impl<A: Independent> Team for IndependentTeam<A> {
         for (nbrs, nb) in self.neighbors.iter().zip(self.nbr_actions.iter_mut()) {
             neighbour_actions(nbrs, actions, nb);
         }
+        if self.reference.rollout_value {
+            self.agents
+                .par_iter_mut()
+                .zip(self.nbr_actions.par_iter())
+                .for_each(|(a, nb)| a.reference_value(nb));
+        }
         for agent in &self.agents {
             self.inputs.set_fingerprint(agent.id(), agent.probs());
         }
@@ -233,16 +253,44 @@ impl<A: Independent> Team for IndependentTeam<A> {
     fn update(&mut self, done: bool) -> Result<(), TeamError> {
         let update = self.update;
         let (actions, neighbors) = (&self.next_actions, &self.neighbors);
+        // The reference's clip (a switch): every agent's gradient first,
+        // then one norm over all of them. Gradients do not change the
+        // parameters, so the consensus messages below are the same.
+        let global = if self.reference.global_clip {
+            let per = self
+                .agents
+                .par_iter_mut()
+                .zip(self.nbr_actions.par_iter_mut())
+                .map(|(a, nb)| {
+                    neighbour_actions(&neighbors[a.id()], actions, nb);
+                    let st = a.gradient((!done).then_some(nb.as_slice()), &update)?;
+                    Ok((st, a.gradient_sum_squares()))
+                })
+                .collect::<Result<Vec<_>, TeamError>>()?;
+            let norm = per.iter().map(|p| p.1).sum::<f64>().sqrt();
+            Some((per, norm))
+        } else {
+            None
+        };
+        let max_norm = f64::from(update.max_grad_norm);
         // The bootstrap reads the neighbours' actions sampled for the next
         // observation (`nb`: the agent's own buffer, free after the rollout).
-        let local = |a: &mut Agent, nb: &mut Vec<usize>| {
-            neighbour_actions(&neighbors[a.id()], actions, nb);
-            a.update((!done).then_some(nb.as_slice()), &update)
-                .map(|_| ())
+        let local = |a: &mut Agent, nb: &mut Vec<usize>| match &global {
+            Some((per, norm)) => {
+                let (st, sq) = per[a.id()];
+                let scale = clip_scale(*norm, max_norm);
+                a.apply(st, sq.sqrt(), scale, Some(scale))
+            }
+            None => {
+                neighbour_actions(&neighbors[a.id()], actions, nb);
+                a.update((!done).then_some(nb.as_slice()), &update)
+                    .map(|_| ())
+            }
         };
         // Each agent's step copies refresh on its own thread right after
         // its last change, while its parameters are in that core's cache.
         let refresh = |a: &mut Agent| a.prepare_steps();
+        let sequential = self.reference.sequential_consensus;
         match &mut self.consensus {
             None => {
                 self.agents
@@ -272,18 +320,56 @@ impl<A: Independent> Team for IndependentTeam<A> {
                     .map(|(a, nb)| local(a, nb))
                     .collect::<Result<Vec<()>, _>>()?;
                 c.exchange(&mut self.agents)?;
-                let c = &*c;
-                self.agents
-                    .par_iter_mut()
-                    .map(|a| {
+                if sequential {
+                    // The reference's in-place loop: agent after agent, each
+                    // reading its predecessors' new blocks.
+                    for a in self.agents.iter_mut() {
                         c.absorb(a)?;
+                        c.resend(a)?;
                         refresh(a);
-                        Ok(())
-                    })
-                    .collect::<Result<Vec<()>, TeamError>>()?;
+                    }
+                } else {
+                    let c = &*c;
+                    self.agents
+                        .par_iter_mut()
+                        .map(|a| {
+                            c.absorb(a)?;
+                            refresh(a);
+                            Ok(())
+                        })
+                        .collect::<Result<Vec<()>, TeamError>>()?;
+                }
             }
         }
+        if std::mem::take(&mut self.tracing) {
+            let mut t = UpdateTrace {
+                agents: self
+                    .agents
+                    .iter_mut()
+                    .filter_map(Agent::finish_trace)
+                    .collect(),
+                global_grad_norm: 0.0,
+                consensus_round: self.consensus.as_ref().map(|c| c.round.saturating_sub(1)),
+            };
+            t.finish();
+            self.trace = Some(t);
+        }
         Ok(())
+    }
+
+    fn set_learning_rates(&mut self, lr: f64, critic_lr: f64) {
+        for a in &mut self.agents {
+            a.set_learning_rates(lr, critic_lr);
+        }
+    }
+
+    fn arm_trace(&mut self) {
+        self.tracing = true;
+        self.agents.iter_mut().for_each(Agent::arm_trace);
+    }
+
+    fn take_trace(&mut self) -> Option<UpdateTrace> {
+        self.trace.take()
     }
 
     fn layouts(&self) -> Vec<&ParamLayout> {

@@ -74,6 +74,7 @@ impl Independent for Macacc {
                 eps_c: c.eps_c as f32,
             },
             quantizer: c.quantizer,
+            ranges: c.ranges,
             coding: c.coding,
         })
     }

@@ -36,6 +36,7 @@ pub mod net;
 pub mod neurcomm;
 pub mod returns;
 pub mod team;
+pub mod trace;
 
 use serde::{Deserialize, Serialize};
 use std::fmt;

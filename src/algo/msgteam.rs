@@ -17,6 +17,7 @@ use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 
+use super::a2c::LossStats;
 use super::a2c::{AgentCheckpoint, Rollout, UpdateConfig};
 use super::msgnet::{
     JointMember, MessageAlgo, MsgBatch, MsgNet, MsgShape, MsgWs, StepInput, joint_backward,
@@ -24,6 +25,7 @@ use super::msgnet::{
 use super::team::{
     Alternate, Policy, Team, TeamComm, TeamError, TeamSpec, agent_seed, neighbour_actions,
 };
+use super::trace::{AgentTrace, UpdateTrace};
 use crate::comm::StepTraffic;
 use crate::env::MultiAgentEnv;
 use crate::nn::categorical::{argmax, sample};
@@ -279,6 +281,11 @@ pub struct MessageTeam<A> {
     update: UpdateConfig,
     traffic: StepTraffic,
     order: Alternate,
+    /// Whether this batch and its update are traced, the records being
+    /// filled, and the last finished one.
+    tracing: bool,
+    trace_rows: Vec<AgentTrace>,
+    trace: Option<UpdateTrace>,
 }
 
 /// Every agent's body (network, buffers, neighbours' message layouts).
@@ -337,6 +344,9 @@ impl<A: MessageAlgo> MessageTeam<A> {
             update: spec.update,
             traffic,
             order: Alternate::default(),
+            tracing: false,
+            trace_rows: Vec::new(),
+            trace: None,
         })
     }
 
@@ -369,12 +379,37 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
             a.body.begin_batch();
             a.rollout.clear();
         }
+        if self.tracing {
+            self.trace_rows = self
+                .agents
+                .iter()
+                .map(|a| AgentTrace {
+                    state: [&a.body.h[..], &a.body.c[..]].concat(),
+                    n_in: a.body.msg.n_s,
+                    n_nbr: a.body.nbrs.len(),
+                    ..AgentTrace::default()
+                })
+                .collect();
+        }
     }
 
     /// Messages, every agent's sampled action (in parallel, each from its
     /// own RNG), then the critics' values with the neighbours' actions.
     fn act(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
         self.post(env, true);
+        if self.tracing {
+            // The agent's own state as it sent it, and its fingerprint
+            // before this step's forward pass replaces it.
+            for ((a, row), out) in self
+                .agents
+                .iter()
+                .zip(&mut self.trace_rows)
+                .zip(&self.outboxes)
+            {
+                row.obs.extend_from_slice(&out[..a.body.msg.n_s]);
+                row.fingerprints.extend_from_slice(&a.body.probs);
+            }
+        }
         // In alternating order (see `Alternate`; one thread runs them in it).
         let outboxes = &self.outboxes;
         let work = |(a, act): (&mut MsgAgent<A>, &mut usize)| {
@@ -399,6 +434,9 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
             neighbour_actions(&a.body.nbrs, actions, &mut nb);
             let t = a.rollout.len();
             a.rollout.values[t] = a.body.net.value_step(&a.params, &nb, &mut a.body.ws);
+            if let Some(row) = self.trace_rows.get_mut(a.body.id).filter(|_| self.tracing) {
+                row.nbr_actions.extend_from_slice(&nb);
+            }
             a.scratch_nbr = nb;
         }
     }
@@ -447,7 +485,14 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
         }
         let cfg = self.update;
         let coefs = cfg.coefs;
-        let losses: Vec<f32> = self
+        if self.tracing {
+            for (a, row) in self.agents.iter().zip(&mut self.trace_rows) {
+                row.before = a.params.to_vec();
+                row.opt_before = a.opt.square_avg().to_vec();
+                row.opt_steps = a.opt.steps();
+            }
+        }
+        let losses: Vec<LossStats<f32>> = self
             .agents
             .par_iter_mut()
             .zip(self.bootstrap.par_iter())
@@ -463,10 +508,9 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
                 a.body
                     .net
                     .head_backward(&a.params, &mut a.grads, &batch, coefs, &mut a.body.ws)
-                    .loss
             })
             .collect();
-        if let Some(i) = losses.iter().position(|l| !l.is_finite()) {
+        if let Some(i) = losses.iter().position(|l| !l.loss.is_finite()) {
             return Err(TeamError::NonFinite {
                 agent: i,
                 what: "loss",
@@ -496,6 +540,28 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
             });
         }
         let coef = cfg.max_grad_norm as f64 / (norm + 1e-6);
+        if self.tracing {
+            for (((a, row), l), sq) in self
+                .agents
+                .iter()
+                .zip(&mut self.trace_rows)
+                .zip(&losses)
+                .zip(&per_agent)
+            {
+                let r = &a.rollout;
+                row.grad = a.grads.clone();
+                row.grad_norm = sq.sqrt();
+                row.clip_scale = coef.min(1.0);
+                row.loss = *l;
+                row.actions = r.actions[..b].to_vec();
+                row.dones = r.dones[..b].to_vec();
+                row.rewards = r.rewards[..b].to_vec();
+                row.values = r.values[..b].to_vec();
+                row.returns = r.returns[..b].to_vec();
+                row.advantages = r.advantages[..b].to_vec();
+                row.bootstrap = (!episode_over).then_some(self.bootstrap[a.body.id]);
+            }
+        }
         self.agents.par_iter_mut().for_each(|a| {
             if coef < 1.0 {
                 let c = coef as f32;
@@ -507,7 +573,35 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
             a.body.commit();
             a.rollout.clear();
         });
+        if std::mem::take(&mut self.tracing) {
+            let mut rows = std::mem::take(&mut self.trace_rows);
+            for (a, row) in self.agents.iter().zip(&mut rows) {
+                row.stepped = a.params.to_vec();
+                row.after = a.params.to_vec();
+            }
+            self.trace = Some(UpdateTrace {
+                agents: rows,
+                global_grad_norm: norm,
+                consensus_round: None,
+            });
+        }
         Ok(())
+    }
+
+    /// Message-passing teams have no critic-only learning rate (the
+    /// configuration refuses one).
+    fn set_learning_rates(&mut self, lr: f64, _critic_lr: f64) {
+        for a in &mut self.agents {
+            a.opt.config_mut().lr = lr;
+        }
+    }
+
+    fn arm_trace(&mut self) {
+        self.tracing = true;
+    }
+
+    fn take_trace(&mut self) -> Option<UpdateTrace> {
+        self.trace.take()
     }
 
     fn layouts(&self) -> Vec<&ParamLayout> {

@@ -236,6 +236,21 @@ impl AgentNet {
         }
     }
 
+    /// The parameters only the critic uses: a separate critic trunk
+    /// (encoder and recurrent layer) and the critic head (the paper's
+    /// critic learning rate applies to these).
+    pub fn critic_ranges(&self) -> Vec<Range<usize>> {
+        // A layer's weight and bias are registered one after the other.
+        let lin = |l: &Linear| l.w..l.b + l.n_out;
+        let mut out = Vec::new();
+        if let Some((e, l)) = &self.critic_trunk {
+            out.push(lin(&e.fc_x));
+            out.push(l.param_range());
+        }
+        out.push(lin(&self.heads.critic));
+        out
+    }
+
     /// Orthogonal weights, zero biases (SPEC section 4), in layout order.
     pub fn init<T: Scalar, R: Rng + ?Sized>(&self, params: &mut [T], rng: &mut R) {
         self.enc.init(params, rng);

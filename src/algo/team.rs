@@ -107,6 +107,15 @@ pub trait Team: Send {
     /// Continue the rounds where a checkpoint left them (messages carry
     /// the round).
     fn set_consensus_round(&mut self, _round: u64) {}
+
+    /// Set the learning rates (a schedule): `lr` for every parameter but
+    /// those only the critic uses, which get `critic_lr`.
+    fn set_learning_rates(&mut self, lr: f64, critic_lr: f64);
+
+    /// Record what the next [`Team::update`] does (see [`super::trace`]).
+    fn arm_trace(&mut self);
+    /// The record of the last armed update, once.
+    fn take_trace(&mut self) -> Option<super::trace::UpdateTrace>;
 }
 
 /// What a team has sent.
@@ -261,6 +270,10 @@ pub struct TeamSpec {
     /// The run seed (each agent's RNG is seeded from it, see [`agent_seed`]).
     pub seed: u64,
     pub consensus: ConsensusSpec,
+    /// Learning rate of the parameters only the critic uses (`None`: the
+    /// optimizer's).
+    pub critic_lr: Option<f64>,
+    pub reference: ReferenceBehaviour,
 }
 
 /// Settings of the parameter-consensus algorithms.
@@ -270,8 +283,23 @@ pub struct ConsensusSpec {
     pub eps_c: f64,
     /// QMACACC(n)'s quantizer (`None`: full-precision messages).
     pub quantizer: Option<Quantizer>,
+    /// Fixed quantizer ranges per tensor of the block (the reference's).
+    pub ranges: Option<[f32; 4]>,
     /// Packing of quantized payloads on the wire.
     pub coding: Coding,
     /// Who sends to whom, with the link weights w_ij.
     pub graph: CommGraph,
+}
+
+/// The reference code's behaviour where it departs from the paper (each
+/// off by default; `docs/model.md`, "Departures").
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ReferenceBehaviour {
+    /// One gradient-norm clip over every agent's gradient.
+    pub global_clip: bool,
+    /// ConseNet's mean computed agent after agent, in place.
+    pub sequential_consensus: bool,
+    /// Rollout values from a second recurrent step (shared trunks) and the
+    /// bootstrap's recurrent steps kept.
+    pub rollout_value: bool,
 }

@@ -26,6 +26,6 @@ pub mod wire;
 mod testutil;
 
 pub use link::{CommGraph, CommReport, CommStats, Delivery, LinkError, Network};
-pub use quant::{QuantError, QuantizedTensor, Quantizer, RangeMode};
+pub use quant::{QuantError, QuantRule, QuantizedTensor, Quantizer, RangeMode};
 pub use step::{LinkTraffic, StepTraffic};
 pub use wire::{Coding, DecodeLimits, Message, Payload, TensorMsg, WireError};

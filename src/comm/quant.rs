@@ -60,6 +60,21 @@ pub enum RangeMode {
 pub struct Quantizer {
     n: u32,
     range: RangeMode,
+    #[serde(default)]
+    rule: QuantRule,
+}
+
+/// Which probability draws the upper level.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum QuantRule {
+    /// Eq. 10: the upper level `m + 1` with probability `t - m` (unbiased).
+    #[default]
+    Paper,
+    /// The reference code's rule: the upper level with the complement
+    /// `1 - (t - m)` (biased). For `n = 1` it is the reference's own
+    /// formula, level 1 when the draw exceeds `|x|/r`, so a coordinate
+    /// with `|x| >= r` gets level 0; for `n > 1` levels are clamped to `n`.
+    Reference,
 }
 
 /// A quantized tensor: `value_i = r * levels_i / n` exactly as sent on the
@@ -108,7 +123,27 @@ impl Quantizer {
         {
             return Err(QuantError::BadRange(r));
         }
-        Ok(Self { n, range })
+        Ok(Self {
+            n,
+            range,
+            rule: QuantRule::Paper,
+        })
+    }
+
+    /// The same quantizer with another probability rule.
+    pub fn with_rule(self, rule: QuantRule) -> Self {
+        Self { rule, ..self }
+    }
+
+    /// The same quantizer with another range rule (checked as
+    /// [`Quantizer::with_range`] checks it).
+    pub fn with_range_mode(self, range: RangeMode) -> Result<Self, QuantError> {
+        Ok(Self::with_range(self.n, range)?.with_rule(self.rule))
+    }
+
+    /// The probability rule.
+    pub fn rule(&self) -> QuantRule {
+        self.rule
     }
 
     /// Number of levels `n`.
@@ -142,7 +177,10 @@ impl Quantizer {
         out.r = r;
         out.levels.clear();
         out.levels.resize(x.len(), 0);
-        quantize_levels(x, self.n, r, rng, &mut out.levels);
+        match self.rule {
+            QuantRule::Paper => quantize_levels(x, self.n, r, rng, &mut out.levels),
+            QuantRule::Reference => reference_levels(x, self.n, r, rng, &mut out.levels),
+        }
         Ok(())
     }
 
@@ -179,6 +217,31 @@ fn quantize_levels<R: Rng + ?Sized>(x: &[f32], n: u32, r: f32, rng: &mut R, leve
         } else {
             levels_of_chunk(xs, us, n, r, ls);
         }
+    }
+}
+
+/// The reference code's rule (see [`QuantRule::Reference`]), one draw per
+/// coordinate as [`quantize_levels`] takes them.
+fn reference_levels<R: Rng + ?Sized>(x: &[f32], n: u32, r: f32, rng: &mut R, levels: &mut [i32]) {
+    const SCALE: f64 = 1.0 / (1u64 << 53) as f64;
+    let (nf, rf) = (f64::from(n), f64::from(r));
+    for (l, &v) in levels.iter_mut().zip(x) {
+        let u = (rng.next_u64() >> 11) as f64 * SCALE;
+        // sign(0) = 0 in the reference: a zero stays zero.
+        let mag = if r == 0.0 || v == 0.0 {
+            0
+        } else {
+            let t = f64::from(v.abs()) * nf / rf;
+            if n == 1 {
+                u32::from(u > t)
+            } else {
+                let m = t.floor();
+                let up = u > t - m;
+                // `m` is below 2^24 * n here or clamped anyway.
+                (m.min(nf) as u32 + u32::from(up)).min(n)
+            }
+        } as i32;
+        *l = if v < 0.0 { -mag } else { mag };
     }
 }
 

@@ -137,6 +137,48 @@ impl<T: Scalar> RmsProp<T> {
         );
         self.steps += 1;
     }
+
+    /// One step in which the parameters of each `(range, lr)` segment use
+    /// their own learning rate and the rest the configured one (the paper's
+    /// separate critic learning rate). Same arithmetic as [`RmsProp::step`]
+    /// element by element.
+    ///
+    /// # Panics
+    /// If the slice lengths differ from the optimizer's or a range is
+    /// outside them.
+    pub fn step_segments(
+        &mut self,
+        params: &mut [T],
+        grads: &[T],
+        segments: &[(std::ops::Range<usize>, f64)],
+    ) {
+        assert_eq!(grads.len(), self.square_avg.len(), "RMSprop: grads length");
+        assert_eq!(
+            params.len(),
+            self.square_avg.len(),
+            "RMSprop: params length"
+        );
+        let a = T::from_f64(self.cfg.alpha);
+        let one_m_a = T::from_f64(1.0 - self.cfg.alpha);
+        let eps = T::from_f64(self.cfg.eps);
+        let tiny = T::min_positive_value();
+        let default_lr = T::from_f64(-self.cfg.lr);
+        for (k, ((s, &g), p)) in self
+            .square_avg
+            .iter_mut()
+            .zip(grads)
+            .zip(params.iter_mut())
+            .enumerate()
+        {
+            let neg_lr = segments
+                .iter()
+                .find(|(r, _)| r.contains(&k))
+                .map_or(default_lr, |(_, lr)| T::from_f64(-lr));
+            *s = flush_subnormal(a * *s + one_m_a * g * g, tiny);
+            *p = *p + neg_lr * (g / (s.sqrt() + eps));
+        }
+        self.steps += 1;
+    }
 }
 
 /// A square average below the smallest normal float becomes 0. Why: the

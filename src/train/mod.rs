@@ -9,15 +9,16 @@ pub mod curve;
 pub mod rollout;
 pub mod rundir;
 mod tester;
+pub mod trace;
 
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
 use crate::algo::a2c::{A2cCoefs, UpdateConfig};
 use crate::algo::build_team;
-use crate::algo::team::{ConsensusSpec, Policy, Team, TeamSpec};
-use crate::comm::{CommGraph, CommReport, CommStats, Quantizer, RangeMode, StepTraffic};
-use crate::config::{Config, GraphKind, Reference};
+use crate::algo::team::{ConsensusSpec, Policy, ReferenceBehaviour, Team, TeamSpec};
+use crate::comm::{CommGraph, CommReport, CommStats, QuantRule, Quantizer, RangeMode, StepTraffic};
+use crate::config::{Config, GraphKind, LrDecay, Reference};
 use crate::env::MultiAgentEnv;
 use crate::env::reward::SpatialReward;
 use crate::nn::RmsPropConfig;
@@ -56,6 +57,7 @@ pub fn team_spec(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<TeamSpec> {
         GraphKind::Complete => CommGraph::complete(n, w),
         GraphKind::Neighbours => CommGraph::of_neighbours(n, w, |i| env.neighbors(i).to_vec()),
     }?;
+    let sw = cfg.reference;
     let quantizer = match c.quantize {
         0 => None,
         levels => {
@@ -63,9 +65,21 @@ pub fn team_spec(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<TeamSpec> {
                 Some(r) => RangeMode::Fixed(r as f32),
                 None => RangeMode::InfNorm,
             };
-            Some(Quantizer::with_range(levels, range)?)
+            let rule = if sw.quantizer {
+                QuantRule::Reference
+            } else {
+                QuantRule::Paper
+            };
+            Some(Quantizer::with_range(levels, range)?.with_rule(rule))
         }
     };
+    // The reference quantizer's hand-set ranges unless others are given.
+    let ranges = match (c.ranges, sw.quantizer) {
+        (Some(rs), _) => Some(rs),
+        (None, true) => Some(crate::config::REFERENCE_RANGES),
+        (None, false) => None,
+    }
+    .map(|rs| rs.map(|r| r as f32));
     let eps_c = c.eps_c.or(Reference::of_config(cfg).eps_c).unwrap_or(0.0);
     Ok(TeamSpec {
         n_fc: t.n_fc,
@@ -88,8 +102,15 @@ pub fn team_spec(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<TeamSpec> {
         consensus: ConsensusSpec {
             eps_c,
             quantizer,
+            ranges,
             coding: c.coding,
             graph,
+        },
+        critic_lr: t.critic_lr,
+        reference: ReferenceBehaviour {
+            global_clip: sw.global_clip,
+            sequential_consensus: sw.sequential_consensus,
+            rollout_value: sw.rollout_value,
         },
     })
 }
@@ -131,6 +152,9 @@ pub struct Trainer {
     /// Communication counted before the checkpoint this run resumed from.
     comm_base: Option<CommReport>,
     step_base: Option<StepTraffic>,
+    /// The updates still to trace (`train.trace_updates`) and the traced
+    /// ones not yet written.
+    trace: trace::TraceState,
 }
 
 impl Trainer {
@@ -170,6 +194,7 @@ impl Trainer {
             rows: Vec::new(),
             comm_base: None,
             step_base: None,
+            trace: trace::TraceState::first(cfg.train.trace_updates),
             cfg,
         })
     }
@@ -236,19 +261,31 @@ impl Trainer {
     /// completed since the last call, in episode order (tests run on
     /// whichever thread is free; see `train/tester.rs`).
     pub fn advance(&mut self) -> Result<Vec<EpisodeRow>> {
+        if self.cfg.train.lr_decay == LrDecay::Linear {
+            // The reference's linear schedule, updated every episode.
+            let t = &self.cfg.train;
+            let left = 1.0 - self.step as f64 / t.steps as f64;
+            let floor = t.lr_min.unwrap_or(0.0);
+            let lr = (t.lr * left).max(floor);
+            let clr = (t.critic_lr.unwrap_or(t.lr) * left).max(floor);
+            self.team.set_learning_rates(lr, clr);
+        }
         let seed = self.cfg.training_seed(self.episode);
         let step0 = self.step;
         let n_step = self.cfg.n_step();
-        let (env, team, mixer, rollout) = (
+        let episode = self.episode;
+        let (env, team, mixer, rollout, trace) = (
             &mut *self.env,
             &mut *self.team,
             &self.mixer,
             &mut self.rollout,
+            &mut self.trace,
         );
         // On a pool thread, so that the rollout's parallel loops start
         // from a worker rather than from outside the pool.
-        let trained: TrainedEpisode =
-            rayon::scope(|_| rollout.train_episode(env, team, mixer, n_step, seed, step0))?;
+        let trained: TrainedEpisode = rayon::scope(|_| {
+            rollout.train_episode(env, team, mixer, n_step, seed, step0, episode, trace)
+        })?;
         self.step += trained.steps;
         self.episode += 1;
         let done = match &self.tests {
@@ -297,6 +334,19 @@ impl Trainer {
         self.flush()?;
         self.advance()?;
         self.flush()?.pop().context("no episode was trained")
+    }
+
+    /// The traced updates not yet written, and every agent's neighbours
+    /// (for their headers).
+    pub fn take_traces(&mut self) -> (Vec<trace::TracedUpdate>, Vec<Vec<usize>>) {
+        let n = self.env.n_agents();
+        let nbrs = (0..n).map(|i| self.env.neighbors(i).to_vec()).collect();
+        (std::mem::take(&mut self.trace.done), nbrs)
+    }
+
+    /// Stop tracing (a resumed run: its update count is not known).
+    pub fn stop_tracing(&mut self) {
+        self.trace = trace::TraceState::default();
     }
 
     /// Every agent's parameters.

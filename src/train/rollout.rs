@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use crate::algo::team::Team;
 use crate::env::MultiAgentEnv;
 use crate::env::reward::SpatialReward;
+use crate::train::trace::{TraceState, TracedUpdate};
 
 /// What one training episode produced.
 #[derive(Debug, Clone, Copy)]
@@ -50,18 +51,30 @@ impl Rollout {
         n_step: usize,
         seed: u64,
         step0: u64,
+        episode: u64,
+        trace: &mut TraceState,
     ) -> Result<TrainedEpisode> {
         env.set_train_mode(true);
         env.reset(seed)
             .with_context(|| format!("cannot start the training episode of seed {seed}"))?;
         team.begin_episode();
         let (mut total, mut steps) = (0.0, 0u64);
+        let mut first_batch = true;
         loop {
+            // Traced batches: the team records from the batch's first step.
+            let traced = trace.left > 0;
+            let mut env_rewards = Vec::new();
+            if traced {
+                team.arm_trace();
+            }
             team.begin_batch();
             let mut done = false;
             for _ in 0..n_step {
                 team.act(env, &mut self.actions);
                 done = env.step(&self.actions, &mut self.rewards)?;
+                if traced {
+                    env_rewards.extend_from_slice(&self.rewards);
+                }
                 total += self.rewards.iter().sum::<f64>();
                 steps += 1;
                 mixer.apply(&self.rewards, &mut self.mixed);
@@ -75,6 +88,22 @@ impl Rollout {
             }
             team.update(done)
                 .with_context(|| format!("training stopped at step {}", step0 + steps))?;
+            if traced {
+                if let Some(t) = team.take_trace() {
+                    trace.done.push(TracedUpdate {
+                        index: trace.next,
+                        step: step0 + steps,
+                        episode,
+                        batch_starts_episode: first_batch,
+                        episode_over: done,
+                        env_rewards,
+                        trace: t,
+                    });
+                }
+                trace.left -= 1;
+            }
+            trace.next += 1;
+            first_batch = false;
             if done {
                 break;
             }

@@ -369,6 +369,8 @@ pub fn train_run(
         })?;
         // The curve as the checkpoint has it (a kill may have left it ahead).
         write_curve(&t, dir)?;
+        // Traces count updates from the run's start (docs/trace.md).
+        t.stop_tracing();
     }
     let clock = match earlier {
         Some(e) => Clock {
@@ -388,7 +390,13 @@ pub fn train_run(
     let mut last_ckpt = run.checkpoint.is_some().then_some(t.step());
     let mut last_time = Instant::now();
     while !t.finished() {
-        match t.advance() {
+        let advanced = t.advance();
+        let (traces, nbrs) = t.take_traces();
+        for u in &traces {
+            super::trace::write(dir, t.config(), t.team(), &nbrs, u)
+                .with_context(|| format!("cannot write the trace of update {}", u.index))?;
+        }
+        match advanced {
             Ok(rows) => rows.iter().for_each(|r| observer.episode(r, total)),
             Err(e) => {
                 let where_ = match last_ckpt {
