@@ -34,6 +34,10 @@ pub struct RunConfig {
     pub quantize: u32,
     /// MACACC's consensus step (None for algorithms without one).
     pub eps_c: Option<f64>,
+    /// Settings beyond the paper's that make a different cell of a study
+    /// (the reference switches, a critic learning rate, a learning-rate
+    /// schedule, fixed quantizer ranges), as a short tag; empty for none.
+    pub variant: String,
 }
 
 impl RunConfig {
@@ -41,6 +45,75 @@ impl RunConfig {
     pub fn label(&self) -> String {
         algorithm_label(&self.algorithm, self.quantize)
     }
+
+    /// [`RunConfig::label`] with the variant, e.g. `MACACC [ref]`: what
+    /// tells a group apart in the tables.
+    pub fn full_label(&self) -> String {
+        if self.variant.is_empty() {
+            self.label()
+        } else {
+            format!("{} [{}]", self.label(), self.variant)
+        }
+    }
+}
+
+/// The tag of the settings that make a run a study variant (see
+/// [`RunConfig::variant`]).
+fn variant(t: &toml::Table) -> Result<String> {
+    let mut tags = Vec::new();
+    let switch = |k: &str| -> Result<bool> {
+        match lookup(t, &format!("reference.{k}")) {
+            Some(v) => v
+                .as_bool()
+                .with_context(|| format!("`reference.{k}` must be true or false")),
+            None => Ok(false),
+        }
+    };
+    let names = [
+        ("global_clip", "clip"),
+        ("sequential_consensus", "seq"),
+        ("rollout_value", "rollout"),
+        ("quantizer", "refquant"),
+    ];
+    let on: Vec<&str> = names
+        .iter()
+        .map(|(k, tag)| switch(k).map(|b| b.then_some(*tag)))
+        .collect::<Result<Vec<_>>>()?
+        .into_iter()
+        .flatten()
+        .collect();
+    if on.len() == names.len() {
+        tags.push("ref".to_string());
+    } else {
+        tags.extend(on.iter().map(|s| s.to_string()));
+    }
+    let number = |k: &str| -> Result<Option<f64>> {
+        match lookup(t, k) {
+            Some(v) => Ok(Some(
+                v.as_float()
+                    .or_else(|| v.as_integer().map(|i| i as f64))
+                    .with_context(|| format!("`{k}` must be a number"))?,
+            )),
+            None => Ok(None),
+        }
+    };
+    if let Some(lr) = number("train.critic_lr")? {
+        tags.push(format!("critic lr {lr:e}"));
+    }
+    if let Some(v) = lookup(t, "train.lr_decay") {
+        let d = v.as_str().context("`train.lr_decay` must be a string")?;
+        if d != "constant" {
+            tags.push(format!("lr {d}"));
+        }
+    }
+    if let Some(v) = lookup(t, "consensus.ranges") {
+        let rs = v
+            .as_array()
+            .context("`consensus.ranges` must be an array")?;
+        let rs: Vec<String> = rs.iter().map(|r| r.to_string()).collect();
+        tags.push(format!("ranges {}", rs.join(" ")));
+    }
+    Ok(tags.join(", "))
 }
 
 /// The paper's name of an algorithm (unknown names are kept as written).
@@ -153,6 +226,7 @@ pub fn parse_config(text: &str) -> Result<RunConfig> {
         seed,
         quantize,
         eps_c,
+        variant: variant(&t)?,
     })
 }
 
@@ -501,6 +575,7 @@ mod tests {
         assert_eq!(c.vehicles, Some(8));
         assert_eq!(c.seed, 3);
         assert_eq!(c.label(), "QMACACC(2)");
+        assert_eq!(c.full_label(), "QMACACC(2)");
         assert_eq!(c.eps_c, Some(1e-4));
     }
 
@@ -516,6 +591,30 @@ mod tests {
         let a = parse_config("environment = \"atsc\"\n[train]\nalgorithm = \"ia2c\"\nseed = 1\n")
             .unwrap();
         assert_eq!((a.scenario.as_str(), a.vehicles), ("atsc", None));
+    }
+
+    #[test]
+    fn study_variants_are_told_apart() {
+        let base = "[env]\nscenario = \"catchup\"\nvehicles = 8\n[train]\nalgorithm = \"macacc\"\nseed = 1\n";
+        let all = format!(
+            "{base}[reference]\nglobal_clip = true\nsequential_consensus = true\nrollout_value = true\nquantizer = true\n"
+        );
+        assert_eq!(parse_config(&all).unwrap().full_label(), "MACACC [ref]");
+        let one = format!("{base}[reference]\nglobal_clip = true\nquantizer = false\n");
+        assert_eq!(parse_config(&one).unwrap().full_label(), "MACACC [clip]");
+        let lr = base.replace(
+            "seed = 1\n",
+            "seed = 1\ncritic_lr = 0.00025\nlr_decay = \"linear\"\n",
+        );
+        assert_eq!(
+            parse_config(&lr).unwrap().full_label(),
+            "MACACC [critic lr 2.5e-4, lr linear]"
+        );
+        // Defaults written out are no variant.
+        let plain = base.replace("seed = 1\n", "seed = 1\nlr_decay = \"constant\"\n");
+        assert_eq!(parse_config(&plain).unwrap().full_label(), "MACACC");
+        let bad = format!("{base}[reference]\nglobal_clip = 1\n");
+        assert!(format!("{:#}", parse_config(&bad).unwrap_err()).contains("reference.global_clip"));
     }
 
     #[test]

@@ -13,6 +13,7 @@ pub mod load;
 pub mod paper;
 pub mod plots;
 pub mod stats;
+pub mod study;
 pub mod tables;
 pub mod write;
 

@@ -82,7 +82,8 @@ impl<'a> Data<'a> {
         let mut map: BTreeMap<GroupKey, Vec<&Run>> = BTreeMap::new();
         for r in runs {
             let c = &r.config;
-            let label = c.label();
+            // Study variants (reference switches, ...) are groups of their own.
+            let label = c.full_label();
             let key = GroupKey {
                 environment: c.environment.clone(),
                 scenario: c.scenario.clone(),
@@ -889,4 +890,7 @@ pub fn build(data: &Data) -> Vec<Table> {
         atsc_table(data),
         all_groups_table(data),
     ]
+    .into_iter()
+    .chain(super::study::tables(data))
+    .collect()
 }

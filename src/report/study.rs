@@ -1,0 +1,286 @@
+//! The study tables: every group's reward with the statistics that few
+//! seeds call for ([`super::stats`]: interquartile mean, 95% bootstrap
+//! intervals), and each study cell against its default configuration
+//! (difference of means with its interval, probability of improvement).
+
+use super::stats::{
+    difference_interval, iqm, iqm_interval, mean, mean_interval, probability_of_improvement,
+};
+use super::tables::{Data, Group, Table, f2};
+
+/// A stable seed for a row's bootstrap (FNV-1a of its key), so that a
+/// report is the same bytes every time and rows do not share resamples.
+fn seed_of(key: &str) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for b in key.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// Each seed's value of evaluation `eval`, in seed order.
+fn values(g: &Group, eval: &str) -> Vec<f64> {
+    g.runs
+        .iter()
+        .filter_map(|r| r.evals.get(eval).map(|e| e.summary.reward))
+        .collect()
+}
+
+/// `(episodes with a collision, episodes, seeds with any)` of `eval`.
+fn collisions(g: &Group, eval: &str) -> (usize, usize, usize) {
+    let mut out = (0, 0, 0);
+    for r in &g.runs {
+        if let Some(e) = r.evals.get(eval) {
+            out.0 += e.summary.collisions;
+            out.1 += e.summary.episodes;
+            out.2 += usize::from(e.summary.collisions > 0);
+        }
+    }
+    out
+}
+
+fn interval(i: super::stats::Interval) -> String {
+    format!("[{}, {}]", f2(Some(i.lo)), f2(Some(i.hi)))
+}
+
+fn eps(g: &Group) -> String {
+    g.key
+        .eps_c()
+        .map(|e| format!("{e:e}"))
+        .unwrap_or_else(|| "-".into())
+}
+
+/// The label without its study variant (`MACACC [ref]` -> `MACACC`).
+fn base_label(label: &str) -> &str {
+    label.split(" [").next().unwrap_or(label)
+}
+
+/// The training length of a group's runs (the largest, for display).
+fn steps(g: &Group) -> String {
+    g.runs
+        .iter()
+        .filter_map(|r| r.curve.last().map(|p| p.step))
+        .max()
+        .map(|s| s.to_string())
+        .unwrap_or_else(|| "-".into())
+}
+
+/// Every platoon group of at least two seeds with a `test` evaluation.
+fn study_groups<'d, 'a>(data: &'d Data<'a>) -> impl Iterator<Item = &'d Group<'a>> {
+    data.groups
+        .iter()
+        .filter(|g| g.key.environment == "cacc" && values(g, "test").len() >= 2)
+}
+
+/// The reward of every group with its uncertainty.
+fn uncertainty_table(data: &Data) -> Table {
+    let mut rows = Vec::new();
+    for g in study_groups(data) {
+        let key = format!("{:?}", g.key);
+        let t = values(g, "test");
+        let v = values(g, "validation");
+        let (c, n, s) = collisions(g, "test");
+        rows.push(vec![
+            g.key.scenario.clone(),
+            g.key.vehicles.map_or("-".into(), |v| v.to_string()),
+            g.key.label.clone(),
+            eps(g),
+            steps(g),
+            t.len().to_string(),
+            f2(Some(mean(&t))),
+            interval(mean_interval(&t, seed_of(&key))),
+            f2(Some(iqm(&t))),
+            interval(iqm_interval(&t, seed_of(&format!("{key} iqm")))),
+            if v.is_empty() {
+                "-".into()
+            } else {
+                f2(Some(mean(&v)))
+            },
+            format!("{c}/{n}"),
+            format!("{s}/{}", t.len()),
+        ]);
+    }
+    Table {
+        id: "study-uncertainty".into(),
+        title: "Study: rewards with their uncertainty".into(),
+        caption: "Every platoon group of two or more seeds: evaluation reward on the 50 reference seeds \
+                  (test), its mean over seeds with a 95% percentile bootstrap interval (2000 resamples of \
+                  the seeds), the interquartile mean (IQM: the middle half of the seeds) with its interval, \
+                  the mean on the 50 validation seeds (3000, 3010, ..., disjoint from test and training; \
+                  settings are chosen on these), episodes with a collision and seeds with any. Steps: \
+                  training steps of the runs (the paper's are 1M)."
+            .into(),
+        header: [
+            "Scenario", "Vehicles", "Group", "eps_c", "Steps", "Seeds", "Mean", "95% CI", "IQM",
+            "IQM 95% CI", "Validation mean", "Collisions", "Seeds colliding",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect(),
+        rows,
+    }
+}
+
+/// The default configuration a study cell is compared with: the same
+/// scenario, size and algorithm, no variant, the scenario's default eps_c.
+fn baseline<'d, 'a>(data: &'d Data<'a>, g: &Group) -> Option<&'d Group<'a>> {
+    let base = base_label(&g.key.label);
+    let b = data.main_group(&g.key.environment, &g.key.scenario, g.key.vehicles, base)?;
+    (b.key != g.key).then_some(b)
+}
+
+/// Each study cell against its default.
+fn comparison_table(data: &Data) -> Table {
+    let mut rows = Vec::new();
+    for g in study_groups(data) {
+        let Some(b) = baseline(data, g) else {
+            continue;
+        };
+        let (x, y) = (values(g, "test"), values(b, "test"));
+        if y.len() < 2 {
+            continue;
+        }
+        let key = format!("{:?} vs {:?}", g.key, b.key);
+        let (vx, vy) = (values(g, "validation"), values(b, "validation"));
+        rows.push(vec![
+            g.key.scenario.clone(),
+            g.key.vehicles.map_or("-".into(), |v| v.to_string()),
+            g.key.label.clone(),
+            eps(g),
+            format!("{} ({})", b.key.label, eps(b)),
+            format!("{}/{}", x.len(), y.len()),
+            f2(Some(mean(&x) - mean(&y))),
+            interval(difference_interval(&x, &y, seed_of(&key))),
+            f2(Some(probability_of_improvement(&x, &y))),
+            if vx.len() >= 2 && vy.len() >= 2 {
+                f2(Some(mean(&vx) - mean(&vy)))
+            } else {
+                "-".into()
+            },
+            f2(if vx.len() >= 2 && vy.len() >= 2 {
+                Some(probability_of_improvement(&vx, &vy))
+            } else {
+                None
+            }),
+        ]);
+    }
+    Table {
+        id: "study-comparisons".into(),
+        title: "Study: each setting against the default".into(),
+        caption: "Each group that differs from its algorithm's default configuration (a reference \
+                  switch, another eps_c, a critic learning rate, a schedule) against that default at \
+                  the same scenario and size: the difference of mean test rewards (positive: better) \
+                  with a 95% bootstrap interval (each group's seeds resampled on their own), and the \
+                  probability that a seed of the setting beats a seed of the default (0.5: no \
+                  difference); the same on the validation seeds, which are the ones to choose on."
+            .into(),
+        header: [
+            "Scenario", "Vehicles", "Group", "eps_c", "Against", "Seeds", "Difference", "95% CI",
+            "P(improvement)", "Validation difference", "Validation P(improvement)",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect(),
+        rows,
+    }
+}
+
+/// The study tables, in report order.
+pub fn tables(data: &Data) -> Vec<Table> {
+    vec![uncertainty_table(data), comparison_table(data)]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::report::load::{CurvePoint, Eval, EvalSummary, Run, parse_config};
+    use std::collections::BTreeMap;
+
+    /// A run of MACACC (catchup, 8 vehicles) with `extra` config lines and
+    /// a test reward.
+    fn run(seed: u64, extra: &str, reward: f64, collisions: usize) -> Run {
+        let text = format!(
+            "[env]\nscenario = \"catchup\"\nvehicles = 8\n[train]\nalgorithm = \"macacc\"\nseed = {seed}\n{extra}"
+        );
+        let summary = |reward| EvalSummary {
+            reward,
+            episodes: 50,
+            avg_headway: None,
+            avg_velocity: None,
+            collisions,
+            avg_queue: None,
+            avg_wait_s: None,
+            avg_trip_delay_s: None,
+            arrived: None,
+            sampled: None,
+        };
+        let mut evals = BTreeMap::new();
+        evals.insert(
+            "test".to_string(),
+            Eval {
+                summary: summary(reward),
+                episodes: vec![],
+            },
+        );
+        evals.insert(
+            "validation".to_string(),
+            Eval {
+                summary: summary(reward + 1.0),
+                episodes: vec![],
+            },
+        );
+        Run {
+            dir: format!("/runs/{seed}{extra}").into(),
+            config: parse_config(&text).unwrap(),
+            curve: vec![CurvePoint {
+                step: 1_000_000,
+                reward,
+            }],
+            evals,
+            comm: None,
+            train_seconds: None,
+            train_from_step: 0,
+        }
+    }
+
+    #[test]
+    fn a_variant_is_compared_with_its_default() {
+        let clip = "[reference]\nglobal_clip = true\n";
+        let runs: Vec<Run> = (1..=4)
+            .map(|s| run(s, "", -100.0 - s as f64, 0))
+            .chain((1..=4).map(|s| run(s, clip, -50.0 - s as f64, usize::from(s == 2))))
+            .collect();
+        let data = Data::new(&runs);
+        let [u, c] = <[Table; 2]>::try_from(tables(&data)).unwrap();
+        assert_eq!(u.rows.len(), 2);
+        // The default: mean of -101..-104 = -102.5; IQM of 4 seeds drops one
+        // at each end: mean(-102, -103) = -102.5.
+        let d = u.rows.iter().find(|r| r[2] == "MACACC").unwrap();
+        assert_eq!(
+            (d[6].as_str(), d[8].as_str(), d[10].as_str()),
+            ("-102.50", "-102.50", "-101.50")
+        );
+        let v = u.rows.iter().find(|r| r[2] == "MACACC [clip]").unwrap();
+        assert_eq!((v[11].as_str(), v[12].as_str()), ("1/200", "1/4"));
+        // One comparison: +50 exactly, every pair won.
+        assert_eq!(c.rows.len(), 1);
+        let r = &c.rows[0];
+        assert_eq!(r[2], "MACACC [clip]");
+        assert_eq!(
+            (r[6].as_str(), r[8].as_str(), r[9].as_str(), r[10].as_str()),
+            ("50.00", "1.00", "50.00", "1.00")
+        );
+        // The interval of a constant shift brackets it, within the spread
+        // of the seeds (range 3 on each side).
+        let ci: Vec<f64> = r[7]
+            .trim_matches(|c| c == '[' || c == ']')
+            .split(", ")
+            .map(|x| x.parse().unwrap())
+            .collect();
+        assert!(
+            ci[0] <= 50.0 && 50.0 <= ci[1] && ci[0] >= 47.0 && ci[1] <= 53.0,
+            "{ci:?}"
+        );
+    }
+}
