@@ -19,7 +19,7 @@ use macacc::io::write_atomic;
 use macacc::run::{RunDir, load_team};
 use macacc::train::{EpisodeRow, Observer, RunOptions, Stopped, atsc_cache_dir, train_run};
 
-use crate::policy::ObsMirror;
+use crate::mirror::ObsMirror;
 use crate::{anyhow_err, guard, value_err};
 
 /// Open a run directory; a path that is no directory is a bad argument.

@@ -19,6 +19,7 @@ mod agents;
 mod api;
 mod atsc;
 mod env;
+mod mirror;
 mod policy;
 
 /// A `ValueError` carrying `msg`.
