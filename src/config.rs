@@ -42,7 +42,9 @@ pub enum ConfigError {
         path: String,
         source: std::io::Error,
     },
-    #[error("invalid config {origin}: {message}")]
+    /// `message` is the parser's own text, line breaks kept: it points at
+    /// the offending line and column with a caret.
+    #[error("invalid config {origin}:\n{message}")]
     Parse { origin: String, message: String },
     #[error(transparent)]
     Range(#[from] RangeError),
@@ -334,7 +336,7 @@ impl Config {
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
         let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
             origin: origin.to_string(),
-            message: e.to_string().trim_end().replace('\n', " "),
+            message: e.to_string().trim_end().to_string(),
         })?;
         cfg.validate()?;
         Ok(cfg)
@@ -615,6 +617,35 @@ mod tests {
         let e = err("environment = \"atsc\"\n[atsc]\nepisode_steps = 10\n");
         assert!(e.contains("atsc.n_step"), "{e}");
         assert!(err("environment = \"highway\"\n").contains("highway"));
+    }
+
+    #[test]
+    fn consenet_is_read_under_the_papers_name_and_written_as_before() {
+        let c = Config::from_toml("[train]\nalgorithm = \"consenet\"\n", "t").unwrap();
+        assert_eq!(c.train.algorithm, Algorithm::Consensus);
+        // Run directories keep the historical spelling, so older binaries
+        // and reports still read them.
+        assert!(c.to_toml().contains("algorithm = \"consensus\""));
+        let old = Config::from_toml("[train]\nalgorithm = \"consensus\"\n", "t").unwrap();
+        assert_eq!(old, c);
+        assert_eq!("consenet".parse::<Algorithm>(), Ok(Algorithm::Consensus));
+        assert_eq!("consensus".parse::<Algorithm>(), Ok(Algorithm::Consensus));
+        let e = "consenet2".parse::<Algorithm>().unwrap_err();
+        assert!(e.contains("consenet") && e.contains("allowed"), "{e}");
+    }
+
+    #[test]
+    fn parse_errors_keep_the_parsers_lines() {
+        // toml's message: a header line, the offending source line, a caret
+        // under the column, then the reason. Flattened to one line, the
+        // caret no longer points at anything.
+        let e = err("[train]\nsteps = 5\nseed = \"x\"\n");
+        let lines: Vec<&str> = e.lines().collect();
+        assert!(lines.len() >= 4, "{e}");
+        assert_eq!(lines[0], "invalid config test:");
+        assert!(lines.iter().any(|l| l.contains("seed = \"x\"")), "{e}");
+        assert!(lines.iter().any(|l| l.trim_start().starts_with('^')), "{e}");
+        assert!(e.contains("line 3"), "{e}");
     }
 
     #[test]

@@ -58,6 +58,9 @@ pub enum Algorithm {
     /// (quantized) messages.
     Macacc,
     /// ConseNet: own observation only, neighbourhood mean of the recurrent layer.
+    /// Written `consensus` (the name run directories hold); `consenet`, the
+    /// paper's name, is read as well.
+    #[serde(alias = "consenet")]
     Consensus,
     /// NeurComm: neighbours' states, fingerprints and hidden states, trained
     /// through the messages.
@@ -112,12 +115,19 @@ impl fmt::Display for Algorithm {
 impl FromStr for Algorithm {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
+        // The paper's name of ConseNet, beside the historical `consensus`.
+        if s == "consenet" {
+            return Ok(Algorithm::Consensus);
+        }
         Algorithm::ALL
             .into_iter()
             .find(|a| a.name() == s)
             .ok_or_else(|| {
                 let names: Vec<&str> = Algorithm::ALL.iter().map(|a| a.name()).collect();
-                format!("unknown algorithm `{s}`: allowed {}", names.join(", "))
+                format!(
+                    "unknown algorithm `{s}`: allowed {} (ConseNet is also accepted as consenet)",
+                    names.join(", ")
+                )
             })
     }
 }

@@ -37,7 +37,8 @@ use crate::env::cacc::validate_init_range;
 /// What is wrong with a sweep file or a manifest.
 #[derive(Debug, Error)]
 pub enum SweepError {
-    #[error("invalid sweep file {origin}: {message}")]
+    /// `message` keeps the parser's line breaks (its caret line).
+    #[error("invalid sweep file {origin}:\n{message}")]
     Parse { origin: String, message: String },
     #[error("sweep key `{key}`: {message}")]
     Key { key: String, message: String },
@@ -157,7 +158,7 @@ pub fn expand(text: &str, origin: &str) -> Result<Vec<PlannedRun>, SweepError> {
         message,
     };
     let doc: Table =
-        toml::from_str(text).map_err(|e| parse_err(e.to_string().trim_end().replace('\n', " ")))?;
+        toml::from_str(text).map_err(|e| parse_err(e.to_string().trim_end().to_string()))?;
     for k in doc.keys() {
         if !["base", "grid", "entry", "evaluation"].contains(&k.as_str()) {
             return Err(parse_err(format!(
