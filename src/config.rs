@@ -15,7 +15,7 @@ use crate::env::atsc::AtscConfig;
 use crate::env::cacc::{CaccConfig, Scenario};
 
 /// Which environment a run trains in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Environment {
     /// The platoon (SPEC sections 1-8).

@@ -4,6 +4,7 @@
 //! velocity (all vehicles), over every recorded step (t = 0 included).
 
 pub mod atsc;
+pub mod request;
 
 use serde::Serialize;
 

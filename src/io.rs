@@ -132,6 +132,19 @@ impl DirLock {
     }
 }
 
+/// Append `x` to a CSV row in shortest round-trip form: Rust's `Display`/`LowerExp`
+/// print the fewest digits that parse back to the same f64; exponent form
+/// for very small or large magnitudes keeps rows readable.
+pub fn push_f64(s: &mut String, x: f64) {
+    use std::fmt::Write;
+    let a = x.abs();
+    let _ = if a == 0.0 || (1e-5..1e16).contains(&a) || !a.is_finite() {
+        write!(s, "{x}")
+    } else {
+        write!(s, "{x:e}")
+    };
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

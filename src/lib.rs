@@ -8,9 +8,14 @@
 //! interface, the seven algorithms); [`config`] the TOML configuration;
 //! [`train`] training and run directories; [`eval`] evaluation; [`run`]
 //! opening run directories; [`model`] and [`tensorfile`] safetensors
-//! files; [`simulate`] trajectories as CSV; [`io`] atomic file writes.
+//! files; [`simulate`] trajectories as CSV; [`bench`] training speed;
+//! [`io`] atomic file writes. The command line (`src/main.rs`, `src/cli/`)
+//! and the Python package call the requests of [`train::request`],
+//! [`eval::request`], [`simulate`] and [`bench`] (their shared spelling of
+//! arguments: [`request`]); argument parsing is the binary's alone.
 
 pub mod algo;
+pub mod bench;
 pub mod check;
 pub mod comm;
 pub mod config;
@@ -20,6 +25,7 @@ pub mod io;
 pub mod model;
 pub mod nn;
 pub mod report;
+pub mod request;
 pub mod run;
 pub mod simulate;
 pub mod sweep;

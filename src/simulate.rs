@@ -1,11 +1,229 @@
-//! `macacc simulate`: run the platoon on a given action sequence (or, later,
-//! a policy) and record its trajectory in the CSV layout of issue 2:
-//! `step, h_1..h_N, v_1..v_N, u_1..u_N, r_1..r_N, o_1_1..o_N_5[, a_1..a_N]`.
+//! `macacc simulate`: run the platoon on a given action sequence or a
+//! trained policy and record its trajectory in the CSV layout of issue 2:
+//! `step, h_1..h_N, v_1..v_N, u_1..u_N, r_1..r_N, o_1_1..o_N_5[, a_1..a_N]`;
+//! or the traffic grid on an action sequence ([`crate::env::atsc::simulate`]).
+//! [`run`] carries out a [`SimulateRequest`].
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
+use std::path::{Path, PathBuf};
+use thiserror::Error;
 
+use crate::config::{Config, Environment};
 use crate::env::MultiAgentEnv;
-use crate::env::cacc::{CaccEnv, N_ACTIONS, OBS_DIM};
+use crate::env::atsc::{AtscEnv, default_cache_dir, simulate as grid};
+use crate::env::cacc::{CaccEnv, N_ACTIONS, OBS_DIM, Scenario};
+use crate::eval::request::MAX_INIT_FACTOR;
+use crate::io::{push_f64, write_atomic};
+use crate::request::{MAX_SUMO_SEED, Spelling, check_output};
+use crate::run::{RunDir, load_team};
+
+/// What chooses the actions.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Source {
+    /// An actions file (see [`parse_actions`]).
+    Actions(PathBuf),
+    /// A trained run directory, whose greedy policy chooses (the platoon).
+    Policy(PathBuf),
+}
+
+/// What to simulate.
+#[derive(Debug, Clone)]
+pub struct SimulateRequest {
+    pub environment: Environment,
+    /// The configuration (a file's, or the defaults): the platoon of an
+    /// actions file, the traffic grid's `[atsc]` table. A policy brings its
+    /// run's own.
+    pub config: Config,
+    /// The platoon: a scenario replacing the configuration's (or the run's).
+    pub scenario: Option<Scenario>,
+    /// The platoon: a number of vehicles replacing the configuration's (a
+    /// policy's run must have as many).
+    pub vehicles: Option<usize>,
+    pub source: Source,
+    /// The platoon: the initial-condition factor, in (0, 1e6].
+    pub init_factor: Option<f64>,
+    /// The traffic grid: SUMO's seed, in 0..=2147483647.
+    pub seed: Option<u64>,
+    /// The CSV file (written atomically).
+    pub output: PathBuf,
+    pub spelling: Spelling,
+}
+
+/// A request that cannot be run.
+#[derive(Debug, Error, PartialEq)]
+pub enum SimulateError {
+    #[error("{arg} is required for the {env}")]
+    Missing { arg: String, env: &'static str },
+    #[error("{arg} is a platoon setting; the traffic grid (atsc) {what}")]
+    PlatoonOnly { arg: String, what: &'static str },
+    #[error(
+        "{arg} is a traffic-grid (atsc) setting; the platoon starts from its initial-condition factor"
+    )]
+    GridOnly { arg: String },
+    #[error("{arg} {value} is out of range: allowed a number in (0, {MAX_INIT_FACTOR:e}]")]
+    InitFactor { arg: String, value: f64 },
+    #[error("{arg} {value} is out of range: SUMO takes seeds in 0..={MAX_SUMO_SEED}")]
+    SumoSeed { arg: String, value: u64 },
+    #[error(
+        "{arg} {value} differs from the run's platoon ({run} vehicles); the policy has one agent per vehicle"
+    )]
+    Vehicles {
+        arg: String,
+        value: usize,
+        run: usize,
+    },
+}
+
+/// What [`run`] wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Simulated {
+    pub output: PathBuf,
+    /// Steps simulated (rows after the initial one) and agents.
+    pub steps: usize,
+    pub agents: usize,
+    /// Action lines of the file left unused because the episode ended.
+    pub unused_lines: usize,
+}
+
+impl SimulateRequest {
+    /// Check the arguments against the environment before any work.
+    pub fn check(&self) -> Result<(), SimulateError> {
+        let sp = self.spelling;
+        match self.environment {
+            Environment::Atsc => {
+                if let Source::Policy(_) = self.source {
+                    return Err(SimulateError::PlatoonOnly {
+                        arg: sp.arg("policy"),
+                        what: "replays an actions file",
+                    });
+                }
+                let given = [
+                    ("init_factor", self.init_factor.is_some()),
+                    ("scenario", self.scenario.is_some()),
+                    ("vehicles", self.vehicles.is_some()),
+                ];
+                if let Some((k, _)) = given.iter().find(|(_, on)| *on) {
+                    return Err(SimulateError::PlatoonOnly {
+                        arg: sp.arg(k),
+                        what: "has 25 intersections and starts from its own state",
+                    });
+                }
+                match self.seed {
+                    None => {
+                        return Err(SimulateError::Missing {
+                            arg: sp.arg("seed"),
+                            env: "traffic grid (atsc)",
+                        });
+                    }
+                    Some(s) if s > MAX_SUMO_SEED => {
+                        return Err(SimulateError::SumoSeed {
+                            arg: sp.arg("seed"),
+                            value: s,
+                        });
+                    }
+                    Some(_) => {}
+                }
+            }
+            Environment::Cacc => {
+                let Some(f) = self.init_factor else {
+                    return Err(SimulateError::Missing {
+                        arg: sp.arg("init_factor"),
+                        env: "platoon (cacc)",
+                    });
+                };
+                if !(f.is_finite() && f > 0.0 && f <= MAX_INIT_FACTOR) {
+                    return Err(SimulateError::InitFactor {
+                        arg: sp.arg("init_factor"),
+                        value: f,
+                    });
+                }
+                if self.seed.is_some() {
+                    return Err(SimulateError::GridOnly {
+                        arg: sp.arg("seed"),
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn read_actions(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read actions file {}", path.display()))
+}
+
+/// Carry out `req`: check it, simulate, write the CSV.
+pub fn run(req: &SimulateRequest) -> Result<Simulated> {
+    req.check()?;
+    check_output(req.spelling.arg("output"), &req.output)?;
+    let (csv, steps, agents, unused_lines) = match (&req.source, req.environment) {
+        (Source::Actions(path), Environment::Atsc) => {
+            let text = read_actions(path)?;
+            let acts =
+                grid::parse_actions(&text).with_context(|| format!("in {}", path.display()))?;
+            let mut env = AtscEnv::new(&req.config.atsc_config(), &default_cache_dir())?;
+            let seed = req.seed.unwrap_or_default();
+            let csv = grid::run(&mut env, seed, &acts)?;
+            (csv, acts.len(), env.n_agents(), 0)
+        }
+        (Source::Policy(_), Environment::Atsc) => unreachable_policy()?,
+        (Source::Actions(path), Environment::Cacc) => {
+            let mut cfg = req.config.clone();
+            if let Some(s) = req.scenario {
+                cfg.env.scenario = s;
+            }
+            if let Some(n) = req.vehicles {
+                cfg.env.vehicles = n;
+            }
+            cfg.validate()?;
+            let text = read_actions(path)?;
+            let actions = parse_actions(&text, cfg.env.vehicles)
+                .with_context(|| format!("in {}", path.display()))?;
+            let mut env = CaccEnv::new(&cfg.env);
+            env.reset_with_factor(req.init_factor.unwrap_or(1.0));
+            let traj = run_actions(&mut env, &actions)?;
+            let used = traj.len() - 1;
+            (traj.to_csv(), used, traj.n, actions.len() - used)
+        }
+        (Source::Policy(dir), Environment::Cacc) => {
+            let run = RunDir::open(dir)?;
+            let mut cfg = run.config.clone();
+            if let Some(s) = req.scenario {
+                cfg.env.scenario = s;
+            }
+            if let Some(n) = req.vehicles.filter(|&n| n != cfg.env.vehicles) {
+                return Err(SimulateError::Vehicles {
+                    arg: req.spelling.arg("vehicles"),
+                    value: n,
+                    run: cfg.env.vehicles,
+                }
+                .into());
+            }
+            let mut env = CaccEnv::new(&cfg.env);
+            let mut team = load_team(&run, &env)?;
+            env.reset_with_factor(req.init_factor.unwrap_or(1.0));
+            team.reset();
+            let traj = record(&mut env, true, |e, acts| {
+                team.choose(e, acts);
+                Ok(true)
+            })?;
+            (traj.to_csv(), traj.len() - 1, traj.n, 0)
+        }
+    };
+    write_atomic(&req.output, csv.as_bytes())?;
+    Ok(Simulated {
+        output: req.output.clone(),
+        steps,
+        agents,
+        unused_lines,
+    })
+}
+
+/// [`SimulateRequest::check`] refuses a policy on the traffic grid.
+fn unreachable_policy() -> Result<(String, usize, usize, usize)> {
+    bail!("a policy simulates the platoon only")
+}
 
 /// Parse an actions file: one line per step, `n` comma-separated integers in
 /// `0..N_ACTIONS`. Errors name the (1-based) line. Trailing blank lines are
@@ -53,19 +271,6 @@ pub fn parse_action(f: &str) -> Option<usize> {
     let plain =
         !f.is_empty() && f.bytes().all(|b| b.is_ascii_digit()) && (f == "0" || !f.starts_with('0'));
     if plain { f.parse().ok() } else { None }
-}
-
-/// Append `x` in shortest round-trip form: Rust's `Display`/`LowerExp`
-/// print the fewest digits that parse back to the same f64; exponent form
-/// for very small or large magnitudes keeps rows readable.
-pub fn push_f64(s: &mut String, x: f64) {
-    use std::fmt::Write;
-    let a = x.abs();
-    let _ = if a == 0.0 || (1e-5..1e16).contains(&a) || !a.is_finite() {
-        write!(s, "{x}")
-    } else {
-        write!(s, "{x:e}")
-    };
 }
 
 /// One recorded time index.
@@ -170,7 +375,7 @@ impl Trajectory {
 /// Run `env` (already reset to its initial state, training mode) choosing
 /// each step's actions with `choose`, until the episode ends or `choose`
 /// returns `false` (no more actions). `with_actions` adds the `a_i` columns.
-pub fn run(
+pub fn record(
     env: &mut CaccEnv,
     with_actions: bool,
     mut choose: impl FnMut(&CaccEnv, &mut [usize]) -> Result<bool>,
@@ -196,7 +401,7 @@ pub fn run(
 /// Run a fixed action sequence (see [`parse_actions`]) from the current state.
 pub fn run_actions(env: &mut CaccEnv, actions: &[Vec<usize>]) -> Result<Trajectory> {
     let mut next = actions.iter();
-    run(env, false, |_, a| match next.next() {
+    record(env, false, |_, a| match next.next() {
         Some(row) => {
             a.copy_from_slice(row);
             Ok(true)

@@ -19,25 +19,21 @@ pub mod write;
 mod tests;
 
 use anyhow::{Context, Result};
-use clap::Args;
 use std::path::{Path, PathBuf};
 
 use crate::io::write_atomic;
 
-/// `macacc report` flags.
-#[derive(Debug, Args)]
-pub struct ReportArgs {
+/// What `macacc report` reads and writes.
+#[derive(Debug, Clone)]
+pub struct ReportRequest {
     /// Directories holding run directories (each searched recursively; a
     /// run is a directory with a config.toml), e.g. a CACC sweep and an
     /// ATSC sweep.
-    #[arg(value_name = "DIR", required = true, num_args = 1..)]
     pub dirs: Vec<PathBuf>,
     /// Output directory (created; its report files are replaced).
-    #[arg(long, value_name = "OUT")]
     pub output: PathBuf,
     /// Also write the report as FILE (the project's RESULTS.md), its
     /// figure and table links pointing into OUT.
-    #[arg(long, value_name = "FILE")]
     pub results: Option<PathBuf>,
 }
 
@@ -141,7 +137,7 @@ pub fn write_report_from(dirs: &[&Path], out: &Path, results: Option<&Path>) -> 
 }
 
 /// The `macacc report` command.
-pub fn run(args: &ReportArgs) -> Result<()> {
+pub fn run(args: &ReportRequest) -> Result<()> {
     let dirs: Vec<&Path> = args.dirs.iter().map(PathBuf::as_path).collect();
     let w = write_report_from(&dirs, &args.output, args.results.as_deref())?;
     for n in &w.notes {

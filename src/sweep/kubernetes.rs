@@ -13,44 +13,33 @@
 //! checkpoints.
 
 use anyhow::{Context, Result, bail};
-use clap::Args;
 use std::path::Path;
 
 use super::manifest::Manifest;
 use crate::io::write_atomic;
 
 /// Indexed Job settings.
-#[derive(Args, Debug, Clone)]
+#[derive(Debug, Clone)]
 pub struct KubernetesOptions {
     /// Container image with `macacc` on its PATH (the same build that planned the sweep).
-    #[arg(long, value_name = "IMAGE")]
     pub image: String,
     /// Job name (the aggregation Job is NAME-aggregate).
-    #[arg(long, value_name = "NAME", default_value = "macacc-sweep")]
     pub name: String,
     /// Namespace of both Jobs; absent: kubectl's current one.
-    #[arg(long, value_name = "NS")]
     pub namespace: Option<String>,
     /// PersistentVolumeClaim holding the planned sweep directory at its root.
-    #[arg(long, value_name = "PVC", default_value = "macacc-sweep")]
     pub claim: String,
     /// Where the pods mount the claim (the sweep directory they run).
-    #[arg(long, value_name = "PATH", default_value = "/sweep")]
     pub mount: String,
     /// At most M pods at once (the Job's parallelism); absent: every index.
-    #[arg(long, value_name = "M")]
     pub max_parallel: Option<usize>,
     /// CPUs requested per pod; also the children's RAYON_NUM_THREADS.
-    #[arg(long, value_name = "C", default_value_t = 1)]
     pub cpus_per_task: usize,
     /// Memory requested per pod (a Kubernetes quantity, e.g. 2Gi); absent: none.
-    #[arg(long, value_name = "Q")]
     pub memory: Option<String>,
     /// Entries per index (for short runs).
-    #[arg(long, value_name = "K", default_value_t = 1)]
     pub block: usize,
     /// Reruns of a failed index before it counts as failed (backoffLimitPerIndex).
-    #[arg(long, value_name = "R", default_value_t = 3)]
     pub retries: usize,
 }
 

@@ -19,78 +19,16 @@ pub mod spec;
 pub mod state;
 
 use anyhow::{Context, Result};
-use clap::{Args, Subcommand};
 use std::io::IsTerminal;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::Ordering;
 
 use exec::{CANCEL, Outcome, Runner};
 use manifest::Manifest;
 use state::Status;
 
-/// `macacc sweep ...`.
-#[derive(Args, Debug)]
-pub struct SweepArgs {
-    #[command(subcommand)]
-    pub command: SweepCommand,
-}
-
-#[derive(Subcommand, Debug)]
-pub enum SweepCommand {
-    /// Expand a sweep file into DIR/manifest.json (one entry per run).
-    Plan {
-        /// The sweep file (TOML: [base], [grid], [[entry]], [[evaluation]]).
-        file: PathBuf,
-        /// The sweep directory (runs go to DIR/runs/<id>/).
-        #[arg(long, value_name = "DIR")]
-        output: PathBuf,
-    },
-    /// Done / running / failed / pending counts and one line per entry.
-    Status {
-        dir: PathBuf,
-        /// Only the counts.
-        #[arg(long, short)]
-        quiet: bool,
-    },
-    /// Run entry I (train, or resume, or skip when done; then evaluate).
-    Run {
-        dir: PathBuf,
-        /// The index; default SLURM_ARRAY_TASK_ID, then JOB_COMPLETION_INDEX.
-        #[arg(long, value_name = "I")]
-        index: Option<usize>,
-        /// Entries per index: index I runs entries I*K .. I*K+K-1.
-        #[arg(long, value_name = "K", default_value_t = 1)]
-        block: usize,
-        /// RAYON_NUM_THREADS of the children.
-        #[arg(long, default_value_t = 1)]
-        threads: usize,
-    },
-    /// Run every unfinished entry here, N at a time (restart to resume).
-    Local {
-        dir: PathBuf,
-        /// Entries at a time.
-        #[arg(short = 'j', long = "jobs", default_value_t = 1)]
-        jobs: usize,
-        /// RAYON_NUM_THREADS of each child.
-        #[arg(long, default_value_t = 1)]
-        threads: usize,
-    },
-    /// Write and submit a Slurm job array and an aggregation job.
-    Slurm {
-        dir: PathBuf,
-        #[command(flatten)]
-        opts: slurm::SlurmOptions,
-    },
-    /// Write a Kubernetes Indexed Job and an aggregation Job (not applied).
-    Kubernetes {
-        dir: PathBuf,
-        #[command(flatten)]
-        opts: kubernetes::KubernetesOptions,
-    },
-}
-
 /// Stop children on Ctrl-C / SIGTERM (once per process).
-fn install_handler() {
+pub fn install_handler() {
     // An error means a handler is already installed (a second call).
     let _ = ctrlc::set_handler(|| CANCEL.store(true, Ordering::SeqCst));
 }
@@ -105,7 +43,8 @@ pub fn plan(file: &Path, dir: &Path) -> Result<usize> {
     Ok(m.entries.len())
 }
 
-fn cmd_status(dir: &Path, quiet: bool) -> Result<()> {
+/// `macacc sweep status`: one line per entry (unless `quiet`) and the counts.
+pub fn status(dir: &Path, quiet: bool) -> Result<()> {
     let m = Manifest::read(dir)?;
     let statuses: Vec<Status> = m
         .entries
@@ -146,7 +85,10 @@ fn cmd_status(dir: &Path, quiet: bool) -> Result<()> {
     Ok(())
 }
 
-fn cmd_run(dir: &Path, index: Option<usize>, block: usize, threads: usize) -> Result<()> {
+/// `macacc sweep run`: the entries of block `index` (default: the array
+/// task's index from the environment), `threads` threads per child.
+pub fn run_block(dir: &Path, index: Option<usize>, block: usize, threads: usize) -> Result<()> {
+    install_handler();
     let m = Manifest::read(dir)?;
     let i = exec::task_index(index, |k| std::env::var(k).ok())?;
     let range = m.block(i, block).map_err(anyhow::Error::msg)?;
@@ -171,35 +113,14 @@ fn cmd_run(dir: &Path, index: Option<usize>, block: usize, threads: usize) -> Re
     Ok(())
 }
 
-/// `macacc sweep ...`.
-pub fn run(a: &SweepArgs) -> Result<()> {
-    match &a.command {
-        SweepCommand::Plan { file, output } => {
-            let n = plan(file, output)?;
-            println!("planned {n} runs in {}", output.display());
-            Ok(())
-        }
-        SweepCommand::Status { dir, quiet } => cmd_status(dir, *quiet),
-        SweepCommand::Run {
-            dir,
-            index,
-            block,
-            threads,
-        } => {
-            install_handler();
-            cmd_run(dir, *index, *block, *threads)
-        }
-        SweepCommand::Local { dir, jobs, threads } => {
-            install_handler();
-            local::run_local(dir, *jobs, &Runner::current(*threads)?)
-        }
-        SweepCommand::Slurm { dir, opts } => slurm::submit(dir, opts).map(|_| ()),
-        SweepCommand::Kubernetes { dir, opts } => kubernetes::write(dir, opts),
-    }
+/// `macacc sweep local`: every unfinished entry here, `jobs` at a time.
+pub fn run_local(dir: &Path, jobs: usize, threads: usize) -> Result<()> {
+    install_handler();
+    local::run_local(dir, jobs, &Runner::current(threads)?)
 }
 
 /// `macacc reproduce`.
-pub fn reproduce(a: &reproduce::ReproduceArgs) -> Result<()> {
+pub fn reproduce(a: &reproduce::ReproduceRequest) -> Result<()> {
     install_handler();
     reproduce::run(a)
 }

@@ -11,7 +11,6 @@
 //!   QMACACC(1) and MACACC at 8 vehicles.
 
 use anyhow::{Context, Result};
-use clap::Args;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -38,30 +37,22 @@ const ALGORITHMS: [&str; 7] = [
     "macacc",
 ];
 
-#[derive(Args, Debug)]
-pub struct ReproduceArgs {
+/// What `macacc reproduce` runs.
+#[derive(Debug, Clone)]
+pub struct ReproduceRequest {
     /// Seeds per setting (1, 2, ..., N); the paper used 3.
-    #[arg(long, default_value_t = 3)]
     pub seeds: u64,
     /// Training steps of every run (default: the paper's 1M); smaller for a quick look.
-    #[arg(long)]
     pub steps: Option<u64>,
-    /// Run on this machine (the default).
-    #[arg(long, conflicts_with = "slurm")]
-    pub local: bool,
-    /// Runs at a time with --local, one thread each.
-    #[arg(short = 'j', long = "jobs", default_value_t = 2)]
+    /// Runs at a time on this machine, one thread each.
     pub jobs: usize,
-    /// Submit to Slurm instead (the aggregation job writes the report).
-    #[arg(long)]
+    /// Submit to Slurm instead of running here (the aggregation job
+    /// writes the report).
     pub slurm: bool,
-    #[command(flatten)]
     pub slurm_opts: SlurmOptions,
     /// Write the sweep file and manifest only.
-    #[arg(long)]
     pub plan_only: bool,
     /// The sweep directory.
-    #[arg(long, value_name = "DIR", default_value = "runs/reproduce")]
     pub output: PathBuf,
 }
 
@@ -131,7 +122,7 @@ fn report(exe: &Path, dir: &Path) -> Result<()> {
 }
 
 /// `macacc reproduce`.
-pub fn run(a: &ReproduceArgs) -> Result<()> {
+pub fn run(a: &ReproduceRequest) -> Result<()> {
     if a.seeds == 0 {
         anyhow::bail!("--seeds must be >= 1");
     }

@@ -4,7 +4,6 @@
 //! (`DIR/slurm/aggregate.sbatch`), submitted with `sbatch --parsable`.
 
 use anyhow::{Context, Result, bail};
-use clap::Args;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -13,28 +12,21 @@ use super::manifest::Manifest;
 use crate::io::write_atomic;
 
 /// Job-array settings.
-#[derive(Args, Debug, Clone)]
+#[derive(Debug, Clone)]
 pub struct SlurmOptions {
     /// Partition (`sbatch --partition`); absent: the cluster's default.
-    #[arg(long, value_name = "P")]
     pub partition: Option<String>,
     /// Time limit per task (`sbatch --time`, e.g. 2:00:00).
-    #[arg(long, value_name = "T")]
     pub time: Option<String>,
     /// At most M tasks at once (the array's `%M`).
-    #[arg(long, value_name = "M")]
     pub max_parallel: Option<usize>,
     /// CPUs per task; also the children's RAYON_NUM_THREADS.
-    #[arg(long, value_name = "C", default_value_t = 1)]
     pub cpus_per_task: usize,
     /// Entries per array task (for short runs).
-    #[arg(long, value_name = "K", default_value_t = 1)]
     pub block: usize,
     /// Extra sbatch option for both jobs (repeatable), e.g. --extra-sbatch=--account=abc.
-    #[arg(long, value_name = "ARG", allow_hyphen_values = true)]
     pub extra_sbatch: Vec<String>,
     /// Write the scripts and print the sbatch commands without submitting.
-    #[arg(long)]
     pub dry_run: bool,
 }
 

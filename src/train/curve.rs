@@ -2,7 +2,7 @@
 
 use anyhow::{Result, bail};
 
-use crate::simulate::push_f64;
+use crate::io::push_f64;
 
 /// The header of `train.csv`.
 pub const CURVE_HEADER: &str = "step,episode,seed,reward,test_collided,train_reward,train_collided";

@@ -6,6 +6,7 @@
 
 pub mod checkpoint;
 pub mod curve;
+pub mod request;
 pub mod rollout;
 pub mod rundir;
 mod tester;

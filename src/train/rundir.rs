@@ -177,7 +177,7 @@ fn write_curve(t: &Trainer, dir: &Path) -> Result<()> {
 }
 
 /// The keys (dotted) whose values differ between two configurations.
-fn differing_keys(a: &Config, b: &Config) -> Vec<String> {
+pub(crate) fn differing_keys(a: &Config, b: &Config) -> Vec<String> {
     fn flat(prefix: &str, v: &toml::Value, out: &mut Vec<(String, String)>) {
         match v {
             toml::Value::Table(t) => {

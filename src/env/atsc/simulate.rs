@@ -1,4 +1,4 @@
-//! `macacc simulate --env atsc`: run the grid on a given action sequence
+//! `macacc simulate --env atsc` (through [`crate::simulate::run`]): run the grid on a given action sequence
 //! and record rewards and observations as CSV:
 //! `step, r_1..r_25, o_1_1..o_1_12, ..., o_25_1..o_25_12`; row 0 is the
 //! observation right after reset (rewards 0), row t the rewards of step t
@@ -6,20 +6,10 @@
 
 use anyhow::{Context, Result, bail};
 use std::fmt::Write as _;
-use std::path::Path;
 
-use super::{AtscConfig, AtscEnv, N_ACTIONS, N_AGENTS, OBS_DIM};
+use super::{AtscEnv, N_ACTIONS, N_AGENTS, OBS_DIM};
 use crate::env::MultiAgentEnv;
-use crate::simulate::push_f64;
-
-/// Which environment a command runs (`--env`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum EnvKind {
-    /// The platoon (SPEC section 1).
-    Cacc,
-    /// The 5x5 traffic-signal grid in SUMO (SPEC section 9).
-    Atsc,
-}
+use crate::io::push_f64;
 
 /// Parse an actions file: one line per 5 s control step, 25 comma-separated
 /// phases in 0..=4 (agents nt1..nt25). Errors name the (1-based) line.
@@ -108,16 +98,6 @@ pub fn run(env: &mut AtscEnv, seed: u64, actions: &[[usize; N_AGENTS]]) -> Resul
     }
     env.finish_episode()?;
     Ok(s)
-}
-
-/// `macacc simulate --env atsc --seed S --actions FILE --output OUT.csv`.
-pub fn cmd(cfg: &AtscConfig, seed: u64, actions: &Path, output: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(actions)
-        .with_context(|| format!("cannot read actions file {}", actions.display()))?;
-    let acts = parse_actions(&text).with_context(|| format!("in {}", actions.display()))?;
-    let mut env = AtscEnv::new(cfg, &super::default_cache_dir())?;
-    let csv = run(&mut env, seed, &acts)?;
-    crate::io::write_atomic(output, csv.as_bytes())
 }
 
 #[cfg(test)]

@@ -1,0 +1,118 @@
+//! `macacc evaluate`: the flags onto an [`EvalRequest`], the table printed.
+
+use anyhow::{Result, bail};
+use clap::Args;
+use std::path::PathBuf;
+
+use macacc::eval::request::{self as eval, Actions, EvalRequest, Report};
+use macacc::request::Spelling;
+use macacc::run::RunDir;
+
+/// The report's file in the run directory when `--output` is not given.
+pub const DEFAULT_FILE: &str = "eval.json";
+
+#[derive(Args)]
+pub struct EvaluateArgs {
+    /// Run directory (written by `macacc train`).
+    #[arg(long, value_name = "DIR")]
+    pub run: PathBuf,
+    /// Number of episodes (platoon: seeds 2000, 2010, ..., default 50;
+    /// atsc: seeds 10000, 20000, ..., default 10).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// ATSC: greedy actions instead of sampled ones (the reference samples).
+    #[arg(long)]
+    pub greedy: bool,
+    /// Explicit comma-separated seeds (overrides --episodes).
+    #[arg(long, value_delimiter = ',', value_name = "S1,S2,...")]
+    pub seeds: Option<Vec<u64>>,
+    /// Initial-condition factor range, e.g. 2.5,3.5 (unseen catchup).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_name = "LO,HI",
+        allow_negative_numbers = true
+    )]
+    pub init_range: Option<Vec<f64>>,
+    /// Write per-episode results and the summary as JSON (default: DIR/eval.json).
+    #[arg(long, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+}
+
+impl EvaluateArgs {
+    fn request(&self) -> Result<EvalRequest> {
+        let init_range = match self.init_range.as_deref() {
+            None => None,
+            Some(&[lo, hi]) => Some([lo, hi]),
+            Some(r) => bail!("--init-range takes two numbers LO,HI, got {}", r.len()),
+        };
+        Ok(EvalRequest {
+            episodes: self.episodes,
+            seeds: self.seeds.clone(),
+            actions: self.greedy.then_some(Actions::Greedy),
+            init_range,
+            output: Some(
+                self.output
+                    .clone()
+                    .unwrap_or_else(|| self.run.join(DEFAULT_FILE)),
+            ),
+            spelling: Spelling::Flag,
+        })
+    }
+}
+
+pub fn run(a: &EvaluateArgs) -> Result<()> {
+    let req = a.request()?;
+    let run = RunDir::open(&a.run)?;
+    let ev = eval::run(&run, &req)?;
+    if let Some(s) = ev.overlapping_training_seed {
+        eprintln!("warning: evaluation seed {s} was also a training seed of this run");
+    }
+    let cfg = &run.config;
+    match &ev.report {
+        Report::Platoon(r) => {
+            let s = &r.summary;
+            let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
+            println!(
+                "{:<10} {:<9} {:>10} {:>12} {:>13} {:>11}",
+                "algorithm", "scenario", "reward", "avg_headway", "avg_velocity", "collisions"
+            );
+            println!(
+                "{:<10} {:<9} {:>10.2} {:>12} {:>13} {:>11}",
+                cfg.train.algorithm.name(),
+                cfg.env.scenario.to_string(),
+                s.reward,
+                fmt(s.avg_headway),
+                fmt(s.avg_velocity),
+                format!("{}/{}", s.collisions, s.episodes)
+            );
+        }
+        Report::Grid(r) => {
+            let s = &r.summary;
+            println!(
+                "{:<10} {:>8} {:>10} {:>10} {:>11} {:>14} {:>9}",
+                "algorithm",
+                "actions",
+                "reward",
+                "avg_queue",
+                "avg_wait_s",
+                "trip_delay_s",
+                "arrived"
+            );
+            println!(
+                "{:<10} {:>8} {:>10.2} {:>10.3} {:>11.2} {:>14.2} {:>9.1}",
+                cfg.train.algorithm.name(),
+                if s.sampled { "sampled" } else { "greedy" },
+                s.reward,
+                s.avg_queue,
+                s.avg_wait_s,
+                s.avg_trip_delay_s,
+                s.arrived
+            );
+        }
+    }
+    if let Some(out) = &req.output {
+        eprintln!("wrote the evaluation to {}", out.display());
+    }
+    Ok(())
+}
