@@ -50,7 +50,13 @@ fn assert_clean_failure(o: &Output, out: &Path, needle: &str) {
 fn simulate_writes_the_trajectory() {
     let dir = tempfile::tempdir().unwrap();
     let (o, out) = sim(dir.path(), "3,0\n0,0\n1,1\n", "2", "2");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    // It says what it wrote.
+    assert_eq!(
+        err.trim_end(),
+        format!("wrote 3 steps of 2 agents to {}", out.display())
+    );
     let csv = std::fs::read_to_string(out).unwrap();
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines.len(), 5);
@@ -102,4 +108,134 @@ fn config_prints_a_loadable_default_and_rejects_bad_files() {
     let o = macacc(&["config", "--config", &bad]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("env.u_min"), "{err}");
+}
+
+#[test]
+fn negative_quantize_is_a_range_error_not_an_unknown_flag() {
+    for bad in ["-1", "65537"] {
+        let o = macacc(&["config", "--quantize", bad]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{err}");
+        assert!(
+            err.contains(&format!(
+                "invalid value '{bad}' for '--quantize <N>': must be an integer in 0..=65536"
+            )),
+            "{err}"
+        );
+        assert!(!err.contains("unexpected argument"), "{err}");
+    }
+    let o = macacc(&["config", "--quantize", "4"]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("quantize = 4"));
+}
+
+#[test]
+fn toml_errors_keep_their_lines() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = write(dir.path(), "bad.toml", "[train]\nsteps = 5\nseed = \"x\"\n");
+    let o = macacc(&["config", "--config", &bad]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    let lines: Vec<&str> = err.lines().collect();
+    // The parser's caret sits under the bad value on a line of its own.
+    assert!(
+        lines[0].starts_with("error: invalid config ") && lines[0].ends_with("bad.toml:"),
+        "{err}"
+    );
+    let at = lines
+        .iter()
+        .position(|l| l.contains("seed = \"x\""))
+        .expect("the source line");
+    assert!(lines[at + 1].trim_start().starts_with('^'), "{err}");
+}
+
+#[test]
+fn consenet_is_the_papers_name_of_consensus() {
+    let o = macacc(&["config", "--algorithm", "consenet"]);
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stdout).contains("algorithm = \"consensus\""));
+    let dir = tempfile::tempdir().unwrap();
+    let file = write(dir.path(), "c.toml", "[train]\nalgorithm = \"consenet\"\n");
+    let o = macacc(&["config", "--config", &file]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = macacc(&["config", "--algorithm", "conse"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("consenet"), "{err}");
+}
+
+#[test]
+fn simulate_checks_its_request() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let act = write(d, "act.txt", "0,0\n");
+    let out = d.join("o.csv");
+    let o = macacc(&[
+        "simulate",
+        "--vehicles",
+        "2",
+        "--actions",
+        &act,
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &out, "--init-factor is required for the platoon (cacc)");
+    let o = macacc(&[
+        "simulate",
+        "--vehicles",
+        "2",
+        "--init-factor",
+        "2",
+        "--seed",
+        "3",
+        "--actions",
+        &act,
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &out, "--seed is a traffic-grid (atsc) setting");
+    let o = macacc(&[
+        "simulate",
+        "--env",
+        "atsc",
+        "--seed",
+        "2147483648",
+        "--actions",
+        &act,
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert_clean_failure(
+        &o,
+        &out,
+        "--seed 2147483648 is out of range: SUMO takes seeds in 0..=2147483647",
+    );
+    let o = macacc(&[
+        "simulate",
+        "--env",
+        "atsc",
+        "--seed",
+        "1",
+        "--vehicles",
+        "3",
+        "--actions",
+        &act,
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &out, "--vehicles is a platoon setting");
+    let o = macacc(&[
+        "simulate",
+        "--vehicles",
+        "2",
+        "--init-factor",
+        "2",
+        "--actions",
+        &act,
+        "--output",
+        d.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("is a directory"),
+        "{err}"
+    );
 }

@@ -137,11 +137,11 @@ fn bad_runs_are_clear_errors() {
         ]),
         "does not exist",
     );
-    // Training into an existing run is refused; resuming a finished run with
-    // more steps continues it.
+    // Training another configuration into an existing run is refused;
+    // resuming a finished run with more steps continues it.
     fails(
         &macacc(&["train", "--vehicles", "2", "--steps", "1200", "--output", r]),
-        "--resume",
+        "holds a finished run of another configuration (it differs in",
     );
     ok(&macacc(&["train", "--resume", r, "--steps", "2400"]));
     fails(
@@ -225,4 +225,165 @@ fn communicating_baselines_train_evaluate_simulate() {
         let text = std::fs::read_to_string(&csv).unwrap();
         assert!(text.lines().next().unwrap().ends_with("a_1,a_2,a_3"));
     }
+}
+
+/// The README's main command, twice in a row: the second `train` finds the
+/// same finished run, says so and exits 0 (the model untouched), so the
+/// `&&` reaches `evaluate`, which writes DIR/eval.json without --output.
+#[test]
+fn train_then_evaluate_runs_twice() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let r = run.to_str().unwrap();
+    let args = [
+        "train",
+        "--vehicles",
+        "2",
+        "--steps",
+        "600",
+        "--seed",
+        "3",
+        "--output",
+        r,
+    ];
+    let (mut model, mut json) = (Vec::new(), String::new());
+    for round in 0..2 {
+        let o = macacc(&args);
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success(), "round {round}: {err}");
+        if round == 0 {
+            assert!(err.contains("trained macacc for 600 steps"), "{err}");
+            model = std::fs::read(run.join("model.safetensors")).unwrap();
+        } else {
+            assert!(
+                err.contains(&format!(
+                    "{r} already holds this run, finished (macacc 600 steps)"
+                )),
+                "{err}"
+            );
+            assert_eq!(std::fs::read(run.join("model.safetensors")).unwrap(), model);
+        }
+        let o = macacc(&["evaluate", "--run", r, "--episodes", "2"]);
+        let table = ok(&o);
+        assert!(table.contains("macacc"), "{table}");
+        let path = run.join("eval.json");
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(
+            err.contains(&format!("wrote the evaluation to {}", path.display())),
+            "{err}"
+        );
+        let text = std::fs::read_to_string(&path).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["summary"]["episodes"], 2);
+        assert_eq!(v["episodes"][1]["seed"], 2010);
+        // The same run evaluates to the same bytes.
+        if round == 1 {
+            assert_eq!(text, json);
+        }
+        json = text;
+    }
+    // More steps is another configuration: refused, with the resume that
+    // trains it further.
+    let o = macacc(&[
+        "train",
+        "--vehicles",
+        "2",
+        "--steps",
+        "1200",
+        "--seed",
+        "3",
+        "--output",
+        r,
+    ]);
+    fails(
+        &o,
+        "differs in train.steps); choose another --output, or train this run further with --resume",
+    );
+    // An unfinished run (a resume to more steps that has not run) is
+    // refused as before, pointing at --resume.
+    let cfg = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    std::fs::write(
+        run.join("config.toml"),
+        cfg.replace("\nsteps = 600\n", "\nsteps = 1200\n"),
+    )
+    .unwrap();
+    let o = macacc(&[
+        "train",
+        "--vehicles",
+        "2",
+        "--steps",
+        "1200",
+        "--seed",
+        "3",
+        "--output",
+        r,
+    ]);
+    fails(&o, "already holds a run; continue it with --resume");
+}
+
+/// Evaluation settings of the other environment, counts and output paths
+/// are refused before any episode, naming the flag.
+#[test]
+fn evaluate_checks_its_request() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    train(&run, "ia2c", "2");
+    let r = run.to_str().unwrap();
+    fails(
+        &macacc(&["evaluate", "--run", r, "--episodes", "0"]),
+        "--episodes 0 is out of range: allowed 1..=1000000",
+    );
+    fails(
+        &macacc(&["evaluate", "--run", r, "--init-range", "2,1"]),
+        "--init-range 2,1 is out of range: allowed LO,HI with 0 < LO <= HI <= 1e6",
+    );
+    fails(
+        &macacc(&["evaluate", "--run", r, "--init-range", "2"]),
+        "--init-range takes two numbers LO,HI, got 1",
+    );
+    let missing = tmp.path().join("no/eval.json");
+    fails(
+        &macacc(&[
+            "evaluate",
+            "--run",
+            r,
+            "--output",
+            missing.to_str().unwrap(),
+        ]),
+        "does not exist",
+    );
+    fails(
+        &macacc(&[
+            "evaluate",
+            "--run",
+            r,
+            "--output",
+            tmp.path().to_str().unwrap(),
+        ]),
+        "is a directory; give a file name",
+    );
+    assert!(!run.join("eval.json").exists());
+}
+
+/// ConseNet under the paper's name: the run records the historical
+/// `consensus`, which every table reads as ConseNet.
+#[test]
+fn consenet_trains_under_the_papers_name() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    train(&run, "consenet", "2");
+    let cfg = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(cfg.contains("algorithm = \"consensus\""), "{cfg}");
+    // The old name trains the same configuration: the run is done.
+    ok(&macacc(&[
+        "train",
+        "--algorithm",
+        "consensus",
+        "--vehicles",
+        "2",
+        "--steps",
+        "1200",
+        "--output",
+        run.to_str().unwrap(),
+    ]));
 }

@@ -1,23 +1,24 @@
 //! The one file that names macacc's run-directory, greedy-team, training
-//! and evaluation API (`macacc::run`, `macacc::algo::team`,
-//! `macacc::train`, `macacc::eval`). When that API changes, this file is
-//! what adapts; the rest of the bindings see only [`Greedy`], [`train`]
-//! and [`evaluate`].
+//! and evaluation API (`macacc::run`, `macacc::algo::team`, the requests of
+//! `macacc::train::request` and `macacc::eval::request`, which check the
+//! arguments as the CLI's do). When that API changes, this file is what
+//! adapts; the rest of the bindings see only [`Greedy`], [`train`] and
+//! [`evaluate`].
 
 use anyhow::Result;
 use pyo3::prelude::*;
-use serde::Serialize;
 use std::path::{Path, PathBuf};
 
 use macacc::algo::team::Policy;
 use macacc::config::{Config, Environment};
 use macacc::env::MultiAgentEnv;
 use macacc::env::atsc::AtscEnv;
-use macacc::env::cacc::{CaccEnv, validate_init_range};
-use macacc::eval;
-use macacc::io::write_atomic;
+use macacc::env::cacc::CaccEnv;
+use macacc::eval::request::{self as eval, Actions, EvalRequest};
+use macacc::request::Spelling;
 use macacc::run::{RunDir, load_team};
-use macacc::train::{EpisodeRow, Observer, RunOptions, Stopped, atsc_cache_dir, train_run};
+use macacc::train::request::{Outcome, Request};
+use macacc::train::{EpisodeRow, Observer, Stopped, atsc_cache_dir};
 
 use crate::mirror::ObsMirror;
 use crate::{anyhow_err, guard, value_err};
@@ -146,9 +147,11 @@ impl Observer for PyObserver {
 
 /// `macacc.train`: a new run from a configuration (JSON object text or a
 /// TOML file), or `resume` the run in `output`. Writes the CLI's files;
-/// returns the run's resolved configuration as JSON. `progress(row)` is
-/// called after every episode; an exception it raises (or Ctrl-C) stops
-/// the run after a checkpoint and is raised here.
+/// returns the run's resolved configuration as JSON. A new run into a
+/// directory holding the same finished run returns at once (as `macacc
+/// train` does). `progress(row)` is called after every episode; an
+/// exception it raises (or Ctrl-C) stops the run after a checkpoint and is
+/// raised here.
 #[pyfunction]
 #[pyo3(signature = (output, config_json=None, config_path=None, resume=false, steps=None, progress=None))]
 pub fn train(
@@ -161,41 +164,37 @@ pub fn train(
     progress: Option<Py<PyAny>>,
 ) -> PyResult<String> {
     guard(|| {
-        let cfg = match (config_json, config_path) {
-            (Some(_), Some(_)) => return Err(value_err("give a config dict or a path, not both")),
-            (Some(text), None) => {
-                let cfg: Config = serde_json::from_str(&text)
-                    .map_err(|e| value_err(format!("invalid config: {e}")))?;
-                Some(cfg)
-            }
-            (None, Some(p)) => Some(Config::load(&p).map_err(value_err)?),
-            (None, None) => (!resume).then(Config::default),
-        };
-        if resume && cfg.is_some() {
-            return Err(value_err(
-                "resume=True continues a run with its own configuration: only steps may be given with it",
-            ));
-        }
-        let cfg = cfg
-            .map(|mut c| {
-                if let Some(s) = steps {
-                    c.train.steps = s;
+        let req = if resume {
+            let given: &[&str] = if config_json.is_some() || config_path.is_some() {
+                &["config"]
+            } else {
+                &[]
+            };
+            Request::resume(output, steps, given, Spelling::Keyword).map_err(value_err)?
+        } else {
+            let mut cfg = match (config_json, config_path) {
+                (Some(_), Some(_)) => {
+                    return Err(value_err("give a config dict or a path, not both"));
                 }
-                c.validate().map(|_| c).map_err(value_err)
-            })
-            .transpose()?;
-        let opts = RunOptions {
-            dir: output,
-            resume,
-            steps: if resume { steps } else { None },
+                (Some(text), None) => serde_json::from_str::<Config>(&text)
+                    .map_err(|e| value_err(format!("invalid config: {e}")))?,
+                (None, Some(p)) => Config::load(&p).map_err(value_err)?,
+                (None, None) => Config::default(),
+            };
+            if let Some(s) = steps {
+                cfg.train.steps = s;
+            }
+            Request::new_run(cfg, output).map_err(anyhow_err)?
         };
         let mut observer = PyObserver {
             progress,
             error: None,
         };
         let out = py.detach(|| -> Result<String> {
-            let t = train_run(cfg, &opts, &mut observer)?;
-            Ok(serde_json::to_string(t.config())?)
+            Ok(match req.run(Spelling::Keyword, &mut observer)? {
+                Outcome::Trained(t) => serde_json::to_string(t.config())?,
+                Outcome::AlreadyDone(f) => serde_json::to_string(&f.config)?,
+            })
         });
         match (out, observer.error) {
             // The callback's exception (or KeyboardInterrupt) stopped the
@@ -208,34 +207,12 @@ pub fn train(
     })
 }
 
-/// What `macacc.evaluate` returns: `eval.json`'s content, and the first
-/// evaluation seed the run also trained on (the CLI's warning).
-#[derive(Serialize)]
-struct Evaluation<R: Serialize> {
-    #[serde(flatten)]
-    report: R,
-    overlapping_training_seed: Option<u64>,
-}
-
-/// `report` (and the overlap) as JSON, also written to `output` if given.
-fn evaluation_json<R: Serialize>(
-    report: R,
-    overlap: Option<u64>,
-    output: Option<&Path>,
-) -> Result<String> {
-    if let Some(out) = output {
-        write_atomic(out, serde_json::to_string_pretty(&report)?.as_bytes())?;
-    }
-    Ok(serde_json::to_string(&Evaluation {
-        report,
-        overlapping_training_seed: overlap,
-    })?)
-}
-
 /// `macacc.evaluate`: a run's episodes on fixed seeds, as `macacc
 /// evaluate` runs them (the platoon: greedy, seeds 2000, 2010, ...; the
 /// traffic grid: sampled unless `greedy`, seeds 10000, 20000, ...);
-/// writes the report to `output` if given and returns it as JSON.
+/// writes the report to `output` if given and returns it as JSON, with
+/// the first evaluation seed the run also trained on
+/// (`overlapping_training_seed`, the CLI's warning).
 #[pyfunction]
 #[pyo3(signature = (run_dir, episodes=None, seeds=None, init_range=None, output=None, greedy=None))]
 pub fn evaluate(
@@ -249,53 +226,17 @@ pub fn evaluate(
 ) -> PyResult<String> {
     guard(|| {
         let run = open_run(&run_dir)?;
-        let atsc = run.config.environment == Environment::Atsc;
-        let seeds = match seeds {
-            Some(s) if s.is_empty() => return Err(value_err("seeds needs at least one seed")),
-            Some(s) => s,
-            None if episodes == Some(0) => return Err(value_err("episodes must be >= 1")),
-            None if atsc => eval::atsc::default_seeds(episodes.unwrap_or(10)),
-            None => eval::default_seeds(episodes.unwrap_or(50)),
+        let req = EvalRequest {
+            episodes,
+            seeds,
+            actions: greedy.map(|g| if g { Actions::Greedy } else { Actions::Sampled }),
+            init_range,
+            output,
+            spelling: Spelling::Keyword,
         };
-        let overlap = run.overlapping_training_seed(&seeds);
-        let output = output.as_deref();
-        if atsc {
-            if init_range.is_some() {
-                return Err(value_err(
-                    "init_range is a platoon setting; this run is on the traffic grid (atsc)",
-                ));
-            }
-            if let Some(&s) = seeds.iter().find(|&&s| s > i32::MAX as u64) {
-                return Err(value_err(format!(
-                    "seed {s} is out of range: SUMO takes seeds in 0..=2147483647"
-                )));
-            }
-            let cfg = run.config.atsc_config();
-            let cache = atsc_cache_dir(&run.dir);
-            let greedy = greedy.unwrap_or(false);
-            let json = py.detach(|| -> Result<String> {
-                let mut env = AtscEnv::new(&cfg, &cache)?;
-                let policy = load_team(&run, &env)?;
-                let report = eval::atsc::evaluate(&mut env, policy, &seeds, greedy)?;
-                evaluation_json(report, overlap, output)
-            });
-            return json.map_err(anyhow_err);
-        }
-        if greedy == Some(false) {
-            return Err(value_err(
-                "greedy=False is for the traffic grid; the platoon's evaluation is always greedy",
-            ));
-        }
-        let mut cfg = run.config.clone();
-        if let Some(r) = init_range {
-            validate_init_range("init_range", r).map_err(value_err)?;
-            cfg.env.init_range = r;
-        }
-        let mut env = CaccEnv::new(&cfg.env);
-        let mut team = load_team(&run, &env).map_err(anyhow_err)?;
         let json = py.detach(|| -> Result<String> {
-            let report = eval::evaluate(&mut env, &mut *team, &seeds)?;
-            evaluation_json(report, overlap, output)
+            let ev = eval::run(&run, &req)?;
+            Ok(serde_json::to_string(&ev)?)
         });
         json.map_err(anyhow_err)
     })

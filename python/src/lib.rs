@@ -36,9 +36,13 @@ pub(crate) fn runtime_err(msg: impl std::fmt::Display) -> PyErr {
 /// when it comes from a bad configuration value, `RuntimeError` otherwise;
 /// the message is the whole context chain, as the CLI prints it.
 pub(crate) fn anyhow_err(e: anyhow::Error) -> PyErr {
-    let bad_value = e
-        .chain()
-        .any(|c| c.downcast_ref::<macacc::config::ConfigError>().is_some());
+    // The library's typed errors of a bad argument or configuration value.
+    let bad_value = e.chain().any(|c| {
+        c.is::<macacc::config::ConfigError>()
+            || c.is::<macacc::eval::request::EvalError>()
+            || c.is::<macacc::train::request::RequestError>()
+            || c.is::<macacc::request::OutputError>()
+    });
     let msg = format!("{e:#}");
     if bad_value {
         value_err(msg)

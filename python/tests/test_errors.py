@@ -81,11 +81,17 @@ def test_bad_runs_and_configs(tmp_path):
     with pytest.raises(RuntimeError, match=r"no checkpoint to resume from"):
         macacc.train(output=tmp_path / "empty", resume=True)
     macacc.train({"env": {"vehicles": 1}, "train": {"steps": 60}}, output=tmp_path / "run")
-    with pytest.raises(RuntimeError, match=r"already holds a run; continue it with --resume"):
-        macacc.train({"env": {"vehicles": 1}, "train": {"steps": 60}}, output=tmp_path / "run")
+    # The same finished run again: done already, nothing retrained.
+    model = (tmp_path / "run" / "model.safetensors").read_bytes()
+    macacc.train({"env": {"vehicles": 1}, "train": {"steps": 60}}, output=tmp_path / "run")
+    assert (tmp_path / "run" / "model.safetensors").read_bytes() == model
+    with pytest.raises(ValueError, match=r"holds a finished run of another configuration \(it differs in train.steps\); choose another output, or train this run further with resume=True"):
+        macacc.train({"env": {"vehicles": 1}, "train": {"steps": 120}}, output=tmp_path / "run")
+    with pytest.raises(ValueError, match=r"^resume=True continues a run with its own configuration: only steps may be given with it, not config$"):
+        macacc.train({"env": {"vehicles": 1}}, output=tmp_path / "run", resume=True)
     with pytest.raises(ValueError, match=r"expected the observations of 1 agents"):
         macacc.load_policy(tmp_path / "run").act({})
     with pytest.raises(ValueError, match=r"the observation of `vehicle_1` must be a 1-d float64 array of at least 5 values"):
         macacc.load_policy(tmp_path / "run").act({"vehicle_1": np.zeros(3)})
-    with pytest.raises(ValueError, match=r"episodes must be >= 1"):
+    with pytest.raises(ValueError, match=r"^episodes 0 is out of range: allowed 1..=1000000$"):
         macacc.evaluate(tmp_path / "run", episodes=0)
