@@ -217,7 +217,8 @@ mod tests {
         config.env.vehicles = 2;
         BenchRequest {
             config,
-            steps: Some(120),
+            // Two 600-step episodes (a run ends at an episode's end).
+            steps: Some(1200),
             repeats: 2,
             spelling: Spelling::Flag,
         }
@@ -249,11 +250,11 @@ mod tests {
         let BenchReport::Platoon { rates, config, .. } = &r else {
             panic!("not a platoon report: {r:?}");
         };
-        assert_eq!(config.train.steps, 120);
+        assert_eq!(config.train.steps, 1200);
         assert!(rates.len() == 2 && rates[0] <= rates[1] && rates[0] > 0.0);
         let text = r.to_string();
         assert!(
-            text.starts_with("macacc catchup vehicles=2 steps=120 threads="),
+            text.starts_with("macacc catchup vehicles=2 steps=1200 threads="),
             "{text}"
         );
     }

@@ -643,8 +643,13 @@ mod tests {
         let lines: Vec<&str> = e.lines().collect();
         assert!(lines.len() >= 4, "{e}");
         assert_eq!(lines[0], "invalid config test:");
-        assert!(lines.iter().any(|l| l.contains("seed = \"x\"")), "{e}");
-        assert!(lines.iter().any(|l| l.trim_start().starts_with('^')), "{e}");
+        let at = lines
+            .iter()
+            .position(|l| l.ends_with("seed = \"x\""))
+            .unwrap();
+        // The caret line under it marks the value's columns.
+        let (src, caret) = (lines[at], lines[at + 1]);
+        assert_eq!(caret.find('^'), src.find('"'), "{e}");
         assert!(e.contains("line 3"), "{e}");
     }
 

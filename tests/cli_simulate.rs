@@ -145,7 +145,7 @@ fn toml_errors_keep_their_lines() {
         .iter()
         .position(|l| l.contains("seed = \"x\""))
         .expect("the source line");
-    assert!(lines[at + 1].trim_start().starts_with('^'), "{err}");
+    assert_eq!(lines[at + 1].find('^'), lines[at].find('"'), "{err}");
 }
 
 #[test]

@@ -269,15 +269,15 @@ mod tests {
             "{e}"
         );
         assert!(!e.contains("resume"), "{e}");
-        // An unfinished run (its config asks for more than the checkpoint
-        // has): refused as before, pointing at --resume.
+        // An unfinished run (its config asks for more than the checkpoint's
+        // one 600-step episode): refused as before, pointing at --resume.
         let cfg = std::fs::read_to_string(dir.join(CONFIG_FILE)).unwrap();
         std::fs::write(
             dir.join(CONFIG_FILE),
-            cfg.replace("\nsteps = 60\n", "\nsteps = 120\n"),
+            cfg.replace("\nsteps = 60\n", "\nsteps = 1200\n"),
         )
         .unwrap();
-        let e = Request::new_run(small(120), dir.clone())
+        let e = Request::new_run(small(1200), dir.clone())
             .unwrap()
             .run(Spelling::Flag, &mut ())
             .err()
