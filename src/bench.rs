@@ -244,7 +244,7 @@ mod tests {
         let r = run(&small(), &mut |l| lines.push(l)).unwrap();
         assert_eq!(lines.len(), 2);
         assert!(
-            lines.iter().all(|l| l.contains(" 120 steps in ")),
+            lines.iter().all(|l| l.contains(" 1200 steps in ")),
             "{lines:?}"
         );
         let BenchReport::Platoon { rates, config, .. } = &r else {
