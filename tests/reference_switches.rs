@@ -330,3 +330,25 @@ fn reference_rollout_acts_alike_until_the_first_batch_boundary() {
     // ...but stores the values of a second recurrent step.
     assert!(max_abs_diff(&a0.t["batch.0.values"], &b0.t["batch.0.values"]) > 1e-6);
 }
+
+#[test]
+fn the_trace_flag_traces_a_new_run_and_is_refused_on_resume() {
+    let dir = std::env::temp_dir().join(format!("macacc-refsw-{}-cli", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let d = dir.to_str().unwrap();
+    let run = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_macacc"))
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let o = run(&[
+        "train", "--vehicles", "2", "--steps", "600", "--trace-updates", "2", "--output", d,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(dir.join("trace/update-00001.json").exists());
+    assert!(!dir.join("trace/update-00002.json").exists());
+    let o = run(&["train", "--resume", d, "--steps", "1200", "--trace-updates", "1"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--trace-updates"));
+}

@@ -25,13 +25,20 @@ pub struct TrainArgs {
     /// configuration; only --steps may change).
     #[arg(long, value_name = "DIR", conflicts_with = "output")]
     pub resume: Option<PathBuf>,
+    /// Record the first K batch updates in DIR/trace/ (docs/trace.md), to
+    /// redo them in another implementation; the run itself is unchanged.
+    #[arg(long, value_name = "K")]
+    pub trace_updates: Option<u64>,
 }
 
 impl TrainArgs {
     /// The request these flags make.
     fn request(&self) -> Result<Request> {
         let Some(dir) = &self.resume else {
-            let cfg = full_config(&self.env, &self.algo)?;
+            let mut cfg = full_config(&self.env, &self.algo)?;
+            if let Some(k) = self.trace_updates {
+                cfg.train.trace_updates = k;
+            }
             return Request::new_run(cfg, self.output.clone());
         };
         let given: Vec<&str> = [
@@ -42,6 +49,7 @@ impl TrainArgs {
             ("--seed", self.algo.seed.is_some()),
             ("--quantize", self.algo.quantize.is_some()),
             ("--env", self.algo.environment.is_some()),
+            ("--trace-updates", self.trace_updates.is_some()),
         ]
         .into_iter()
         .filter_map(|(flag, on)| on.then_some(flag))
