@@ -116,236 +116,272 @@ fn draw_err<E: std::fmt::Display>(e: E) -> anyhow::Error {
     anyhow!("drawing failed: {e}")
 }
 
+/// One figure on a drawing area: the kind's own drawing, on white.
 fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, f: &Figure) -> DrawResult<()>
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE)?;
-    let title_font = (FAMILY, 22).into_font();
-    let label_font = (FAMILY, 15).into_font();
     match &f.kind {
-        Kind::Curves { series } => {
-            let (mut x0, mut x1, mut y0, mut y1) = (
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-            );
-            for s in series {
-                for &(x, _, lo, hi) in &s.points {
-                    x0 = x0.min(x);
-                    x1 = x1.max(x);
-                    y0 = y0.min(lo);
-                    y1 = y1.max(hi);
-                }
-            }
-            let (x0, x1) = if x0.is_finite() {
-                (x0.min(0.0), x1)
-            } else {
-                (0.0, 1.0)
-            };
-            let (y0, y1) = padded(y0, y1);
-            let mut chart = ChartBuilder::on(root)
-                .caption(&f.title, title_font)
-                .margin(12)
-                .x_label_area_size(45)
-                .y_label_area_size(75)
-                .build_cartesian_2d(x0..x1.max(x0 + 1.0), y0..y1)?;
-            chart
-                .configure_mesh()
-                .x_desc(&f.x_label)
-                .y_desc(&f.y_label)
-                .label_style(label_font.clone())
-                .x_label_formatter(&|x| human(*x))
-                .max_light_lines(1)
-                .light_line_style(RGBColor(240, 240, 240))
-                .y_label_formatter(&|y| axis_number(*y))
-                .draw()?;
-            for (i, s) in series.iter().enumerate() {
-                let c = colour(i);
-                let mut band: Vec<(f64, f64)> = s.points.iter().map(|p| (p.0, p.3)).collect();
-                band.extend(s.points.iter().rev().map(|p| (p.0, p.2)));
-                if band.len() >= 3 {
-                    chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.18).filled())))?;
-                }
-                chart
-                    .draw_series(LineSeries::new(
-                        s.points.iter().map(|p| (p.0, p.1)),
-                        c.stroke_width(2),
-                    ))?
-                    .label(&s.label)
-                    .legend(move |(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3))
-                    });
-            }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
-                .label_font(label_font)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .draw()?;
-        }
-        Kind::Bars { categories, sets } => {
-            let n = categories.len().max(1);
-            let (mut lo, mut hi) = (0.0f64, 0.0f64);
-            for s in sets {
-                for (v, e) in s.values.iter().flatten() {
-                    let e = e.unwrap_or(0.0);
-                    lo = lo.min(v - e);
-                    hi = hi.max(v + e);
-                }
-            }
-            let (lo, hi) = padded(lo, hi);
-            let (lo, hi) = (
-                if lo > 0.0 { 0.0 } else { lo },
-                if hi < 0.0 { 0.0 } else { hi },
-            );
-            let mut chart = ChartBuilder::on(root)
-                .caption(&f.title, title_font)
-                .margin(12)
-                .x_label_area_size(45)
-                .y_label_area_size(75)
-                .build_cartesian_2d(0.0..n as f64, lo..hi)?;
-            chart
-                .configure_mesh()
-                .disable_x_mesh()
-                .x_labels(0)
-                .x_desc(&f.x_label)
-                .y_desc(&f.y_label)
-                .label_style(label_font.clone())
-                .max_light_lines(1)
-                .light_line_style(RGBColor(240, 240, 240))
-                .y_label_formatter(&|y| axis_number(*y))
-                .draw()?;
-            let k = sets.len().max(1) as f64;
-            let width = 0.8 / k;
-            for (si, s) in sets.iter().enumerate() {
-                let c = colour(si);
-                let mut first = true;
-                for (ci, v) in s.values.iter().enumerate() {
-                    let Some((v, e)) = v else { continue };
-                    let left = ci as f64 + 0.1 + si as f64 * width;
-                    let right = left + width * 0.92;
-                    let rect = Rectangle::new([(left, 0.0), (right, *v)], c.filled());
-                    let ann = chart.draw_series(std::iter::once(rect))?;
-                    if first {
-                        ann.label(&s.label).legend(move |(x, y)| {
-                            Rectangle::new([(x, y - 6), (x + 14, y + 6)], c.filled())
-                        });
-                        first = false;
-                    }
-                    if let Some(e) = e {
-                        let mid = (left + right) / 2.0;
-                        chart.draw_series(std::iter::once(ErrorBar::new_vertical(
-                            mid,
-                            v - e,
-                            *v,
-                            v + e,
-                            BLACK.stroke_width(1),
-                            8,
-                        )))?;
-                    }
-                }
-            }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerLeft)
-                .label_font(label_font.clone())
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .draw()?;
-            // Category names under the plot area, at each group's centre.
-            for (ci, name) in categories.iter().enumerate() {
-                let (px, py) = chart.backend_coord(&(ci as f64 + 0.5, lo));
-                root.draw(&Text::new(
-                    name.clone(),
-                    (px, py + 6),
-                    TextStyle::from(label_font.clone()).pos(Pos::new(HPos::Center, VPos::Top)),
-                ))?;
-            }
-        }
-        Kind::Points { groups } => {
-            let (mut x0, mut x1, mut y0, mut y1) = (
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-            );
-            for (_, pts) in groups {
-                for p in pts {
-                    let e = p.err.unwrap_or(0.0);
-                    x0 = x0.min(p.x);
-                    x1 = x1.max(p.x);
-                    y0 = y0.min(p.y - e);
-                    y1 = y1.max(p.y + e);
-                }
-            }
-            // Bits per parameter span 1 to 32: a log axis keeps the
-            // quantized levels apart.
-            let (x0, x1) = if x0.is_finite() && x0 > 0.0 {
-                (x0 / 1.5, x1 * 1.5)
-            } else {
-                (0.5, 64.0)
-            };
-            let (y0, y1) = padded(y0, y1);
-            let mut chart = ChartBuilder::on(root)
-                .caption(&f.title, title_font)
-                .margin(12)
-                .x_label_area_size(45)
-                .y_label_area_size(75)
-                .build_cartesian_2d((x0..x1).log_scale(), y0..y1)?;
-            chart
-                .configure_mesh()
-                .x_desc(&f.x_label)
-                .x_label_formatter(&|x| power_of_two(*x))
-                .y_desc(&f.y_label)
-                .label_style(label_font.clone())
-                .max_light_lines(1)
-                .light_line_style(RGBColor(240, 240, 240))
-                .y_label_formatter(&|y| axis_number(*y))
-                .draw()?;
-            for (gi, (name, pts)) in groups.iter().enumerate() {
-                let c = colour(gi);
-                chart
-                    .draw_series(LineSeries::new(
-                        pts.iter().map(|p| (p.x, p.y)),
-                        c.stroke_width(1),
-                    ))?
-                    .label(name)
-                    .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
-                for p in pts {
-                    if let Some(e) = p.err {
-                        chart.draw_series(std::iter::once(ErrorBar::new_vertical(
-                            p.x,
-                            p.y - e,
-                            p.y,
-                            p.y + e,
-                            c.stroke_width(1),
-                            8,
-                        )))?;
-                    }
-                    chart.draw_series(std::iter::once(Circle::new((p.x, p.y), 5, c.filled())))?;
-                    let label = EmptyElement::at((p.x, p.y))
-                        + Text::new(
-                            p.label.clone(),
-                            (8, -6),
-                            TextStyle::from(label_font.clone())
-                                .pos(Pos::new(HPos::Left, VPos::Bottom)),
-                        );
-                    chart.draw_series(std::iter::once(label))?;
-                }
-            }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
-                .label_font(label_font)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .draw()?;
-        }
+        Kind::Curves { series } => draw_curves(root, f, series)?,
+        Kind::Bars { categories, sets } => draw_bars(root, f, categories, sets)?,
+        Kind::Points { groups } => draw_points(root, f, groups)?,
     }
     root.present()?;
+    Ok(())
+}
+
+/// Mean lines over training steps, each with its shaded band.
+fn draw_curves<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    f: &Figure,
+    series: &[Series],
+) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
+    let title_font = (FAMILY, 22).into_font();
+    let label_font = (FAMILY, 15).into_font();
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for s in series {
+        for &(x, _, lo, hi) in &s.points {
+            x0 = x0.min(x);
+            x1 = x1.max(x);
+            y0 = y0.min(lo);
+            y1 = y1.max(hi);
+        }
+    }
+    let (x0, x1) = if x0.is_finite() {
+        (x0.min(0.0), x1)
+    } else {
+        (0.0, 1.0)
+    };
+    let (y0, y1) = padded(y0, y1);
+    let mut chart = ChartBuilder::on(root)
+        .caption(&f.title, title_font)
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(75)
+        .build_cartesian_2d(x0..x1.max(x0 + 1.0), y0..y1)?;
+    chart
+        .configure_mesh()
+        .x_desc(&f.x_label)
+        .y_desc(&f.y_label)
+        .label_style(label_font.clone())
+        .x_label_formatter(&|x| human(*x))
+        .max_light_lines(1)
+        .light_line_style(RGBColor(240, 240, 240))
+        .y_label_formatter(&|y| axis_number(*y))
+        .draw()?;
+    for (i, s) in series.iter().enumerate() {
+        let c = colour(i);
+        let mut band: Vec<(f64, f64)> = s.points.iter().map(|p| (p.0, p.3)).collect();
+        band.extend(s.points.iter().rev().map(|p| (p.0, p.2)));
+        if band.len() >= 3 {
+            chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.18).filled())))?;
+        }
+        chart
+            .draw_series(LineSeries::new(
+                s.points.iter().map(|p| (p.0, p.1)),
+                c.stroke_width(2),
+            ))?
+            .label(&s.label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .label_font(label_font)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()?;
+    Ok(())
+}
+
+/// Grouped bars with error bars, category names under each group.
+fn draw_bars<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    f: &Figure,
+    categories: &[String],
+    sets: &[BarSet],
+) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
+    let title_font = (FAMILY, 22).into_font();
+    let label_font = (FAMILY, 15).into_font();
+    let n = categories.len().max(1);
+    let (mut lo, mut hi) = (0.0f64, 0.0f64);
+    for s in sets {
+        for (v, e) in s.values.iter().flatten() {
+            let e = e.unwrap_or(0.0);
+            lo = lo.min(v - e);
+            hi = hi.max(v + e);
+        }
+    }
+    let (lo, hi) = padded(lo, hi);
+    let (lo, hi) = (
+        if lo > 0.0 { 0.0 } else { lo },
+        if hi < 0.0 { 0.0 } else { hi },
+    );
+    let mut chart = ChartBuilder::on(root)
+        .caption(&f.title, title_font)
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(75)
+        .build_cartesian_2d(0.0..n as f64, lo..hi)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(0)
+        .x_desc(&f.x_label)
+        .y_desc(&f.y_label)
+        .label_style(label_font.clone())
+        .max_light_lines(1)
+        .light_line_style(RGBColor(240, 240, 240))
+        .y_label_formatter(&|y| axis_number(*y))
+        .draw()?;
+    let k = sets.len().max(1) as f64;
+    let width = 0.8 / k;
+    for (si, s) in sets.iter().enumerate() {
+        let c = colour(si);
+        let mut first = true;
+        for (ci, v) in s.values.iter().enumerate() {
+            let Some((v, e)) = v else { continue };
+            let left = ci as f64 + 0.1 + si as f64 * width;
+            let right = left + width * 0.92;
+            let rect = Rectangle::new([(left, 0.0), (right, *v)], c.filled());
+            let ann = chart.draw_series(std::iter::once(rect))?;
+            if first {
+                ann.label(&s.label).legend(move |(x, y)| {
+                    Rectangle::new([(x, y - 6), (x + 14, y + 6)], c.filled())
+                });
+                first = false;
+            }
+            if let Some(e) = e {
+                let mid = (left + right) / 2.0;
+                chart.draw_series(std::iter::once(ErrorBar::new_vertical(
+                    mid,
+                    v - e,
+                    *v,
+                    v + e,
+                    BLACK.stroke_width(1),
+                    8,
+                )))?;
+            }
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerLeft)
+        .label_font(label_font.clone())
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()?;
+    // Category names under the plot area, at each group's centre.
+    for (ci, name) in categories.iter().enumerate() {
+        let (px, py) = chart.backend_coord(&(ci as f64 + 0.5, lo));
+        root.draw(&Text::new(
+            name.clone(),
+            (px, py + 6),
+            TextStyle::from(label_font.clone()).pos(Pos::new(HPos::Center, VPos::Top)),
+        ))?;
+    }
+    Ok(())
+}
+
+/// Points with error bars on a log x axis (bits per parameter).
+fn draw_points<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    f: &Figure,
+    groups: &[(String, Vec<Point>)],
+) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
+    let title_font = (FAMILY, 22).into_font();
+    let label_font = (FAMILY, 15).into_font();
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for (_, pts) in groups {
+        for p in pts {
+            let e = p.err.unwrap_or(0.0);
+            x0 = x0.min(p.x);
+            x1 = x1.max(p.x);
+            y0 = y0.min(p.y - e);
+            y1 = y1.max(p.y + e);
+        }
+    }
+    // Bits per parameter span 1 to 32: a log axis keeps the
+    // quantized levels apart.
+    let (x0, x1) = if x0.is_finite() && x0 > 0.0 {
+        (x0 / 1.5, x1 * 1.5)
+    } else {
+        (0.5, 64.0)
+    };
+    let (y0, y1) = padded(y0, y1);
+    let mut chart = ChartBuilder::on(root)
+        .caption(&f.title, title_font)
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(75)
+        .build_cartesian_2d((x0..x1).log_scale(), y0..y1)?;
+    chart
+        .configure_mesh()
+        .x_desc(&f.x_label)
+        .x_label_formatter(&|x| power_of_two(*x))
+        .y_desc(&f.y_label)
+        .label_style(label_font.clone())
+        .max_light_lines(1)
+        .light_line_style(RGBColor(240, 240, 240))
+        .y_label_formatter(&|y| axis_number(*y))
+        .draw()?;
+    for (gi, (name, pts)) in groups.iter().enumerate() {
+        let c = colour(gi);
+        chart
+            .draw_series(LineSeries::new(
+                pts.iter().map(|p| (p.x, p.y)),
+                c.stroke_width(1),
+            ))?
+            .label(name)
+            .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
+        for p in pts {
+            if let Some(e) = p.err {
+                chart.draw_series(std::iter::once(ErrorBar::new_vertical(
+                    p.x,
+                    p.y - e,
+                    p.y,
+                    p.y + e,
+                    c.stroke_width(1),
+                    8,
+                )))?;
+            }
+            chart.draw_series(std::iter::once(Circle::new((p.x, p.y), 5, c.filled())))?;
+            let label = EmptyElement::at((p.x, p.y))
+                + Text::new(
+                    p.label.clone(),
+                    (8, -6),
+                    TextStyle::from(label_font.clone()).pos(Pos::new(HPos::Left, VPos::Bottom)),
+                );
+            chart.draw_series(std::iter::once(label))?;
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .label_font(label_font)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()?;
     Ok(())
 }
 
