@@ -160,7 +160,7 @@ pub fn build(data: &Data) -> Vec<Figure> {
         };
         // The platoon's curve is the greedy test episode after each training
         // episode; the traffic grid's is the training episode itself
-        // (SPEC section 9, as the reference logs it).
+        // (docs/model.md#atsc, as the reference logs it).
         let (what, y_label) = if env == "cacc" {
             ("Test reward after each training episode", "Test reward")
         } else {

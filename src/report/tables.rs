@@ -263,6 +263,35 @@ fn seeds(s: &Option<Stat>) -> String {
         .unwrap_or_else(|| "0".into())
 }
 
+/// Training steps the group's runs did (their curves' last step): one
+/// number when the seeds agree, `lo to hi` when they do not, plus how many
+/// runs have no curve to tell; "-" when none has one. Shown beside the
+/// paper's values, which are all after 1M steps, so that a short run cannot
+/// pass for the paper's protocol.
+pub fn steps_trained(g: Option<&Group>) -> String {
+    let runs: Vec<&Run> = g.into_iter().flat_map(|g| g.runs.iter().copied()).collect();
+    let steps: BTreeSet<u64> = runs
+        .iter()
+        .filter_map(|r| r.curve.last().map(|p| p.step))
+        .collect();
+    let unknown = runs.iter().filter(|r| r.curve.is_empty()).count();
+    let known = match (steps.first(), steps.last()) {
+        (Some(lo), Some(hi)) if lo == hi => lo.to_string(),
+        (Some(lo), Some(hi)) => format!("{lo} to {hi}"),
+        _ => return "-".into(),
+    };
+    if unknown > 0 {
+        format!("{known}, {unknown} unknown")
+    } else {
+        known
+    }
+}
+
+/// What the "Steps" column is, for the captions of tables with paper values.
+const STEPS_NOTE: &str = "Steps: training steps our runs did (the last row of train.csv; \"lo to hi\" when \
+                          the seeds differ, \"k unknown\" for runs without one); the paper's values are all \
+                          after 1M steps.";
+
 fn header(cols: &[&str]) -> Vec<String> {
     cols.iter().map(|c| c.to_string()).collect()
 }
@@ -341,9 +370,8 @@ fn reward_table(
             include_q,
         );
         for label in labels {
-            let s = data
-                .main_group(&env, &sc, veh, &label)
-                .and_then(|g| eval_reward(g, eval));
+            let g = data.main_group(&env, &sc, veh, &label);
+            let s = g.and_then(|g| eval_reward(g, eval));
             let p = paper::find(paper_t, &sc, &label);
             if s.is_none() && p.is_none() {
                 continue;
@@ -353,6 +381,11 @@ fn reward_table(
                 opt_usize(veh),
                 label.clone(),
                 seeds(&s),
+                if s.is_some() {
+                    steps_trained(g)
+                } else {
+                    "-".into()
+                },
                 f2(s.as_ref().map(|s| s.mean)),
                 f2(s.as_ref().and_then(|s| s.std)),
                 per_seed(&s),
@@ -363,12 +396,13 @@ fn reward_table(
     Table {
         id: id.into(),
         title: title.into(),
-        caption: caption.into(),
+        caption: format!("{caption} {STEPS_NOTE}"),
         header: header(&[
             "Scenario",
             "Vehicles",
             "Algorithm",
             "Seeds",
+            "Steps",
             "Reward (mean)",
             "Std",
             "Per seed",
@@ -413,19 +447,18 @@ fn metrics_table(
                 Some((h, v, c)) => (f2(h), f2(v), format!("{c}/{}", paper::EVAL_EPISODES)),
                 None => ("-".into(), "-".into(), "-".into()),
             };
-            let n_seeds = m
-                .as_ref()
-                .map(|_| {
-                    data.main_group(&env, &sc, veh, &label)
-                        .map(|g| g.runs.iter().filter(|r| r.evals.contains_key(eval)).count())
-                        .unwrap_or(0)
-                })
-                .unwrap_or(0);
+            let g = data
+                .main_group(&env, &sc, veh, &label)
+                .filter(|_| m.is_some());
+            let n_seeds = g.map_or(0, |g| {
+                g.runs.iter().filter(|r| r.evals.contains_key(eval)).count()
+            });
             rows.push(vec![
                 sc.clone(),
                 opt_usize(veh),
                 label.clone(),
                 n_seeds.to_string(),
+                steps_trained(g),
                 h,
                 ph,
                 v,
@@ -438,12 +471,13 @@ fn metrics_table(
     Table {
         id: id.into(),
         title: title.into(),
-        caption: caption.into(),
+        caption: format!("{caption} {STEPS_NOTE}"),
         header: header(&[
             "Scenario",
             "Vehicles",
             "Algorithm",
             "Seeds",
+            "Steps",
             "Headway [m]",
             "Paper",
             "Velocity [m/s]",
@@ -582,6 +616,11 @@ fn quant_table(data: &Data) -> Table {
                 n.to_string(),
                 label,
                 seeds(&s),
+                if s.is_some() {
+                    steps_trained(g)
+                } else {
+                    "-".into()
+                },
                 f2(s.as_ref().map(|s| s.mean)),
                 f2(s.as_ref().and_then(|s| s.std)),
                 f2(pct),
@@ -598,15 +637,27 @@ fn quant_table(data: &Data) -> Table {
     Table {
         id: "quantization".into(),
         title: "Quantization: QMACACC(n) against MACACC".into(),
-        caption: "Evaluation reward (eval-test) of QMACACC(n) (n = 0 is MACACC), as a percentage of \
+        caption: format!(
+            "Evaluation reward (eval-test) of QMACACC(n) (n = 0 is MACACC), as a percentage of \
                   MACACC's of the same scenario and size (for negative rewards: MACACC's reward divided \
                   by QMACACC(n)'s, i.e. the ratio of costs), and the bits per consensus parameter from \
                   comm.json (mean over seeds) with their percentage of 32-bit full precision. Paper: \
-                  section V-C (QMACACC(1) keeps 98.63% / 64.64% of the performance at 12.5% of the bits)."
-            .into(),
+                  section V-C (QMACACC(1) keeps 98.63% / 64.64% of the performance at 12.5% of the bits). {STEPS_NOTE}"
+        ),
         header: header(&[
-            "Scenario", "Vehicles", "n", "Algorithm", "Seeds", "Reward (mean)", "Std", "% of MACACC", "Paper %",
-            "Bits/parameter", "% of full-precision bits", "Paper % bits",
+            "Scenario",
+            "Vehicles",
+            "n",
+            "Algorithm",
+            "Seeds",
+            "Steps",
+            "Reward (mean)",
+            "Std",
+            "% of MACACC",
+            "Paper %",
+            "Bits/parameter",
+            "% of full-precision bits",
+            "Paper % bits",
         ]),
         rows,
     }
@@ -683,7 +734,7 @@ fn curve_mean(r: &Run, k: usize, last: bool) -> Option<f64> {
 /// Episodes averaged at each end of an ATSC training curve.
 pub const ATSC_CURVE_WINDOW: usize = 10;
 
-/// The traffic grid (SPEC section 9): training curve ends beside the
+/// The traffic grid (docs/model.md#atsc): training curve ends beside the
 /// reference's 1M-step values, and the evaluation's traffic metrics.
 fn atsc_table(data: &Data) -> Table {
     let mut rows = Vec::new();
@@ -754,7 +805,7 @@ fn atsc_table(data: &Data) -> Table {
         caption: format!(
             "Training curve: mean per-step global training reward of the first and the last {w} training \
             episodes (720 steps each), mean over seeds; the reference's value is read off its plot at 1M \
-            steps (SPEC section 9, SUMO 1.2; all its curves start near {start}; it gives none for MACACC \
+            steps (docs/model.md, section 9; SUMO 1.2; all its curves start near {start}; it gives none for MACACC \
             or QMACACC(n)). Evaluation (eval-test): mean per-step global reward, average queue per lane \
             entry [vehicles], intersection waiting time [s], trip delay [s] and arrived vehicles per \
             episode, on seeds 10000, 20000, ...; actions sampled as the reference evaluates unless \
@@ -841,7 +892,7 @@ fn all_groups_table(data: &Data) -> Table {
 
 /// All tables, in report order.
 pub fn build(data: &Data) -> Vec<Table> {
-    vec![
+    let mut tabs = vec![
         reward_table(
             data,
             "test",
@@ -886,7 +937,12 @@ pub fn build(data: &Data) -> Vec<Table> {
         platoon_table(data),
         quant_table(data),
         comm_table(data),
-        atsc_table(data),
-        all_groups_table(data),
-    ]
+    ];
+    // A report of platoon runs only has no traffic-grid table (not an
+    // empty one holding just the reference's values).
+    if data.groups.iter().any(|g| g.key.environment == "atsc") {
+        tabs.push(atsc_table(data));
+    }
+    tabs.push(all_groups_table(data));
+    tabs
 }

@@ -179,33 +179,43 @@ fn tables_from_hand_made_runs() {
     let t1 = table(&tabs, "table1-reward");
     let m = row(t1, "MACACC");
     assert_eq!(
-        m[..8],
+        m[..9],
         [
             "catchup",
             "8",
             "MACACC",
             "3",
+            "1200",
             "-20.00",
             "10.00",
             "1: -10.00; 2: -20.00; 3: -30.00",
             "-50.44"
         ]
     );
-    // IA2C has no run: only the paper's value.
+    // IA2C has no run: only the paper's value, and no training length.
     let ia2c = row(t1, "IA2C");
-    assert_eq!(ia2c[3..], ["0", "-", "-", "-", "-241.38"]);
+    assert_eq!(ia2c[3..], ["0", "-", "-", "-", "-", "-241.38"]);
     // Table II: headway over seeds that have one: (20 + 22) / 2 = 21;
     // velocity 15.5; collisions 1 + 2 + 10 of 30.
     let m2 = row(table(&tabs, "table2-metrics"), "MACACC");
     assert_eq!(
         m2[3..],
-        ["3", "21.00", "19.91", "15.50", "15.32", "13/30", "0/50"]
+        [
+            "3", "1200", "21.00", "19.91", "15.50", "15.32", "13/30", "0/50"
+        ]
     );
     // Table III: two seeds: mean -150, std sqrt(2 * 50^2) = 70.71.
     let m3 = row(table(&tabs, "table3-unseen"), "MACACC");
     assert_eq!(
         m3[3..],
-        ["2", "-150.00", "70.71", "1: -100.00; 2: -200.00", "-167.34"]
+        [
+            "2",
+            "1200",
+            "-150.00",
+            "70.71",
+            "1: -100.00; 2: -200.00",
+            "-167.34"
+        ]
     );
     // Quantization: QMACACC(1) -40 against MACACC -20: 50% of the
     // performance; bits (4 + 2) / 2 = 3, i.e. 9.375% of 32.
@@ -217,6 +227,7 @@ fn tables_from_hand_made_runs() {
             "1",
             "QMACACC(1)",
             "2",
+            "1200",
             "-40.00",
             "0.00",
             "50.00",
@@ -226,7 +237,7 @@ fn tables_from_hand_made_runs() {
             "12.50"
         ]
     );
-    assert_eq!(row(q, "QMACACC(2)")[4..8], ["0", "-", "-", "-"]);
+    assert_eq!(row(q, "QMACACC(2)")[4..9], ["0", "-", "-", "-", "-"]);
     // Communication: MACACC sends 32 * 1000 / 8 = 4000 parameter bytes and
     // 400 step bytes over 2 agents and 100 steps; per link (2000 + 200) /
     // 100.
@@ -272,9 +283,10 @@ fn hand_made_eval_json_counts_as_test_and_layouts_group_together() {
     let loaded = load::load_runs(root).unwrap();
     let data = tables::Data::new(&loaded.runs);
     let tabs = tables::build(&data);
+    // Run "b" has no train.csv: its training length is not known.
     assert_eq!(
-        row(table(&tabs, "table1-reward"), "IA2C")[3..5],
-        ["2", "-8.00"]
+        row(table(&tabs, "table1-reward"), "IA2C")[3..6],
+        ["2", "1200, 1 unknown", "-8.00"]
     );
 }
 
@@ -354,11 +366,15 @@ fn reports_are_identical_and_figures_are_real_pngs() {
     // CSV agrees with the table: the MACACC row of Table I.
     let csv = std::fs::read_to_string(a.path().join("tables/table1-reward.csv")).unwrap();
     assert!(
-        csv.starts_with("Scenario,Vehicles,Algorithm,Seeds,Reward (mean),Std,Per seed,Paper\n"),
+        csv.starts_with(
+            "Scenario,Vehicles,Algorithm,Seeds,Steps,Reward (mean),Std,Per seed,Paper\n"
+        ),
         "{csv}"
     );
     assert!(
-        csv.contains("catchup,8,MACACC,3,-20.00,10.00,1: -10.00; 2: -20.00; 3: -30.00,-50.44\n"),
+        csv.contains(
+            "catchup,8,MACACC,3,1200,-20.00,10.00,1: -10.00; 2: -20.00; 3: -30.00,-50.44\n"
+        ),
         "{csv}"
     );
 }
@@ -609,4 +625,111 @@ fn results_markdown_links_into_the_report_directory() {
     // The run found under both directories counts twice (the caller's
     // choice), and both sources are named.
     assert!(md.contains(&atsc_only.display().to_string()));
+}
+
+/// Every table that sets our numbers beside the paper's.
+const PAPER_TABLES: [&str; 5] = [
+    "table1-reward",
+    "table2-metrics",
+    "table3-unseen",
+    "table4-unseen-metrics",
+    "quantization",
+];
+
+/// The value of column `col` in `label`'s row of table `id`.
+fn cell<'a>(tabs: &'a [tables::Table], id: &str, label: &str, col: &str) -> &'a str {
+    let t = table(tabs, id);
+    let c = t
+        .header
+        .iter()
+        .position(|h| h == col)
+        .unwrap_or_else(|| panic!("{id} has no {col} column: {:?}", t.header));
+    &row(t, label)[c]
+}
+
+#[test]
+fn tables_beside_the_paper_show_each_groups_training_length() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    // A short run (a `reproduce --steps 600` look): its curve ends at 600.
+    let short = |dir: &str, algorithm: &str, seed: u64, last: u64| {
+        write_run(
+            root,
+            &Spec {
+                unseen: Some(-90.0),
+                ..spec(dir, algorithm, seed, 0, -50.0)
+            },
+        );
+        let csv = format!(
+            "step,episode,seed,reward,test_collided,train_reward,train_collided\n\
+             300,1,1,-400,0,-1,0\n{last},2,1,-350,0,-1,0\n"
+        );
+        std::fs::write(root.join(dir).join("train.csv"), csv).unwrap();
+    };
+    short("m/s1", "macacc", 1, 600);
+    // Seeds of one group that stopped at different steps show the range.
+    short("c/s1", "consensus", 1, 600);
+    short("c/s2", "consensus", 2, 780);
+    write_run(root, &spec("q/s1", "macacc", 1, 1, -60.0));
+    let loaded = load::load_runs(root).unwrap();
+    let data = tables::Data::new(&loaded.runs);
+    let tabs = tables::build(&data);
+    for id in PAPER_TABLES {
+        let t = table(&tabs, id);
+        let steps = t.header.iter().position(|h| h == "Steps");
+        let paper = t.header.iter().position(|h| h.starts_with("Paper"));
+        assert!(
+            matches!((steps, paper), (Some(s), Some(p)) if s < p),
+            "{id}: {:?}",
+            t.header
+        );
+        assert!(t.caption.contains("after 1M steps"), "{id}: {}", t.caption);
+    }
+    for id in ["table1-reward", "table2-metrics", "table3-unseen"] {
+        assert_eq!(cell(&tabs, id, "MACACC", "Steps"), "600", "{id}");
+    }
+    assert_eq!(
+        cell(&tabs, "table1-reward", "ConseNet", "Steps"),
+        "600 to 780"
+    );
+    // The fixture's curve of QMACACC(1) ends at 4 * 300.
+    assert_eq!(cell(&tabs, "quantization", "QMACACC(1)", "Steps"), "1200");
+    assert_eq!(cell(&tabs, "quantization", "MACACC", "Steps"), "600");
+    // Rows with only the paper's value have no length of ours.
+    assert_eq!(cell(&tabs, "table1-reward", "DIAL", "Steps"), "-");
+    assert_eq!(cell(&tabs, "table2-metrics", "DIAL", "Steps"), "-");
+    // The CSV carries the column too.
+    let out = tempfile::tempdir().unwrap();
+    write_report(root, out.path()).unwrap();
+    let csv = std::fs::read_to_string(out.path().join("tables/table1-reward.csv")).unwrap();
+    let head = csv.lines().next().unwrap();
+    assert!(
+        head.starts_with("Scenario,Vehicles,Algorithm,Seeds,Steps,"),
+        "{head}"
+    );
+    assert!(csv.contains("catchup,8,MACACC,1,600,-50.00,"), "{csv}");
+}
+
+#[test]
+fn a_report_of_platoon_runs_only_has_no_atsc_table() {
+    let runs = tempfile::tempdir().unwrap();
+    fixture(runs.path());
+    let out = tempfile::tempdir().unwrap();
+    let w = write_report(runs.path(), out.path()).unwrap();
+    assert!(!out.path().join("tables/atsc.csv").exists());
+    let md = std::fs::read_to_string(out.path().join("report.md")).unwrap();
+    assert!(!md.contains("Traffic-signal control"), "{md}");
+    let html = std::fs::read_to_string(out.path().join("report.html")).unwrap();
+    assert!(!html.contains("id=\"atsc\""));
+    // The platoon's eight tables and the list of groups, nothing more.
+    assert_eq!(w.tables, 8);
+    let csvs = std::fs::read_dir(out.path().join("tables"))
+        .unwrap()
+        .count();
+    assert_eq!(csvs, 8);
+    // One grid run brings the table back.
+    write_atsc_run(runs.path(), "atsc/ia2c-1", "ia2c", 1, 0.0);
+    let w = write_report(runs.path(), out.path()).unwrap();
+    assert_eq!(w.tables, 9);
+    assert!(out.path().join("tables/atsc.csv").is_file());
 }
