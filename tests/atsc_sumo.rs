@@ -9,6 +9,7 @@ use std::time::Duration;
 
 use macacc::env::atsc::network::{self, NetworkSettings};
 use macacc::env::atsc::process::{Sumo, SumoOptions};
+use macacc::env::atsc::traci::{Domain, Var};
 use macacc::env::atsc::{AtscConfig, AtscEnv, N_AGENTS, OBS_DIM, PHASES};
 use macacc::env::{EnvError, MultiAgentEnv};
 
@@ -226,7 +227,7 @@ fn yellow_part_is_sent_with_a_one_second_step() {
     // subscribed signal states instead.
     let tl = s
         .client
-        .subscribe(0xd2, vec!["nt1".into()], vec![0x20])
+        .subscribe(Domain::TrafficLight, vec!["nt1".into()], vec![Var::TlState])
         .unwrap();
     s.client.set_tl_state("nt1", PHASES[3]);
     s.client.set_tl_state("nt99", PHASES[3]);

@@ -1,6 +1,7 @@
 //! The SUMO child process: started on a free loopback port, its output in a
 //! log file, connected over TraCI with retries until a deadline, killed and
-//! reaped when dropped.
+//! reaped when dropped. Also plain `sumo` without TraCI
+//! ([`time_plain_sumo`]), the speed target's baseline.
 //!
 //! Why no orphan survives an interrupted `macacc`: the child stays in our
 //! process group, so Ctrl-C (SIGINT to the terminal's foreground group)
@@ -16,8 +17,9 @@ use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 use super::AtscError;
-use super::network::tool_command;
-use super::traci::Client;
+use super::config::AtscConfig;
+use super::network::{self, NetworkSettings, tool_command};
+use super::traci::{Client, TraciError};
 
 /// How to start SUMO.
 #[derive(Debug, Clone)]
@@ -196,7 +198,7 @@ impl Sumo {
         };
         let mut sumo = Sumo {
             child: Some(child),
-            client: Client::new(stream, o.read_timeout).map_err(|e| {
+            client: Client::tcp(stream, o.read_timeout).map_err(|e| {
                 (
                     AtscError::Tool(format!("cannot set up the TraCI socket: {e}")),
                     false,
@@ -213,7 +215,7 @@ impl Sumo {
     }
 
     /// Turn a TraCI error into one that also shows SUMO's log tail.
-    pub fn traci_error(&mut self, e: super::traci::TraciError) -> AtscError {
+    pub fn traci_error(&mut self, e: TraciError) -> AtscError {
         // If SUMO died, its log usually says why.
         if let Some(c) = &mut self.child {
             let _ = c.try_wait();
@@ -270,4 +272,72 @@ impl Drop for Sumo {
             kill(c);
         }
     }
+}
+
+/// Run plain `sumo` (no TraCI, the static signal programs of the network
+/// file) for one episode of `cfg` on the same network, routes, seed and
+/// flags, and return its wall time: the baseline of the speed target
+/// (an environment episode should cost at most 1.15x this).
+pub fn time_plain_sumo(
+    cfg: &AtscConfig,
+    cache_dir: &Path,
+    seed: u64,
+) -> Result<Duration, AtscError> {
+    time_plain_sumo_with(cfg, cache_dir, seed, None, None)
+}
+
+/// [`time_plain_sumo`] with the signal programs of the additional file
+/// `programs` (e.g. [`replay_programs`]) in place of the network's own,
+/// and SUMO's trip information written to `tripinfo` if given.
+pub fn time_plain_sumo_with(
+    cfg: &AtscConfig,
+    cache_dir: &Path,
+    seed: u64,
+    programs: Option<&Path>,
+    tripinfo: Option<&Path>,
+) -> Result<Duration, AtscError> {
+    cfg.validate()?;
+    let seed = i32::try_from(seed).map_err(|_| AtscError::Seed(seed))?;
+    let net = network::build(
+        cfg.cache_dir.as_deref().unwrap_or(cache_dir),
+        &NetworkSettings {
+            peak_flow1: cfg.peak_flow1,
+            peak_flow2: cfg.peak_flow2,
+            end_s: 3600,
+        },
+        &cfg.netconvert,
+    )?;
+    let mut cmd = network::tool_command(&cfg.sumo)?;
+    cmd.arg("-c")
+        .arg(net.sumocfg())
+        .args(["--seed", &seed.to_string()])
+        .args(["--no-step-log", "True"])
+        .args(["--time-to-teleport", &cfg.time_to_teleport_s.to_string()])
+        .args(["--no-warnings", "True"])
+        .args(["--duration-log.disable", "True"])
+        .args(["--end", &cfg.episode_s().to_string()])
+        .stdin(std::process::Stdio::null());
+    if let Some(p) = programs {
+        // The network's detectors, then the programs (loaded last, so
+        // they are the ones that run).
+        let files = [net.dir.join("exp.add.xml"), p.to_path_buf()];
+        cmd.arg("--additional-files").arg(additional_files(&files));
+    }
+    if let Some(t) = tripinfo {
+        cmd.arg("--tripinfo-output").arg(t);
+    }
+    let start = std::time::Instant::now();
+    let out = cmd
+        .output()
+        .map_err(|e| AtscError::Tool(format!("cannot run {}: {e}", cfg.sumo)))?;
+    let t = start.elapsed();
+    if !out.status.success() {
+        return Err(AtscError::Tool(format!(
+            "plain `{}` failed ({}): {}",
+            cfg.sumo,
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        )));
+    }
+    Ok(t)
 }
