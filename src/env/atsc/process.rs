@@ -54,7 +54,7 @@ pub struct Sumo {
 }
 
 /// The last `max` bytes of a log file (for error messages).
-pub fn log_tail(path: &Path, max: u64) -> String {
+fn log_tail(path: &Path, max: u64) -> String {
     let Ok(mut f) = File::open(path) else {
         return String::new();
     };
@@ -80,7 +80,7 @@ fn free_port() -> Result<u16, AtscError> {
 }
 
 /// SUMO's `--additional-files` value: the paths joined by commas.
-pub fn additional_files(paths: &[PathBuf]) -> std::ffi::OsString {
+fn additional_files(paths: &[PathBuf]) -> std::ffi::OsString {
     let mut v = std::ffi::OsString::new();
     for (k, p) in paths.iter().enumerate() {
         if k > 0 {
