@@ -1,5 +1,5 @@
 //! The configuration: one TOML file holding every environment and training
-//! hyperparameter of SPEC sections 1-5, with SPEC's values as defaults.
+//! hyperparameter of docs/model.md sections 1-5, with docs/model.md's values as defaults.
 //!
 //! Unknown keys and wrong types are rejected by the parser (the message names
 //! the key); [`Config::validate`] rejects out-of-range values, naming the key
@@ -18,10 +18,10 @@ use crate::env::cacc::{CaccConfig, Scenario};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Environment {
-    /// The platoon (SPEC sections 1-8).
+    /// The platoon (docs/model.md sections 1-8).
     #[default]
     Cacc,
-    /// The 5x5 traffic-signal grid in SUMO (SPEC section 9).
+    /// The 5x5 traffic-signal grid in SUMO (docs/model.md section 9).
     Atsc,
 }
 
@@ -71,12 +71,12 @@ pub struct Config {
     /// The environment of the run (absent in files of earlier versions:
     /// the platoon).
     pub environment: Environment,
-    /// The platoon (SPEC section 1); the TOML table keeps its historical
+    /// The platoon (docs/model.md section 1); the TOML table keeps its historical
     /// name `[env]`, so run directories of earlier versions still load.
     pub env: CaccConfig,
     pub train: TrainConfig,
     pub consensus: ConsensusConfig,
-    /// The traffic-signal grid (SPEC section 9); written only for
+    /// The traffic-signal grid (docs/model.md section 9); written only for
     /// `environment = "atsc"`, so platoon files keep their form.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub atsc: Option<AtscConfig>,
@@ -155,7 +155,7 @@ pub enum GraphKind {
     Neighbours,
 }
 
-/// Critic consensus of MACACC / QMACACC(n) and ConseNet (SPEC section 6).
+/// Critic consensus of MACACC / QMACACC(n) and ConseNet (docs/model.md section 6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ConsensusConfig {
@@ -223,7 +223,7 @@ impl ConsensusConfig {
     }
 }
 
-/// Training hyperparameters of SPEC sections 3-5.
+/// Training hyperparameters of docs/model.md sections 3-5.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
@@ -250,7 +250,7 @@ pub struct TrainConfig {
     pub n_fc: usize,
     pub n_lstm: usize,
     /// Spatial reward discount gamma_c; absent = the algorithm's reference
-    /// value for the scenario (SPEC section 3).
+    /// value for the scenario (docs/model.md section 3).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub coop_gamma: Option<f64>,
     /// Reward normalisation; absent = the algorithm's reference value.
@@ -368,7 +368,7 @@ pub fn platoon_training_seed(run_seed: u64, k: u64) -> u64 {
 /// The widest layer accepted (`train.n_fc`, `train.n_lstm`).
 pub const MAX_WIDTH: usize = 4096;
 
-/// The reference code's settings of one algorithm on the platoon (SPEC
+/// The reference code's settings of one algorithm on the platoon (docs/model.md
 /// sections 3 and 6): what a run uses where its configuration is silent.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reference {
@@ -389,9 +389,9 @@ impl Reference {
         }
     }
 
-    /// SPEC section 9 on the traffic grid: reward_norm 100 or 2000,
+    /// docs/model.md section 9 on the traffic grid: reward_norm 100 or 2000,
     /// coop_gamma 0.9 / 0.95 / -1 (every agent gets the global sum).
-    /// MACACC: the paper gives no eps_c for ATSC; we use 1e-3 (SPEC 9).
+    /// MACACC: the paper gives no eps_c for ATSC; we use 1e-3 (docs/model.md section 9).
     pub fn atsc(algorithm: Algorithm) -> Self {
         use Algorithm::*;
         let (coop_gamma, reward_norm) = match algorithm {
@@ -406,7 +406,7 @@ impl Reference {
         }
     }
 
-    /// SPEC section 3's table and section 6's eps_c.
+    /// docs/model.md section 3's table and section 6's eps_c.
     pub fn of(algorithm: Algorithm, scenario: Scenario) -> Self {
         use Algorithm::*;
         use Scenario::*;
@@ -604,7 +604,7 @@ impl Config {
         }
     }
 
-    /// The algorithm's reference settings (gamma_c and reward_norm of SPEC
+    /// The algorithm's reference settings (gamma_c and reward_norm of docs/model.md
     /// section 3, MACACC's eps_c of section 6) where the file left them
     /// out, so the run's `config.toml` records every value it used.
     pub fn resolved(self) -> Self {

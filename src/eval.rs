@@ -1,4 +1,4 @@
-//! Evaluation (SPEC section 7): greedy episodes in test mode on fixed seeds
+//! Evaluation (docs/model.md section 7): greedy episodes in test mode on fixed seeds
 //! disjoint from training; per episode the mean per-step global reward, and
 //! over collision-free episodes the average headway (vehicles 2..N) and
 //! velocity (all vehicles), over every recorded step (t = 0 included).

@@ -1,5 +1,5 @@
 //! A team's model as a safetensors file whose tensor names and shapes are
-//! the reference PyTorch `state_dict` keys (SPEC section 4), so models move
+//! the reference PyTorch `state_dict` keys (docs/model.md section 4), so models move
 //! between the two implementations. Our own files carry metadata (format,
 //! algorithm, platoon size); a converted reference model without it is
 //! accepted when every name and shape fits.

@@ -1,5 +1,5 @@
 //! Named f32 tensors in safetensors files: the model format shared with the
-//! reference PyTorch code (tensor names are its `state_dict` keys, SPEC
+//! reference PyTorch code (tensor names are its `state_dict` keys, docs/model.md
 //! section 4). Written atomically; validated on read.
 //!
 //! Integrity: every file we write carries, in its metadata (so PyTorch

@@ -115,7 +115,7 @@ fn short_episode_facts() {
     assert_eq!(env.neighbors(12), &[7, 11, 13, 17]);
     assert_eq!(env.distance(0, 24), 8);
     env.reset(12).unwrap();
-    // nt7 (row 1, column 1): links N, E, S, W as SPEC 9 lists them.
+    // nt7 (row 1, column 1): links N, E, S, W as docs/model.md section 9 lists them.
     assert_eq!(
         env.controlled_lanes(6),
         [

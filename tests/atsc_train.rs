@@ -1,4 +1,4 @@
-//! Training and evaluation on the traffic grid (SPEC section 9) against
+//! Training and evaluation on the traffic grid (docs/model.md section 9) against
 //! the real `sumo`: short episodes (24 steps = 120 s). Without SUMO they
 //! skip with a message, except under CI=true, where they fail.
 

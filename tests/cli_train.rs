@@ -195,7 +195,7 @@ fn communicating_baselines_train_evaluate_simulate() {
         let run = tmp.path().join(alg);
         train(&run, alg, "3");
         let cfg = std::fs::read_to_string(run.join("config.toml")).unwrap();
-        // The reference's reward settings for these methods (SPEC section 3).
+        // The reference's reward settings for these methods (docs/model.md section 3).
         assert!(
             cfg.contains("coop_gamma = 1.0") && cfg.contains("reward_norm = 5000.0"),
             "{cfg}"

@@ -343,12 +343,28 @@ fn the_trace_flag_traces_a_new_run_and_is_refused_on_resume() {
             .unwrap()
     };
     let o = run(&[
-        "train", "--vehicles", "2", "--steps", "600", "--trace-updates", "2", "--output", d,
+        "train",
+        "--vehicles",
+        "2",
+        "--steps",
+        "600",
+        "--trace-updates",
+        "2",
+        "--output",
+        d,
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(dir.join("trace/update-00001.json").exists());
     assert!(!dir.join("trace/update-00002.json").exists());
-    let o = run(&["train", "--resume", d, "--steps", "1200", "--trace-updates", "1"]);
+    let o = run(&[
+        "train",
+        "--resume",
+        d,
+        "--steps",
+        "1200",
+        "--trace-updates",
+        "1",
+    ]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--trace-updates"));
 }

@@ -670,7 +670,7 @@ fn close(cell: &str, want: f64, what: &str) {
 /// `macacc reproduce` end to end at a few hundred steps: it runs the whole
 /// grid and every table of the report is filled from those runs (values
 /// recomputed here from the runs' own evaluation episodes and comm.json),
-/// beside the paper's values of SPEC section 8.
+/// beside the paper's values of docs/model.md section 8.
 #[test]
 fn reproduce_runs_the_grid_and_reports_every_table() {
     let dir = tempfile::tempdir().unwrap();
@@ -787,7 +787,7 @@ fn reproduce_runs_the_grid_and_reports_every_table() {
         let bits = comm["bits_per_parameter"].as_f64().unwrap();
         close(&row["Bits/parameter"], bits, &format!("bits of {alg}"));
         // Full precision is 32 bits plus headers; n levels need at most
-        // log2(2n + 1) bits plus headers (SPEC section 6).
+        // log2(2n + 1) bits plus headers (docs/model.md section 6).
         if n == 0 {
             assert!((32.0..32.5).contains(&bits), "{bits}");
         } else {

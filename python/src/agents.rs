@@ -1,5 +1,5 @@
 //! What every PettingZoo env of the package does the same way: agent
-//! names, per-agent inputs (SPEC section 2) built into numpy arrays,
+//! names, per-agent inputs (docs/model.md section 2) built into numpy arrays,
 //! reading a joint action from a dict, and neighbours' fingerprints.
 //! [`crate::env`] (the platoon) and [`crate::atsc`] (the traffic grid)
 //! each hold one [`Agents`] beside their environment.
@@ -17,7 +17,7 @@ use crate::{runtime_err, value_err};
 /// The names `inputs=` accepts, besides the algorithm names.
 const INPUT_NAMES: &str = "own, neighbours, fingerprints, or an algorithm name (macacc, ia2c, fprint, consensus, neurcomm, commnet, dial)";
 
-/// `inputs=` -> the agent input of SPEC section 2.
+/// `inputs=` -> the agent input of docs/model.md section 2.
 pub fn parse_inputs(s: &str) -> Result<InputKind, String> {
     match s {
         "own" => Ok(InputKind::Own),

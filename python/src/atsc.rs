@@ -50,7 +50,7 @@ impl AtscCore {
 
 #[pymethods]
 impl AtscCore {
-    /// `config_json`: an object of `[atsc]` keys (missing keys take SPEC
+    /// `config_json`: an object of `[atsc]` keys (missing keys take docs/model.md
     /// section 9's values); `inputs`: the agent input (see
     /// [`parse_inputs`]); `record_metrics`: record the traffic metrics
     /// (queue, waiting time, trips) of every episode; `cache_dir`: where

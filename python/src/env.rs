@@ -44,7 +44,7 @@ pub struct CaccCore {
 #[pymethods]
 impl CaccCore {
     /// `config_json`: an object of `EnvConfig` keys (missing keys take
-    /// SPEC's defaults); `inputs`: the agent input (see [`parse_inputs`]).
+    /// docs/model.md's defaults); `inputs`: the agent input (see [`parse_inputs`]).
     #[new]
     #[pyo3(signature = (config_json, inputs="own", train_reward=false, init_factor=None))]
     fn new(

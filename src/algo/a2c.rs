@@ -1,4 +1,4 @@
-//! The A2C core every algorithm is built on (SPEC section 5): the loss and
+//! The A2C core every algorithm is built on (docs/model.md section 5): the loss and
 //! its gradients, the two heads with the critic's input, one agent's
 //! rollout buffer with its returns, the update settings, and what a
 //! checkpoint keeps of an agent.
@@ -12,7 +12,7 @@ use crate::nn::categorical::pg_entropy_grad;
 use crate::nn::linear::Linear;
 use crate::nn::params::ParamLayout;
 
-/// Loss coefficients of SPEC section 5.
+/// Loss coefficients of docs/model.md section 5.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct A2cCoefs {
     /// Entropy bonus coefficient (0.05).
@@ -58,7 +58,7 @@ pub struct AgentCheckpoint {
     pub optimizer_steps: u64,
 }
 
-/// The A2C loss of SPEC section 5 over a batch of B steps,
+/// The A2C loss of docs/model.md section 5 over a batch of B steps,
 /// `-mean(log pi(a) A) - c_e mean(H(pi)) + c_v mean((R - V)^2)`, from the
 /// logits `[B, n_a]` and values `[B]`; writes its gradients wrt them into
 /// `dlogits` and `dvalues`. Shared by every network of the project.
@@ -102,7 +102,7 @@ pub fn a2c_loss<T: Scalar>(
     out
 }
 
-/// The two heads of SPEC section 4 on a trunk of `n_h` units: the actor
+/// The two heads of docs/model.md section 4 on a trunk of `n_h` units: the actor
 /// (`n_h -> n_a` logits) and the critic, which reads the trunk output
 /// concatenated with a one-hot of each neighbour's current action.
 #[derive(Debug, Clone)]
@@ -214,7 +214,7 @@ impl Heads {
 /// One agent's rollout buffer for batches of up to `cap` steps: its
 /// actions, its neighbours' actions, its training rewards, the rollout
 /// values, the episode-end flags, and the returns and advantages of
-/// SPEC section 5.
+/// docs/model.md section 5.
 #[derive(Debug, Clone)]
 pub struct Rollout {
     n_nbr: usize,

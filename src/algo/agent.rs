@@ -1,4 +1,4 @@
-//! One decentralised A2C agent (SPEC section 5): it owns its network
+//! One decentralised A2C agent (docs/model.md section 5): it owns its network
 //! parameters, optimizer state, random number generator, recurrent state and
 //! rollout buffer. Nothing here reads another agent's parameters; what it
 //! learns from its neighbours arrives as observations, actions and (for the
@@ -218,7 +218,7 @@ impl Agent {
         self.opt = RmsProp::from_state(*self.opt.config(), square_avg.to_vec(), c.optimizer_steps);
     }
 
-    /// Episode start: zero recurrent state (SPEC section 5).
+    /// Episode start: zero recurrent state (docs/model.md section 5).
     pub fn begin_episode(&mut self) {
         self.state.zero();
         self.fw.zero();
@@ -228,7 +228,7 @@ impl Agent {
     /// Batch start: the rollout records its forward pass from the current
     /// recurrent state, and the update back-propagates through that record
     /// (the weights do not change within a batch, so this is the re-run of
-    /// SPEC section 5 without computing it twice).
+    /// docs/model.md section 5 without computing it twice).
     pub fn begin_batch(&mut self) {
         self.start.copy_from(&self.state);
         self.net.begin_batch(&self.start, &mut self.ws);
@@ -299,7 +299,7 @@ impl Agent {
 
     /// Bootstrap, first half: sample an action for the observation after the
     /// batch without advancing the recurrent state (each state steps once
-    /// per observation: SPEC section 10, item 2).
+    /// per observation: docs/model.md section 10, item 2).
     pub fn peek_act(&mut self, input: &[f64]) -> usize {
         self.load_input(input);
         if self.reference_rollout {
@@ -342,7 +342,7 @@ impl Agent {
         )
     }
 
-    /// The A2C update of the recorded batch (SPEC section 5): the critic's
+    /// The A2C update of the recorded batch (docs/model.md section 5): the critic's
     /// values over the batch, the bootstrap value (of the observation
     /// [`Agent::peek_act`] saw, given the neighbours' actions sampled for it
     /// in `next`; zero when the episode ended, `next = None`), returns and

@@ -1,4 +1,4 @@
-//! CommNet (SPEC section 4): each step agent i sends its neighbours its
+//! CommNet (docs/model.md section 4): each step agent i sends its neighbours its
 //! state and its hidden state of t-1. The message input is the *mean* of
 //! the neighbours' hidden states, added (through `fc_m`, without a ReLU)
 //! to the state encoding: `s_i = relu(fc_x([x_i, x_nbrs])) +

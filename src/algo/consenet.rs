@@ -1,4 +1,4 @@
-//! ConseNet (SPEC sections 4 and 6): every agent sees its own observation
+//! ConseNet (docs/model.md sections 4 and 6): every agent sees its own observation
 //! only (`fc_x_layers.{i}` -> `lstm_layers.{i}` -> heads, one shared
 //! trunk), and after every batch update its recurrent layer becomes the
 //! mean of its own (post-update) block and its neighbours', sent as

@@ -1,4 +1,4 @@
-//! Parameter consensus over encoded messages (SPEC section 6): the machinery
+//! Parameter consensus over encoded messages (docs/model.md section 6): the machinery
 //! of the algorithms whose agents agree on part of their parameters. Which
 //! part, and how received blocks move an agent's own, is the algorithm's
 //! [`Rule`] (MACACC's eq. 8 in `macacc.rs`, ConseNet's mean in `consenet.rs`).

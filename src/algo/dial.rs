@@ -1,4 +1,4 @@
-//! DIAL (SPEC section 4): each step agent i sends its neighbours its state
+//! DIAL (docs/model.md section 4): each step agent i sends its neighbours its state
 //! and its hidden state of t-1. The neighbours' hidden states,
 //! concatenated, enter through `relu(fc_m(.))`, added to the state encoding
 //! together with the agent's own previous greedy action as a one-hot in

@@ -1,4 +1,4 @@
-//! FPrint (SPEC sections 2 and 4): IA2C plus the neighbours' fingerprints,
+//! FPrint (docs/model.md sections 2 and 4): IA2C plus the neighbours' fingerprints,
 //! their action probabilities of the previous step (uniform at the episode
 //! start), appended to the input after the neighbours' observations
 //! ([`InputKind::WithFingerprints`]). The network's difference: a second

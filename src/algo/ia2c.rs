@@ -1,4 +1,4 @@
-//! IA2C (SPEC sections 2 and 4): the base A2C agent as an independent
+//! IA2C (docs/model.md sections 2 and 4): the base A2C agent as an independent
 //! learner. Its input is its own observation followed by each neighbour's;
 //! one shared trunk `fc_layer -> lstm_layer` feeds `actor_head` and
 //! `critic_head`. Nothing else: no fingerprints, no consensus.

@@ -27,9 +27,9 @@ pub trait Independent: Copy + Send + Sync + 'static {
     /// How received consensus blocks move an agent's own (an uninhabited
     /// type for algorithms without a consensus round).
     type Rule: Rule;
-    /// What each agent observes (SPEC section 2).
+    /// What each agent observes (docs/model.md section 2).
     fn input(self) -> InputKind;
-    /// Agent `i`'s layer names (SPEC section 4); `n_nbr` neighbours.
+    /// Agent `i`'s layer names (docs/model.md section 4); `n_nbr` neighbours.
     fn layer_names(self, i: usize, n_nbr: usize) -> LayerNames;
     /// The consensus round after every update, if the algorithm has one.
     fn consensus(self, _spec: &TeamSpec) -> Option<Settings<Self::Rule>> {
@@ -75,7 +75,7 @@ impl Member for Agent {
     }
 }
 
-/// Agent `i`'s network for algorithm `a` in `env` (SPEC section 4).
+/// Agent `i`'s network for algorithm `a` in `env` (docs/model.md section 4).
 pub fn agent_net<A: Independent>(
     a: A,
     env: &dyn MultiAgentEnv,

@@ -1,4 +1,4 @@
-//! What each agent of an independent learner observes (SPEC section 2),
+//! What each agent of an independent learner observes (docs/model.md section 2),
 //! built from any environment's observations and neighbour graph.
 
 use crate::env::MultiAgentEnv;
@@ -82,7 +82,7 @@ impl JointInputs {
         s
     }
 
-    /// Episode start: fingerprints are uniform (SPEC section 2).
+    /// Episode start: fingerprints are uniform (docs/model.md section 2).
     pub fn reset_fingerprints(&mut self) {
         for f in &mut self.fingerprints {
             let uniform = 1.0 / f.len() as f64;

@@ -133,7 +133,7 @@ impl FromStr for Algorithm {
     }
 }
 
-/// What each agent of `algorithm` observes from the environment (SPEC
+/// What each agent of `algorithm` observes from the environment (docs/model.md
 /// section 2; the message-passing algorithms get their neighbours'
 /// states through their messages), for tools that build agent inputs
 /// outside a team (e.g. the Python environment).

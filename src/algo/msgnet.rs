@@ -1,5 +1,5 @@
 //! The networks of the communicating baselines, NeurComm, CommNet and DIAL
-//! (SPEC section 4), and their backward pass through the messages.
+//! (docs/model.md section 4), and their backward pass through the messages.
 //!
 //! Every agent has `fc_x` (its own and its neighbours' raw states -> 64,
 //! ReLU), an LSTMCell and the two heads of the A2C core; what differs is how
@@ -199,7 +199,7 @@ pub struct MsgBatch<'a, T> {
 
 impl<A: MessageAlgo> MsgNet<A> {
     /// Agent `i`'s network, tensors under the reference's multi-agent
-    /// `state_dict` names (SPEC section 4); its neighbours have
+    /// `state_dict` names (docs/model.md section 4); its neighbours have
     /// `nbr_actions` actions each.
     pub fn new(algo: A, i: usize, shape: MsgShape, nbr_actions: &[usize]) -> Self {
         let s = shape;
@@ -266,7 +266,7 @@ impl<A: MessageAlgo> MsgNet<A> {
         (c > 0 && self.fc_m.is_some()).then_some(c)
     }
 
-    /// Orthogonal weights, zero biases (SPEC section 4), in layout order.
+    /// Orthogonal weights, zero biases (docs/model.md section 4), in layout order.
     pub fn init<T: Scalar, R: Rng + ?Sized>(&self, params: &mut [T], rng: &mut R) {
         self.fc_x.init(params, rng);
         if let Some(l) = &self.fc_p {
@@ -465,7 +465,7 @@ impl<A: MessageAlgo> MsgNet<A> {
         v
     }
 
-    /// The A2C loss of SPEC section 5 from the cached batch, its gradient
+    /// The A2C loss of docs/model.md section 5 from the cached batch, its gradient
     /// through both heads into the parameters and into dL/dh (kept in the
     /// workspace for [`joint_backward`]).
     pub fn head_backward<T: Scalar>(

@@ -1,6 +1,6 @@
 //! The team of a message-passing algorithm ([`MessageAlgo`]: NeurComm,
 //! CommNet, DIAL): agents that exchange a message with their neighbours
-//! every step and are trained through those messages (SPEC section 4).
+//! every step and are trained through those messages (docs/model.md section 4).
 //!
 //! Each agent owns its parameters, optimizer moments and RNG; what crosses
 //! between agents is a message of f32 values. At the start of step t agent i
@@ -11,7 +11,7 @@
 //! Every message is counted by the f32 bytes it holds ([`StepTraffic`]).
 //!
 //! As in the reference, the team's summed loss is clipped by one global
-//! gradient norm (these methods are not decentralised: SPEC section 5).
+//! gradient norm (these methods are not decentralised: docs/model.md section 5).
 
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -133,7 +133,7 @@ impl<A: MessageAlgo> Body<A> {
         }
     }
 
-    /// Episode start: zero state, uniform fingerprint (SPEC section 2).
+    /// Episode start: zero state, uniform fingerprint (docs/model.md section 2).
     fn begin_episode(&mut self) {
         self.h.fill(0.0);
         self.c.fill(0.0);
@@ -450,7 +450,7 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
     }
 
     /// Bootstrap values of the observation after the batch (each recurrent
-    /// state steps once per observation: SPEC section 10, item 2): a
+    /// state steps once per observation: docs/model.md section 10, item 2): a
     /// non-committing step with freshly sampled actions.
     fn bootstrap(&mut self, env: &dyn MultiAgentEnv) {
         self.post(env, false);

@@ -1,4 +1,4 @@
-//! One decentralised agent's actor-critic network (SPEC section 4), in the
+//! One decentralised agent's actor-critic network (docs/model.md section 4), in the
 //! variants the paper's independent learners need:
 //!
 //! - an *encoder* `relu(fc_x(x))`, or for FPrint `[relu(fc_x(x_state)),
@@ -8,7 +8,7 @@
 //! - `actor_head` (trunk -> action logits) and `critic_head`
 //!   (`[trunk, one-hot of each neighbour's current action]` -> value).
 //!
-//! The forward and hand-derived backward passes of SPEC section 5's loss
+//! The forward and hand-derived backward passes of docs/model.md section 5's loss
 //! `-mean(log pi(a) A) - c_e mean(H(pi)) + c_v mean((R - V)^2)` are checked
 //! against finite differences in the tests.
 
@@ -22,7 +22,7 @@ use crate::nn::linear::{Linear, relu_backward};
 use crate::nn::lstm::{LstmCell, LstmWorkspace, StepWeights};
 use crate::nn::params::ParamLayout;
 
-/// State-dict names of one agent's layers (SPEC section 4).
+/// State-dict names of one agent's layers (docs/model.md section 4).
 #[derive(Debug, Clone)]
 pub struct LayerNames {
     /// Encoder of the (state part of the) input, e.g. `0.fc_layer`.
@@ -228,7 +228,7 @@ impl AgentNet {
 
     /// The critic's recurrent-layer parameters (weight_ih, weight_hh,
     /// bias_ih, bias_hh): the separate critic's when there is one, else the
-    /// shared trunk's. The consensus sub-range of SPEC section 6.
+    /// shared trunk's. The consensus sub-range of docs/model.md section 6.
     pub fn critic_lstm_range(&self) -> Range<usize> {
         match &self.critic_trunk {
             Some((_, l)) => l.param_range(),
@@ -251,7 +251,7 @@ impl AgentNet {
         out
     }
 
-    /// Orthogonal weights, zero biases (SPEC section 4), in layout order.
+    /// Orthogonal weights, zero biases (docs/model.md section 4), in layout order.
     pub fn init<T: Scalar, R: Rng + ?Sized>(&self, params: &mut [T], rng: &mut R) {
         self.enc.init(params, rng);
         self.lstm.init(params, rng);
@@ -482,7 +482,7 @@ impl AgentNet {
         }
     }
 
-    /// Batch forward and the loss of SPEC section 5, leaving in `ws`
+    /// Batch forward and the loss of docs/model.md section 5, leaving in `ws`
     /// everything the backward pass needs.
     ///
     /// # Panics
@@ -538,7 +538,7 @@ impl AgentNet {
         Self::loss_from_cache(batch, coefs, na, ws)
     }
 
-    /// The loss of SPEC section 5 from the cached logits and values, and
+    /// The loss of docs/model.md section 5 from the cached logits and values, and
     /// its gradients wrt them (`ws.dlogits`, `ws.dvalues`).
     fn loss_from_cache<T: Scalar>(
         batch: &Batch<'_, T>,
@@ -623,7 +623,7 @@ impl AgentNet {
     /// backward pass needs.
     ///
     /// Why after the rollout rather than step by step: nothing in the
-    /// rollout reads a value (SPEC section 5 uses them only in the update),
+    /// rollout reads a value (docs/model.md section 5 uses them only in the update),
     /// and the weights do not change within a batch, so this is the same
     /// arithmetic as stepping the critic with the actor (the same kernels in
     /// the same order: the same bits), moved out of the per-step phase that

@@ -1,4 +1,4 @@
-//! NeurComm (SPEC section 4): each step agent i sends its neighbours its
+//! NeurComm (docs/model.md section 4): each step agent i sends its neighbours its
 //! state, its fingerprint (its policy at t-1) and its hidden state of t-1.
 //! The LSTM input concatenates three encodings,
 //! `s_i = [relu(fc_x([x_i, x_nbrs])), relu(fc_p(p_nbrs)), relu(fc_m(h_nbrs))]`

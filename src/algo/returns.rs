@@ -1,4 +1,4 @@
-//! Discounted returns and advantages of one batch (SPEC section 5):
+//! Discounted returns and advantages of one batch (docs/model.md section 5):
 //! `R_t = r_t + gamma * R_{t+1}`, restarting at episode ends, bootstrapped
 //! from the critic's value of the next observation (0 if the episode ended),
 //! and `A_t = R_t - v_t` with the value stored during the rollout.

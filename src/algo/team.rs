@@ -149,7 +149,7 @@ pub trait Policy: Send + Sync {
 /// also how it evolves in the reference's sampled evaluation: no
 /// algorithm's state depends on the executed action (fingerprints are
 /// probabilities, messages hidden states, and DIAL's own-action input is
-/// `argmax p`, SPEC section 4), so only the chosen actions differ.
+/// `argmax p`, docs/model.md section 4), so only the chosen actions differ.
 pub struct SampledPolicy {
     inner: Box<dyn Policy>,
     rng: rand_xoshiro::Xoshiro256PlusPlus,

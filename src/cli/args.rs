@@ -13,9 +13,9 @@ use macacc::env::cacc::Scenario;
 /// has no command-line types).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum EnvArg {
-    /// The platoon (SPEC sections 1-8).
+    /// The platoon (docs/model.md sections 1-8).
     Cacc,
-    /// The 5x5 traffic-signal grid in SUMO (SPEC section 9).
+    /// The 5x5 traffic-signal grid in SUMO (docs/model.md section 9).
     Atsc,
 }
 
@@ -141,7 +141,7 @@ pub fn full_config(env: &EnvArgs, algo: &AlgoArgs) -> Result<Config> {
 /// `macacc config`: print the full configuration as TOML.
 pub fn print_config(env: &EnvArgs, algo: &AlgoArgs) -> Result<()> {
     let c = full_config(env, algo)?;
-    // The traffic grid's reference settings (SPEC 9) in full; the
+    // The traffic grid's reference settings (docs/model.md section 9) in full; the
     // platoon's as before, with the per-algorithm values omitted.
     let c = match c.environment {
         Environment::Atsc => c.resolved(),
@@ -150,8 +150,8 @@ pub fn print_config(env: &EnvArgs, algo: &AlgoArgs) -> Result<()> {
     print!("{}", c.to_toml());
     if c.train.coop_gamma.is_none() && c.train.reward_norm.is_none() {
         println!(
-            "# coop_gamma = ...   (omitted: the algorithm's reference value, SPEC section 3)\n\
-             # reward_norm = ...  (omitted: the algorithm's reference value, SPEC section 3)"
+            "# coop_gamma = ...   (omitted: the algorithm's reference value, docs/model.md section 3)\n\
+             # reward_norm = ...  (omitted: the algorithm's reference value, docs/model.md section 3)"
         );
     }
     Ok(())

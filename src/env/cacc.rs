@@ -1,4 +1,4 @@
-//! The CACC platoon of SPEC section 1: N vehicles behind a virtual lead
+//! The CACC platoon of docs/model.md section 1: N vehicles behind a virtual lead
 //! vehicle, each controlled by the optimal velocity model (OVM) with
 //! agent-chosen gains (alpha, beta). All arithmetic is f64.
 
@@ -15,7 +15,7 @@ use crate::check::{RangeError, at_least_one, finite, non_negative, positive, ran
 pub const OBS_DIM: usize = 5;
 /// Number of discrete actions per agent.
 pub const N_ACTIONS: usize = 4;
-/// Action index -> OVM gains (alpha, beta) (SPEC section 1, "Actions").
+/// Action index -> OVM gains (alpha, beta) (docs/model.md section 1, "Actions").
 pub const ACTION_GAINS: [(f64, f64); N_ACTIONS] = [(0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5)];
 /// Scale of the two speed-difference observations [m/s], and their clip.
 const VDIFF: f64 = 5.0;
@@ -53,8 +53,8 @@ impl FromStr for Scenario {
     }
 }
 
-/// The platoon's settings: the constants of SPEC section 1 (defaults are
-/// SPEC's table), the scenario and its initial-condition range.
+/// The platoon's settings: the constants of docs/model.md section 1 (defaults are
+/// docs/model.md's table), the scenario and its initial-condition range.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CaccConfig {
@@ -191,7 +191,7 @@ pub const MAX_VEHICLES: usize = 4096;
 /// The longest episode accepted.
 pub const MAX_EPISODE_STEPS: usize = 10_000_000;
 
-/// OVM desired speed of SPEC section 1:
+/// OVM desired speed of docs/model.md section 1:
 /// `vh(h) = 0` for `h <= h_st`, a raised-cosine ramp up to `v_max` on
 /// `(h_st, h_go)`, `v_max` from `h_go` on.
 pub fn ovm_speed(h: f64, h_st: f64, h_go: f64, v_max: f64) -> f64 {
@@ -344,7 +344,7 @@ impl CaccEnv {
         ovm_speed(h, self.cfg.h_st, self.cfg.h_go, self.cfg.v_max)
     }
 
-    /// Reward vector after a collision-free step (SPEC section 1):
+    /// Reward vector after a collision-free step (docs/model.md section 1):
     /// `-(h-h*)^2 - w_v (v-v*)^2 - w_u u^2 [- w_c min(h-h_c, 0)^2]`.
     fn write_rewards(&self, rewards: &mut [f64]) {
         let c = &self.cfg;
@@ -441,7 +441,7 @@ impl MultiAgentEnv for CaccEnv {
     }
 
     /// `[(v-v*)/v*, clip((v_lead-v)/5, ±2), clip((vh(h)-v)/5, ±2),
-    ///   (h + (v_lead-v) dt - h*)/h*, u/u_max]` (SPEC section 1).
+    ///   (h + (v_lead-v) dt - h*)/h*, u/u_max]` (docs/model.md section 1).
     fn observe(&self, j: usize, out: &mut [f64]) {
         let c = &self.cfg;
         let (h, v) = (self.h[j], self.v[j]);

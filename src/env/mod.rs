@@ -1,9 +1,9 @@
 //! Multi-agent environments.
 //!
 //! [`MultiAgentEnv`] is the only thing the trainer knows about an
-//! environment, so a second one (SUMO traffic signals, SPEC section 9) plugs
-//! in without touching the algorithms. [`cacc`] is the platoon of SPEC
-//! section 1; [`reward`] the spatially discounted training reward (SPEC
+//! environment, so a second one (SUMO traffic signals, docs/model.md section 9) plugs
+//! in without touching the algorithms. [`cacc`] is the platoon of docs/model.md
+//! section 1; [`reward`] the spatially discounted training reward (docs/model.md
 //! section 3) over any environment's graph distances.
 
 pub mod atsc;

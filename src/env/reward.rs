@@ -1,4 +1,4 @@
-//! The spatially discounted training reward of SPEC section 3:
+//! The spatially discounted training reward of docs/model.md section 3:
 //! agent i trains on `sum_d gamma_c^d * sum_{j: dist(i,j) = d} r_j`,
 //! divided by `reward_norm` (with `0^0 = 1`: gamma_c = 0 keeps the own
 //! reward only, gamma_c = 1 gives every agent the global sum).
@@ -59,8 +59,8 @@ impl SpatialReward {
                 runs
             })
             .collect();
-        // powi(0) is 1 even for gamma_c = 0, as SPEC's 0^0 = 1;
-        // gamma_c < 0 (ATSC, SPEC 9): every agent gets the global sum.
+        // powi(0) is 1 even for gamma_c = 0, as docs/model.md's 0^0 = 1;
+        // gamma_c < 0 (ATSC, docs/model.md section 9): every agent gets the global sum.
         let by_distance = (0..=max_d)
             .map(|d| {
                 let w = if gamma_c < 0.0 {

@@ -1,4 +1,4 @@
-//! Evaluation on the traffic grid (SPEC section 9): one episode per test
+//! Evaluation on the traffic grid (docs/model.md section 9): one episode per test
 //! seed (10000, 20000, ...), actions sampled from the policy as the
 //! reference evaluates (greedy as an option), reporting the mean per-step
 //! global reward and the traffic metrics SUMO gives (queue, waiting time,

@@ -4,7 +4,7 @@
 //! --test-threads=1` (`BENCH_MIN=1` reports the fastest run instead of the
 //! median, which is steadier on a shared machine). `bench_nn` reports the
 //! hot paths of the trainer and the projected single-core cost of the IA2C
-//! workload of SPEC section 5 (1M steps x 8 agents, 60-step batches);
+//! workload of docs/model.md section 5 (1M steps x 8 agents, 60-step batches);
 //! `bench_kernels` the matrix-vector kernels, activations and gemms.
 
 use std::hint::black_box;

@@ -1,5 +1,5 @@
-//! Categorical policy over logits (the actor head's softmax, SPEC section 4)
-//! and the policy-gradient + entropy part of the A2C loss (SPEC section 5).
+//! Categorical policy over logits (the actor head's softmax, docs/model.md section 4)
+//! and the policy-gradient + entropy part of the A2C loss (docs/model.md section 5).
 //!
 //! All functions work on one row of logits; a batch is a loop over rows.
 //! Log-probabilities use the max-shifted log-sum-exp so large logits cannot
@@ -104,7 +104,7 @@ pub fn argmax<T: Scalar>(x: &[T]) -> usize {
 /// (not accumulated) into `dlogits`. Returns `(log pi(a), H(pi))`.
 ///
 /// With `p = softmax(z)`: `d(-log p_a)/dz_k = p_k - [k = a]` and
-/// `d(-H)/dz_k = p_k (log p_k + H)`. For the batch means of SPEC section 5
+/// `d(-H)/dz_k = p_k (log p_k + H)`. For the batch means of docs/model.md section 5
 /// use `coef_pg = 1/B` and `coef_ent = 0.05/B`.
 ///
 /// # Panics

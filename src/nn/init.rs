@@ -1,4 +1,4 @@
-//! Weight initialisation (SPEC section 4: orthogonal, gain 1, zero biases).
+//! Weight initialisation (docs/model.md section 4: orthogonal, gain 1, zero biases).
 //!
 //! Follows PyTorch's `nn.init.orthogonal_`: draw a `[rows, cols]` standard
 //! normal matrix (row-major draw order), work on its transpose if it is wide,

@@ -2,7 +2,7 @@
 //! and f32 activations.
 //!
 //! Why hand-written: in rollout every agent runs one LSTM step per
-//! environment step (SPEC section 5), i.e. two 256x64 matrix-vector products
+//! environment step (docs/model.md section 5), i.e. two 256x64 matrix-vector products
 //! for a single row, where a gemm call's packing overhead dominates. The loops
 //! below keep several independent accumulators over fixed-size chunks so that
 //! LLVM turns them into SIMD code without reassociating float sums (which it

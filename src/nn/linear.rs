@@ -1,6 +1,6 @@
-//! Fully connected layer `y = W x + b` (PyTorch `nn.Linear`, SPEC section 4).
+//! Fully connected layer `y = W x + b` (PyTorch `nn.Linear`, docs/model.md section 4).
 //!
-//! Batched passes use gemm (training re-runs a whole 60-step batch, SPEC
+//! Batched passes use gemm (training re-runs a whole 60-step batch, docs/model.md
 //! section 5); the single-row passes are plain dot-product loops for rollout,
 //! where one row per environment step makes gemm's packing overhead dominate.
 
@@ -45,7 +45,7 @@ impl Linear {
         &params[self.b..self.b + self.n_out]
     }
 
-    /// Orthogonal weight (gain 1), zero bias (SPEC section 4).
+    /// Orthogonal weight (gain 1), zero bias (docs/model.md section 4).
     pub fn init<T: Scalar, R: Rng + ?Sized>(&self, params: &mut [T], rng: &mut R) {
         let (o, i) = (self.n_out, self.n_in);
         init::orthogonal(&mut params[self.w..self.w + o * i], o, i, 1.0, rng);
@@ -155,7 +155,7 @@ impl Linear {
     /// Input gradient restricted to the first `cols` input columns:
     /// `dX[B, cols] += dY W[:, :cols]`. With `cols < n_in` this gives the
     /// gradient of only the leading part of a concatenated input (the critic
-    /// head's `[h, neighbour one-hots]`, SPEC section 4).
+    /// head's `[h, neighbour one-hots]`, docs/model.md section 4).
     pub fn backward_input<T: Scalar>(
         &self,
         params: &[T],

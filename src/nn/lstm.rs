@@ -1,11 +1,11 @@
-//! LSTM cell (PyTorch `nn.LSTMCell`, SPEC section 4) with hand-derived
+//! LSTM cell (PyTorch `nn.LSTMCell`, docs/model.md section 4) with hand-derived
 //! backpropagation through time.
 //!
 //! Gates, in PyTorch order `i, f, g, o`:
 //! `z = W_ih x + b_ih + W_hh h + b_hh`, `i = σ(z_i)`, `f = σ(z_f)`,
 //! `g = tanh(z_g)`, `o = σ(z_o)`, `c' = f*c + i*g`, `h' = o*tanh(c')`.
 //!
-//! Three ways to run it, for the three uses in SPEC section 5:
+//! Three ways to run it, for the three uses in docs/model.md section 5:
 //! - [`LstmCell::step`]: one rollout step, nothing cached, no allocation.
 //!   Single steps read the weights through [`StepWeights`], a transposed
 //!   copy in which the step is a sum of scaled weight rows: no horizontal
@@ -212,7 +212,7 @@ impl LstmCell {
         }
     }
 
-    /// The cell's whole parameter block (the consensus sub-range of SPEC
+    /// The cell's whole parameter block (the consensus sub-range of docs/model.md
     /// section 6: weight_ih, weight_hh, bias_ih, bias_hh).
     pub fn param_range(&self) -> Range<usize> {
         self.w_ih..self.b_hh + 4 * self.hidden
@@ -229,7 +229,7 @@ impl LstmCell {
     }
 
     /// Orthogonal `weight_ih` and `weight_hh` (separately, gain 1), zero
-    /// biases (SPEC section 4).
+    /// biases (docs/model.md section 4).
     pub fn init<T: Scalar, R: Rng + ?Sized>(&self, params: &mut [T], rng: &mut R) {
         let (g, ni, h) = (4 * self.hidden, self.n_in, self.hidden);
         init::orthogonal(&mut params[self.w_ih..self.w_ih + g * ni], g, ni, 1.0, rng);

@@ -1,13 +1,13 @@
-//! Small hand-derived neural-network core (SPEC sections 4 and 5).
+//! Small hand-derived neural-network core (docs/model.md sections 4 and 5).
 //!
-//! Why hand-derived: the networks of SPEC section 4 are tiny (a 64-unit
+//! Why hand-derived: the networks of docs/model.md section 4 are tiny (a 64-unit
 //! Linear, one 64-unit LSTMCell and two heads per agent), so an autodiff
 //! framework would cost more in bookkeeping than the arithmetic itself. Every
 //! layer here is a `Copy` descriptor holding offsets into one flat parameter
 //! vector ([`ParamLayout`]); forward and backward passes read `&[T]` params
 //! and accumulate into a `&mut [T]` gradient vector of the same layout, so the
 //! optimizer ([`optim`]), gradient clipping, consensus on a sub-range
-//! (SPEC section 6) and checkpoint export all work on flat slices.
+//! (docs/model.md section 6) and checkpoint export all work on flat slices.
 //!
 //! Everything is generic over [`Scalar`] (f32 for training, f64 for the
 //! finite-difference gradient checks in the tests).
@@ -22,7 +22,7 @@
 //! checked with `debug_assert!` (and by slice indexing), not reported as
 //! `Result`s.
 //!
-//! Speed (the rollout and training hot loop of SPEC section 5): all buffers
+//! Speed (the rollout and training hot loop of docs/model.md section 5): all buffers
 //! live in caller-owned workspaces sized once, so the passes allocate nothing
 //! themselves (only `matrixmultiply` allocates its packing buffer inside the
 //! batched gemm calls that the no-pack AVX-512 kernel does not take). Single-row passes use matrix-vector kernels; for f32

@@ -1,4 +1,4 @@
-//! RMSprop and gradient-norm clipping with PyTorch semantics (SPEC
+//! RMSprop and gradient-norm clipping with PyTorch semantics (docs/model.md
 //! section 5), on flat parameter / gradient slices.
 
 use super::{Scalar, simd};
@@ -16,7 +16,7 @@ pub struct RmsPropConfig {
 }
 
 impl Default for RmsPropConfig {
-    /// The reference settings of SPEC section 5: lr 5e-4, alpha 0.99,
+    /// The reference settings of docs/model.md section 5: lr 5e-4, alpha 0.99,
     /// eps 1e-5.
     fn default() -> Self {
         Self {
@@ -82,7 +82,7 @@ impl<T: Scalar> RmsProp<T> {
 
     /// Updates the state with `grads` and writes the parameter change
     /// `delta = -lr * g / (sqrt(s) + eps)` without applying it. MACACC
-    /// (SPEC section 6) combines this `step_i` with the consensus term.
+    /// (docs/model.md section 6) combines this `step_i` with the consensus term.
     ///
     /// # Panics
     /// If the slice lengths differ from the optimizer's.

@@ -1,8 +1,8 @@
-//! Flat parameter storage (SPEC section 4).
+//! Flat parameter storage (docs/model.md section 4).
 //!
 //! Why flat: a network's parameters (and, in the same layout, its gradients
 //! and optimizer state) are one contiguous `Vec<T>`, so RMSprop, gradient
-//! clipping, the consensus step on the critic LSTM's sub-range (SPEC
+//! clipping, the consensus step on the critic LSTM's sub-range (docs/model.md
 //! section 6) and checkpoint export are plain slice loops. The layout records
 //! each tensor's PyTorch `state_dict` key and shape so checkpoints can be
 //! exchanged with the reference implementation.

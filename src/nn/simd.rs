@@ -2,7 +2,7 @@
 //! x86-64, i.e. SSE2 only).
 //!
 //! Why: the rollout LSTM step is two 256x64 matrix-vector products per agent
-//! per environment step (SPEC section 5: 8M agent-steps per run); the
+//! per environment step (docs/model.md section 5: 8M agent-steps per run); the
 //! portable loops reach only a fraction of the machine's FMA throughput.
 //! Results differ from the portable path only by floating-point rounding.
 //!

@@ -312,7 +312,7 @@ fn gradcheck_lstm_sequence() {
 
 #[test]
 fn gradcheck_lstm_sequence_full_size() {
-    // SPEC sizes (64 -> 64), 9 steps, a random subset of each tensor.
+    // docs/model.md's sizes (64 -> 64), 9 steps, a random subset of each tensor.
     let c = lstm_case(22, 9, 64, 64, 0.15);
     let (grads, dx, _, _) = lstm_analytic(&c);
     let (x, h0, c0) = (c.x.clone(), c.h0.clone(), c.c0.clone());

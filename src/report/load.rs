@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The consensus step size MACACC uses when the configuration leaves
-/// `consensus.eps_c` out (SPEC section 6).
+/// `consensus.eps_c` out (docs/model.md section 6).
 pub fn default_eps_c(scenario: &str) -> Option<f64> {
     match scenario {
         "catchup" => Some(1e-3),

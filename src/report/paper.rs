@@ -1,6 +1,6 @@
 //! The paper's published numbers, transcribed once here so that every
 //! table can show them beside ours. Source: /work/shared/paper.tex (the
-//! tables named on each item) and SPEC section 8. All are for N = 8
+//! tables named on each item) and docs/model.md section 8. All are for N = 8
 //! vehicles, the catchup and slowdown scenarios of the CACC environment.
 
 /// Evaluation reward, paper Table I (`tab:benchmarks_multi`):
@@ -86,7 +86,7 @@ pub const QUANT_PERCENT: &[(&str, u32, f64)] = &[("catchup", 1, 98.63), ("slowdo
 /// i.e. 4 of 32 bits per parameter: `(n, fraction)`.
 pub const QUANT_BIT_FRACTION: &[(u32, f64)] = &[(1, 0.125)];
 
-/// The reference's ATSC training curves at 1M steps (SPEC section 9, read
+/// The reference's ATSC training curves at 1M steps (docs/model.md section 9, read
 /// off its plot; SUMO 1.2): mean per-step training reward. None is given
 /// for MACACC or QMACACC(n).
 pub const ATSC_CURVE_1M: &[(&str, f64)] = &[
@@ -98,7 +98,7 @@ pub const ATSC_CURVE_1M: &[(&str, f64)] = &[
     ("DIAL", -490.0),
 ];
 
-/// Where the reference's ATSC curves start (SPEC section 9).
+/// Where the reference's ATSC curves start (docs/model.md section 9).
 pub const ATSC_CURVE_START: f64 = -700.0;
 
 /// The reference's 1M-step ATSC curve value of `algorithm`.

@@ -1,4 +1,4 @@
-//! `macacc reproduce`: the sweep of the paper's CACC experiments (SPEC
+//! `macacc reproduce`: the sweep of the paper's CACC experiments (docs/model.md
 //! sections 7-8), planned, run (here or on Slurm), then reported.
 //!
 //! - Tables I and II: the seven algorithms x catchup / slowdown, 8 vehicles;

@@ -17,8 +17,8 @@ pub struct EpisodeRow {
     /// Environment seed of the episode's initial condition.
     pub seed: u64,
     /// The curve: the greedy test episode's mean per-step global test-mode
-    /// reward (SPEC section 7), or, for runs without test episodes (ATSC,
-    /// SPEC section 9), the training episode's.
+    /// reward (docs/model.md section 7), or, for runs without test episodes (ATSC,
+    /// docs/model.md section 9), the training episode's.
     pub reward: f64,
     pub test_collided: bool,
     /// The training episode's own mean per-step global (training-mode) reward.

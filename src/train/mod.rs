@@ -1,4 +1,4 @@
-//! Training (SPEC sections 5 and 7) of any algorithm's team in any
+//! Training (docs/model.md sections 5 and 7) of any algorithm's team in any
 //! environment: [`rollout`] runs training episodes, [`tester`] the greedy
 //! test episode after each one (the paper's training curve) beside
 //! training, [`curve`] is `train.csv`, [`checkpoint`] the resumable state,
@@ -160,7 +160,7 @@ pub struct Trainer {
 
 impl Trainer {
     /// A fresh run in `env` with the greedy test episode after every
-    /// training episode (SPEC section 7), run on copies of `env`. `cfg`
+    /// training episode (docs/model.md section 7), run on copies of `env`. `cfg`
     /// must be validated and [`Config::resolved`].
     pub fn new<E: MultiAgentEnv + Clone + Send + 'static>(cfg: Config, env: E) -> Result<Self> {
         let testers = rayon::current_num_threads().max(1);
@@ -173,7 +173,7 @@ impl Trainer {
     }
 
     /// A fresh run without test episodes: the curve is the training
-    /// episodes' own reward (the reference's ATSC curve, SPEC section 9).
+    /// episodes' own reward (the reference's ATSC curve, docs/model.md section 9).
     pub fn without_tests(cfg: Config, env: Box<dyn MultiAgentEnv + Send>) -> Result<Self> {
         let t = &cfg.train;
         let r = Reference::of_config(&cfg);

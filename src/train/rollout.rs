@@ -1,4 +1,4 @@
-//! One training episode (SPEC section 5) of any team in any environment:
+//! One training episode (docs/model.md section 5) of any team in any environment:
 //! rollouts of `n_step` steps, each followed by the team's update.
 
 use anyhow::{Context, Result};
@@ -40,7 +40,7 @@ impl Rollout {
     /// `seed`; `step0` is the global step count before it (for messages).
     /// The data flow of a step: the team acts on the current observation,
     /// the environment steps, the reward vector is mixed into each agent's
-    /// training reward (SPEC section 3) and recorded; after each batch the
+    /// training reward (docs/model.md section 3) and recorded; after each batch the
     /// team bootstraps from the next observation (unless the episode
     /// ended) and updates.
     pub fn train_episode(

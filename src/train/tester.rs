@@ -1,4 +1,4 @@
-//! The greedy test episodes of the training curve (SPEC section 7), run
+//! The greedy test episodes of the training curve (docs/model.md section 7), run
 //! beside training rather than in lock-step with it.
 //!
 //! Why: a test episode is greedy, so it usually lasts the whole horizon,

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use crate::check::{RangeError, range_err};
 
-/// Settings of the traffic-signal environment (SPEC section 9 defaults).
+/// Settings of the traffic-signal environment (docs/model.md section 9 defaults).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AtscConfig {
@@ -18,7 +18,7 @@ pub struct AtscConfig {
     pub yellow_s: u32,
     /// Episode length [steps] (720 = 3600 s).
     pub episode_steps: usize,
-    /// Training batch length n_step (SPEC section 9: 120); used by the
+    /// Training batch length n_step (docs/model.md section 9: 120); used by the
     /// learner, not by the simulation.
     pub n_step: usize,
     /// Wave normalisation (vehicles per lane divided by this).

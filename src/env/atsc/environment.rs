@@ -404,7 +404,7 @@ impl MultiAgentEnv for AtscEnv {
             for (i, &a) in actions.iter().enumerate() {
                 let p = std::mem::replace(&mut self.prev[i], a);
                 if a != p {
-                    // The yellow part (if any), then phase a: SPEC 9's
+                    // The yellow part (if any), then phase a: docs/model.md section 9's
                     // control, run by the signal's program.
                     let j = self.jump[p * N_ACTIONS + a];
                     sumo.client.set_phase(&self.tls[i], j);

@@ -1,4 +1,4 @@
-//! Adaptive traffic-signal control (ATSC, SPEC section 9): the 5x5 grid of
+//! Adaptive traffic-signal control (ATSC, docs/model.md section 9): the 5x5 grid of
 //! signalised intersections in SUMO, one agent per intersection.
 //!
 //! [`network`] writes and builds the SUMO network (cached), [`process`]

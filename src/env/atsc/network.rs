@@ -1,4 +1,4 @@
-//! The 5x5 signalised grid of SPEC section 9: the SUMO input files
+//! The 5x5 signalised grid of docs/model.md section 9: the SUMO input files
 //! (nodes, edge types, edges, connections, signal programs, detectors,
 //! routes, the simulation configuration), built with plain
 //! `netconvert -c` and cached per settings.
@@ -307,7 +307,7 @@ fn boundary_edge(k: usize, inbound: bool) -> String {
 /// flow [veh/h], ratio per 5-minute bin.
 type FlowGroup<'a> = ([usize; 3], [usize; 3], f64, &'a [f64; 7]);
 
-/// The demand: four flow groups in 5-minute bins (SPEC section 9), flow ids
+/// The demand: four flow groups in 5-minute bins (docs/model.md section 9), flow ids
 /// `f{bin}_{k}`, `vehsPerHour` truncated to an integer as the reference
 /// prints it.
 fn routes_xml(peak1: f64, peak2: f64) -> String {

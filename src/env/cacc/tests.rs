@@ -1,4 +1,4 @@
-//! Hand-computed checks of every formula of SPEC section 1.
+//! Hand-computed checks of every formula of docs/model.md section 1.
 
 use super::*;
 use crate::algo::inputs::{InputKind, input_dim, write_input};
