@@ -1,6 +1,6 @@
 """Environment steps per second through the PettingZoo API: macacc's Rust
 platoon (`macacc.cacc_v0`) against a pure-Python/numpy port of the same
-dynamics (SPEC section 1) behind the same API, in one run.
+dynamics (docs/model.md section 1) behind the same API, in one run.
 
     python python/bench/bench_env.py [--vehicles 8] [--steps 200000] [--repeats 5]
 
@@ -24,7 +24,7 @@ from macacc import cacc_v0
 
 
 class NumpyPlatoon:
-    """The CACC platoon of SPEC section 1 in numpy (catchup or slowdown, test
+    """The CACC platoon of docs/model.md section 1 in numpy (catchup or slowdown, test
     or training reward), with the ParallelEnv step/reset dict interface of
     `macacc.cacc_v0` (own observations, collision = termination)."""
 

@@ -2,10 +2,10 @@
 PettingZoo environments, and macacc's trainer, evaluation and trained
 policies.
 
-- :func:`macacc.cacc_v0.parallel_env` -- the platoon of SPEC section 1 as a
+- :func:`macacc.cacc_v0.parallel_env` -- the platoon of docs/model.md section 1 as a
   PettingZoo ``ParallelEnv`` (one agent per vehicle, ``vehicle_1`` leads).
 - :func:`macacc.atsc_v0.parallel_env` -- the 5x5 traffic-signal grid of
-  SPEC section 9 on a real SUMO (one agent per intersection, ``nt1`` ..
+  docs/model.md section 9 on a real SUMO (one agent per intersection, ``nt1`` ..
   ``nt25``); the env owns its SUMO process.
 - :func:`load_policy` -- a trained run's greedy joint policy (the actions of
   ``macacc simulate --policy DIR``).

@@ -1,4 +1,4 @@
-"""The traffic-signal grid (SPEC section 9) as a PettingZoo ``ParallelEnv``:
+"""The traffic-signal grid (docs/model.md section 9) as a PettingZoo ``ParallelEnv``:
 25 signalised intersections of a 5x5 grid in a real SUMO, one agent each.
 
 Example::
@@ -53,7 +53,7 @@ class AtscParallelEnv(ParallelEnv):
     groups); its end is a truncation, nothing terminates.
 
     Arguments:
-        inputs: each agent's observation (SPEC section 2): ``"own"`` (its
+        inputs: each agent's observation (docs/model.md section 2): ``"own"`` (its
             12 waves), ``"neighbours"`` (then each grid neighbour's 12),
             ``"fingerprints"`` (as neighbours, then each neighbour's
             previous action probabilities, set with

@@ -1,4 +1,4 @@
-"""The CACC platoon (SPEC section 1) as a PettingZoo ``ParallelEnv``.
+"""The CACC platoon (docs/model.md section 1) as a PettingZoo ``ParallelEnv``.
 
 Example::
 
@@ -27,7 +27,7 @@ __all__ = ["parallel_env", "env", "CaccParallelEnv"]
 
 class CaccParallelEnv(ParallelEnv):
     """N vehicles behind a virtual lead vehicle; agent ``vehicle_i`` chooses
-    vehicle i's OVM gains (4 discrete actions, SPEC section 1).
+    vehicle i's OVM gains (4 discrete actions, docs/model.md section 1).
 
     Arguments:
         scenario: ``"catchup"`` or ``"slowdown"``.
@@ -40,7 +40,7 @@ class CaccParallelEnv(ParallelEnv):
             the unseen variants use 2.5, 3.5 / 0.5, 1.5).
         train_reward: include the safety term ``-w_c min(h - h_c, 0)^2``
             (training mode); ``False`` gives the evaluation reward.
-        inputs: each agent's observation (SPEC section 2): ``"own"`` (its
+        inputs: each agent's observation (docs/model.md section 2): ``"own"`` (its
             own 5 values), ``"neighbours"`` (own, then each chain
             neighbour's 5: 10 or 15 values), ``"fingerprints"`` (as
             neighbours, then each neighbour's previous action

@@ -1,6 +1,6 @@
 """`macacc.atsc_v0`: the SUMO traffic grid as a PettingZoo env.
 
-These tests run the real `sumo` (SPEC section 9); they fail under CI=true
+These tests run the real `sumo` (docs/model.md section 9); they fail under CI=true
 when it is missing and skip otherwise. Episodes are short (12-30 steps of
 5 s) so the module costs a few seconds of SUMO."""
 
@@ -70,7 +70,7 @@ def test_agents_spaces_and_graph(cache):
     assert env.action_space("nt7").n == 5
     assert env.observation_space("nt1") is env.observation_space("nt1")
     obs, infos = env.reset(seed=5)
-    # SPEC 9: the first observation is read before any simulation step.
+    # docs/model.md section 9: the first observation is read before any simulation step.
     assert all(not o.any() for o in obs.values())
     assert infos["nt1"]["seed"] == 5
     env.close()

@@ -73,7 +73,7 @@ def test_train_resume_and_config_file(tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text('[env]\nvehicles = 2\n[train]\nalgorithm = "ia2c"\nsteps = 600\n')
     resolved = macacc.train(cfg, output=tmp_path / "r")
-    # The algorithm's reference values are filled in (SPEC section 3:
+    # The algorithm's reference values are filled in (docs/model.md section 3:
     # IA2C on catchup gamma_c = 1, reward_norm 800).
     assert resolved["train"]["coop_gamma"] == 1.0 and resolved["train"]["reward_norm"] == 800.0
     more = macacc.train(output=tmp_path / "r", resume=True, steps=1200)
