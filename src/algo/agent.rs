@@ -50,6 +50,9 @@ pub struct Agent {
     /// values are computed and stored as the rollout goes.
     reference_rollout: bool,
     fw: RecState<f32>,
+    /// Whether the next step is an episode's first (the reference's done
+    /// mask then zeroes the state of its second recurrent step too).
+    first_step: bool,
     scratch_probs: Vec<f32>,
 }
 
@@ -80,6 +83,7 @@ impl Agent {
             lr_segments: Vec::new(),
             reference_rollout: false,
             fw: net.new_state(),
+            first_step: true,
             scratch_probs: vec![0.0; s.n_a],
             params: AlignedParams::from_slice(&params),
             net,
@@ -222,6 +226,7 @@ impl Agent {
     pub fn begin_episode(&mut self) {
         self.state.zero();
         self.fw.zero();
+        self.first_step = true;
         self.rollout.clear();
     }
 
@@ -230,6 +235,13 @@ impl Agent {
     /// (the weights do not change within a batch, so this is the re-run of
     /// docs/model.md section 5 without computing it twice).
     pub fn begin_batch(&mut self) {
+        if let Some(t) = &mut self.trace {
+            // The acting state (the reference rollout's own; otherwise the
+            // update's, which it then equals).
+            let fw = if self.reference_rollout { &self.fw } else { &self.state };
+            t.state_fw = [&fw.h[..], &fw.c[..]].concat();
+            t.state_fw_c = [&fw.h_c[..], &fw.c_c[..]].concat();
+        }
         self.start.copy_from(&self.state);
         self.net.begin_batch(&self.start, &mut self.ws);
         self.rollout.clear();
@@ -269,6 +281,7 @@ impl Agent {
         let v = self.value_from_fw(nbr_actions);
         let t = self.rollout.len();
         self.rollout.values[t] = v;
+        self.first_step = false;
     }
 
     fn value_from_fw(&mut self, nbr_actions: &[usize]) -> f32 {

@@ -45,6 +45,10 @@ pub struct AgentTrace {
     /// shared) trunk's, and a separate critic trunk's (empty otherwise).
     pub state: Vec<f32>,
     pub state_c: Vec<f32>,
+    /// The acting (rollout) states at the batch start, as `state` and
+    /// `state_c`: different from them only with the reference's rollout.
+    pub state_fw: Vec<f32>,
+    pub state_fw_c: Vec<f32>,
     /// Message-passing teams: the agent's fingerprint at each step
     /// `[B, n_a]` (empty otherwise).
     pub fingerprints: Vec<f32>,
