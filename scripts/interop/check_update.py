@@ -711,6 +711,22 @@ def compare_params(out, t, names, tol, verbose, label):
     return worst, rows
 
 
+def report_sent(out, t, res, label):
+    """The consensus values the replay sent against the trace's sent.*."""
+    sw, mism = [], 0
+    for k, v in out['sent'].items():
+        if 'sent.' + k in t:
+            ts = t['sent.' + k].numpy()
+            sw.append((diff(v.numpy(), ts)[1], k))
+            mism += int((np.abs(v.numpy() - ts) > 1e-6 * np.abs(ts).max()).sum())
+    if sw:
+        w = max(sw)
+        log(f'  sent.* ({label}, quantizing before.* with the trace draws): worst rel {w[0]:.3g} ({w[1]}), '
+            f'{mism} coordinates differ; {out["boundary"]} coordinates sit where a float32 vs '
+            f'float64 |w|/r changes the reference level')
+        res.setdefault('sent_rel', {})[label] = w[0]
+
+
 def check_update(R, h, t, nxt, args, trace_label):
     alg = h['algorithm']
     glob_clip, seq, ref_quant, all_on, ref = switches(h)
@@ -774,20 +790,7 @@ def check_update(R, h, t, nxt, args, trace_label):
     gw = max((diff(plain['grads'][k].numpy(), t['grad.' + k].numpy())[1], k) for k in names if 'grad.' + k in t)
     log(f'  grad.* (before clipping): worst rel {gw[0]:.3g} ({gw[1]})')
     res['grad_rel'] = gw[0]
-    if plain['sent']:
-        sw = []
-        mism = 0
-        for k, v in plain['sent'].items():
-            if 'sent.' + k in t:
-                sw.append((diff(v.numpy(), t['sent.' + k].numpy())[1], k))
-                mism += int((np.abs(v.numpy() - t['sent.' + k].numpy()) >
-                             1e-6 * np.abs(t['sent.' + k].numpy()).max()).sum())
-        if sw:
-            w = max(sw)
-            log(f'  sent.* (reference quantizer on before.* with the trace draws): worst rel {w[0]:.3g} ({w[1]}), '
-                f'{mism} coordinates differ; {plain["boundary"]} coordinates sit where a float32 vs '
-                f'float64 |w|/r changes the level')
-            res['sent_rel'] = w[0]
+    report_sent(plain, t, res, 'reference as published')
     if nxt is not None:
         nh, nt = nxt
         if nh['update'] == h['update'] + 1 and not nh['batch_starts_episode']:
@@ -808,6 +811,7 @@ def check_update(R, h, t, nxt, args, trace_label):
     if not all_on:
         dep = replay(R, h, t, 'departures')
         dworst, _ = compare_params(dep, t, names, args.tol, args.verbose, 'departure model')
+        report_sent(dep, t, res, 'departure model')
         res['departures_worst'] = dworst
         res['departures'] = dep['notes']
         log(f'  reference as published: worst rel {worst[0]:.3g} ({worst[1]}); departure model '
@@ -858,123 +862,148 @@ def self_test(R, args):
     base = tempfile.mkdtemp(prefix='check_update_selftest_')
     n, b, n_a = 4, 12, 4
     nb = [[1], [0, 2], [1, 3], [2]]
-    for alg in CLASSES:
-        for quantize in ([0, 1] if alg == 'macacc' else [None]):
-            torch.manual_seed(3)
-            width = 5 if alg in MULTI else [10, 15, 15, 10]
-            obs_w = ([width[i] + n_a * len(nb[i]) for i in range(n)] if alg == 'fprint' else
-                     [width] * n if alg in MULTI else width)
-            tens = {}
+    cases = [(alg, q, True) for alg in CLASSES for q in ([0, 1] if alg == 'macacc' else [None])]
+    # switches off: the departure model against numpy (per-agent clip and
+    # RMSprop, simultaneous mean, the paper's quantizer)
+    cases += [('ia2c', None, False), ('consensus', None, False), ('macacc', 1, False)]
+    for alg, quantize, on in cases:
+        torch.manual_seed(3)
+        width = 5 if alg in MULTI else [10, 15, 15, 10]
+        obs_w = ([width[i] + n_a * len(nb[i]) for i in range(n)] if alg == 'fprint' else
+                 [width] * n if alg in MULTI else width)
+        tens = {}
+        for i in range(n):
+            tens[f'batch.{i}.obs'] = torch.tensor(rng.normal(size=(b, obs_w[i])), dtype=torch.float32)
+            tens[f'batch.{i}.actions'] = torch.tensor(rng.integers(0, n_a, b), dtype=torch.int64)
+            tens[f'batch.{i}.nbr_actions'] = torch.tensor(rng.integers(0, n_a, (b, len(nb[i]))),
+                                                          dtype=torch.int64)
+            tens[f'batch.{i}.values'] = torch.tensor(rng.normal(size=b) * 0.1, dtype=torch.float32)
+            tens[f'batch.{i}.fp'] = torch.tensor(rng.dirichlet(np.ones(n_a), b), dtype=torch.float32)
+            tens[f'batch.{i}.state'] = torch.tensor(rng.normal(size=128) * 0.1, dtype=torch.float32)
+            tens[f'batch.{i}.state_c'] = torch.tensor(rng.normal(size=128) * 0.1, dtype=torch.float32)
+        done = np.zeros(b, dtype=np.float32)
+        done[5] = 1.0  # an episode end inside the batch: returns restart, LSTM state resets
+        env_r = rng.normal(size=(b, n)) * 100
+        tens['batch.env_rewards'] = torch.tensor(env_r, dtype=torch.float32)
+        env_r = tens['batch.env_rewards'].double().numpy()
+        coop, norm, gamma = 0.9, 800.0, 0.99
+        boot = rng.normal(size=n) * 0.1
+        # independent returns: SPEC 3 (spatial mix) and 5 (discounting)
+        dist = np.abs(np.arange(n)[:, None] - np.arange(n)[None, :])
+        for i in range(n):
+            mixed = (env_r / norm * coop ** dist[i][None, :]).sum(1)
+            R_, rets = float(boot[i]), []
+            for s in reversed(range(b)):
+                R_ = mixed[s] + gamma * R_ * (1 - done[s])
+                rets.append(R_)
+            rets = np.array(rets[::-1])
+            tens[f'batch.{i}.dones'] = torch.tensor(done)
+            tens[f'batch.{i}.rewards'] = torch.tensor(mixed, dtype=torch.float32)
+            tens[f'batch.{i}.returns'] = torch.tensor(rets, dtype=torch.float32)
+            tens[f'batch.{i}.advantages'] = torch.tensor(rets - tens[f'batch.{i}.values'].double().numpy(),
+                                                         dtype=torch.float32)
+        ranges = [0.5, 0.42, 0.3, 0.3]
+        h = {'format': 'macacc-update-trace', 'version': 1, 'update': 0, 'step': b, 'episode': 0,
+             'algorithm': alg, 'quantize': quantize or 0, 'n_agents': n, 'batch': b,
+             'batch_starts_episode': False, 'episode_over': False, 'neighbors': nb,
+             'settings': {'gamma': gamma, 'lr': 5e-4, 'critic_lr': 5e-4, 'rmsprop_alpha': 0.99,
+                          'rmsprop_eps': 1e-5, 'entropy_coef': 0.05, 'value_coef': 0.5,
+                          'max_grad_norm': 0.5, 'coop_gamma': coop, 'reward_norm': norm,
+                          'eps_c': 0.05,
+                          'reference': {'global_clip': on, 'sequential_consensus': on,
+                                        'rollout_value': on, 'quantizer': on}},
+             'agents': [], 'global_grad_norm': None,
+             'consensus': {'rule': 'eq8' if alg == 'macacc' else 'mean' if alg == 'consensus' else None,
+                           'round': 0,
+                           'quantizer': (({'n': 1, 'rule': 'reference', 'ranges': ranges} if on else
+                                          {'n': 1, 'rule': 'paper', 'ranges': None})
+                                         if quantize else None)}}
+        # a model to draw before.*; small noise on every tensor
+        h_tmp = dict(h, agents=[{'params': [], 'optimizer_steps': 0} for _ in range(n)])
+        model = build(R, h_tmp, {**tens, **dummy_before(R, alg, n, nb, obs_w, n_a)})
+        sd = {k: (v + 0.05 * torch.randn(v.shape)).contiguous() for k, v in model.policy.state_dict().items()}
+        for k, v in sd.items():
+            tens['before.' + k] = v
+            tens['opt.' + k] = (torch.rand(v.shape) * 1e-4).contiguous()
+        for i in range(n):
+            h['agents'].append({'id': i, 'params': [k for k in sd if agent_of(k) == i],
+                                'optimizer_steps': 3, 'bootstrap': float(np.float32(boot[i])),
+                                'consensus_block': ([f'{i}.lstm_layer_c.{p}' for p in LSTM_PARTS]
+                                                    if alg == 'macacc' else [])})
+            if quantize:
+                for p in LSTM_PARTS:
+                    k = f'{i}.lstm_layer_c.{p}'
+                    tens['draws.' + k] = torch.tensor(rng.random(sd[k].shape), dtype=torch.float64)
+        # stepped.* from the reference's plain replay; after.* from numpy
+        out = replay(R, h, tens, 'reference')
+        for k in sd:
+            tens['stepped.' + k] = out['stepped'][k]
+            tens['grad.' + k] = out['grads'][k]
+        plain_stepped = dict(out['stepped'])
+        if not on:  # per-agent clipping, then RMSprop (SPEC 5), in numpy
             for i in range(n):
-                tens[f'batch.{i}.obs'] = torch.tensor(rng.normal(size=(b, obs_w[i])), dtype=torch.float32)
-                tens[f'batch.{i}.actions'] = torch.tensor(rng.integers(0, n_a, b), dtype=torch.int64)
-                tens[f'batch.{i}.nbr_actions'] = torch.tensor(rng.integers(0, n_a, (b, len(nb[i]))),
-                                                              dtype=torch.int64)
-                tens[f'batch.{i}.values'] = torch.tensor(rng.normal(size=b) * 0.1, dtype=torch.float32)
-                tens[f'batch.{i}.fp'] = torch.tensor(rng.dirichlet(np.ones(n_a), b), dtype=torch.float32)
-                tens[f'batch.{i}.state'] = torch.tensor(rng.normal(size=128) * 0.1, dtype=torch.float32)
-                tens[f'batch.{i}.state_c'] = torch.tensor(rng.normal(size=128) * 0.1, dtype=torch.float32)
-            done = np.zeros(b, dtype=np.float32)
-            done[5] = 1.0  # an episode end inside the batch: returns restart, LSTM state resets
-            env_r = rng.normal(size=(b, n)) * 100
-            tens['batch.env_rewards'] = torch.tensor(env_r, dtype=torch.float32)
-            env_r = tens['batch.env_rewards'].double().numpy()
-            coop, norm, gamma = 0.9, 800.0, 0.99
-            boot = rng.normal(size=n) * 0.1
-            # independent returns: SPEC 3 (spatial mix) and 5 (discounting)
-            dist = np.abs(np.arange(n)[:, None] - np.arange(n)[None, :])
+                ks = [k for k in sd if agent_of(k) == i]
+                g = {k: out['grads'][k].double().numpy() for k in ks}
+                norm_i = np.sqrt(sum((v ** 2).sum() for v in g.values()))
+                scale = min(1.0, 0.5 / (norm_i + 1e-6))
+                for k in ks:
+                    gk = g[k] * scale
+                    sq = 0.99 * tens['opt.' + k].double().numpy() + 0.01 * gk ** 2
+                    tens['stepped.' + k] = torch.tensor(sd[k].double().numpy() - 5e-4 * gk / (np.sqrt(sq) + 1e-5),
+                                                        dtype=torch.float32)
+        after = {k: tens['stepped.' + k].double().numpy() for k in sd}
+        if alg == 'consensus':  # the mean: sequential in place (reference) or simultaneous
+            old_after = {k: v.copy() for k, v in after.items()}
+            src = after if on else old_after
             for i in range(n):
-                mixed = (env_r / norm * coop ** dist[i][None, :]).sum(1)
-                R_, rets = float(boot[i]), []
-                for s in reversed(range(b)):
-                    R_ = mixed[s] + gamma * R_ * (1 - done[s])
-                    rets.append(R_)
-                rets = np.array(rets[::-1])
-                tens[f'batch.{i}.dones'] = torch.tensor(done)
-                tens[f'batch.{i}.rewards'] = torch.tensor(mixed, dtype=torch.float32)
-                tens[f'batch.{i}.returns'] = torch.tensor(rets, dtype=torch.float32)
-                tens[f'batch.{i}.advantages'] = torch.tensor(rets - tens[f'batch.{i}.values'].double().numpy(),
-                                                             dtype=torch.float32)
-            ranges = [0.5, 0.42, 0.3, 0.3]
-            h = {'format': 'macacc-update-trace', 'version': 1, 'update': 0, 'step': b, 'episode': 0,
-                 'algorithm': alg, 'quantize': quantize or 0, 'n_agents': n, 'batch': b,
-                 'batch_starts_episode': False, 'episode_over': False, 'neighbors': nb,
-                 'settings': {'gamma': gamma, 'lr': 5e-4, 'critic_lr': 5e-4, 'rmsprop_alpha': 0.99,
-                              'rmsprop_eps': 1e-5, 'entropy_coef': 0.05, 'value_coef': 0.5,
-                              'max_grad_norm': 0.5, 'coop_gamma': coop, 'reward_norm': norm,
-                              'eps_c': 0.05,
-                              'reference': {'global_clip': True, 'sequential_consensus': True,
-                                            'rollout_value': True, 'quantizer': True}},
-                 'agents': [], 'global_grad_norm': None,
-                 'consensus': {'rule': 'eq8' if alg == 'macacc' else 'mean' if alg == 'consensus' else None,
-                               'round': 0,
-                               'quantizer': ({'n': 1, 'rule': 'reference', 'ranges': ranges}
-                                             if quantize else None)}}
-            # a model to draw before.*; small noise on every tensor
-            h_tmp = dict(h, agents=[{'params': [], 'optimizer_steps': 0} for _ in range(n)])
-            model = build(R, h_tmp, {**tens, **dummy_before(R, alg, n, nb, obs_w, n_a)})
-            sd = {k: (v + 0.05 * torch.randn(v.shape)).contiguous() for k, v in model.policy.state_dict().items()}
-            for k, v in sd.items():
-                tens['before.' + k] = v
-                tens['opt.' + k] = (torch.rand(v.shape) * 1e-4).contiguous()
+                for p in LSTM_PARTS:
+                    k = f'lstm_layers.{i}.{p}'
+                    acc = src[k] + sum(src[f'lstm_layers.{j}.{p}'] for j in nb[i])
+                    after[k] = acc / (1 + len(nb[i]))
+        if alg == 'macacc':  # x_i <- stepped_i + eps sum_j (Q(before_j) - Q(before_i))
+            qv = {}
             for i in range(n):
-                h['agents'].append({'id': i, 'params': [k for k in sd if agent_of(k) == i],
-                                    'optimizer_steps': 3, 'bootstrap': float(np.float32(boot[i])),
-                                    'consensus_block': ([f'{i}.lstm_layer_c.{p}' for p in LSTM_PARTS]
-                                                        if alg == 'macacc' else [])})
-                if quantize:
-                    for p in LSTM_PARTS:
-                        k = f'{i}.lstm_layer_c.{p}'
-                        tens['draws.' + k] = torch.tensor(rng.random(sd[k].shape), dtype=torch.float64)
-            # stepped.* from the reference's plain replay; after.* from numpy
-            out = replay(R, h, tens, 'reference')
-            for k in sd:
-                tens['stepped.' + k] = out['stepped'][k]
-                tens['grad.' + k] = out['grads'][k]
-            after = {k: out['stepped'][k].double().numpy() for k in sd}
-            if alg == 'consensus':  # sequential in-place mean (the reference's order)
-                for i in range(n):
-                    for p in LSTM_PARTS:
-                        k = f'lstm_layers.{i}.{p}'
-                        acc = after[k] + sum(after[f'lstm_layers.{j}.{p}'] for j in nb[i])
-                        after[k] = acc / (1 + len(nb[i]))
-            if alg == 'macacc':  # x_i <- stepped_i + eps sum_j (Q(before_j) - Q(before_i))
-                qv = {}
-                for i in range(n):
-                    for kk, p in enumerate(LSTM_PARTS):
-                        k = f'{i}.lstm_layer_c.{p}'
-                        x = sd[k].double().numpy()
-                        if quantize:
-                            lvl = tens['draws.' + k].numpy() > np.abs(x) / ranges[kk]
-                            qv[k] = ranges[kk] * np.sign(x) * lvl
-                            tens['sent.' + k] = torch.tensor(qv[k], dtype=torch.float32)
-                        else:
-                            qv[k] = x
-                for i in range(n):
-                    for p in LSTM_PARTS:
-                        k = f'{i}.lstm_layer_c.{p}'
-                        after[k] = after[k] + 0.05 * sum(qv[f'{j}.lstm_layer_c.{p}'] - qv[k] for j in nb[i])
-            for k in sd:
-                tens['after.' + k] = torch.tensor(after[k], dtype=torch.float32)
-            label = alg + (f' q={quantize}' if quantize is not None else '')
-            for corrupt in (False, True):
-                d = os.path.join(base, label.replace(' ', '_').replace('=', '') + ('_corrupt' if corrupt else ''),
-                                 'trace')
-                os.makedirs(d, exist_ok=True)
-                tt = dict(tens)
-                if corrupt:
-                    k = sorted(sd)[len(sd) // 2]
-                    tt['after.' + k] = tt['after.' + k] + 1e-4 * tt['after.' + k].abs().max()
-                save_file({k: v.contiguous() for k, v in tt.items()}, os.path.join(d, 'update-00000.safetensors'))
-                with open(os.path.join(d, 'update-00000.json'), 'w') as f:
-                    json.dump(h, f)
-                res = check_trace(R, argparse.Namespace(**{**vars(args), 'updates': 1}), os.path.dirname(d))
-                r = res[0]
-                good = (r['ok'] != corrupt) and r.get('returns_rel', 1) < 1e-6
-                log(f'SELF-TEST {label}{" (corrupted by 1e-4 relative)" if corrupt else ""}: '
-                    f'{"PASS" if good else "FAIL"} (verdict {"AGREE" if r["ok"] else "DISAGREE"}, '
-                    f'worst {r["worst"][0]:.3g}, returns rel {r.get("returns_rel"):.3g})')
-                ok &= good
+                for kk, p in enumerate(LSTM_PARTS):
+                    k = f'{i}.lstm_layer_c.{p}'
+                    x = sd[k].double().numpy()
+                    if quantize and on:  # the reference's rule and ranges
+                        lvl = tens['draws.' + k].numpy() > np.abs(x) / ranges[kk]
+                        qv[k] = ranges[kk] * np.sign(x) * lvl
+                        tens['sent.' + k] = torch.tensor(qv[k], dtype=torch.float32)
+                    elif quantize:  # the paper's: P(level 1) = |x|/r, r = ||x||_inf
+                        r = np.abs(x).max()
+                        lvl = tens['draws.' + k].numpy() < np.abs(x) / r
+                        qv[k] = r * np.sign(x) * lvl
+                        tens['sent.' + k] = torch.tensor(qv[k], dtype=torch.float32)
+                    else:
+                        qv[k] = x
+            for i in range(n):
+                for p in LSTM_PARTS:
+                    k = f'{i}.lstm_layer_c.{p}'
+                    after[k] = after[k] + 0.05 * sum(qv[f'{j}.lstm_layer_c.{p}'] - qv[k] for j in nb[i])
+        for k in sd:
+            tens['after.' + k] = torch.tensor(after[k], dtype=torch.float32)
+        label = alg + (f' q={quantize}' if quantize is not None else '') + ('' if on else ' switches-off')
+        for corrupt in (False, True):
+            d = os.path.join(base, label.replace(' ', '_').replace('=', '') + ('_corrupt' if corrupt else ''),
+                             'trace')
+            os.makedirs(d, exist_ok=True)
+            tt = dict(tens)
+            if corrupt:
+                k = sorted(sd)[len(sd) // 2]
+                tt['after.' + k] = tt['after.' + k] + 1e-4 * tt['after.' + k].abs().max()
+            save_file({k: v.contiguous() for k, v in tt.items()}, os.path.join(d, 'update-00000.safetensors'))
+            with open(os.path.join(d, 'update-00000.json'), 'w') as f:
+                json.dump(h, f)
+            res = check_trace(R, argparse.Namespace(**{**vars(args), 'updates': 1}), os.path.dirname(d))
+            r = res[0]
+            good = (r['ok'] != corrupt) and r.get('returns_rel', 1) < 1e-6
+            if not on:  # the plain reference must see the departures
+                good &= r['reference_worst'][0] > 1e-4
+            log(f'SELF-TEST {label}{" (corrupted by 1e-4 relative)" if corrupt else ""}: '
+                f'{"PASS" if good else "FAIL"} (verdict {"AGREE" if r["ok"] else "DISAGREE"}, '
+                f'worst {r["worst"][0]:.3g}, returns rel {r.get("returns_rel"):.3g})')
+            ok &= good
     return ok
 
 
