@@ -169,11 +169,27 @@ def switches(h):
         return any(hits) if hits else None
 
     q = (h.get('consensus') or {}).get('quantizer') or {}
-    ref_quant = q.get('rule') == 'reference' if q else flag('quant')
+    ref_quant = q['rule'] == 'reference' if 'rule' in q else flag('quant')
     glob_clip = flag('clip')
     seq = flag('sequential', 'consensus', 'in_place', 'inplace')
     all_on = bool(ref) and all(bool(v) for v in ref.values())
     return glob_clip, seq, ref_quant, all_on, ref
+
+
+def quant_ranges(q):
+    """The quantizer's fixed ranges [r_weight_ih, r_weight_hh, r_bias_ih,
+    r_bias_hh] (None: each tensor's own infinity norm). Reads `ranges` (a
+    list, docs/trace.md) or a single `range` for all four."""
+    if not q:
+        return None
+    r = q.get('ranges', q.get('range'))
+    if r is None:
+        return None
+    if isinstance(r, (int, float)):
+        return [float(r)] * len(LSTM_PARTS)
+    if len(r) != len(LSTM_PARTS):
+        raise TraceError(f'quantizer ranges {r}: expected {len(LSTM_PARTS)} values ({", ".join(LSTM_PARTS)})')
+    return [float(x) for x in r]
 
 
 # ----------------------------------------------------------- reference
@@ -477,7 +493,7 @@ class Quantizer:
         self.orig = model._quantization
         q = (h.get('consensus') or {}).get('quantizer') or {}
         self.n = int(q.get('n') or h.get('quantize') or 1)
-        self.ranges = q.get('ranges')
+        self.ranges = quant_ranges(q)
         self.calls = 0  # call c: agent c // 4, tensor c % 4
         self.sent = {}
         self.boundary = 0
@@ -588,10 +604,8 @@ def replay(R, h, t, variant):
     if alg == 'macacc':
         q = (h.get('consensus') or {}).get('quantizer')
         model.epsilon = float(h['settings']['eps_c'])
-        if q and q.get('ranges') is not None:
-            model.r = [float(x) for x in q['ranges']]
-        else:
-            model.r = list(model.r)
+        rg = quant_ranges(q)
+        model.r = rg if rg is not None else list(model.r)
         if not q or int(q.get('n') or 0) == 0:
             mode = 'identity'
             out['notes'].append('full-precision eq. 8 via the reference aggregation with an identity quantizer')
