@@ -572,7 +572,7 @@ def replay(R, h, t, variant):
 
         def run_loss(*a, **kw):
             pl, vl, el = orig(*a, **kw)
-            out['losses'].append((float(pl), float(vl), float(el)))
+            out['losses'].append((float(pl.detach()), float(vl.detach()), float(el.detach())))
             return pl, vl, el
         pol._run_loss = run_loss
     for pol in (model.policy if alg not in MULTI else [model.policy]):
@@ -701,7 +701,21 @@ def diff(a, b):
     return d, (d / s if s > 0 else (0.0 if d == 0 else float('inf')))
 
 
-def compare_params(out, t, names, tol, verbose, label):
+def where_over(rows, tol):
+    """Which tensors are over tolerance, agent index dropped: e.g.
+    'after only: lstm_layer_c.weight_ih x8'."""
+    kinds = {}
+    for name, _, rs, _, ra in rows:
+        if max(rs, ra) <= tol:
+            continue
+        key = re.sub(r'(^\d+\.)|(\.\d+\.)', lambda m: '.' if m.group(2) else '', name)
+        kinds.setdefault(('stepped+after' if rs > tol else 'after only', key), []).append(name)
+    if not kinds:
+        return 'none'
+    return '; '.join(f'{w}: {k} x{len(v)}' for (w, k), v in sorted(kinds.items()))
+
+
+def compare_params(out, t, names, tol, verbose, label, show=True):
     """Per tensor: reference vs stepped.* and after.*; the worst."""
     worst = (0.0, None)
     rows = []
@@ -717,7 +731,7 @@ def compare_params(out, t, names, tol, verbose, label):
                 worst = (max(r, worst[0]), key if r >= worst[0] else worst[1])
         rows.append(row)
     bad = [r for r in rows if max(r[2], r[4]) > tol]
-    if verbose or bad:
+    if verbose or (bad and show):
         log(f'    {label}: per tensor             stepped max|d|  rel        after max|d|  rel')
         for r in rows if verbose else bad:
             mark = '  <-- over tolerance' if max(r[2], r[4]) > tol else ''
@@ -818,7 +832,7 @@ def check_update(R, h, t, nxt, args, trace_label):
                 f'worst rel {cw:.3g}{extra}')
             res['carry_rel'] = cw
 
-    worst, _ = compare_params(plain, t, names, args.tol, args.verbose, 'reference as published')
+    worst, prow = compare_params(plain, t, names, args.tol, args.verbose, 'reference as published', show=all_on)
     res['reference_worst'] = worst
     notes = list(plain['notes'])
     verdict_worst = worst
@@ -828,6 +842,8 @@ def check_update(R, h, t, nxt, args, trace_label):
         report_sent(dep, t, res, 'departure model')
         res['departures_worst'] = dworst
         res['departures'] = dep['notes']
+        res['reference_over'] = where_over(prow, args.tol)
+        log(f'  reference as published: over tolerance in {res["reference_over"]}')
         log(f'  reference as published: worst rel {worst[0]:.3g} ({worst[1]}); departure model '
             f'[{"; ".join(dep["notes"]) or "nothing to patch"}]: worst rel {dworst[0]:.3g} ({dworst[1]})')
         verdict_worst = dworst
