@@ -44,10 +44,14 @@ folder; the first `--updates` updates are checked) the script
    the trace's `draws.*` so that the reference's own comparison
    `rand > |w|/r` decides each level);
 4. compares, per tensor, the reference's parameters after its optimizer
-   step with `stepped.*` and after its consensus with `after.*` (max
-   absolute difference, and relative = max|ref - trace| / max|trace|), and
-   prints a verdict per update: AGREE when every `stepped.*`/`after.*`
-   tensor is within `--tol` (1e-5) relative, else DISAGREE with the worst.
+   step with `stepped.*` and after its consensus with `after.*`: max
+   absolute difference, tensor-relative (max|ref - trace| / max|trace|)
+   and scaled (max|ref - trace| / the agent's parameter scale, the largest
+   |before| over its tensors), and prints a verdict per update: AGREE when
+   every `stepped.*`/`after.*` tensor is within `--tol` (1e-5) scaled, else
+   DISAGREE with the worst. (Tensor-relative is printed, not decisive: where
+   RMSprop's step nearly cancels a small parameter, one float32 ulp of the
+   operands is a large part of the result.)
 
 Diagnostics printed on the way (not part of the verdict): returns and
 advantages of the reference buffers against `batch.i.returns` /
@@ -705,19 +709,35 @@ def where_over(rows, tol):
     """Which tensors are over tolerance, agent index dropped: e.g.
     'after only: lstm_layer_c.weight_ih x8'."""
     kinds = {}
-    for name, _, rs, _, ra in rows:
-        if max(rs, ra) <= tol:
+    for r in rows:
+        if max(r[3], r[6]) <= tol:
             continue
-        key = re.sub(r'(^\d+\.)|(\.\d+\.)', lambda m: '.' if m.group(2) else '', name)
-        kinds.setdefault(('stepped+after' if rs > tol else 'after only', key), []).append(name)
+        key = re.sub(r'(^\d+\.)|(\.\d+\.)', lambda m: '.' if m.group(2) else '', r[0])
+        kinds.setdefault(('stepped+after' if r[3] > tol else 'after only', key), []).append(r[0])
     if not kinds:
         return 'none'
     return '; '.join(f'{w}: {k} x{len(v)}' for (w, k), v in sorted(kinds.items()))
 
 
+def agent_scales(t, names):
+    """Each agent's parameter scale: the largest |before| over its tensors."""
+    sc = {}
+    for k in names:
+        i = agent_of(k)
+        sc[i] = max(sc.get(i, 0.0), float(t['before.' + k].abs().max()))
+    return {i: (v if v > 0 else 1.0) for i, v in sc.items()}
+
+
 def compare_params(out, t, names, tol, verbose, label, show=True):
-    """Per tensor: reference vs stepped.* and after.*; the worst."""
-    worst = (0.0, None)
+    """Per tensor, the reference against stepped.* and after.*: max|d|,
+    rel = max|d| / max|trace tensor|, and scaled = max|d| / the agent's
+    parameter scale, which decides. (A tensor-relative figure is no
+    measure of rounding where the result is far smaller than its operands:
+    a bias at 5e-3 stepped by -5e-3 ends near 1e-6, and one float32 ulp of
+    the operands is then 4e-4 of it.) Returns the worst scaled and the
+    worst tensor-relative (value, tensor), and the rows."""
+    sc = agent_scales(t, names)
+    worst, worst_rel = (0.0, None), (0.0, None)
     rows = []
     for k in names:
         row = [k]
@@ -726,17 +746,41 @@ def compare_params(out, t, names, tol, verbose, label, show=True):
             if key not in t:
                 raise TraceError(f'{key} missing')
             a, r = diff(out[what][k].numpy(), t[key].numpy())
-            row += [a, r]
-            if r > worst[0] or worst[1] is None:
-                worst = (max(r, worst[0]), key if r >= worst[0] else worst[1])
+            sd = a / sc[agent_of(k)]
+            row += [a, r, sd]
+            if worst[1] is None or sd > worst[0]:
+                worst = (sd, key)
+            if worst_rel[1] is None or r > worst_rel[0]:
+                worst_rel = (r, key)
         rows.append(row)
-    bad = [r for r in rows if max(r[2], r[4]) > tol]
+    bad = [r for r in rows if max(r[3], r[6]) > tol]
     if verbose or (bad and show):
-        log(f'    {label}: per tensor             stepped max|d|  rel        after max|d|  rel')
+        log(f'    {label}: per tensor              stepped: max|d|      rel   scaled'
+            f'     after: max|d|      rel   scaled')
         for r in rows if verbose else bad:
-            mark = '  <-- over tolerance' if max(r[2], r[4]) > tol else ''
-            log(f'      {r[0]:<34} {r[1]:10.3g} {r[2]:10.3g}   {r[3]:10.3g} {r[4]:10.3g}{mark}')
-    return worst, rows
+            mark = '  <-- over tolerance' if max(r[3], r[6]) > tol else ''
+            log(f'      {r[0]:<34} {r[1]:9.3g} {r[2]:9.3g} {r[3]:9.3g}   {r[4]:9.3g} {r[5]:9.3g} {r[6]:9.3g}{mark}')
+    return worst, worst_rel, rows
+
+
+def optimizer_only(R, h, t, names):
+    """torch's RMSprop applied to the trace's own grad.* (times its
+    clip_scale) from before.*, against stepped.*: the optimizer semantics
+    alone, free of the gradient's rounding. Worst (rel, tensor)."""
+    torch = R.torch
+    s = h['settings']
+    scale = {i: float(a.get('clip_scale', 1.0)) for i, a in enumerate(h['agents'])}
+    ps = {k: torch.nn.Parameter(t['before.' + k].clone()) for k in names}
+    opt = torch.optim.RMSprop(list(ps.values()), float(s['lr']), alpha=float(s['rmsprop_alpha']),
+                              eps=float(s['rmsprop_eps']))
+    step = int(h['agents'][0]['optimizer_steps'])
+    for k, p in ps.items():
+        p.grad = t['grad.' + k] * scale[agent_of(k)]
+        sa = t['opt.' + k]
+        if step or float(sa.abs().max()):
+            opt.state[p] = {'step': torch.tensor(float(step)), 'square_avg': sa.clone()}
+    opt.step()
+    return max((diff(ps[k].detach().numpy(), t['stepped.' + k].numpy())[1], k) for k in names)
 
 
 def report_sent(out, t, res, label):
@@ -818,6 +862,10 @@ def check_update(R, h, t, nxt, args, trace_label):
     gw = max((diff(plain['grads'][k].numpy(), t['grad.' + k].numpy())[1], k) for k in names if 'grad.' + k in t)
     log(f'  grad.* (before clipping): worst rel {gw[0]:.3g} ({gw[1]})')
     res['grad_rel'] = gw[0]
+    if all('grad.' + k in t for k in names):
+        ow = optimizer_only(R, h, t, names)
+        log(f'  torch RMSprop on the trace\'s own grad.* x clip_scale vs stepped.*: worst rel {ow[0]:.3g} ({ow[1]})')
+        res['optimizer_rel'] = ow[0]
     report_sent(plain, t, res, 'reference as published')
     if nxt is not None:
         nh, nt = nxt
@@ -832,30 +880,35 @@ def check_update(R, h, t, nxt, args, trace_label):
                 f'worst rel {cw:.3g}{extra}')
             res['carry_rel'] = cw
 
-    worst, prow = compare_params(plain, t, names, args.tol, args.verbose, 'reference as published', show=all_on)
+    worst, worst_rel, prow = compare_params(plain, t, names, args.tol, args.verbose, 'reference as published',
+                                            show=all_on)
     res['reference_worst'] = worst
+    res['reference_worst_rel'] = worst_rel
     notes = list(plain['notes'])
     verdict_worst = worst
     if not all_on:
         dep = replay(R, h, t, 'departures')
-        dworst, _ = compare_params(dep, t, names, args.tol, args.verbose, 'departure model')
+        dworst, dworst_rel, _ = compare_params(dep, t, names, args.tol, args.verbose, 'departure model')
+        res['departures_worst_rel'] = dworst_rel
+        worst_rel = dworst_rel
         report_sent(dep, t, res, 'departure model')
         res['departures_worst'] = dworst
         res['departures'] = dep['notes']
         res['reference_over'] = where_over(prow, args.tol)
         log(f'  reference as published: over tolerance in {res["reference_over"]}')
-        log(f'  reference as published: worst rel {worst[0]:.3g} ({worst[1]}); departure model '
-            f'[{"; ".join(dep["notes"]) or "nothing to patch"}]: worst rel {dworst[0]:.3g} ({dworst[1]})')
+        log(f'  reference as published: worst scaled {worst[0]:.3g} ({worst[1]}); departure model '
+            f'[{"; ".join(dep["notes"]) or "nothing to patch"}]: worst scaled {dworst[0]:.3g} ({dworst[1]})')
         verdict_worst = dworst
         notes = dep['notes']
     ok = verdict_worst[0] <= args.tol
     res['ok'] = ok
     res['worst'] = verdict_worst
+    res['worst_rel'] = worst_rel
     how = 'switches on, reference as published' if all_on else 'switches off, through the departure model'
     if notes and all_on:
         how += ' (' + '; '.join(notes) + ')'
-    log(f'  VERDICT update {h["update"]}: {"AGREE" if ok else "DISAGREE"} ({how}): worst rel '
-        f'{verdict_worst[0]:.3g} in {verdict_worst[1]}')
+    log(f'  VERDICT update {h["update"]}: {"AGREE" if ok else "DISAGREE"} ({how}): worst scaled '
+        f'{verdict_worst[0]:.3g} in {verdict_worst[1]} (worst tensor-relative {worst_rel[0]:.3g} in {worst_rel[1]})')
     return res
 
 
@@ -1021,7 +1074,7 @@ def self_test(R, args):
             tt = dict(tens)
             if corrupt:
                 k = sorted(sd)[len(sd) // 2]
-                tt['after.' + k] = tt['after.' + k] + 1e-4 * tt['after.' + k].abs().max()
+                tt['after.' + k] = tt['after.' + k] + 1e-4 * agent_scales(tt, list(sd))[agent_of(k)]
             save_file({k: v.contiguous() for k, v in tt.items()}, os.path.join(d, 'update-00000.safetensors'))
             with open(os.path.join(d, 'update-00000.json'), 'w') as f:
                 json.dump(h, f)
@@ -1030,7 +1083,7 @@ def self_test(R, args):
             good = (r['ok'] != corrupt) and r.get('returns_rel', 1) < 1e-6
             if not on:  # the plain reference must see the departures
                 good &= r['reference_worst'][0] > 1e-4
-            log(f'SELF-TEST {label}{" (corrupted by 1e-4 relative)" if corrupt else ""}: '
+            log(f'SELF-TEST {label}{" (one tensor moved by 1e-4 of the parameter scale)" if corrupt else ""}: '
                 f'{"PASS" if good else "FAIL"} (verdict {"AGREE" if r["ok"] else "DISAGREE"}, '
                 f'worst {r["worst"][0]:.3g}, returns rel {r.get("returns_rel"):.3g})')
             ok &= good
@@ -1081,10 +1134,10 @@ def main():
     log('summary:')
     for r in results:
         log(f'  {r["trace"]} ({r["scenario"]}) {r["algorithm"]}{" q=" + str(r["quantize"]) if r["algorithm"] == "macacc" else ""} '
-            f'update {r["update"]}: {"AGREE" if r["ok"] else "DISAGREE"}, worst rel {r["worst"][0]:.3g} '
-            f'({r["worst"][1]}); switches {"on" if r["all_on"] else "off"}'
-            + (f'; reference as published {r["reference_worst"][0]:.3g} ({r["reference_worst"][1]})'
-               if not r['all_on'] else ''))
+            f'update {r["update"]}: {"AGREE" if r["ok"] else "DISAGREE"}, worst scaled {r["worst"][0]:.3g} '
+            f'({r["worst"][1]}), tensor-relative {r["worst_rel"][0]:.3g}; switches {"on" if r["all_on"] else "off"}'
+            + (f'; reference as published {r["reference_worst"][0]:.3g} ({r["reference_worst"][1]}), '
+               f'differing in {r["reference_over"]}' if not r['all_on'] else ''))
     if args.json:
         with open(args.json, 'w') as f:
             json.dump(results, f, indent=1, default=str)
