@@ -176,7 +176,15 @@ def switches(h):
     ref_quant = q['rule'] == 'reference' if 'rule' in q else flag('quant')
     glob_clip = flag('clip')
     seq = flag('sequential', 'consensus', 'in_place', 'inplace')
-    all_on = bool(ref) and all(bool(v) for v in ref.values())
+    # every switch that applies to this algorithm: macacc refuses the
+    # rollout switch for the message-passing teams, and the others only
+    # change the decentralised, ConseNet or quantized runs
+    alg = h.get('algorithm')
+    applies = {'global_clip': alg in DECENTRALISED,
+               'sequential_consensus': alg == 'consensus',
+               'rollout_value': alg not in ('neurcomm', 'commnet', 'dial'),
+               'quantizer': alg == 'macacc' and bool(q)}
+    all_on = bool(ref) and all(bool(v) for k, v in ref.items() if applies.get(k, True))
     return glob_clip, seq, ref_quant, all_on, ref
 
 
@@ -186,7 +194,9 @@ def quant_ranges(q):
     list, docs/trace.md) or a single `range` for all four."""
     if not q:
         return None
-    r = q.get('ranges', q.get('range'))
+    r = q.get('ranges')
+    if r is None:
+        r = q.get('range')
     if r is None:
         return None
     if isinstance(r, (int, float)):
@@ -655,7 +665,11 @@ def rollout_values(R, h, t):
     """The values the reference trainer's rollout would store for this
     batch: its own forward ('p' then 'v', as trainer.explore calls them)
     from the traced state, with the traced inputs and the before.*
-    parameters."""
+    parameters. In a batch that continues an episode the reference's
+    forward state has already stepped once on the batch's first
+    observation (the previous batch's bootstrap `_get_policy`, and for
+    QConseNetPolicy its `_get_value`, keep their step), so that step is
+    taken first."""
     torch = R.torch
     alg = h['algorithm']
     model = build(R, h, t)
@@ -668,6 +682,11 @@ def rollout_values(R, h, t):
         if alg in MULTI:
             pol = model.policy
             pol.states_fw = pol.states_bw.clone()
+            if not h['batch_starts_episode']:
+                ob = np.stack([bt['obs'][i][0] for i in range(n)])
+                fp = (np.stack([bt['fp'][i][0] for i in range(n)]) if bt['fp'][0] is not None
+                      else np.full((n, 4), 0.25))
+                pol.forward(ob, False, fp, None, 'p')
             for s in range(b):
                 ob = np.stack([bt['obs'][i][s] for i in range(n)])
                 fp = (np.stack([bt['fp'][i][s] for i in range(n)]) if bt['fp'][0] is not None
@@ -682,6 +701,10 @@ def rollout_values(R, h, t):
                     pol.states_fw_a, pol.states_fw_c = pol.states_bw_a.clone(), pol.states_bw_c.clone()
                 else:
                     pol.states_fw = pol.states_bw.clone()
+                if not h['batch_starts_episode']:
+                    pol.forward(bt['obs'][i][0], False, None, 'p')
+                    if alg == 'macacc':
+                        pol.forward(bt['obs'][i][0], False, bt['nbr'][i][0], 'v')
                 for s in range(b):
                     pol.forward(bt['obs'][i][s], bool(pre[s]), None, 'p')
                     vals[i, s] = float(np.asarray(pol.forward(bt['obs'][i][s], bool(pre[s]),
@@ -808,7 +831,7 @@ def check_update(R, h, t, nxt, args, trace_label):
         f'{" q=" + str(h.get("quantize")) if alg == "macacc" else ""}, {n} agents, B={h["batch"]}, '
         f'starts episode {h["batch_starts_episode"]}, episode over {h["episode_over"]} '
         f'-> reference {CLASSES.get(alg)}')
-    log(f'  settings.reference {json.dumps(ref)} ({"all on" if all_on else "NOT all on"}); '
+    log(f'  settings.reference {json.dumps(ref)} ({"all that apply on" if all_on else "NOT all on"}); '
         f'consensus {json.dumps(h.get("consensus"))}')
     names = sorted(k[len('before.'):] for k in t if k.startswith('before.'))
     res = {'update': h['update'], 'algorithm': alg, 'quantize': h.get('quantize'), 'all_on': all_on}
