@@ -17,8 +17,6 @@
 
 pub mod link;
 pub mod quant;
-mod rc;
-mod runs;
 pub mod step;
 pub mod wire;
 

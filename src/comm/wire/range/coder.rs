@@ -1,7 +1,7 @@
 //! Adaptive binary range coder (LZMA-style carry-propagating coder with
-//! count-based adaptive bit models), used by [`super::wire`] to entropy-code
-//! quantization levels (SPEC section 6, "fewer [bits] with sparse or entropy
-//! coding, because most b are 0").
+//! count-based adaptive bit models), used by wire kind 2 ([`super`]) to
+//! entropy-code quantization levels (SPEC section 6, "fewer [bits] with
+//! sparse or entropy coding, because most b are 0").
 //!
 //! Encoder and decoder are exact mirrors: the range evolves identically on
 //! both sides, so a valid stream of `L` bytes is consumed exactly; the
