@@ -2,7 +2,6 @@ use super::bits::*;
 use super::decode::*;
 use super::encode::*;
 use super::plan::*;
-use super::simd::*;
 use super::*;
 
 #[test]
