@@ -87,4 +87,6 @@ use {
 };
 
 #[cfg(test)]
+mod measure;
+#[cfg(test)]
 mod tests;
