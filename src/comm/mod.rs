@@ -5,10 +5,11 @@
 //!   paper's probabilities, not the reference code's complement; SPEC
 //!   section 10 item 1).
 //! - [`wire`]: versioned binary message format; quantized levels are
-//!   run-length Golomb-Rice coded (the default: ~0.94 bits/parameter at
-//!   n = 1, well under a nanosecond per parameter), entropy-coded
-//!   (adaptive binary range coder: smallest, but ~10x slower) or
-//!   fixed-width packed.
+//!   run-length Golomb-Rice coded (the default: about 1 bit/parameter at
+//!   n = 1, a few nanoseconds per parameter) or fixed-width packed;
+//!   an adaptive binary range coder (kind 2) remains only as the
+//!   run-length coder's fallback for extremely sparse tensors (see
+//!   docs/comm.md for the measurement that retired it as a setting).
 //! - [`link`]: communication graph, a byte-only [`link::Network`] between
 //!   agents, and [`link::CommStats`] accounting counted from encoded bytes.
 //!

@@ -8,22 +8,56 @@ use super::fixed::write_fixed;
 use super::message::{Message, PayloadRef};
 use super::range::write_entropy_or_fixed;
 use super::runs::{RunEncoder, write_runs_or_fallback};
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
 
-/// How quantized payloads are packed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+/// How quantized payloads are packed (the `consensus.coding` setting).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Coding {
     /// Layered zero-run-length Golomb-Rice coding (kind 3, the default):
     /// within a few percent of the level entropy at a small fraction of the
-    /// range coder's time. Fixed width when that is not larger.
+    /// range coder's time. Fixed width when that is not larger; kind 2 for
+    /// a tensor too sparse for kind 3's density bound.
     #[default]
     RunLength,
-    /// Adaptive range coding of the levels (kind 2): the smallest, but
-    /// slow. Fixed width when that is not larger.
-    Entropy,
     /// Plain `ceil(log2(2n+1))` bits per level (for comparison).
     FixedWidth,
+    /// Kind 2 for every quantized tensor, in the unit tests only: kind 2
+    /// stays in the format as kind 3's fallback, and forcing it lets the
+    /// tests reach its decoder with every message shape. Not a setting:
+    /// it saved 6-8% over kind 3 at 7-26 times the time (docs/comm.md).
+    #[cfg(test)]
+    Entropy,
+}
+
+/// The settings' names of the codings, for error messages.
+const CODINGS: &str = "`run_length` (the default) and `fixed_width`";
+
+impl Coding {
+    /// The coding named `name` in a configuration file, or what is wrong.
+    fn from_name(name: &str) -> Result<Self, String> {
+        match name {
+            "run_length" => Ok(Coding::RunLength),
+            "fixed_width" => Ok(Coding::FixedWidth),
+            // Old configurations may name it; say why it is gone.
+            "entropy" => Err(format!(
+                "coding `entropy` (the range coder, wire kind 2) was removed: on \
+                 trained QMACACC(1), (2), (4) messages it was 6-8% smaller than \
+                 `run_length` at 7-26 times its encode+decode time (docs/comm.md); \
+                 the codings are {CODINGS}"
+            )),
+            other => Err(format!(
+                "unknown coding `{other}`: the codings are {CODINGS}"
+            )),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Coding {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        Coding::from_name(&name).map_err(serde::de::Error::custom)
+    }
 }
 
 /// Encode `msg` into `out` (cleared first; its capacity is reused).
@@ -133,6 +167,7 @@ fn encode_body<'a>(
                         q.validate().map_err(invalid)?;
                         write_fixed(q, out);
                     }
+                    #[cfg(test)]
                     Coding::Entropy => {
                         q.validate().map_err(invalid)?;
                         write_entropy_or_fixed(q, out);
@@ -153,4 +188,56 @@ fn encode_body<'a>(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod coding_names {
+    use super::Coding;
+    use serde::{Deserialize, Serialize};
+
+    #[derive(Debug, PartialEq, Serialize, Deserialize)]
+    struct Settings {
+        coding: Coding,
+    }
+
+    fn parse(name: &str) -> Result<Coding, String> {
+        toml::from_str::<Settings>(&format!("coding = \"{name}\""))
+            .map(|s| s.coding)
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn settings_name_the_two_codings_and_round_trip() {
+        assert_eq!(parse("run_length"), Ok(Coding::RunLength));
+        assert_eq!(parse("fixed_width"), Ok(Coding::FixedWidth));
+        for coding in [Coding::RunLength, Coding::FixedWidth] {
+            let text = toml::to_string(&Settings { coding }).unwrap();
+            assert_eq!(toml::from_str::<Settings>(&text).unwrap().coding, coding);
+        }
+        assert_eq!(
+            toml::to_string(&Settings {
+                coding: Coding::default()
+            })
+            .unwrap()
+            .trim(),
+            "coding = \"run_length\""
+        );
+    }
+
+    #[test]
+    fn the_removed_range_coder_and_unknown_names_say_what_exists() {
+        let e = parse("entropy").unwrap_err();
+        assert!(e.contains("`entropy`") && e.contains("was removed"), "{e}");
+        assert!(
+            e.contains("`run_length` (the default) and `fixed_width`"),
+            "{e}"
+        );
+        let e = parse("runlength").unwrap_err();
+        assert!(e.contains("unknown coding `runlength`"), "{e}");
+        assert!(
+            e.contains("`run_length` (the default) and `fixed_width`"),
+            "{e}"
+        );
+        assert!(toml::from_str::<Settings>("coding = 3").is_err());
+    }
 }

@@ -34,9 +34,13 @@
 //! ```
 //!
 //! The level-to-value mapping is [`QuantizedTensor`]'s (`r * level / n`).
-//! [`Coding::RunLength`] (kind 3, the default) and [`Coding::Entropy`]
-//! (kind 2) fall back to kind 1 for a tensor whenever that is not larger,
-//! so they never cost more than fixed width.
+//! [`Coding::RunLength`] (kind 3, the default) falls back to kind 1 for a
+//! tensor whenever that is not larger, so it never costs more than fixed
+//! width, and to kind 2 (which itself falls back to kind 1) for a tensor
+//! too sparse for kind 3's density bound (below). Kind 2 is no longer a
+//! setting of its own: measured on trained messages it saved 6-8% over
+//! kind 3 at 7-26 times the encode+decode time (docs/comm.md); the
+//! encoder writes it only as that fallback, and the decoder reads it.
 //!
 //! Kind 3 came without a version bump: messages of kinds 0-2 keep their
 //! exact layout, and a decoder that predates kind 3 rejects it as

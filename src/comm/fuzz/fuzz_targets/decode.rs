@@ -12,7 +12,7 @@ fuzz_target!(|data: &[u8]| {
         let header = peeked.expect("peek must accept what decode accepts");
         assert_eq!(header.parameters, msg.parameters());
         assert_eq!(header.tensors, msg.tensors.len());
-        for coding in [Coding::RunLength, Coding::Entropy, Coding::FixedWidth] {
+        for coding in [Coding::RunLength, Coding::FixedWidth] {
             let bytes = wire::encode(&msg, coding).expect("decoded messages are encodable");
             assert_eq!(wire::decode(&bytes).as_ref(), Ok(&msg));
         }
