@@ -238,7 +238,11 @@ impl Agent {
         if let Some(t) = &mut self.trace {
             // The acting state (the reference rollout's own; otherwise the
             // update's, which it then equals).
-            let fw = if self.reference_rollout { &self.fw } else { &self.state };
+            let fw = if self.reference_rollout {
+                &self.fw
+            } else {
+                &self.state
+            };
             t.state_fw = [&fw.h[..], &fw.c[..]].concat();
             t.state_fw_c = [&fw.h_c[..], &fw.c_c[..]].concat();
         }

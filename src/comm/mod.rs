@@ -1,8 +1,8 @@
-//! Communication layer of MACACC / QMACACC (SPEC section 6; paper eqs. 9-11
+//! Communication layer of MACACC / QMACACC (docs/model.md section 6; paper eqs. 9-11
 //! and Algorithm 2).
 //!
 //! - [`quant`]: the unbiased stochastic quantizer `Q` (eqs. 9-11, with the
-//!   paper's probabilities, not the reference code's complement; SPEC
+//!   paper's probabilities, not the reference code's complement; docs/model.md
 //!   section 10 item 1).
 //! - [`wire`]: versioned binary message format; quantized levels are
 //!   run-length Golomb-Rice coded (the default: about 1 bit/parameter at

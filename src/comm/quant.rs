@@ -1,5 +1,5 @@
 //! The paper's unbiased stochastic quantizer (paper eqs. 9-11, Algorithm 2;
-//! SPEC section 6 "Quantizer" and section 10 item 1).
+//! docs/model.md section 6 "Quantizer" and section 10 item 1).
 //!
 //! Per tensor, with `n >= 1` levels and range `r >= ||x||_inf`:
 //! `q_i = r * sign(x_i) * b_i`, `b_i in {0, 1/n, ..., 1}`; with
@@ -44,7 +44,7 @@ pub enum QuantError {
 /// How the range `r` of eq. 9 is chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub enum RangeMode {
-    /// `r = ||x||_inf` of each tensor (SPEC section 6; the default). An
+    /// `r = ||x||_inf` of each tensor (docs/model.md section 6; the default). An
     /// all-zero tensor gets `r = 0` and all-zero levels.
     #[default]
     InfNorm,
@@ -815,7 +815,7 @@ mod bench {
     #[test]
     #[ignore]
     fn bench_quantize_levels() {
-        // One critic LSTM block (SPEC section 6: 33,280 parameters).
+        // One critic LSTM block (docs/model.md section 6: 33,280 parameters).
         let mut g = Xoshiro256PlusPlus::seed_from_u64(3);
         let x: Vec<f32> = (0..33_280)
             .map(|_| (g.next_u64() >> 40) as f32 / (1u64 << 24) as f32 - 0.5)

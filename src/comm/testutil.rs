@@ -1,5 +1,5 @@
 //! Test helpers: Gaussian and orthogonal tensors shaped like the critic's
-//! `lstm_layer_c` (SPEC section 6: weight_ih [256,64], weight_hh [256,64],
+//! `lstm_layer_c` (docs/model.md section 6: weight_ih [256,64], weight_hh [256,64],
 //! bias_ih [256], bias_hh [256] = 33,280 parameters).
 
 use super::quant::Quantizer;

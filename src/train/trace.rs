@@ -139,7 +139,11 @@ fn agent_entries(i: usize, a: &AgentTrace, team: &dyn Team, out: &mut Vec<Entry>
         out.push(f32s(p("state_fw"), vec![a.state_fw.len()], &a.state_fw));
     }
     if !a.state_fw_c.is_empty() {
-        out.push(f32s(p("state_fw_c"), vec![a.state_fw_c.len()], &a.state_fw_c));
+        out.push(f32s(
+            p("state_fw_c"),
+            vec![a.state_fw_c.len()],
+            &a.state_fw_c,
+        ));
     }
     if !a.fingerprints.is_empty() && b > 0 {
         let na = a.fingerprints.len() / b;

@@ -4,7 +4,7 @@ use super::LinkError;
 
 /// Directed communication graph: agent `i` receives from its neighbours
 /// `N_i` and weights neighbour `j`'s message with `w_ij` (paper eq. 8 and
-/// Algorithm 2; SPEC section 6, `w_ij = 1` for neighbours).
+/// Algorithm 2; docs/model.md section 6, `w_ij = 1` for neighbours).
 #[derive(Debug, Clone, PartialEq)]
 pub struct CommGraph {
     /// `neighbours[i] = [(j, w_ij)]`, the agents `i` receives from.

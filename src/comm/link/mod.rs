@@ -1,5 +1,5 @@
 //! Communication graph, byte-level network and communication accounting
-//! (SPEC section 6: "every message is encoded to bytes exactly as it would
+//! (docs/model.md section 6: "every message is encoded to bytes exactly as it would
 //! go on the wire, and the bits are counted from those bytes. Full
 //! precision = 32 bits per parameter").
 //!

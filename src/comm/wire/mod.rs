@@ -1,5 +1,5 @@
 //! Versioned binary wire format for the parameter messages of MACACC /
-//! QMACACC (SPEC section 6, "Communication accounting": every message is
+//! QMACACC (docs/model.md section 6, "Communication accounting": every message is
 //! encoded to bytes exactly as it would go on the wire).
 //!
 //! # Format, version 1

@@ -1,4 +1,4 @@
-//! Fuzz the wire decoder (SPEC section 6 message format): arbitrary bytes
+//! Fuzz the wire decoder (docs/model.md section 6 message format): arbitrary bytes
 //! must decode to a typed error or to a message that re-encodes and decodes
 //! to itself, in every coding; `peek` must agree with `decode`.
 #![no_main]

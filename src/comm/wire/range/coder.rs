@@ -1,6 +1,6 @@
 //! Adaptive binary range coder (LZMA-style carry-propagating coder with
 //! count-based adaptive bit models), used by wire kind 2 ([`super`]) to
-//! entropy-code quantization levels (SPEC section 6, "fewer [bits] with
+//! entropy-code quantization levels (docs/model.md section 6, "fewer [bits] with
 //! sparse or entropy coding, because most b are 0").
 //!
 //! Encoder and decoder are exact mirrors: the range evolves identically on

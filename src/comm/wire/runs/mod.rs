@@ -1,5 +1,5 @@
 //! Layered zero-run-length coding with Golomb-Rice codes: the payload of
-//! wire kind 3, [`super::Coding::RunLength`] (SPEC section 6: "fewer
+//! wire kind 3, [`super::Coding::RunLength`] (docs/model.md section 6: "fewer
 //! [bits] with sparse or entropy coding, because most b are 0").
 //!
 //! # Model
