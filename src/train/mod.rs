@@ -153,9 +153,6 @@ pub struct Trainer {
     /// Communication counted before the checkpoint this run resumed from.
     comm_base: Option<CommReport>,
     step_base: Option<StepTraffic>,
-    /// The updates still to trace (`train.trace_updates`) and the traced
-    /// ones not yet written.
-    trace: trace::TraceState,
 }
 
 impl Trainer {
@@ -183,8 +180,10 @@ impl Trainer {
             t.reward_norm.unwrap_or(r.reward_norm),
         );
         let team = new_team(&cfg, &*env)?;
+        let mut rollout = Rollout::new(env.n_agents());
+        rollout.trace = trace::TraceState::first(cfg.train.trace_updates);
         Ok(Trainer {
-            rollout: Rollout::new(env.n_agents()),
+            rollout,
             env,
             team,
             mixer,
@@ -195,7 +194,6 @@ impl Trainer {
             rows: Vec::new(),
             comm_base: None,
             step_base: None,
-            trace: trace::TraceState::first(cfg.train.trace_updates),
             cfg,
         })
     }
@@ -275,18 +273,21 @@ impl Trainer {
         let step0 = self.step;
         let n_step = self.cfg.n_step();
         let episode = self.episode;
-        let (env, team, mixer, rollout, trace) = (
+        let (env, team, mixer, rollout) = (
             &mut *self.env,
             &mut *self.team,
             &self.mixer,
             &mut self.rollout,
-            &mut self.trace,
         );
+        let at = rollout::EpisodeAt {
+            seed,
+            step0,
+            episode,
+        };
         // On a pool thread, so that the rollout's parallel loops start
         // from a worker rather than from outside the pool.
-        let trained: TrainedEpisode = rayon::scope(|_| {
-            rollout.train_episode(env, team, mixer, n_step, seed, step0, episode, trace)
-        })?;
+        let trained: TrainedEpisode =
+            rayon::scope(|_| rollout.train_episode(env, team, mixer, n_step, at))?;
         self.step += trained.steps;
         self.episode += 1;
         let done = match &self.tests {
@@ -342,12 +343,12 @@ impl Trainer {
     pub fn take_traces(&mut self) -> (Vec<trace::TracedUpdate>, Vec<Vec<usize>>) {
         let n = self.env.n_agents();
         let nbrs = (0..n).map(|i| self.env.neighbors(i).to_vec()).collect();
-        (std::mem::take(&mut self.trace.done), nbrs)
+        (std::mem::take(&mut self.rollout.trace.done), nbrs)
     }
 
     /// Stop tracing (a resumed run: its update count is not known).
     pub fn stop_tracing(&mut self) {
-        self.trace = trace::TraceState::default();
+        self.rollout.trace = trace::TraceState::default();
     }
 
     /// Every agent's parameters.

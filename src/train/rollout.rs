@@ -18,12 +18,24 @@ pub struct TrainedEpisode {
     pub collided: bool,
 }
 
-/// The rollout's buffers (sized once, reused every episode).
+/// Where a training episode stands in the run.
+#[derive(Debug, Clone, Copy)]
+pub struct EpisodeAt {
+    /// The environment's initial condition.
+    pub seed: u64,
+    /// Training steps and episodes done before it.
+    pub step0: u64,
+    pub episode: u64,
+}
+
+/// The rollout's buffers (sized once, reused every episode), and what is
+/// left to trace.
 #[derive(Debug, Clone)]
 pub struct Rollout {
     actions: Vec<usize>,
     rewards: Vec<f64>,
     mixed: Vec<f64>,
+    pub trace: TraceState,
 }
 
 impl Rollout {
@@ -33,6 +45,7 @@ impl Rollout {
             actions: vec![0; n],
             rewards: vec![0.0; n],
             mixed: vec![0.0; n],
+            trace: TraceState::default(),
         }
     }
 
@@ -49,11 +62,14 @@ impl Rollout {
         team: &mut dyn Team,
         mixer: &SpatialReward,
         n_step: usize,
-        seed: u64,
-        step0: u64,
-        episode: u64,
-        trace: &mut TraceState,
+        at: EpisodeAt,
     ) -> Result<TrainedEpisode> {
+        let EpisodeAt {
+            seed,
+            step0,
+            episode,
+        } = at;
+        let trace = &mut self.trace;
         env.set_train_mode(true);
         env.reset(seed)
             .with_context(|| format!("cannot start the training episode of seed {seed}"))?;
