@@ -81,7 +81,9 @@ pub fn write_report_from(dirs: &[&Path], out: &Path, results: Option<&Path>) -> 
         .join("`, `");
     let dir = Path::new(&dir);
     let data = tables::Data::new(&loaded.runs);
-    let tabs = tables::build(&data);
+    // The paper's tables, then the study's (built on them).
+    let mut tabs = tables::build(&data);
+    tabs.extend(study::tables(&data));
     let figs = plots::build(&data);
     let mut notes = loaded.notes.clone();
     if loaded.runs.is_empty() {

@@ -945,6 +945,5 @@ pub fn build(data: &Data) -> Vec<Table> {
         tabs.push(atsc_table(data));
     }
     tabs.push(all_groups_table(data));
-    tabs.extend(super::study::tables(data));
     tabs
 }
