@@ -262,13 +262,7 @@ impl Agent {
     pub fn act(&mut self, input: &[f64]) -> usize {
         self.load_input(input);
         if self.reference_rollout {
-            self.net.act(
-                &self.params[..],
-                &self.x,
-                &mut self.fw,
-                &mut self.ws,
-                &mut self.probs,
-            );
+            self.act_fw();
         } else {
             self.net
                 .act_recorded(&self.params[..], &self.x, &mut self.ws, &mut self.probs);
@@ -286,6 +280,13 @@ impl Agent {
         let t = self.rollout.len();
         self.rollout.values[t] = v;
         self.first_step = false;
+    }
+
+    /// The reference rollout's actor step on the loaded input, kept in `fw`.
+    fn act_fw(&mut self) {
+        let p = &self.params[..];
+        self.net
+            .act(p, &self.x, &mut self.fw, &mut self.ws, &mut self.probs);
     }
 
     fn value_from_fw(&mut self, nbr_actions: &[usize]) -> f32 {
@@ -322,13 +323,7 @@ impl Agent {
         if self.reference_rollout {
             // The reference keeps this step: the next batch's first step
             // runs on the same observation again.
-            self.net.act(
-                &self.params[..],
-                &self.x,
-                &mut self.fw,
-                &mut self.ws,
-                &mut self.probs,
-            );
+            self.act_fw();
             return self.sample();
         }
         self.net.recorded_state(&self.ws, &mut self.peek);
