@@ -97,6 +97,20 @@ impl Algorithm {
         }
     }
 
+    /// The paper's name (QMACACC(n) for MACACC with `quantize = n > 0`).
+    pub fn paper_name(self, quantize: u32) -> String {
+        match self {
+            Algorithm::Macacc if quantize > 0 => format!("QMACACC({quantize})"),
+            Algorithm::Macacc => "MACACC".into(),
+            Algorithm::Ia2c => "IA2C".into(),
+            Algorithm::Fprint => "FPrint".into(),
+            Algorithm::Consensus => "ConseNet".into(),
+            Algorithm::Neurcomm => "NeurComm".into(),
+            Algorithm::Commnet => "CommNet".into(),
+            Algorithm::Dial => "DIAL".into(),
+        }
+    }
+
     /// Whether the algorithm trains through per-step messages (its agents
     /// are not decentralised learners: one gradient-norm clip for all).
     pub fn trains_through_messages(self) -> bool {

@@ -118,16 +118,9 @@ fn variant(t: &toml::Table) -> Result<String> {
 
 /// The paper's name of an algorithm (unknown names are kept as written).
 pub fn algorithm_label(algorithm: &str, quantize: u32) -> String {
-    match algorithm {
-        "macacc" if quantize > 0 => format!("QMACACC({quantize})"),
-        "macacc" => "MACACC".into(),
-        "ia2c" => "IA2C".into(),
-        "fprint" => "FPrint".into(),
-        "consensus" => "ConseNet".into(),
-        "neurcomm" => "NeurComm".into(),
-        "commnet" => "CommNet".into(),
-        "dial" => "DIAL".into(),
-        other => other.to_string(),
+    match algorithm.parse::<crate::algo::Algorithm>() {
+        Ok(a) => a.paper_name(quantize),
+        Err(_) => algorithm.to_string(),
     }
 }
 
@@ -206,7 +199,7 @@ pub fn parse_config(text: &str) -> Result<RunConfig> {
     };
     // eps_c only means something for MACACC; other algorithms group
     // without it so that an eps_c in their files does not split them.
-    let eps_c = if algorithm == "macacc" {
+    let eps_c = if algorithm.parse() == Ok(crate::algo::Algorithm::Macacc) {
         match lookup(&t, "consensus.eps_c") {
             Some(v) => Some(
                 v.as_float()

@@ -16,6 +16,7 @@ use std::process::Command;
 
 use super::exec::Runner;
 use super::slurm::SlurmOptions;
+use crate::algo::Algorithm;
 use crate::io::write_atomic;
 
 /// The configuration keys the paper's sweep sets (one place to follow a
@@ -27,15 +28,21 @@ const SEED: &str = "train.seed";
 const STEPS: &str = "train.steps";
 const QUANTIZE: &str = "consensus.quantize";
 
-const ALGORITHMS: [&str; 7] = [
-    "ia2c",
-    "fprint",
-    "consensus",
-    "neurcomm",
-    "commnet",
-    "dial",
-    "macacc",
+/// Tables I and II, in the paper's column order.
+const ALGORITHMS: [Algorithm; 7] = [
+    Algorithm::Ia2c,
+    Algorithm::Fprint,
+    Algorithm::Consensus,
+    Algorithm::Neurcomm,
+    Algorithm::Commnet,
+    Algorithm::Dial,
+    Algorithm::Macacc,
 ];
+
+/// The names of `algorithms` as a TOML list.
+fn names(algorithms: &[Algorithm]) -> String {
+    quoted(&algorithms.iter().map(|a| a.name()).collect::<Vec<_>>())
+}
 
 /// What `macacc reproduce` runs.
 #[derive(Debug, Clone)]
@@ -75,18 +82,18 @@ pub fn paper_sweep(seeds: u64, steps: Option<u64>) -> String {
         t += &format!("\"{STEPS}\" = {s}\n");
     }
     t += "\n# Tables I and II: every algorithm.\n[[grid]]\n";
-    t += &format!("\"{ALGORITHM}\" = {}\n", quoted(&ALGORITHMS));
+    t += &format!("\"{ALGORITHM}\" = {}\n", names(&ALGORITHMS));
     t += &format!("\"{SCENARIO}\" = {both}\n\"{SEED}\" = {seeds}\n");
     t += "\n# Quantization table: QMACACC(n).\n[[grid]]\n";
-    t += &format!("\"{ALGORITHM}\" = [\"macacc\"]\n\"{QUANTIZE}\" = [1, 2, 4]\n");
+    let macacc = names(&[Algorithm::Macacc]);
+    t += &format!("\"{ALGORITHM}\" = {macacc}\n\"{QUANTIZE}\" = [1, 2, 4]\n");
     t += &format!("\"{SCENARIO}\" = {both}\n\"{SEED}\" = {seeds}\n");
     t += "\n# Platoon sizes 2 and 12 (8 is above): MACACC, FPrint, QMACACC(1).\n[[grid]]\n";
-    t += &format!("\"{ALGORITHM}\" = [\"macacc\", \"fprint\"]\n\"{VEHICLES}\" = [2, 12]\n");
+    let sizes = names(&[Algorithm::Macacc, Algorithm::Fprint]);
+    t += &format!("\"{ALGORITHM}\" = {sizes}\n\"{VEHICLES}\" = [2, 12]\n");
     t += &format!("\"{SCENARIO}\" = {both}\n\"{SEED}\" = {seeds}\n");
     t += "\n[[grid]]\n";
-    t += &format!(
-        "\"{ALGORITHM}\" = [\"macacc\"]\n\"{QUANTIZE}\" = [1]\n\"{VEHICLES}\" = [2, 12]\n"
-    );
+    t += &format!("\"{ALGORITHM}\" = {macacc}\n\"{QUANTIZE}\" = [1]\n\"{VEHICLES}\" = [2, 12]\n");
     t += &format!("\"{SCENARIO}\" = {both}\n\"{SEED}\" = {seeds}\n");
     t += "\n# Table I/II and every table: the 50 reference seeds.\n[[evaluation]]\nname = \"test\"\nepisodes = 50\n";
     // One name, two ranges: the condition picks the range by scenario, so
@@ -97,7 +104,7 @@ pub fn paper_sweep(seeds: u64, steps: Option<u64>) -> String {
         );
         t += &format!(
             "when = {{ \"{SCENARIO}\" = \"{scenario}\", \"{VEHICLES}\" = 8, \"{ALGORITHM}\" = {}, \"{QUANTIZE}\" = [0, 1] }}\n",
-            quoted(&["consensus", "fprint", "macacc"])
+            names(&[Algorithm::Consensus, Algorithm::Fprint, Algorithm::Macacc])
         );
     }
     t
