@@ -111,8 +111,8 @@ DECENTRALISED = ('ia2c', 'fprint', 'consensus', 'macacc')
 LSTM_PARTS = ('weight_ih', 'weight_hh', 'bias_ih', 'bias_hh')
 
 
-def log(*a):
-    print(*a, flush=True)
+def log(*a, **kw):
+    print(*a, flush=True, **kw)
 
 
 class TraceError(Exception):
@@ -661,55 +661,263 @@ def replay(R, h, t, variant):
     return out
 
 
-def rollout_values(R, h, t):
-    """The values the reference trainer's rollout would store for this
-    batch: its own forward ('p' then 'v', as trainer.explore calls them)
-    from the traced state, with the traced inputs and the before.*
-    parameters. In a batch that continues an episode the reference's
-    forward state has already stepped once on the batch's first
-    observation (the previous batch's bootstrap `_get_policy`, and for
-    QConseNetPolicy its `_get_value`, keep their step), so that step is
-    taken first."""
+INDEPENDENT = ('ia2c', 'fprint', 'consensus', 'macacc')
+
+
+def _set_fw(R, model, h, t, alg, start):
+    """The reference's acting states at the batch start. start = 'fw': the
+    trace's batch.i.state_fw / state_fw_c (the rollout's own); 'bw': the
+    backward pass's batch.i.state / state_c (the older model, which then
+    takes the kept bootstrap step itself)."""
+    torch = R.torch
+    n = int(h['n_agents'])
+    a, c = ('state_fw', 'state_fw_c') if start == 'fw' else ('state', 'state_c')
+    for i in range(n):
+        for k in ([a, c] if alg == 'macacc' else [a]):
+            if f'batch.{i}.{k}' not in t:
+                raise TraceError(f'batch.{i}.{k} missing (the acting state at the batch start)')
+    if alg in MULTI:
+        model.policy.states_fw = torch.stack([t[f'batch.{i}.{a}'].clone() for i in range(n)])
+        return
+    for i in range(n):
+        pol = model.policy[i]
+        if alg == 'macacc':
+            pol.states_fw_a = t[f'batch.{i}.{a}'].clone()
+            pol.states_fw_c = t[f'batch.{i}.{c}'].clone()
+        else:
+            pol.states_fw = t[f'batch.{i}.{a}'].clone()
+
+
+def _fw_states(model, alg, n):
+    """The reference's acting states now, per agent: (trunk/actor, critic or None)."""
+    if alg in MULTI:
+        return [(model.policy.states_fw[i].detach().clone(), None) for i in range(n)]
+    if alg == 'macacc':
+        return [(model.policy[i].states_fw_a.detach().clone(), model.policy[i].states_fw_c.detach().clone())
+                for i in range(n)]
+    return [(model.policy[i].states_fw.detach().clone(), None) for i in range(n)]
+
+
+def _step(model, alg, bt, s, done, kind, row=None):
+    """One reference forward call on step s of a batch, as trainer.explore
+    makes it: kind 'p' (_get_policy) or 'v' (_get_value). row: another
+    batch's arrays for the bootstrap (its first observation). Returns the
+    values of a 'v' call, per agent."""
+    b_ = row if row is not None else bt
+    n = len(b_['obs'])
+    if alg in MULTI:
+        ob = np.stack([b_['obs'][i][s] for i in range(n)])
+        fp = (np.stack([b_['fp'][i][s] for i in range(n)]) if b_['fp'][0] is not None
+              else np.full((n, n_actions_from_obs(b_, 0)), 1.0 / n_actions_from_obs(b_, 0)))
+        if kind == 'p':
+            model.policy.forward(ob, done, fp, None, 'p')
+            return None
+        act = np.array([b_['act'][i][s] for i in range(n)])
+        return np.array(model.policy.forward(ob, done, fp, act, 'v'), dtype=np.float64).reshape(-1)
+    out = []
+    for i in range(n):
+        pol = model.policy[i]
+        if kind == 'p':
+            pol.forward(b_['obs'][i][s], done, None, 'p')
+        else:
+            out.append(float(np.asarray(pol.forward(b_['obs'][i][s], done, b_['nbr'][i][s], 'v')).reshape(-1)[0]))
+    return np.array(out) if out else None
+
+
+def rollout_values(R, h, t, start='fw'):
+    """The values the reference trainer's rollout stores for this batch: its
+    own forward, as trainer.explore calls it (at each step `_get_policy`
+    with the pre-decision done, state kept, then `_get_value` with the same
+    done), from the acting state at the batch start and the before.*
+    parameters. start='fw' starts from the trace's batch.i.state_fw /
+    state_fw_c; start='bw' from batch.i.state / state_c, taking first, in
+    a batch that continues an episode, the previous batch's bootstrap
+    calls on the batch's first observation (its policy call, and for
+    QConseNetPolicy its value call, keep their steps): the model used
+    before the traces recorded the acting state. Returns (values [n, B],
+    the model with its acting states after the batch)."""
     torch = R.torch
     alg = h['algorithm']
     model = build(R, h, t)
     load_state(R, model, h, t)
+    _set_fw(R, model, h, t, alg, start)
     bt = batch_arrays(h, t)
     n, b = int(h['n_agents']), int(h['batch'])
     pre = np.concatenate([[bool(h['batch_starts_episode'])], bt['done'][:-1]])
     vals = np.zeros((n, b))
     with torch.no_grad():
+        if start == 'bw' and not h['batch_starts_episode']:
+            _step(model, alg, bt, 0, False, 'p')
+            if alg == 'macacc':
+                _step(model, alg, bt, 0, False, 'v')
+        for s in range(b):
+            _step(model, alg, bt, s, bool(pre[s]), 'p')
+            vals[:, s] = _step(model, alg, bt, s, bool(pre[s]), 'v')
+    return vals, model, bt
+
+
+def state_diff(a, b):
+    return float(np.abs(a.double().numpy() - b.double().numpy()).max())
+
+
+def check_rollout(R, h, t, nxt, res):
+    """(a) the reference rollout's values from batch.i.state_fw against
+    batch.i.values, per step; (b) the acting state the reference carries
+    into the next traced batch of the same episode (batch k's steps with
+    before(k), then the bootstrap `_get_policy` and `_get_value` on batch
+    k+1's first observation, still with before(k)) against that batch's
+    state_fw / state_fw_c. Diagnostic: the verdict is the update's."""
+    torch = R.torch
+    alg = h['algorithm']
+    n, b = int(h['n_agents']), int(h['batch'])
+    bt_vals = np.array(batch_arrays(h, t)['val'], dtype=np.float64)
+    if f'batch.0.state_fw' not in t:
+        vals, _, _ = rollout_values(R, h, t, 'bw')
+        va, vr = diff(vals, bt_vals)
+        log(f'  rollout values (no state_fw in the trace: modelled from batch.i.state plus the kept '
+            f'bootstrap step) vs batch.i.values: max|d| {va:.3g} rel {vr:.3g}')
+        res['values_rel'] = vr
+        return
+    vals, model, bt = rollout_values(R, h, t, 'fw')
+    per = np.abs(vals - bt_vals).max(axis=0)  # per step, over agents
+    va, vr = diff(vals, bt_vals)
+    head = ' '.join(f'{x:.2g}' for x in per[:5])
+    log(f'  (a) rollout values from state_fw (reference p then v per step, before.*) vs batch.i.values: '
+        f'max|d| {va:.3g} (rel {vr:.3g}, max|v| {np.abs(bt_vals).max():.3g}); per step 0..4: {head}; '
+        f'steps 5..{b - 1}: {per[5:].max() if b > 5 else 0.0:.2g}')
+    res['values_rel'] = vr
+    res['values_fw_max'] = va
+    res['values_fw_steps'] = [float(x) for x in per]
+    if nxt is None:
+        return
+    nh, nt = nxt
+    if not (nh['update'] == h['update'] + 1 and nh['episode'] == h['episode'] and not nh['batch_starts_episode']):
+        log(f'  (b) update {nh["update"]} starts an episode (or another one): no continuity to check')
+        return
+    if h.get('episode_over'):
+        log(f'  (b) WARNING: update {h["update"]} says episode_over but update {nh["update"]} continues '
+            f'episode {nh["episode"]}')
+    nbt = batch_arrays(nh, nt)
+    nb_start = [(nt[f'batch.{i}.state_fw'], nt.get(f'batch.{i}.state_fw_c')) for i in range(n)]
+
+    def worst(states):
+        wa = max(state_diff(states[i][0], nb_start[i][0]) for i in range(n))
+        wc = (max(state_diff(states[i][1], nb_start[i][1]) for i in range(n)) if alg == 'macacc' else None)
+        return wa, wc
+
+    last_done = bool(bt['done'][-1])
+    after_loop = _fw_states(model, alg, n)
+
+    def bootstrap(weights, calls):
+        """From the acting state after batch k's loop, the bootstrap calls
+        (a subset of 'p', 'v') with before(k) or after(k) weights, on batch
+        k+1's first observation: (acting states, the 'v' call's values)."""
+        m = build(R, h, t)
+        m.policy.load_state_dict({k[len(weights) + 1:]: v.clone() for k, v in t.items()
+                                  if k.startswith(weights + '.')}, strict=True)
         if alg in MULTI:
-            pol = model.policy
-            pol.states_fw = pol.states_bw.clone()
-            if not h['batch_starts_episode']:
-                ob = np.stack([bt['obs'][i][0] for i in range(n)])
-                fp = (np.stack([bt['fp'][i][0] for i in range(n)]) if bt['fp'][0] is not None
-                      else np.full((n, 4), 0.25))
-                pol.forward(ob, False, fp, None, 'p')
-            for s in range(b):
-                ob = np.stack([bt['obs'][i][s] for i in range(n)])
-                fp = (np.stack([bt['fp'][i][s] for i in range(n)]) if bt['fp'][0] is not None
-                      else np.full((n, 4), 0.25))
-                act = np.array([bt['act'][i][s] for i in range(n)])
-                pol.forward(ob, bool(pre[s]), fp, None, 'p')
-                vals[:, s] = np.array(pol.forward(ob, bool(pre[s]), fp, act, 'v')).reshape(-1)
+            m.policy.states_fw = torch.stack([after_loop[i][0].clone() for i in range(n)])
         else:
             for i in range(n):
-                pol = model.policy[i]
                 if alg == 'macacc':
-                    pol.states_fw_a, pol.states_fw_c = pol.states_bw_a.clone(), pol.states_bw_c.clone()
+                    m.policy[i].states_fw_a, m.policy[i].states_fw_c = (after_loop[i][0].clone(),
+                                                                        after_loop[i][1].clone())
                 else:
-                    pol.states_fw = pol.states_bw.clone()
-                if not h['batch_starts_episode']:
-                    pol.forward(bt['obs'][i][0], False, None, 'p')
+                    m.policy[i].states_fw = after_loop[i][0].clone()
+        v = None
+        with torch.no_grad():
+            for c in calls:
+                r = _step(m, alg, bt, 0, last_done, c, row=nbt)
+                v = r if r is not None else v
+        return _fw_states(m, alg, n), v
+
+    ref_states, rb = bootstrap('before', 'pv')
+    hyp = {'reference (loop, then bootstrap p and v, before(k))': worst(ref_states),
+           'no bootstrap step': worst(after_loop)}
+    if alg == 'macacc':
+        hyp['bootstrap p only (critic not stepped)'] = worst(bootstrap('before', 'p')[0])
+        hyp['bootstrap v only (actor not stepped)'] = worst(bootstrap('before', 'v')[0])
+    after_states, rb_after = bootstrap('after', 'pv')
+    hyp['bootstrap p and v with after(k) weights'] = worst(after_states)
+    ref_a, ref_c = hyp['reference (loop, then bootstrap p and v, before(k))']
+    log(f'  (b) acting state carried to update {nh["update"]} vs its state_fw'
+        + ('/state_fw_c' if alg == 'macacc' else '') + ' (max|d| actor/trunk'
+        + (', critic' if alg == 'macacc' else '') + '):')
+    for k, (wa, wc) in hyp.items():
+        log(f'      {k:<52} {wa:.3g}' + (f'  {wc:.3g}' if wc is not None else ''))
+    res['fw_carry'] = {k: [wa, wc] for k, (wa, wc) in hyp.items()}
+    res['fw_carry_ref'] = max(ref_a, ref_c or 0.0)
+    # the bootstrap value, with batch k+1's step-0 neighbour actions
+    # standing in for the bootstrap's own draw (the trace does not record
+    # it; only the critic head reads it)
+    boot = np.array([a.get('bootstrap') if a.get('bootstrap') is not None else np.nan for a in h['agents']],
+                    dtype=np.float64)
+    bvals = {'reference (p then v, before(k))': rb, 'v only, before(k)': bootstrap('before', 'v')[1],
+             'p then v, after(k)': rb_after, 'v only, after(k)': bootstrap('after', 'v')[1]}
+    bd = {k: float(np.nanmax(np.abs(v - boot))) for k, v in bvals.items()}
+    log(f'  bootstrap values on update {nh["update"]}\'s first observation (its step-0 neighbour actions) '
+        f'vs header bootstrap, max|d|: ' + '; '.join(f'{k} {v:.3g}' for k, v in bd.items()))
+    res['bootstrap_abs'] = bd
+    # the bootstrap's own neighbour actions are not in the trace: the
+    # closest header match over every neighbour-action choice, per agent,
+    # tells a state or weight difference (no choice fits) from a draw
+    res['bootstrap_fit'] = bootstrap_fit(R, h, t, alg, after_loop, nbt, last_done, boot)
+    log(f'  bootstrap values, best over the neighbour actions the bootstrap could have drawn, max over agents '
+        f'of min|d|: ' + '; '.join(f'{k} {v:.3g}' for k, v in res['bootstrap_fit'].items()))
+
+
+def bootstrap_fit(R, h, t, alg, start, nbt, done, boot):
+    """Per agent, min over its neighbours' actions of |reference bootstrap
+    value - header bootstrap|, the bootstrap from the acting states
+    `start` (after batch k's loop) on batch k+1's first observation; max
+    over agents, for before(k) and after(k) weights, with and without the
+    policy call first."""
+    import itertools
+    torch = R.torch
+    n = int(h['n_agents'])
+    nb = h['neighbors']
+    n_a = [n_actions(t, i) for i in range(n)]
+    out = {}
+    for weights in ('before', 'after'):
+        for calls in ('pv', 'v'):
+            m = build(R, h, t)
+            m.policy.load_state_dict({k[len(weights) + 1:]: v.clone() for k, v in t.items()
+                                      if k.startswith(weights + '.')}, strict=True)
+            if alg in MULTI:
+                m.policy.states_fw = torch.stack([start[i][0].clone() for i in range(n)])
+            else:
+                for i in range(n):
                     if alg == 'macacc':
-                        pol.forward(bt['obs'][i][0], False, bt['nbr'][i][0], 'v')
-                for s in range(b):
-                    pol.forward(bt['obs'][i][s], bool(pre[s]), None, 'p')
-                    vals[i, s] = float(np.asarray(pol.forward(bt['obs'][i][s], bool(pre[s]),
-                                                             bt['nbr'][i][s], 'v')).reshape(-1)[0])
-    return vals
+                        m.policy[i].states_fw_a, m.policy[i].states_fw_c = start[i][0].clone(), start[i][1].clone()
+                    else:
+                        m.policy[i].states_fw = start[i][0].clone()
+            with torch.no_grad():
+                if calls == 'pv':
+                    _step(m, alg, nbt, 0, done, 'p')
+                saved = _fw_states(m, alg, n)
+                worst = 0.0
+                for i in range(n):
+                    best = float('inf')
+                    for combo in itertools.product(*[range(n_a[j]) for j in nb[i]]):
+                        if alg in MULTI:
+                            m.policy.states_fw = torch.stack([saved[j][0].clone() for j in range(n)])
+                            ob = np.stack([nbt['obs'][j][0] for j in range(n)])
+                            fp = (np.stack([nbt['fp'][j][0] for j in range(n)]) if nbt['fp'][0] is not None
+                                  else np.full((n, n_a[0]), 1.0 / n_a[0]))
+                            act = np.array([nbt['act'][j][0] for j in range(n)])
+                            for j, a in zip(nb[i], combo):
+                                act[j] = a
+                            v = float(np.asarray(m.policy.forward(ob, done, fp, act, 'v')).reshape(-1)[i])
+                        else:
+                            pol = m.policy[i]
+                            if alg == 'macacc':
+                                pol.states_fw_c = saved[i][1].clone()
+                            v = float(np.asarray(pol.forward(nbt['obs'][i][0], done, np.array(combo, dtype=np.int64),
+                                                             'v')).reshape(-1)[0])
+                        best = min(best, abs(v - boot[i]))
+                    worst = max(worst, best)
+            out[f'{"p then v" if calls == "pv" else "v only"}, {weights}(k)'] = worst
+    return out
 
 
 # ------------------------------------------------------------ compare
@@ -847,13 +1055,9 @@ def check_update(R, h, t, nxt, args, trace_label):
         f'max|d| {ra:.3g} rel {rr:.3g}; advantages: max|d| {aa:.3g} rel {ar:.3g}')
     res['returns_rel'] = rr
     try:
-        rv = rollout_values(R, h, t)
-        va, vr = diff(rv, np.array(bt['val'], dtype=np.float64))
-        log(f'  rollout values (reference forward p then v on the batch) vs batch.i.values: '
-            f'max|d| {va:.3g} rel {vr:.3g}')
-        res['values_rel'] = vr
-    except Exception as e:  # diagnostic only
-        log(f'  rollout values: not computed ({type(e).__name__}: {e})')
+        check_rollout(R, h, t, nxt, res)
+    except TraceError as e:  # diagnostic only
+        log(f'  rollout values: not computed ({e})')
     lw = []
     e_coef = float(h['settings']['entropy_coef'])
     v_coef = float(h['settings']['value_coef'])
@@ -1161,6 +1365,17 @@ def main():
             f'({r["worst"][1]}), tensor-relative {r["worst_rel"][0]:.3g}; switches {"on" if r["all_on"] else "off"}'
             + (f'; reference as published {r["reference_worst"][0]:.3g} ({r["reference_worst"][1]}), '
                f'differing in {r["reference_over"]}' if not r['all_on'] else ''))
+    roll = [r for r in results if 'values_fw_max' in r]
+    if roll:
+        log('rollout (a: values from state_fw vs batch.i.values, max|d| at step 0 and overall; '
+            'b: carried acting state vs the next update\'s state_fw, max|d|; bootstrap: best fit):')
+    for r in roll:
+        fit = (r.get('bootstrap_fit') or {}).get('p then v, before(k)')
+        log(f'  {r["trace"]} update {r["update"]}: a {r["values_fw_steps"][0]:.3g} / {r["values_fw_max"]:.3g}; '
+            f'b {r["fw_carry_ref"]:.3g}' if 'fw_carry_ref' in r else
+            f'  {r["trace"]} update {r["update"]}: a {r["values_fw_steps"][0]:.3g} / {r["values_fw_max"]:.3g}; b -',
+            end='')
+        log(f'; bootstrap {fit:.3g}' if fit is not None else '')
     if args.json:
         with open(args.json, 'w') as f:
             json.dump(results, f, indent=1, default=str)
