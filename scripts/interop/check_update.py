@@ -724,7 +724,7 @@ def _step(model, alg, bt, s, done, kind, row=None):
     return np.array(out) if out else None
 
 
-def rollout_values(R, h, t, start='fw'):
+def rollout_values(R, h, t, start='fw', prev=None):
     """The values the reference trainer's rollout stores for this batch: its
     own forward, as trainer.explore calls it (at each step `_get_policy`
     with the pre-decision done, state kept, then `_get_value` with the same
@@ -733,9 +733,11 @@ def rollout_values(R, h, t, start='fw'):
     state_fw_c; start='bw' from batch.i.state / state_c, taking first, in
     a batch that continues an episode, the previous batch's bootstrap
     calls on the batch's first observation (its policy call, and for
-    QConseNetPolicy its value call, keep their steps): the model used
-    before the traces recorded the acting state. Returns (values [n, B],
-    the model with its acting states after the batch)."""
+    QConseNetPolicy its value call, keep their steps) with the previous
+    update's before.* (`prev`, the tensors of update k-1: the bootstrap
+    runs before that update), for traces that do not record the acting
+    state. Returns (values [n, B], the model with its acting states after
+    the batch, the batch arrays)."""
     torch = R.torch
     alg = h['algorithm']
     model = build(R, h, t)
@@ -747,9 +749,16 @@ def rollout_values(R, h, t, start='fw'):
     vals = np.zeros((n, b))
     with torch.no_grad():
         if start == 'bw' and not h['batch_starts_episode']:
+            if prev is None:
+                raise TraceError('the batch continues an episode, and without batch.i.state_fw the kept '
+                                 'bootstrap step needs the previous traced update\'s weights')
+            mine = {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+            model.policy.load_state_dict({k[len('before.'):]: v.clone() for k, v in prev.items()
+                                          if k.startswith('before.')}, strict=True)
             _step(model, alg, bt, 0, False, 'p')
             if alg == 'macacc':
                 _step(model, alg, bt, 0, False, 'v')
+            model.policy.load_state_dict(mine, strict=True)
         for s in range(b):
             _step(model, alg, bt, s, bool(pre[s]), 'p')
             vals[:, s] = _step(model, alg, bt, s, bool(pre[s]), 'v')
@@ -760,7 +769,7 @@ def state_diff(a, b):
     return float(np.abs(a.double().numpy() - b.double().numpy()).max())
 
 
-def check_rollout(R, h, t, nxt, res):
+def check_rollout(R, h, t, nxt, res, prev=None):
     """(a) the reference rollout's values from batch.i.state_fw against
     batch.i.values, per step; (b) the acting state the reference carries
     into the next traced batch of the same episode (batch k's steps with
@@ -772,7 +781,7 @@ def check_rollout(R, h, t, nxt, res):
     n, b = int(h['n_agents']), int(h['batch'])
     bt_vals = np.array(batch_arrays(h, t)['val'], dtype=np.float64)
     if f'batch.0.state_fw' not in t:
-        vals, _, _ = rollout_values(R, h, t, 'bw')
+        vals, _, _ = rollout_values(R, h, t, 'bw', prev)
         va, vr = diff(vals, bt_vals)
         log(f'  rollout values (no state_fw in the trace: modelled from batch.i.state plus the kept '
             f'bootstrap step) vs batch.i.values: max|d| {va:.3g} rel {vr:.3g}')
@@ -1030,7 +1039,7 @@ def report_sent(out, t, res, label):
         res.setdefault('sent_rel', {})[label] = w[0]
 
 
-def check_update(R, h, t, nxt, args, trace_label):
+def check_update(R, h, t, nxt, args, trace_label, prev=None):
     alg = h['algorithm']
     glob_clip, seq, ref_quant, all_on, ref = switches(h)
     n = int(h['n_agents'])
@@ -1055,7 +1064,7 @@ def check_update(R, h, t, nxt, args, trace_label):
         f'max|d| {ra:.3g} rel {rr:.3g}; advantages: max|d| {aa:.3g} rel {ar:.3g}')
     res['returns_rel'] = rr
     try:
-        check_rollout(R, h, t, nxt, res)
+        check_rollout(R, h, t, nxt, res, prev)
     except TraceError as e:  # diagnostic only
         log(f'  rollout values: not computed ({e})')
     lw = []
@@ -1147,7 +1156,12 @@ def check_trace(R, args, path):
     for idx in range(min(args.updates, len(loaded))):
         h, t = loaded[idx]
         nxt = loaded[idx + 1] if idx + 1 < len(loaded) else None
-        r = check_update(R, h, t, nxt, args, f'{path} ({scen})')
+        # the previous traced update of the same episode (its weights take
+        # the kept bootstrap step when the trace has no state_fw)
+        ph = loaded[idx - 1] if idx > 0 else None
+        prev = (ph[1] if ph is not None and ph[0]['update'] == h['update'] - 1
+                and ph[0]['episode'] == h['episode'] else None)
+        r = check_update(R, h, t, nxt, args, f'{path} ({scen})', prev)
         r['trace'] = path
         r['scenario'] = scen
         results.append(r)
