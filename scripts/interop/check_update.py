@@ -797,6 +797,19 @@ def check_rollout(R, h, t, nxt, res, prev=None):
     res['values_rel'] = vr
     res['values_fw_max'] = va
     res['values_fw_steps'] = [float(x) for x in per]
+    if h['batch_starts_episode']:
+        # hypothesis for a first-step difference: the value call's step made
+        # without the reference's done mask (for a shared trunk: a second
+        # step from the policy call's state instead of from zero)
+        m = build(R, h, t)
+        load_state(R, m, h, t)
+        _set_fw(R, m, h, t, alg, 'fw')
+        with torch.no_grad():
+            _step(m, alg, bt, 0, True, 'p')
+            v0 = _step(m, alg, bt, 0, False, 'v')
+        res['values_step0_no_mask'] = float(np.abs(v0 - bt_vals[:, 0]).max())
+        log(f'  (a) step 0 (an episode\'s first): reference {per[0]:.3g}; with the value call\'s step made '
+            f'without the done mask {res["values_step0_no_mask"]:.3g}')
     if nxt is None:
         return
     nh, nt = nxt
