@@ -57,7 +57,12 @@ Diagnostics printed on the way (not part of the verdict): returns and
 advantages of the reference buffers against `batch.i.returns` /
 `batch.i.advantages`; the rollout values the reference's own `forward`
 gives on the batch (its second recurrent step for the value of shared-trunk
-policies) against `batch.i.values`; loss terms, per-agent and global
+policies), from the traced acting state `batch.i.state_fw` / `state_fw_c`,
+against `batch.i.values`, per step; the acting state the reference carries
+into the next traced batch of the episode (the batch's steps, then the
+bootstrap's policy and value calls with the pre-update weights) against
+that batch's `state_fw` / `state_fw_c`, with controls (no bootstrap step,
+one call only, post-update weights), and the header's bootstrap values; loss terms, per-agent and global
 gradient norms and `grad.*` against the trace; the values sent in the
 consensus round against `sent.*`; the recurrent state the reference carries
 to the next batch against the next trace's `batch.i.state`.
