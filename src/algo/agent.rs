@@ -295,7 +295,14 @@ impl Agent {
             self.net
                 .value(p, x, nbr_actions, &mut self.fw, &mut self.ws)
         } else {
-            self.peek.copy_from(&self.fw);
+            // The reference's value call steps once more from the state
+            // its policy call left, after its done mask: at an episode's
+            // first step that mask zeroes the state.
+            if self.first_step {
+                self.peek.zero();
+            } else {
+                self.peek.copy_from(&self.fw);
+            }
             self.net
                 .act(p, x, &mut self.peek, &mut self.ws, &mut self.scratch_probs);
             self.net
