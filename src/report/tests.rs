@@ -390,9 +390,10 @@ fn html_is_self_contained_with_tables_and_figures() {
     let sel = |s: &str| scraper::Selector::parse(s).unwrap();
     assert!(doc.errors.is_empty(), "HTML parse errors: {:?}", doc.errors);
     // One <table> per table with rows; every table has a section.
-    let tabs = tables::build(&tables::Data::new(
-        &load::load_runs(runs.path()).unwrap().runs,
-    ));
+    let loaded = load::load_runs(runs.path()).unwrap().runs;
+    let data = tables::Data::new(&loaded);
+    let mut tabs = tables::build(&data);
+    tabs.extend(study::tables(&data));
     let with_rows = tabs.iter().filter(|t| !t.rows.is_empty()).count();
     assert_eq!(doc.select(&sel("table")).count(), with_rows);
     assert_eq!(doc.select(&sel("section")).count(), tabs.len());
@@ -721,15 +722,16 @@ fn a_report_of_platoon_runs_only_has_no_atsc_table() {
     assert!(!md.contains("Traffic-signal control"), "{md}");
     let html = std::fs::read_to_string(out.path().join("report.html")).unwrap();
     assert!(!html.contains("id=\"atsc\""));
-    // The platoon's eight tables and the list of groups, nothing more.
-    assert_eq!(w.tables, 8);
+    // The platoon's seven tables, the list of groups and the two study
+    // tables, nothing more.
+    assert_eq!(w.tables, 10);
     let csvs = std::fs::read_dir(out.path().join("tables"))
         .unwrap()
         .count();
-    assert_eq!(csvs, 8);
+    assert_eq!(csvs, 10);
     // One grid run brings the table back.
     write_atsc_run(runs.path(), "atsc/ia2c-1", "ia2c", 1, 0.0);
     let w = write_report(runs.path(), out.path()).unwrap();
-    assert_eq!(w.tables, 9);
+    assert_eq!(w.tables, 11);
     assert!(out.path().join("tables/atsc.csv").is_file());
 }
