@@ -27,6 +27,15 @@ impl Default for RmsPropConfig {
     }
 }
 
+/// RMSprop's constants in the parameters' type, for one step.
+struct Consts<T> {
+    a: T,
+    one_m_a: T,
+    neg_lr: T,
+    eps: T,
+    tiny: T,
+}
+
 /// RMSprop state for one flat parameter vector:
 /// `s = alpha*s + (1-alpha)*g^2; p -= lr * g / (sqrt(s) + eps)`, `s0 = 0`.
 #[derive(Clone, Debug, PartialEq)]
@@ -37,6 +46,16 @@ pub struct RmsProp<T> {
 }
 
 impl<T: Scalar> RmsProp<T> {
+    fn consts(&self) -> Consts<T> {
+        Consts {
+            a: T::from_f64(self.cfg.alpha),
+            one_m_a: T::from_f64(1.0 - self.cfg.alpha),
+            neg_lr: T::from_f64(-self.cfg.lr),
+            eps: T::from_f64(self.cfg.eps),
+            tiny: T::min_positive_value(),
+        }
+    }
+
     /// Fresh optimizer (zero squared averages) for `n` parameters.
     pub fn new(n: usize, cfg: RmsPropConfig) -> Self {
         Self {
@@ -89,11 +108,13 @@ impl<T: Scalar> RmsProp<T> {
     pub fn step_delta(&mut self, grads: &[T], delta: &mut [T]) {
         assert_eq!(grads.len(), self.square_avg.len(), "RMSprop: grads length");
         assert_eq!(delta.len(), self.square_avg.len(), "RMSprop: delta length");
-        let a = T::from_f64(self.cfg.alpha);
-        let one_m_a = T::from_f64(1.0 - self.cfg.alpha);
-        let neg_lr = T::from_f64(-self.cfg.lr);
-        let eps = T::from_f64(self.cfg.eps);
-        let tiny = T::min_positive_value();
+        let Consts {
+            a,
+            one_m_a,
+            neg_lr,
+            eps,
+            tiny,
+        } = self.consts();
         let sq = &mut self.square_avg;
         // Inside an AVX2 function this loop is vectorised 8-wide; sqrt and
         // division are correctly rounded either way, so the bits match.
@@ -120,11 +141,13 @@ impl<T: Scalar> RmsProp<T> {
             self.square_avg.len(),
             "RMSprop: params length"
         );
-        let a = T::from_f64(self.cfg.alpha);
-        let one_m_a = T::from_f64(1.0 - self.cfg.alpha);
-        let neg_lr = T::from_f64(-self.cfg.lr);
-        let eps = T::from_f64(self.cfg.eps);
-        let tiny = T::min_positive_value();
+        let Consts {
+            a,
+            one_m_a,
+            neg_lr,
+            eps,
+            tiny,
+        } = self.consts();
         let sq = &mut self.square_avg;
         simd::dispatch(
             #[inline(always)]
@@ -158,11 +181,13 @@ impl<T: Scalar> RmsProp<T> {
             self.square_avg.len(),
             "RMSprop: params length"
         );
-        let a = T::from_f64(self.cfg.alpha);
-        let one_m_a = T::from_f64(1.0 - self.cfg.alpha);
-        let eps = T::from_f64(self.cfg.eps);
-        let tiny = T::min_positive_value();
-        let default_lr = T::from_f64(-self.cfg.lr);
+        let Consts {
+            a,
+            one_m_a,
+            neg_lr: default_lr,
+            eps,
+            tiny,
+        } = self.consts();
         for (k, ((s, &g), p)) in self
             .square_avg
             .iter_mut()
