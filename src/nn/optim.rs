@@ -46,6 +46,16 @@ pub struct RmsProp<T> {
 }
 
 impl<T: Scalar> RmsProp<T> {
+    /// Panics unless `params` and `grads` have the optimizer's length.
+    fn check_lengths(&self, params: &[T], grads: &[T]) {
+        assert_eq!(grads.len(), self.square_avg.len(), "RMSprop: grads length");
+        assert_eq!(
+            params.len(),
+            self.square_avg.len(),
+            "RMSprop: params length"
+        );
+    }
+
     fn consts(&self) -> Consts<T> {
         Consts {
             a: T::from_f64(self.cfg.alpha),
@@ -135,12 +145,7 @@ impl<T: Scalar> RmsProp<T> {
     /// # Panics
     /// If the slice lengths differ from the optimizer's.
     pub fn step(&mut self, params: &mut [T], grads: &[T]) {
-        assert_eq!(grads.len(), self.square_avg.len(), "RMSprop: grads length");
-        assert_eq!(
-            params.len(),
-            self.square_avg.len(),
-            "RMSprop: params length"
-        );
+        self.check_lengths(params, grads);
         let Consts {
             a,
             one_m_a,
@@ -175,12 +180,7 @@ impl<T: Scalar> RmsProp<T> {
         grads: &[T],
         segments: &[(std::ops::Range<usize>, f64)],
     ) {
-        assert_eq!(grads.len(), self.square_avg.len(), "RMSprop: grads length");
-        assert_eq!(
-            params.len(),
-            self.square_avg.len(),
-            "RMSprop: params length"
-        );
+        self.check_lengths(params, grads);
         let Consts {
             a,
             one_m_a,
