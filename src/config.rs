@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 use thiserror::Error;
 
-use crate::algo::Algorithm;
+use crate::algo::{Algorithm, RewardFamily};
 use crate::check::{RangeError, at_least_one, non_negative, positive, range_err, unit_interval};
 use crate::env::atsc::AtscConfig;
 use crate::env::cacc::{CaccConfig, Scenario};
@@ -393,35 +393,36 @@ impl Reference {
     /// coop_gamma 0.9 / 0.95 / -1 (every agent gets the global sum).
     /// MACACC: the paper gives no eps_c for ATSC; we use 1e-3 (docs/model.md section 9).
     pub fn atsc(algorithm: Algorithm) -> Self {
-        use Algorithm::*;
-        let (coop_gamma, reward_norm) = match algorithm {
-            Ia2c | Consensus | Macacc => (0.9, 100.0),
-            Fprint => (0.95, 100.0),
-            Neurcomm | Commnet | Dial => (-1.0, 2000.0),
+        use RewardFamily::*;
+        let (coop_gamma, reward_norm) = match algorithm.reward_family() {
+            Independent | Consensus => (0.9, 100.0),
+            Fingerprint => (0.95, 100.0),
+            Communicating => (-1.0, 2000.0),
         };
         Reference {
             coop_gamma,
             reward_norm,
-            eps_c: (algorithm == Macacc).then_some(1e-3),
+            eps_c: algorithm.has_step_size().then_some(1e-3),
         }
     }
 
     /// docs/model.md section 3's table and section 6's eps_c.
     pub fn of(algorithm: Algorithm, scenario: Scenario) -> Self {
-        use Algorithm::*;
+        use RewardFamily::*;
         use Scenario::*;
-        let coop_gamma = match (algorithm, scenario) {
-            (Ia2c, Catchup) | (Fprint, Catchup) => 1.0,
-            (Ia2c, Slowdown) => 0.0,
-            (Fprint, Slowdown) => 0.9,
-            (Macacc | Consensus, _) => 0.0,
-            (Neurcomm | Commnet | Dial, _) => 1.0,
+        let family = algorithm.reward_family();
+        let coop_gamma = match (family, scenario) {
+            (Independent | Fingerprint, Catchup) => 1.0,
+            (Independent, Slowdown) => 0.0,
+            (Fingerprint, Slowdown) => 0.9,
+            (Consensus, _) => 0.0,
+            (Communicating, _) => 1.0,
         };
-        let reward_norm = match algorithm {
-            Neurcomm | Commnet | Dial => 5000.0,
-            Ia2c | Fprint | Macacc | Consensus => 800.0,
+        let reward_norm = match family {
+            Communicating => 5000.0,
+            Independent | Fingerprint | Consensus => 800.0,
         };
-        let eps_c = (algorithm == Macacc).then_some(match scenario {
+        let eps_c = algorithm.has_step_size().then_some(match scenario {
             Catchup => 1e-3,
             Slowdown => 1e-4,
         });

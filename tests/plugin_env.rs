@@ -140,7 +140,7 @@ fn every_algorithm_learns_the_matching_game() {
     // The expected reward of ignoring the observation: sum of 1/n_actions.
     let blind: f64 = ACTIONS.iter().map(|&n| 1.0 / n as f64).sum();
     let mut report = Vec::new();
-    for alg in Algorithm::ALL {
+    for &alg in Algorithm::ALL {
         let mut cfg = Config::default();
         cfg.env.n_step = 10;
         cfg.train.algorithm = alg;

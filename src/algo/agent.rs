@@ -9,7 +9,7 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::a2c::{AgentCheckpoint, LossStats, Rollout, UpdateConfig};
 use super::consensus::{ConsensusError, Port, Rule, Settings};
-use super::net::{AgentNet, Batch, RecState, Workspace};
+use super::net::{AgentNet, Batch, ConsensusBlock, RecState, Workspace};
 use super::team::TeamError;
 use super::trace::{AgentTrace, quantizer_draws};
 use crate::comm::Delivery;
@@ -39,6 +39,8 @@ pub struct Agent {
     /// Message buffers of the critic consensus (MACACC, ConseNet), made on
     /// the first round: the other algorithms never need their ~1 MB.
     port: Option<Port>,
+    /// Where the consensus block is (see [`Agent::set_consensus_block`]).
+    block: Option<std::ops::Range<usize>>,
     /// The record of the next update, when the trainer traces it.
     trace: Option<Box<AgentTrace>>,
     /// Parameter ranges with a learning rate of their own (the critic's,
@@ -54,6 +56,20 @@ pub struct Agent {
     /// mask then zeroes the state of its second recurrent step too).
     first_step: bool,
     scratch_probs: Vec<f32>,
+}
+
+/// The message buffers of agent `id`'s consensus rounds, made on the first
+/// (the other algorithms never need their ~1 MB).
+fn port<'a>(
+    port: &'a mut Option<Port>,
+    block: &Option<std::ops::Range<usize>>,
+    id: usize,
+    net: &AgentNet,
+) -> Result<&'a mut Port, ConsensusError> {
+    let block = block
+        .clone()
+        .ok_or(ConsensusError::BlockNotSet { agent: id })?;
+    Ok(port.get_or_insert_with(|| Port::new(id, net.layout(), block)))
 }
 
 impl Agent {
@@ -79,6 +95,7 @@ impl Agent {
             obs: vec![0.0; n_step * s.n_in],
             rollout: Rollout::new(n_step, s.n_nbr),
             port: None,
+            block: None,
             trace: None,
             lr_segments: Vec::new(),
             reference_rollout: false,
@@ -90,17 +107,25 @@ impl Agent {
         }
     }
 
-    /// This round's consensus message: the agent's critic recurrent layer,
+    /// The block the consensus rounds move (its algorithm's
+    /// [`ConsensusBlock`]); `Err` when the network has none such.
+    pub fn set_consensus_block(&mut self, block: ConsensusBlock) -> Result<(), ConsensusError> {
+        let r = self.net.block_range(block).ok_or(ConsensusError::NoBlock {
+            agent: self.id,
+            block,
+        })?;
+        self.block = Some(r);
+        Ok(())
+    }
+
+    /// This round's consensus message: the agent's consensus block,
     /// quantized with its own RNG if the settings say so, encoded as bytes.
     pub fn consensus_message<R: Rule>(
         &mut self,
         round: u64,
         s: &Settings<R>,
     ) -> Result<&[u8], ConsensusError> {
-        let (id, net) = (self.id, &self.net);
-        let port = self
-            .port
-            .get_or_insert_with(|| Port::new(id, net.layout(), net.critic_lstm_range()));
+        let port = port(&mut self.port, &self.block, self.id, &self.net)?;
         let block = port.block();
         if let Some(t) = &mut self.trace {
             // The quantizer takes one draw per coordinate of the block, in
@@ -156,17 +181,14 @@ impl Agent {
         self.port.as_mut().map(Port::outbox)
     }
 
-    /// Move the agent's critic recurrent layer by the messages that arrived
+    /// Move the agent's consensus block by the messages that arrived
     /// (after its local update; it has sent its own message this round).
     pub fn absorb_consensus<'a, R: Rule>(
         &mut self,
         rule: R,
         inbox: impl Iterator<Item = Delivery<'a>>,
     ) -> Result<(), ConsensusError> {
-        let (id, net) = (self.id, &self.net);
-        let port = self
-            .port
-            .get_or_insert_with(|| Port::new(id, net.layout(), net.critic_lstm_range()));
+        let port = port(&mut self.port, &self.block, self.id, &self.net)?;
         let block = port.block();
         self.net.params_changed(&mut self.ws);
         port.absorb(&mut self.params[block], rule, inbox)

@@ -7,16 +7,24 @@
 //! for k neighbours. The rest is the A2C core trained through the messages
 //! ([`super::msgnet`], [`super::msgteam`]).
 
-use super::msgnet::{MessageAlgo, MsgNet, StepInput};
+use std::ops::Range;
+
+use super::msgnet::{MessageAlgo, MsgNet, StepInput, relu_block_backward};
+use super::{Describe, RewardFamily};
 use crate::nn::Scalar;
 
 /// CommNet.
 #[derive(Debug, Clone, Copy)]
 pub struct CommNet;
 
+impl Describe for CommNet {
+    const NAME: &'static str = "commnet";
+    const PAPER_NAME: &'static str = "CommNet";
+    const REWARD: RewardFamily = RewardFamily::Communicating;
+}
+
 impl MessageAlgo for CommNet {
     const SENDS_FINGERPRINT: bool = false;
-    const MESSAGE_RELU: bool = false;
 
     fn message_inputs(n_h: usize, _n_nbr: usize) -> usize {
         n_h
@@ -24,11 +32,6 @@ impl MessageAlgo for CommNet {
 
     fn lstm_inputs(n_fc: usize, _has_nbrs: bool) -> usize {
         n_fc
-    }
-
-    /// Added to the state encoding.
-    fn message_col(_n_fc: usize) -> usize {
-        0
     }
 
     /// The mean of the neighbours' hidden states.
@@ -63,6 +66,27 @@ impl MessageAlgo for CommNet {
                 *v = *v + e;
             }
         }
+    }
+
+    /// Added to the whole state encoding.
+    fn message_cols(n_fc: usize) -> Range<usize> {
+        0..n_fc
+    }
+
+    /// `s += fc_m(m)`, no activation: the gradient passes unchanged.
+    fn encode_backward<T: Scalar>(ds: &[T], em: &[T], dem: &mut [T]) {
+        dem.copy_from_slice(&ds[..em.len()]);
+    }
+
+    /// `s = relu(fc_x(x)) + ...`; no fingerprint.
+    fn encode_backward_inputs<T: Scalar>(
+        ds: &[T],
+        ex: &[T],
+        _ep: &[T],
+        dex: &mut [T],
+        _dep: &mut [T],
+    ) {
+        relu_block_backward(ds, 0, ex, dex);
     }
 
     /// `m` is the mean of the neighbours' states.

@@ -7,12 +7,22 @@
 use super::consensus::{Rule, Settings};
 use super::independent::Independent;
 use super::inputs::InputKind;
-use super::net::LayerNames;
+use super::net::{ConsensusBlock, EncoderDesign, NetDesign, TrunkDesign};
 use super::team::TeamSpec;
+use super::{Describe, RewardFamily};
 
 /// ConseNet.
 #[derive(Debug, Clone, Copy)]
 pub struct ConseNet;
+
+/// Written `consensus` (the name run directories hold); `consenet`, the
+/// paper's name, is read as well.
+impl Describe for ConseNet {
+    const NAME: &'static str = "consensus";
+    const ALIASES: &'static [&'static str] = &["consenet"];
+    const PAPER_NAME: &'static str = "ConseNet";
+    const REWARD: RewardFamily = RewardFamily::Consensus;
+}
 
 /// The neighbourhood mean: `x = (x_i + sum_j x_j) / (k + 1)`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -41,22 +51,27 @@ impl Independent for ConseNet {
         InputKind::Own
     }
 
-    /// The reference's multi-agent module prefixes.
-    fn layer_names(self, i: usize, _n_nbr: usize) -> LayerNames {
-        LayerNames {
-            fc_x: format!("fc_x_layers.{i}"),
-            fc_p: None,
-            lstm: format!("lstm_layers.{i}"),
-            critic_trunk: None,
+    /// IA2C's network on the own observation, under the reference's
+    /// multi-agent module prefixes.
+    fn network(self, i: usize, _n_nbr: usize) -> NetDesign {
+        NetDesign {
+            encoder: EncoderDesign::Single {
+                fc: format!("fc_x_layers.{i}"),
+            },
+            trunk: TrunkDesign::Shared {
+                lstm: format!("lstm_layers.{i}"),
+            },
             actor_head: format!("actor_heads.{i}"),
             critic_head: format!("critic_heads.{i}"),
         }
     }
 
+    /// The mean over the shared trunk's recurrent layer.
     fn consensus(self, spec: &TeamSpec) -> Option<Settings<Mean>> {
         let c = &spec.consensus;
         Some(Settings {
             rule: Mean,
+            block: ConsensusBlock::SharedLstm,
             quantizer: c.quantizer,
             ranges: c.ranges,
             coding: c.coding,

@@ -14,6 +14,7 @@ use rand::Rng;
 use rayon::prelude::*;
 use std::ops::Range;
 
+use super::net::ConsensusBlock;
 use crate::comm::wire::{
     self, Coding, Frame, FramePayload, Message, Payload, PayloadRef, TensorMsg,
 };
@@ -41,6 +42,8 @@ pub trait Rule: Copy + Send + Sync + std::fmt::Debug + 'static {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Settings<R> {
     pub rule: R,
+    /// The parameters the round moves.
+    pub block: ConsensusBlock,
     /// `None`: full-precision f32 messages.
     pub quantizer: Option<Quantizer>,
     /// Fixed quantizer ranges, one per tensor of the block (the reference
@@ -70,6 +73,12 @@ pub enum ConsensusError {
     },
     #[error("the network between the agents refused a message")]
     Link(#[from] crate::comm::LinkError),
+    #[error(
+        "agent {agent}: its network has no {block:?} block for the consensus round to move (a shared trunk has SharedLstm; separate trunks have ActorLstm and CriticLstm)"
+    )]
+    NoBlock { agent: usize, block: ConsensusBlock },
+    #[error("agent {agent}: a consensus round before its block was set")]
+    BlockNotSet { agent: usize },
     #[error("agent {agent}: message from agent {from} does not fit its block: {why}")]
     Mismatch {
         agent: usize,
@@ -478,6 +487,7 @@ mod tests {
     fn macacc_full_precision_by_hand() {
         let s = Settings {
             rule: Eq8 { eps_c: 0.1 },
+            block: ConsensusBlock::SharedLstm,
             quantizer: None,
             ranges: None,
             coding: Coding::default(),
@@ -505,6 +515,7 @@ mod tests {
     fn consenet_mean_by_hand() {
         let s = Settings {
             rule: Mean,
+            block: ConsensusBlock::SharedLstm,
             quantizer: None,
             ranges: None,
             coding: Coding::default(),
@@ -528,6 +539,7 @@ mod tests {
         // E[x + eps sum (Q(x_j) - Q(x_i))] = the full-precision round.
         let full = Settings {
             rule: Eq8 { eps_c: 0.5 },
+            block: ConsensusBlock::SharedLstm,
             quantizer: None,
             ranges: None,
             coding: Coding::default(),
@@ -564,6 +576,7 @@ mod tests {
     fn bad_messages_are_errors() {
         let s = Settings {
             rule: Mean,
+            block: ConsensusBlock::SharedLstm,
             quantizer: None,
             ranges: None,
             coding: Coding::default(),
@@ -589,6 +602,7 @@ mod tests {
         fn nothing<R: Rule>(ps: &mut [Port], rule: R) -> (Vec<f32>, Vec<f32>) {
             let s = Settings {
                 rule,
+                block: ConsensusBlock::SharedLstm,
                 quantizer: None,
                 ranges: None,
                 coding: Coding::default(),

@@ -8,16 +8,25 @@
 //! its own `n_h` slice of the gradient. The rest is the A2C core trained
 //! through the messages ([`super::msgnet`], [`super::msgteam`]).
 
-use super::msgnet::{MessageAlgo, MsgNet, StepInput, concat_hidden};
+use std::ops::Range;
+
+use super::msgnet::{MessageAlgo, MsgNet, StepInput, concat_hidden, relu_block_backward};
+use super::{Describe, RewardFamily};
 use crate::nn::Scalar;
 
 /// DIAL.
 #[derive(Debug, Clone, Copy)]
 pub struct Dial;
 
+impl Describe for Dial {
+    const NAME: &'static str = "dial";
+    const PAPER_NAME: &'static str = "DIAL";
+    const REWARD: RewardFamily = RewardFamily::Communicating;
+}
+
 impl MessageAlgo for Dial {
     const SENDS_FINGERPRINT: bool = false;
-    const MESSAGE_RELU: bool = true;
+    const READS_PREVIOUS_ACTION: bool = true;
 
     fn message_inputs(n_h: usize, n_nbr: usize) -> usize {
         n_h * n_nbr
@@ -25,11 +34,6 @@ impl MessageAlgo for Dial {
 
     fn lstm_inputs(n_fc: usize, _has_nbrs: bool) -> usize {
         n_fc
-    }
-
-    /// Added to the state encoding.
-    fn message_col(_n_fc: usize) -> usize {
-        0
     }
 
     /// The neighbours' hidden states concatenated in neighbour order.
@@ -56,10 +60,31 @@ impl MessageAlgo for Dial {
             }
             // `check` rejects n_fc < n_actions; this only keeps a
             // programming error from panicking.
-            if let Some(v) = s.get_mut(inp.a_prev) {
+            if let Some(v) = inp.a_prev.and_then(|a| s.get_mut(a)) {
                 *v = *v + T::one();
             }
         }
+    }
+
+    /// Added to the whole state encoding.
+    fn message_cols(n_fc: usize) -> Range<usize> {
+        0..n_fc
+    }
+
+    /// `s += relu(fc_m(m))` (the one-hot is a constant).
+    fn encode_backward<T: Scalar>(ds: &[T], em: &[T], dem: &mut [T]) {
+        relu_block_backward(ds, 0, em, dem);
+    }
+
+    /// `s = relu(fc_x(x)) + ...`; no fingerprint.
+    fn encode_backward_inputs<T: Scalar>(
+        ds: &[T],
+        ex: &[T],
+        _ep: &[T],
+        dex: &mut [T],
+        _dep: &mut [T],
+    ) {
+        relu_block_backward(ds, 0, ex, dex);
     }
 
     fn grad_for<T>(dm: &[T], k: usize, n_h: usize) -> &[T] {

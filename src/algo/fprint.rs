@@ -10,11 +10,18 @@
 use super::independent::Independent;
 use super::independent::NoConsensus;
 use super::inputs::InputKind;
-use super::net::LayerNames;
+use super::net::{EncoderDesign, NetDesign, TrunkDesign};
+use super::{Describe, RewardFamily};
 
 /// FPrint.
 #[derive(Debug, Clone, Copy)]
 pub struct Fprint;
+
+impl Describe for Fprint {
+    const NAME: &'static str = "fprint";
+    const PAPER_NAME: &'static str = "FPrint";
+    const REWARD: RewardFamily = RewardFamily::Fingerprint;
+}
 
 impl Independent for Fprint {
     type Rule = NoConsensus;
@@ -23,12 +30,22 @@ impl Independent for Fprint {
         InputKind::WithFingerprints
     }
 
-    fn layer_names(self, i: usize, n_nbr: usize) -> LayerNames {
-        LayerNames {
-            fc_x: format!("{i}.fc_x_layer"),
-            fc_p: (n_nbr > 0).then(|| format!("{i}.fc_p_layer")),
-            lstm: format!("{i}.lstm_layer"),
-            critic_trunk: None,
+    /// The split encoder is FPrint's difference from IA2C's network.
+    fn network(self, i: usize, n_nbr: usize) -> NetDesign {
+        let state = format!("{i}.fc_x_layer");
+        let encoder = if n_nbr > 0 {
+            EncoderDesign::Split {
+                state,
+                fingerprints: format!("{i}.fc_p_layer"),
+            }
+        } else {
+            EncoderDesign::Single { fc: state }
+        };
+        NetDesign {
+            encoder,
+            trunk: TrunkDesign::Shared {
+                lstm: format!("{i}.lstm_layer"),
+            },
             actor_head: format!("{i}.actor_head"),
             critic_head: format!("{i}.critic_head"),
         }

@@ -12,7 +12,7 @@ use super::a2c::{AgentCheckpoint, UpdateConfig};
 use super::agent::{Agent, GreedyAgent, clip_scale};
 use super::consensus::{Consensus, ConsensusError, Member, Rule, Settings};
 use super::inputs::{InputKind, JointInputs, input_dim};
-use super::net::{AgentNet, LayerNames, NetShape};
+use super::net::{AgentNet, NetDesign, NetShape};
 use super::team::{
     Alternate, Policy, ReferenceBehaviour, Team, TeamComm, TeamError, TeamSpec, agent_seed,
     neighbour_actions,
@@ -29,9 +29,11 @@ pub trait Independent: Copy + Send + Sync + 'static {
     type Rule: Rule;
     /// What each agent observes (docs/model.md section 2).
     fn input(self) -> InputKind;
-    /// Agent `i`'s layer names (docs/model.md section 4); `n_nbr` neighbours.
-    fn layer_names(self, i: usize, n_nbr: usize) -> LayerNames;
-    /// The consensus round after every update, if the algorithm has one.
+    /// Agent `i`'s network with `n_nbr` neighbours (docs/model.md section
+    /// 4): its encoder, its trunk, and the state-dict names of its layers.
+    fn network(self, i: usize, n_nbr: usize) -> NetDesign;
+    /// The consensus round after every update, if the algorithm has one
+    /// (its rule, the block it moves, how the block travels).
     fn consensus(self, _spec: &TeamSpec) -> Option<Settings<Self::Rule>> {
         None
     }
@@ -97,7 +99,7 @@ pub fn agent_net<A: Independent>(
         n_lstm: spec.n_lstm,
     };
     let nbr_actions: Vec<usize> = nbrs.iter().map(|&j| env.n_actions(j)).collect();
-    AgentNet::new(shape, &a.layer_names(i, nbrs.len()), &nbr_actions)
+    AgentNet::new(shape, &a.network(i, nbrs.len()), &nbr_actions)
 }
 
 /// The values agent `i` shares with each neighbour per step for inputs of
@@ -134,9 +136,11 @@ pub struct IndependentTeam<A: Independent> {
 
 impl<A: Independent> IndependentTeam<A> {
     /// A freshly initialised team: agent i's network from its own RNG,
-    /// seeded from the run seed.
-    pub fn new(algo: A, env: &dyn MultiAgentEnv, spec: &TeamSpec) -> Self {
+    /// seeded from the run seed. `Err` when the algorithm's consensus
+    /// block is not in its network.
+    pub fn new(algo: A, env: &dyn MultiAgentEnv, spec: &TeamSpec) -> Result<Self, String> {
         let n = env.n_agents();
+        let settings = algo.consensus(spec);
         let neighbors: Vec<Vec<usize>> = (0..n).map(|i| env.neighbors(i).to_vec()).collect();
         let kind = algo.input();
         let agents = (0..n)
@@ -147,9 +151,12 @@ impl<A: Independent> IndependentTeam<A> {
                     a.set_learning_rates(spec.opt.lr, clr);
                 }
                 a.set_reference_rollout(spec.reference.rollout_value);
-                a
+                if let Some(s) = &settings {
+                    a.set_consensus_block(s.block).map_err(|e| e.to_string())?;
+                }
+                Ok(a)
             })
-            .collect();
+            .collect::<Result<Vec<_>, String>>()?;
         let what = match kind {
             InputKind::Own => "action",
             InputKind::WithNeighbours => "state, action",
@@ -166,10 +173,8 @@ impl<A: Independent> IndependentTeam<A> {
             .iter()
             .map(|l| shared_floats(env, l.from, kind))
             .collect();
-        let consensus = algo
-            .consensus(spec)
-            .map(|s| Consensus::new(s, spec.consensus.graph.clone()));
-        IndependentTeam {
+        let consensus = settings.map(|s| Consensus::new(s, spec.consensus.graph.clone()));
+        Ok(IndependentTeam {
             agents,
             inputs: JointInputs::new(env, kind),
             nbr_actions: neighbors.iter().map(|nb| vec![0; nb.len()]).collect(),
@@ -183,7 +188,7 @@ impl<A: Independent> IndependentTeam<A> {
             tracing: false,
             trace: None,
             reference: spec.reference,
-        }
+        })
     }
 }
 

@@ -15,12 +15,28 @@
 use super::consensus::{Rule, Settings};
 use super::independent::Independent;
 use super::inputs::InputKind;
-use super::net::LayerNames;
+use super::net::{ConsensusBlock, EncoderDesign, NetDesign, TrunkDesign};
 use super::team::TeamSpec;
+use super::{Describe, RewardFamily};
 
 /// MACACC / QMACACC(n).
 #[derive(Debug, Clone, Copy)]
 pub struct Macacc;
+
+impl Describe for Macacc {
+    const NAME: &'static str = "macacc";
+    const PAPER_NAME: &'static str = "MACACC";
+    const REWARD: RewardFamily = RewardFamily::Consensus;
+    const STEP_SIZE: bool = true;
+    /// QMACACC(n) with `n > 0` quantization levels.
+    fn paper_name(quantize: u32) -> String {
+        if quantize > 0 {
+            format!("QMACACC({quantize})")
+        } else {
+            Self::PAPER_NAME.into()
+        }
+    }
+}
 
 /// The consensus step of eq. 8 with step size `eps_c`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -54,25 +70,30 @@ impl Independent for Macacc {
     }
 
     /// The separate critic trunk is the difference from IA2C's network.
-    fn layer_names(self, i: usize, _n_nbr: usize) -> LayerNames {
-        LayerNames {
-            fc_x: format!("{i}.fc_layer_a"),
-            fc_p: None,
-            lstm: format!("{i}.lstm_layer_a"),
-            critic_trunk: Some((format!("{i}.fc_layer_c"), format!("{i}.lstm_layer_c"))),
+    fn network(self, i: usize, _n_nbr: usize) -> NetDesign {
+        NetDesign {
+            encoder: EncoderDesign::Single {
+                fc: format!("{i}.fc_layer_a"),
+            },
+            trunk: TrunkDesign::Separate {
+                actor_lstm: format!("{i}.lstm_layer_a"),
+                critic_fc: format!("{i}.fc_layer_c"),
+                critic_lstm: format!("{i}.lstm_layer_c"),
+            },
             actor_head: format!("{i}.actor_head"),
             critic_head: format!("{i}.critic_head"),
         }
     }
 
-    /// Eq. 8 over the critic's recurrent layer, quantized as configured
-    /// (QMACACC(n)) or at full precision (MACACC).
+    /// Eq. 8 over the critic's own recurrent layer, quantized as
+    /// configured (QMACACC(n)) or at full precision (MACACC).
     fn consensus(self, spec: &TeamSpec) -> Option<Settings<Eq8>> {
         let c = &spec.consensus;
         Some(Settings {
             rule: Eq8 {
                 eps_c: c.eps_c as f32,
             },
+            block: ConsensusBlock::CriticLstm,
             quantizer: c.quantizer,
             ranges: c.ranges,
             coding: c.coding,

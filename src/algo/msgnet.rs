@@ -18,6 +18,7 @@
 
 use rand::Rng;
 use rayon::prelude::*;
+use std::ops::Range;
 
 use super::a2c::{A2cCoefs, Heads, LossStats, a2c_loss};
 use crate::nn::categorical::softmax;
@@ -27,28 +28,26 @@ use crate::nn::params::ParamLayout;
 use crate::nn::{Scalar, matvec_t_acc_cols};
 
 /// What makes a message-passing algorithm: what a step message carries,
-/// how the neighbours' hidden states enter the LSTM input `s`, the
-/// encoding's backward, and which part of the message gradient goes back
-/// to which neighbour.
+/// how the neighbours' hidden states enter the LSTM input `s` and the
+/// backward of that encoding, and which part of the message gradient goes
+/// back to which neighbour.
 pub trait MessageAlgo: Copy + Send + Sync + std::fmt::Debug + 'static {
     /// Whether each step message carries the sender's fingerprint (its
     /// policy at t-1) besides its state and hidden state.
     const SENDS_FINGERPRINT: bool;
-    /// Whether `fc_m`'s output goes through a ReLU.
-    const MESSAGE_RELU: bool;
+    /// Whether [`StepInput::a_prev`] is wanted (the agent's own previous
+    /// greedy action).
+    const READS_PREVIOUS_ACTION: bool = false;
     /// Width of `fc_m`'s input for `n_nbr` neighbours' hidden states of
     /// `n_h` units.
     fn message_inputs(n_h: usize, n_nbr: usize) -> usize;
     /// Width of the LSTM input `s`.
     fn lstm_inputs(n_fc: usize, has_nbrs: bool) -> usize;
-    /// First column of `s` that `fc_m`'s output occupies (0 when it is
-    /// added to the state encoding; the state encoding is at column 0, a
-    /// fingerprint encoding at `n_fc`).
-    fn message_col(n_fc: usize) -> usize;
     /// `fc_m`'s input from the neighbours' hidden states (neighbour order).
     fn gather_hidden<'a>(m: &mut [f32], hidden: impl Iterator<Item = &'a [f32]>);
     /// The LSTM input `s` of one step, with the encodings (after their
-    /// activations) written to `ex`, `ep`, `em`.
+    /// activations) written to `ex`, `ep`, `em`. The state encoding
+    /// `relu(fc_x(x))` is `ex` (every algorithm has one).
     #[allow(clippy::too_many_arguments)]
     fn encode<T: Scalar>(
         net: &MsgNet<Self>,
@@ -59,6 +58,28 @@ pub trait MessageAlgo: Copy + Send + Sync + std::fmt::Debug + 'static {
         em: &mut [T],
         s: &mut [T],
     );
+    /// The columns of `s` that `fc_m`'s encoding reaches: the part of
+    /// dL/ds [`MessageAlgo::encode_backward`] reads, needed step by step
+    /// (the gradient messages of step t-1 depend on it); the other columns
+    /// are computed once per batch. A block of its own must be the last
+    /// block of `s`.
+    fn message_cols(n_fc: usize) -> Range<usize>;
+    /// The backward of [`MessageAlgo::encode`]'s message branch at one
+    /// step: from dL/ds (`ds`, one row, valid at least over
+    /// [`MessageAlgo::message_cols`]) and the step's encoding `em`, write
+    /// dL/d(`fc_m`'s output before its activation) to `dem`.
+    fn encode_backward<T: Scalar>(ds: &[T], em: &[T], dem: &mut [T]);
+    /// The backward of the other branches at one step: from the full
+    /// dL/ds row, write dL/d(pre-activation) of the state encoding `ex`
+    /// into `dex`, and of the fingerprint encoding `ep` into `dep` (both
+    /// empty when the algorithm has none).
+    fn encode_backward_inputs<T: Scalar>(
+        ds: &[T],
+        ex: &[T],
+        ep: &[T],
+        dex: &mut [T],
+        dep: &mut [T],
+    );
     /// Adjust `dL/dm = W_m^T dL/d(fc_m out)` for how `m` was gathered.
     fn message_grad<T: Scalar>(_dm: &mut [T], _n_nbr: usize) {}
     /// The part of `dL/dm` that is the gradient of neighbour `k`'s hidden
@@ -68,6 +89,14 @@ pub trait MessageAlgo: Copy + Send + Sync + std::fmt::Debug + 'static {
     fn check(_n_fc: usize, _n_actions: usize) -> Result<(), String> {
         Ok(())
     }
+}
+
+/// dL/d(pre-activation) of a ReLU encoding whose output is columns
+/// `col..col + y.len()` of `s` (a helper for
+/// [`MessageAlgo::encode_backward`] and its `_inputs`).
+pub fn relu_block_backward<T: Scalar>(ds: &[T], col: usize, y: &[T], dy: &mut [T]) {
+    dy.copy_from_slice(&ds[col..col + y.len()]);
+    relu_backward(y, dy);
 }
 
 /// `m` = the hidden states one after another (the concatenating
@@ -118,8 +147,9 @@ pub struct StepInput<'a, T> {
     /// The message input of `fc_m`: neighbours' hidden states concatenated
     /// (NeurComm, DIAL) or their mean (CommNet); empty without neighbours.
     pub m: &'a [T],
-    /// The agent's own greedy action of the previous step (DIAL).
-    pub a_prev: usize,
+    /// The agent's own greedy action of the previous step, when the
+    /// algorithm reads it ([`MessageAlgo::READS_PREVIOUS_ACTION`]).
+    pub a_prev: Option<usize>,
 }
 
 /// Caller-owned buffers of one agent's batch (forward cache and backward
@@ -148,8 +178,10 @@ pub struct MsgWs<T> {
     pub(super) ds: Vec<T>,
     /// dL/d(fc_m output before its activation) `[cap, n_fc]`.
     pub(super) dem: Vec<T>,
-    /// Scratch `[cap, n_fc]` for dL/d(fc_x, fc_p pre-activation).
+    /// Scratch `[cap, n_fc]` for dL/d(fc_x pre-activation), and for
+    /// dL/d(fc_p pre-activation) (empty without `fc_p`).
     pub(super) dtmp: Vec<T>,
+    pub(super) dtmp_p: Vec<T>,
     dh: Vec<T>,
     dh_rec: Vec<T>,
     dc: Vec<T>,
@@ -260,10 +292,11 @@ impl<A: MessageAlgo> MsgNet<A> {
 
     /// Where the message encoding starts in the LSTM input when it is a
     /// block of its own (whose gradient alone is needed step by step);
-    /// `None` when it is added to the whole input.
+    /// `None` when it reaches the whole input.
     fn message_block(&self) -> Option<usize> {
-        let c = A::message_col(self.shape.n_fc);
-        (c > 0 && self.fc_m.is_some()).then_some(c)
+        let c = A::message_cols(self.shape.n_fc);
+        debug_assert!(c.start == 0 || c.end == self.lstm.n_in);
+        (c.start > 0 && self.fc_m.is_some()).then_some(c.start)
     }
 
     /// Orthogonal weights, zero biases (docs/model.md section 4), in layout order.
@@ -317,6 +350,7 @@ impl<A: MessageAlgo> MsgNet<A> {
             ds: z(cap * ni),
             dem: z(cap * nf),
             dtmp: z(cap * nf),
+            dtmp_p: z(if self.fc_p.is_some() { cap * nf } else { 0 }),
             dh: z(h),
             dh_rec: z(h),
             dc: z(h),
@@ -550,11 +584,7 @@ impl<A: MessageAlgo> MsgNet<A> {
         let nf = self.shape.n_fc;
         let dem = &mut ws.dem[t * nf..(t + 1) * nf];
         let ds = &ws.ds[t * ni..(t + 1) * ni];
-        let mc = A::message_col(nf);
-        dem.copy_from_slice(&ds[mc..mc + nf]);
-        if A::MESSAGE_RELU {
-            relu_backward(&ws.em[t * nf..(t + 1) * nf], dem);
-        }
+        A::encode_backward(ds, &ws.em[t * nf..(t + 1) * nf], dem);
         // dL/dm = W_m^T dem.
         let nm = fc_m.n_in;
         let w = fc_m.weight(params);
@@ -592,21 +622,20 @@ impl<A: MessageAlgo> MsgNet<A> {
         if let Some(fc_m) = &self.fc_m {
             fc_m.backward_params(grads, &ws.m[..b * fc_m.n_in], &ws.dem[..b * nf], b);
         }
-        // fc_x's encoding is columns [0, nf) of s, a fingerprint encoding
-        // the next nf.
-        let encode_grad = |col: usize, act: &[T], dtmp: &mut [T], ds: &[T]| {
-            for t in 0..b {
-                let d = &mut dtmp[t * nf..(t + 1) * nf];
-                d.copy_from_slice(&ds[t * ni + col..t * ni + col + nf]);
-                relu_backward(&act[t * nf..(t + 1) * nf], d);
-            }
-        };
-        encode_grad(0, &ws.ex, &mut ws.dtmp, &ws.ds);
+        let np = if self.fc_p.is_some() { nf } else { 0 };
+        for t in 0..b {
+            A::encode_backward_inputs(
+                &ws.ds[t * ni..(t + 1) * ni],
+                &ws.ex[t * nf..(t + 1) * nf],
+                &ws.ep[t * np..(t + 1) * np],
+                &mut ws.dtmp[t * nf..(t + 1) * nf],
+                &mut ws.dtmp_p[t * np..(t + 1) * np],
+            );
+        }
         self.fc_x
             .backward_params(grads, &ws.x[..b * self.n_x()], &ws.dtmp[..b * nf], b);
         if let Some(fc_p) = &self.fc_p {
-            encode_grad(nf, &ws.ep, &mut ws.dtmp, &ws.ds);
-            fc_p.backward_params(grads, &ws.p[..b * fc_p.n_in], &ws.dtmp[..b * nf], b);
+            fc_p.backward_params(grads, &ws.p[..b * fc_p.n_in], &ws.dtmp_p[..b * nf], b);
         }
     }
 }

@@ -157,8 +157,9 @@ impl<A: MessageAlgo> Body<A> {
         out.extend_from_slice(self.ws.final_h());
     }
 
-    /// The step's inputs from the messages that arrived (neighbour order).
-    fn gather(&mut self, outboxes: &[Vec<f32>]) -> usize {
+    /// The step's inputs from the messages that arrived (neighbour order),
+    /// and the agent's own previous greedy action if the algorithm reads it.
+    fn gather(&mut self, outboxes: &[Vec<f32>]) -> Option<usize> {
         let ns = self.msg.n_s;
         self.x[..ns].copy_from_slice(self.msg.state(&outboxes[self.id]));
         let (mut at_x, mut at_p) = (ns, 0);
@@ -177,8 +178,7 @@ impl<A: MessageAlgo> Body<A> {
             .zip(&self.nbr_msg)
             .map(|(&j, l)| l.hidden(&outboxes[j]));
         A::gather_hidden(&mut self.m, hidden);
-        // DIAL: own previous greedy action.
-        argmax(&self.probs)
+        A::READS_PREVIOUS_ACTION.then(|| argmax(&self.probs))
     }
 
     /// A step from the messages that is not recorded (bootstrap): the

@@ -22,19 +22,53 @@ use crate::nn::linear::{Linear, relu_backward};
 use crate::nn::lstm::{LstmCell, LstmWorkspace, StepWeights};
 use crate::nn::params::ParamLayout;
 
-/// State-dict names of one agent's layers (docs/model.md section 4).
+/// How an agent encodes its input before the recurrent layer: the
+/// algorithm's choice (docs/model.md section 4), with the state-dict names
+/// of the layers it makes.
 #[derive(Debug, Clone)]
-pub struct LayerNames {
-    /// Encoder of the (state part of the) input, e.g. `0.fc_layer`.
-    pub fc_x: String,
-    /// Encoder of the fingerprint part (FPrint), e.g. `0.fc_p_layer`.
-    pub fc_p: Option<String>,
-    /// Actor (or shared) recurrent layer, e.g. `0.lstm_layer`.
-    pub lstm: String,
-    /// `(encoder, recurrent layer)` of a separate critic trunk (MACACC).
-    pub critic_trunk: Option<(String, String)>,
+pub enum EncoderDesign {
+    /// `relu(fc(x))` over the whole input (IA2C, MACACC, ConseNet).
+    Single { fc: String },
+    /// `[relu(fc_x(x_state)), relu(fc_p(x_fingerprints))]`: the input's last
+    /// `n_fp` values (the neighbours' fingerprints) get an encoder of their
+    /// own (FPrint).
+    Split { state: String, fingerprints: String },
+}
+
+/// Which recurrent trunk feeds which head: the algorithm's choice.
+#[derive(Debug, Clone)]
+pub enum TrunkDesign {
+    /// One `LSTMCell(encoder)` read by both heads.
+    Shared { lstm: String },
+    /// The actor's `LSTMCell(encoder)`, and a critic trunk of its own
+    /// (`relu(fc(x)) -> LSTMCell`, from the same input) with its own
+    /// recurrent state (MACACC).
+    Separate {
+        actor_lstm: String,
+        critic_fc: String,
+        critic_lstm: String,
+    },
+}
+
+/// An agent's network as its algorithm designs it.
+#[derive(Debug, Clone)]
+pub struct NetDesign {
+    pub encoder: EncoderDesign,
+    pub trunk: TrunkDesign,
     pub actor_head: String,
     pub critic_head: String,
+}
+
+/// The parameters a consensus round moves (docs/model.md section 6): the
+/// algorithm names the block, the network knows where it is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConsensusBlock {
+    /// The recurrent layer of a shared trunk (ConseNet).
+    SharedLstm,
+    /// The recurrent layer of a separate actor trunk.
+    ActorLstm,
+    /// The recurrent layer of a separate critic trunk (MACACC).
+    CriticLstm,
 }
 
 /// Sizes of one agent's network.
@@ -59,8 +93,15 @@ struct Encoder {
 }
 
 impl Encoder {
-    fn new(layout: &mut ParamLayout, s: &NetShape, fc_x: &str, fc_p: Option<&str>) -> Self {
+    fn new(layout: &mut ParamLayout, s: &NetShape, design: &EncoderDesign) -> Self {
         let n_x = s.n_in - s.n_fp;
+        let (fc_x, fc_p) = match design {
+            EncoderDesign::Single { fc } => (fc, None),
+            EncoderDesign::Split {
+                state,
+                fingerprints,
+            } => (state, Some(fingerprints)),
+        };
         Encoder {
             fc_x: Linear::new(layout, fc_x, n_x, s.n_fc),
             fc_p: fc_p.map(|name| Linear::new(layout, name, s.n_fp, s.n_fc)),
@@ -188,18 +229,33 @@ pub struct AgentNet {
 impl AgentNet {
     /// Register every tensor under its state-dict name; the critic reads
     /// the actions of neighbours with `nbr_actions` actions each.
-    pub fn new(shape: NetShape, names: &LayerNames, nbr_actions: &[usize]) -> Self {
+    pub fn new(shape: NetShape, design: &NetDesign, nbr_actions: &[usize]) -> Self {
         debug_assert_eq!(nbr_actions.len(), shape.n_nbr);
         let mut layout = ParamLayout::new();
-        let enc = Encoder::new(&mut layout, &shape, &names.fc_x, names.fc_p.as_deref());
-        let lstm = LstmCell::new(&mut layout, &names.lstm, enc.n_out(), shape.n_lstm);
-        let actor = Heads::actor_head(&mut layout, &names.actor_head, shape.n_lstm, shape.n_a);
-        let critic_trunk = names.critic_trunk.as_ref().map(|(fc, rnn)| {
-            let e = Encoder::new(&mut layout, &shape, fc, None);
-            let l = LstmCell::new(&mut layout, rnn, e.n_out(), shape.n_lstm);
-            (e, l)
-        });
-        let critic = Heads::critic_head(&mut layout, &names.critic_head, shape.n_lstm, nbr_actions);
+        let enc = Encoder::new(&mut layout, &shape, &design.encoder);
+        let lstm_name = match &design.trunk {
+            TrunkDesign::Shared { lstm } => lstm,
+            TrunkDesign::Separate { actor_lstm, .. } => actor_lstm,
+        };
+        let lstm = LstmCell::new(&mut layout, lstm_name, enc.n_out(), shape.n_lstm);
+        let actor = Heads::actor_head(&mut layout, &design.actor_head, shape.n_lstm, shape.n_a);
+        let critic_trunk = match &design.trunk {
+            TrunkDesign::Shared { .. } => None,
+            TrunkDesign::Separate {
+                critic_fc,
+                critic_lstm,
+                ..
+            } => {
+                let fc = EncoderDesign::Single {
+                    fc: critic_fc.clone(),
+                };
+                let e = Encoder::new(&mut layout, &shape, &fc);
+                let l = LstmCell::new(&mut layout, critic_lstm, e.n_out(), shape.n_lstm);
+                Some((e, l))
+            }
+        };
+        let critic =
+            Heads::critic_head(&mut layout, &design.critic_head, shape.n_lstm, nbr_actions);
         AgentNet {
             layout,
             shape,
@@ -226,13 +282,16 @@ impl AgentNet {
         &self.shape
     }
 
-    /// The critic's recurrent-layer parameters (weight_ih, weight_hh,
-    /// bias_ih, bias_hh): the separate critic's when there is one, else the
-    /// shared trunk's. The consensus sub-range of docs/model.md section 6.
-    pub fn critic_lstm_range(&self) -> Range<usize> {
-        match &self.critic_trunk {
-            Some((_, l)) => l.param_range(),
-            None => self.lstm.param_range(),
+    /// Where `block` is in the parameters (its recurrent layer's
+    /// weight_ih, weight_hh, bias_ih, bias_hh); `None` when the network has
+    /// no such block (a shared trunk asked of separate ones, or the
+    /// reverse).
+    pub fn block_range(&self, block: ConsensusBlock) -> Option<Range<usize>> {
+        match (block, &self.critic_trunk) {
+            (ConsensusBlock::SharedLstm, None) => Some(self.lstm.param_range()),
+            (ConsensusBlock::ActorLstm, Some(_)) => Some(self.lstm.param_range()),
+            (ConsensusBlock::CriticLstm, Some((_, l))) => Some(l.param_range()),
+            _ => None,
         }
     }
 

@@ -8,16 +8,24 @@
 //! own `n_h` slice. The rest is the A2C core trained through the messages
 //! ([`super::msgnet`], [`super::msgteam`]).
 
-use super::msgnet::{MessageAlgo, MsgNet, StepInput, concat_hidden};
+use std::ops::Range;
+
+use super::msgnet::{MessageAlgo, MsgNet, StepInput, concat_hidden, relu_block_backward};
+use super::{Describe, RewardFamily};
 use crate::nn::Scalar;
 
 /// NeurComm.
 #[derive(Debug, Clone, Copy)]
 pub struct NeurComm;
 
+impl Describe for NeurComm {
+    const NAME: &'static str = "neurcomm";
+    const PAPER_NAME: &'static str = "NeurComm";
+    const REWARD: RewardFamily = RewardFamily::Communicating;
+}
+
 impl MessageAlgo for NeurComm {
     const SENDS_FINGERPRINT: bool = true;
-    const MESSAGE_RELU: bool = true;
 
     fn message_inputs(n_h: usize, n_nbr: usize) -> usize {
         n_h * n_nbr
@@ -25,11 +33,6 @@ impl MessageAlgo for NeurComm {
 
     fn lstm_inputs(n_fc: usize, has_nbrs: bool) -> usize {
         if has_nbrs { 3 * n_fc } else { n_fc }
-    }
-
-    /// The message encoding is the third block of `s`.
-    fn message_col(n_fc: usize) -> usize {
-        2 * n_fc
     }
 
     /// The neighbours' hidden states concatenated in neighbour order.
@@ -55,6 +58,30 @@ impl MessageAlgo for NeurComm {
             fc_m.forward_row_relu(params, inp.m, em);
             s[nf..2 * nf].copy_from_slice(ep);
             s[2 * nf..].copy_from_slice(em);
+        }
+    }
+
+    /// The message encoding is the third block of `s`.
+    fn message_cols(n_fc: usize) -> Range<usize> {
+        2 * n_fc..3 * n_fc
+    }
+
+    /// `s[2 n_fc..] = relu(fc_m(m))`.
+    fn encode_backward<T: Scalar>(ds: &[T], em: &[T], dem: &mut [T]) {
+        relu_block_backward(ds, 2 * em.len(), em, dem);
+    }
+
+    /// `s[..n_fc] = relu(fc_x(x))`, `s[n_fc..2 n_fc] = relu(fc_p(p))`.
+    fn encode_backward_inputs<T: Scalar>(
+        ds: &[T],
+        ex: &[T],
+        ep: &[T],
+        dex: &mut [T],
+        dep: &mut [T],
+    ) {
+        relu_block_backward(ds, 0, ex, dex);
+        if !ep.is_empty() {
+            relu_block_backward(ds, ex.len(), ep, dep);
         }
     }
 

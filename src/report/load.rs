@@ -197,9 +197,13 @@ pub fn parse_config(text: &str) -> Result<RunConfig> {
             .context("`consensus.quantize` must be a non-negative integer")?,
         None => 0,
     };
-    // eps_c only means something for MACACC; other algorithms group
+    // eps_c only means something for an algorithm with a step size
+    // (MACACC); other algorithms group
     // without it so that an eps_c in their files does not split them.
-    let eps_c = if algorithm.parse() == Ok(crate::algo::Algorithm::Macacc) {
+    let takes_step = algorithm
+        .parse::<crate::algo::Algorithm>()
+        .is_ok_and(|a| a.has_step_size());
+    let eps_c = if takes_step {
         match lookup(&t, "consensus.eps_c") {
             Some(v) => Some(
                 v.as_float()

@@ -139,3 +139,31 @@ pub fn find_metrics(table: &[MetricRow], scenario: &str, algorithm: &str) -> Opt
         .find(|(s, a, ..)| *s == scenario && *a == algorithm)
         .map(|t| (t.2, t.3, t.4))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::Algorithm;
+
+    /// The tables are transcribed under the paper's printed names; each must
+    /// be one of our algorithms' paper names, or its row would silently
+    /// never meet a run.
+    #[test]
+    fn every_transcribed_name_is_an_algorithms_paper_name() {
+        let ours: Vec<String> = Algorithm::ALL
+            .iter()
+            .flat_map(|a| [a.paper_name(0), a.paper_name(1)])
+            .collect();
+        let names = TABLE_I
+            .iter()
+            .map(|r| r.1)
+            .chain(TABLE_II.iter().map(|r| r.1))
+            .chain(TABLE_III.iter().map(|r| r.1))
+            .chain(TABLE_IV.iter().map(|r| r.1))
+            .chain(ATSC_CURVE_1M.iter().map(|r| r.0))
+            .chain(ALGORITHMS);
+        for n in names {
+            assert!(ours.iter().any(|o| o == n), "`{n}` is no algorithm's paper name");
+        }
+    }
+}

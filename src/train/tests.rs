@@ -68,7 +68,7 @@ fn pipelined_tests_give_the_alternating_curve() {
 
 #[test]
 fn same_seed_same_run_whatever_the_thread_count() {
-    for alg in Algorithm::ALL {
+    for &alg in Algorithm::ALL {
         let cfg = small(alg, 3, 10_000);
         let mut a = trainer(&cfg);
         rayon::ThreadPoolBuilder::new()

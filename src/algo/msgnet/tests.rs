@@ -162,7 +162,7 @@ fn forward<A: MessageAlgo>(members: &mut [Member<A>], f: &Fixed) {
                 x: &x,
                 p: &p,
                 m: &m,
-                a_prev: f.a_prev[i][t],
+                a_prev: Some(f.a_prev[i][t]),
             };
             let mb = &mut members[i];
             mb.net
@@ -346,7 +346,7 @@ fn dial_adds_previous_greedy_action() {
         x: &[1.0, 2.0, 3.0, 4.0],
         p: &[],
         m: &[0.5, 0.5, 0.5],
-        a_prev: 2,
+        a_prev: Some(2),
     };
     net.forward_step(&params, &inp, &mut ws, &mut probs);
     assert_eq!(ws.lstm.inputs()[..6], [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]);

@@ -6,16 +6,29 @@ use super::*;
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-fn names(fp: bool, separate: bool) -> LayerNames {
-    LayerNames {
-        fc_x: if fp {
-            "0.fc_x_layer".into()
+fn names(fp: bool, separate: bool) -> NetDesign {
+    NetDesign {
+        encoder: if fp {
+            EncoderDesign::Split {
+                state: "0.fc_x_layer".into(),
+                fingerprints: "0.fc_p_layer".into(),
+            }
         } else {
-            "0.fc_layer".into()
+            EncoderDesign::Single {
+                fc: "0.fc_layer".into(),
+            }
         },
-        fc_p: fp.then(|| "0.fc_p_layer".into()),
-        lstm: "0.lstm_layer".into(),
-        critic_trunk: separate.then(|| ("0.fc_layer_c".into(), "0.lstm_layer_c".into())),
+        trunk: if separate {
+            TrunkDesign::Separate {
+                actor_lstm: "0.lstm_layer".into(),
+                critic_fc: "0.fc_layer_c".into(),
+                critic_lstm: "0.lstm_layer_c".into(),
+            }
+        } else {
+            TrunkDesign::Shared {
+                lstm: "0.lstm_layer".into(),
+            }
+        },
         actor_head: "0.actor_head".into(),
         critic_head: "0.critic_head".into(),
     }
