@@ -52,6 +52,82 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     result
 }
 
+/// What [`read_bounded`] refused.
+#[derive(Debug, thiserror::Error)]
+pub enum BoundedReadError {
+    #[error("{path} is not a regular file (a {kind}): only regular files are read")]
+    NotAFile { path: String, kind: &'static str },
+    #[error("{path} is larger than the {limit} bytes allowed ({size} bytes)")]
+    TooLarge { path: String, size: u64, limit: u64 },
+    #[error("cannot read {path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+}
+
+fn file_kind(t: std::fs::FileType) -> &'static str {
+    use std::os::unix::fs::FileTypeExt;
+    if t.is_dir() {
+        "directory"
+    } else if t.is_fifo() {
+        "FIFO"
+    } else if t.is_char_device() {
+        "character device"
+    } else if t.is_block_device() {
+        "block device"
+    } else if t.is_socket() {
+        "socket"
+    } else {
+        "special file"
+    }
+}
+
+/// Read `path` whole if it is a regular file of at most `limit` bytes.
+/// Opened non-blocking and checked again once open, so a FIFO or device
+/// put in its place meanwhile cannot hang or flood the reader.
+pub fn read_bounded(path: &Path, limit: u64) -> Result<Vec<u8>, BoundedReadError> {
+    use std::os::unix::fs::OpenOptionsExt;
+    let p = || path.display().to_string();
+    let io = |source| BoundedReadError::Io { path: p(), source };
+    let md = std::fs::metadata(path).map_err(io)?;
+    if !md.is_file() {
+        return Err(BoundedReadError::NotAFile {
+            path: p(),
+            kind: file_kind(md.file_type()),
+        });
+    }
+    let f = OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(path)
+        .map_err(io)?;
+    let md = f.metadata().map_err(io)?;
+    if !md.is_file() {
+        return Err(BoundedReadError::NotAFile {
+            path: p(),
+            kind: file_kind(md.file_type()),
+        });
+    }
+    if md.len() > limit {
+        return Err(BoundedReadError::TooLarge {
+            path: p(),
+            size: md.len(),
+            limit,
+        });
+    }
+    let mut bytes = Vec::with_capacity(md.len() as usize);
+    f.take(limit + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > limit {
+        return Err(BoundedReadError::TooLarge {
+            path: p(),
+            size: bytes.len() as u64,
+            limit,
+        });
+    }
+    Ok(bytes)
+}
+
 /// Remove the temporary files that writers killed mid-write left in `dir`
 /// (`.NAME.PID.tmp`); call it only while holding the directory's lock.
 /// Returns how many were removed.
