@@ -24,6 +24,7 @@ pub mod eval;
 pub mod io;
 pub mod model;
 pub mod nn;
+pub mod procs;
 pub mod report;
 pub mod request;
 pub mod run;

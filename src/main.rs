@@ -49,6 +49,10 @@ struct ConfigArgs {
 
 fn main() {
     let cli = Cli::parse();
+    if matches!(cli.command, Command::Train(_) | Command::Evaluate(_)) {
+        // They may start SUMO: a SIGTERM removes its temporary directories.
+        macacc::procs::install_cleanup_on_signal();
+    }
     let result = match &cli.command {
         Command::Train(a) => cli::train::run(a),
         Command::Evaluate(a) => cli::evaluate::run(a),

@@ -13,8 +13,10 @@ use super::programs::{N_ACTIONS, N_AGENTS, OBS_DIM, PHASES, control_programs};
 use super::traci::{Domain, SubId, TraciError, Var};
 use crate::env::{EnvError, MultiAgentEnv, check_actions};
 
-/// A temporary directory removed on drop (SUMO's log, trip information).
-struct EpisodeDir(PathBuf);
+/// A temporary directory removed on drop (SUMO's log, trip information),
+/// and on a terminating signal of a command that installed
+/// [`crate::procs::install_cleanup_on_signal`].
+struct EpisodeDir(PathBuf, #[allow(dead_code)] crate::procs::TempRegistration);
 
 impl EpisodeDir {
     fn new() -> Result<Self, AtscError> {
@@ -28,7 +30,8 @@ impl EpisodeDir {
         let _ = std::fs::remove_dir_all(&p);
         std::fs::create_dir_all(&p)
             .map_err(|e| AtscError::Tool(format!("cannot create {}: {e}", p.display())))?;
-        Ok(Self(p))
+        let reg = crate::procs::TempRegistration::new(p.clone());
+        Ok(Self(p, reg))
     }
 }
 

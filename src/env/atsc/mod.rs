@@ -57,14 +57,18 @@ pub enum AtscError {
     #[error("SUMO's seed {0} is out of range: allowed 0..=2147483647 (SUMO takes a 32-bit int)")]
     Seed(u64),
     #[error(
-        "SUMO exited ({status}) before accepting the TraCI connection; its log {log} ends with:\n{tail}"
+        "SUMO exited ({status}) before accepting the TraCI connection; its log ({log}, removed with the episode's temporary directory) ended with:\n{tail}"
     )]
     Exited {
         status: String,
         log: PathBuf,
         tail: String,
     },
-    #[error("{source}; SUMO's log {log} ends with:\n{tail}")]
+    // The log's tail is copied into the error because the episode's
+    // temporary directory, the log with it, is gone once the error is read.
+    #[error(
+        "{source}; SUMO's log ({log}, removed with the episode's temporary directory) ended with:\n{tail}"
+    )]
     Traci {
         source: traci::TraciError,
         log: PathBuf,

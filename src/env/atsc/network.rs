@@ -439,6 +439,53 @@ pub struct BuiltNetwork {
     pub built: bool,
 }
 
+/// The file in a cached network directory holding the FNV-1a hash of
+/// every other file in it, written last when the network is built.
+const STAMP: &str = "macacc-cache.stamp";
+
+/// The hash of the files of `dir` but the stamp (names and contents, sorted).
+fn content_hash(dir: &Path) -> std::io::Result<u64> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_file()))
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n != STAMP)
+        .collect();
+    names.sort();
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for n in names {
+        fnv1a(&mut h, n.as_bytes());
+        fnv1a(&mut h, &[0]);
+        fnv1a(&mut h, &std::fs::read(dir.join(&n))?);
+        fnv1a(&mut h, &[0]);
+    }
+    Ok(h)
+}
+
+fn write_stamp(dir: &Path) -> std::io::Result<()> {
+    let h = content_hash(dir)?;
+    std::fs::write(dir.join(STAMP), format!("{h:016x}\n"))
+}
+
+/// Whether the cached network in `dir` is what was built: its stamp
+/// matches its files. A directory built before stamps is given one.
+fn cache_intact(dir: &Path) -> bool {
+    let Ok(h) = content_hash(dir) else {
+        return false;
+    };
+    match std::fs::read_to_string(dir.join(STAMP)) {
+        Ok(s) => s.trim() == format!("{h:016x}"),
+        // Built by an earlier macacc: trust the complete network file
+        // (netconvert writes it last) and stamp it from now on.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            let ok = std::fs::read_to_string(dir.join("exp.net.xml"))
+                .is_ok_and(|t| t.trim_end().ends_with("</net>"));
+            ok && write_stamp(dir).is_ok()
+        }
+        Err(_) => false,
+    }
+}
+
 impl BuiltNetwork {
     pub fn sumocfg(&self) -> PathBuf {
         self.dir.join("exp.sumocfg")
@@ -467,7 +514,16 @@ pub fn build(
     }
     let dir = cache_dir.join(format!("net-{h:016x}"));
     if dir.join("exp.net.xml").is_file() {
-        return Ok(BuiltNetwork { dir, built: false });
+        if cache_intact(&dir) {
+            return Ok(BuiltNetwork { dir, built: false });
+        }
+        // A truncated or edited cache entry (a full disk, a hand edit):
+        // SUMO would fail on it every time, so build it again.
+        tracing::warn!(
+            "the cached network {} is corrupted; rebuilding it",
+            dir.display()
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
     let io = |what: &str, p: &Path, e: std::io::Error| {
         AtscError::Tool(format!("cannot {what} {}: {e}", p.display()))
@@ -491,7 +547,9 @@ pub fn build(
             .current_dir(&tmp)
             .output()
             .map_err(|e| AtscError::Tool(format!("cannot run {netconvert}: {e}")))?;
-        if !out.status.success() || !tmp.join("exp.net.xml").is_file() {
+        let stamped =
+            out.status.success() && tmp.join("exp.net.xml").is_file() && write_stamp(&tmp).is_ok();
+        if !stamped {
             return Err(AtscError::Tool(format!(
                 "`{netconvert} -c exp.netccfg` in {} failed ({}): {}{}",
                 tmp.display(),

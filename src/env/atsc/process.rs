@@ -65,6 +65,10 @@ fn log_tail(path: &Path, max: u64) -> String {
     if f.read_to_end(&mut buf).is_ok() {
         s = String::from_utf8_lossy(&buf).trim().to_string();
     }
+    if s.is_empty() {
+        // A SUMO killed outright writes nothing: say so, not a blank.
+        s = "(nothing: the log is empty; SUMO was killed or exited without a message)".to_string();
+    }
     s
 }
 
@@ -94,6 +98,7 @@ fn additional_files(paths: &[PathBuf]) -> std::ffi::OsString {
 fn kill(child: &mut Child) {
     let _ = child.kill();
     let _ = child.wait();
+    crate::procs::unregister_pid(child.id());
 }
 
 impl Sumo {
@@ -162,10 +167,13 @@ impl Sumo {
                 false,
             )
         })?;
+        // Killed with us on a terminating signal (the cleanup handler).
+        crate::procs::register_pid(child.id());
         let deadline = Instant::now() + o.connect_timeout;
         let addr = SocketAddr::from((Ipv4Addr::LOCALHOST, port));
         let stream = loop {
             if let Ok(Some(status)) = child.try_wait() {
+                crate::procs::unregister_pid(child.id());
                 let tail = log_tail(&o.log, 2000);
                 let taken = tail.contains("in use") || tail.contains("bind");
                 return Err((
@@ -251,7 +259,10 @@ impl Sumo {
         let deadline = Instant::now() + Duration::from_secs(30);
         loop {
             match child.try_wait() {
-                Ok(Some(_)) => return Ok(()),
+                Ok(Some(_)) => {
+                    crate::procs::unregister_pid(child.id());
+                    return Ok(());
+                }
                 Ok(None) if Instant::now() < deadline => {
                     std::thread::sleep(Duration::from_millis(5))
                 }
