@@ -49,7 +49,7 @@ pub enum ConfigError {
     #[error(transparent)]
     Range(#[from] RangeError),
     #[error(
-        "the run would need about {} MB of memory and this machine has {} MB available: reduce env.vehicles, train.n_fc, train.n_lstm or env.n_step",
+        "the run would need about {} MB of memory and {} MB are available: reduce env.vehicles, train.n_fc, train.n_lstm or env.n_step (or train it on a machine with more memory)",
         need / 1_000_000,
         have / 1_000_000
     )]
@@ -453,8 +453,8 @@ impl Config {
         Self::from_toml(&text, &path.display().to_string())
     }
 
-    /// Reject out-of-range values anywhere in the configuration, and a
-    /// run that would not fit in memory (estimated before allocating).
+    /// Reject out-of-range values anywhere in the configuration (the
+    /// memory check is [`Config::check_memory`], at training time).
     pub fn validate(&self) -> Result<(), ConfigError> {
         match self.environment {
             Environment::Cacc => self.env.validate()?,
@@ -490,8 +490,16 @@ impl Config {
             }
         }
         self.consensus.validate()?;
+        Ok(())
+    }
+
+    /// Refuse a run whose [`Config::memory_estimate`] exceeds `have_bytes`
+    /// (default: this machine's available memory). Called where the run is
+    /// trained, not where it is validated: a sweep planned on a laptop may
+    /// be meant for bigger cluster nodes.
+    pub fn check_memory(&self, have_bytes: Option<u64>) -> Result<(), ConfigError> {
         let need = self.memory_estimate();
-        if let Some(have) = available_memory()
+        if let Some(have) = have_bytes.or_else(available_memory)
             && need > have
         {
             return Err(ConfigError::Memory { need, have });

@@ -60,11 +60,12 @@ impl Timing {
     /// Read and check `dir`'s timing file; `None` when absent.
     pub fn load(dir: &Path) -> Result<Option<Self>> {
         let path = dir.join(TIMING_FILE);
-        let text = match std::fs::read_to_string(&path) {
-            Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
-        };
+        if !path.exists() {
+            return Ok(None);
+        }
+        // Bounded, regular files only: a report reads this for every run.
+        let text = String::from_utf8(crate::io::read_bounded(&path, 1 << 20)?)
+            .with_context(|| format!("{} is not UTF-8", path.display()))?;
         let t: Timing = serde_json::from_str(&text)
             .with_context(|| format!("{} is not a macacc timing file", path.display()))?;
         if !(t.train_seconds.is_finite() && t.train_seconds >= 0.0) {
@@ -212,6 +213,22 @@ pub(crate) fn differing_keys(a: &Config, b: &Config) -> Vec<String> {
     keys
 }
 
+/// What `train` and `train --resume` both say of a run directory that
+/// holds a run but no checkpoint: it cannot be continued, only restarted.
+fn no_checkpoint_words(dir: &Path) -> String {
+    let what = if dir.join(MODEL_FILE).exists() {
+        "holds a model but no checkpoint (the run was stopped, or its disk filled, between the two writes)"
+    } else {
+        "has no checkpoint yet (a run writes its first within a minute or `train.checkpoint_every` steps)"
+    };
+    format!(
+        "{d} {what}, so it cannot be resumed: start it again from scratch in a new directory \
+         (`macacc train --config {d}/{CONFIG_FILE} --output NEW_DIR`), or remove {d} and train into it again; \
+         `macacc sweep local` / `sweep run` restart such an entry themselves",
+        d = dir.display()
+    )
+}
+
 /// An opened run directory: its lock (held while the value lives), the
 /// configuration to run and, when resuming, the checkpoint.
 struct OpenRun {
@@ -229,6 +246,12 @@ fn open_run(cfg: Option<Config>, opts: &RunOptions) -> Result<OpenRun> {
     if dir.exists() && !dir.is_dir() {
         bail!("{} is a file, not a run directory", dir.display());
     }
+    crate::procs::check_rayon_env(std::env::var("RAYON_NUM_THREADS").ok().as_deref())
+        .map_err(anyhow::Error::msg)?;
+    if let Some(c) = &cfg {
+        // Before anything is created: the machine that trains decides.
+        c.check_memory(None)?;
+    }
     if !opts.resume {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     } else if !dir.is_dir() {
@@ -238,12 +261,17 @@ fn open_run(cfg: Option<Config>, opts: &RunOptions) -> Result<OpenRun> {
     remove_stale_temporaries(dir)?;
     if !opts.resume {
         let cfg = cfg.context("a new run needs a configuration")?.resolved();
-        if dir.join(CHECKPOINT_FILE).exists() || dir.join(MODEL_FILE).exists() {
+        if dir.join(CHECKPOINT_FILE).exists() {
             bail!(
                 "{} already holds a run; continue it with --resume {} or choose another --output",
                 dir.display(),
                 dir.display()
             );
+        }
+        if dir.join(MODEL_FILE).exists() {
+            // A model without a checkpoint (killed or out of disk between
+            // the two writes): nothing to resume, so say the same as --resume.
+            bail!("{}", no_checkpoint_words(dir));
         }
         return Ok(OpenRun {
             _lock: lock,
@@ -253,10 +281,7 @@ fn open_run(cfg: Option<Config>, opts: &RunOptions) -> Result<OpenRun> {
     }
     let ck_path = dir.join(CHECKPOINT_FILE);
     if !ck_path.exists() {
-        bail!(
-            "no checkpoint to resume from: {} does not exist (a run writes its first checkpoint within a minute or `train.checkpoint_every` steps)",
-            ck_path.display()
-        );
+        bail!("{}", no_checkpoint_words(dir));
     }
     let f = TensorFile::load(&ck_path)?;
     let stored = Config::from_toml(
@@ -290,6 +315,7 @@ fn open_run(cfg: Option<Config>, opts: &RunOptions) -> Result<OpenRun> {
         }
         cfg.train.steps = s;
     }
+    cfg.check_memory(None)?;
     Ok(OpenRun {
         _lock: lock,
         cfg,
