@@ -26,6 +26,20 @@ pub enum SweepCommand {
         /// The sweep directory (runs go to DIR/runs/<id>/).
         #[arg(long, value_name = "DIR")]
         output: PathBuf,
+        /// DIR holds a planned sweep already: add this plan's new entries,
+        /// keeping every planned one (its id, settings and run).
+        #[arg(long)]
+        extend: bool,
+        /// The most runs the sweep may expand to (a guard against a grid
+        /// far bigger than meant).
+        #[arg(long, value_name = "N", default_value_t = macacc::sweep::spec::DEFAULT_MAX_ENTRIES)]
+        max_entries: usize,
+        /// Check every run's memory estimate against SIZE (the training
+        /// machines' memory, e.g. 64G; suffixes K, M, G, T, powers of
+        /// 1000). Without it planning checks no memory: `train` does, on
+        /// the machine that trains.
+        #[arg(long, value_name = "SIZE", value_parser = parse_size)]
+        assume_memory: Option<u64>,
     },
     /// Done / running / failed / pending counts and one line per entry.
     Status {
@@ -185,6 +199,9 @@ pub struct ReproduceArgs {
     /// Write the sweep file and manifest only.
     #[arg(long)]
     pub plan_only: bool,
+    /// The most runs the sweep may expand to (seeds x 32 for the paper's grid).
+    #[arg(long, value_name = "N", default_value_t = macacc::sweep::spec::DEFAULT_MAX_ENTRIES)]
+    pub max_entries: usize,
     /// The sweep directory.
     #[arg(long, value_name = "DIR", default_value = "runs/reproduce")]
     pub output: PathBuf,
@@ -210,9 +227,20 @@ pub struct ReportArgs {
 /// `macacc sweep ...`.
 pub fn sweep(a: &SweepArgs) -> Result<()> {
     match &a.command {
-        SweepCommand::Plan { file, output } => {
-            let n = macacc::sweep::plan(file, output)?;
-            println!("planned {n} runs in {}", output.display());
+        SweepCommand::Plan {
+            file,
+            output,
+            extend,
+            max_entries,
+            assume_memory,
+        } => {
+            let o = macacc::sweep::PlanOptions {
+                extend: *extend,
+                max_entries: *max_entries,
+                assume_memory: *assume_memory,
+            };
+            let p = macacc::sweep::plan_with(file, output, &o)?;
+            println!("{}", p.describe(output));
             Ok(())
         }
         SweepCommand::Status { dir, quiet } => macacc::sweep::status(dir, *quiet),
@@ -240,7 +268,29 @@ pub fn reproduce(a: &ReproduceArgs) -> Result<()> {
         slurm_opts: a.slurm_opts.options(),
         plan_only: a.plan_only,
         output: a.output.clone(),
+        max_entries: a.max_entries,
     })
+}
+
+/// A byte count: digits with an optional K, M, G or T (powers of 1000,
+/// as the memory messages count MB), e.g. `64G`.
+fn parse_size(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let (digits, mult) = match t.chars().last().map(|c| c.to_ascii_uppercase()) {
+        Some('K') => (&t[..t.len() - 1], 1_000u64),
+        Some('M') => (&t[..t.len() - 1], 1_000_000),
+        Some('G') => (&t[..t.len() - 1], 1_000_000_000),
+        Some('T') => (&t[..t.len() - 1], 1_000_000_000_000),
+        _ => (t, 1),
+    };
+    digits
+        .parse::<u64>()
+        .ok()
+        .filter(|&n| n > 0)
+        .and_then(|n| n.checked_mul(mult))
+        .ok_or_else(|| {
+            format!("{s:?} is not a size: allowed a positive integer with an optional K, M, G or T (e.g. 64G)")
+        })
 }
 
 /// `macacc report`.

@@ -78,10 +78,23 @@ pub fn run_entry(dir: &Path, e: &Entry, runner: &Runner, log: &dyn Fn(String)) -
     st.attempts += 1;
     st.error = None;
     let start = Instant::now();
+    if let Some(why) = stale(&run_dir, e) {
+        return fail(&run_dir, &mut st, why);
+    }
 
     if !(st.train_done && run_dir.join(MODEL_FILE).exists()) {
         st.train_done = false;
         let mut args: Vec<String> = vec!["train".into()];
+        if !run_dir.join(CHECKPOINT_FILE).exists() && run_dir.join(MODEL_FILE).exists() {
+            // A model without a checkpoint (the disk filled, or a kill,
+            // between the two writes): not resumable, so start over.
+            let removed = restart_from_scratch(&run_dir)?;
+            log(format!(
+                "{}: no checkpoint to resume from; restarting from scratch (removed {})",
+                e.id,
+                removed.join(", ")
+            ));
+        }
         let what = if run_dir.join(CHECKPOINT_FILE).exists() {
             args.extend(["--resume".into(), run_dir.display().to_string()]);
             "resuming train"
@@ -144,6 +157,57 @@ pub fn run_entry(dir: &Path, e: &Entry, runner: &Runner, log: &dyn Fn(String)) -
     Ok(Outcome::Done)
 }
 
+/// Why the run directory does not belong to entry `e`: the `input.toml` a
+/// runner wrote when it started the run is not the entry's configuration
+/// (the manifest was edited, or another sweep's run was put there). Such
+/// a run is never reported done nor continued.
+pub fn stale(run_dir: &Path, e: &Entry) -> Option<String> {
+    let input = run_dir.join(INPUT_FILE);
+    let text = std::fs::read_to_string(&input).ok()?;
+    (text != e.config).then(|| {
+        format!(
+            "{} holds a run of another configuration than entry {} of the manifest ({} differs from the entry's config): \
+             remove {} to train the entry as planned, or plan the changed settings as a new entry",
+            run_dir.display(),
+            e.id,
+            input.display(),
+            run_dir.display()
+        )
+    })
+}
+
+/// Remove what a run without a usable checkpoint left (its training
+/// outputs and evaluations), keeping the sweep's state and logs; the names
+/// removed. Refused while another process holds the run's lock.
+fn restart_from_scratch(run_dir: &Path) -> Result<Vec<String>> {
+    let _lock = crate::io::DirLock::acquire(run_dir)?;
+    let mut removed = Vec::new();
+    let mut names: Vec<_> = std::fs::read_dir(run_dir)
+        .with_context(|| format!("cannot list {}", run_dir.display()))?
+        .filter_map(|d| d.ok())
+        .collect();
+    names.sort_by_key(|d| d.file_name());
+    for d in names {
+        let name = d.file_name().to_string_lossy().into_owned();
+        let keep = name == super::state::STATE_FILE
+            || name == INPUT_FILE
+            || name == ".lock"
+            || name.ends_with(".log");
+        if keep {
+            continue;
+        }
+        let p = d.path();
+        let r = if d.file_type().is_ok_and(|t| t.is_dir()) {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        };
+        r.with_context(|| format!("cannot remove {} to restart the run", p.display()))?;
+        removed.push(name);
+    }
+    Ok(removed)
+}
+
 fn fail(run_dir: &Path, st: &mut RunState, msg: String) -> Result<Outcome> {
     st.phase = Phase::Failed;
     st.error = Some(msg.clone());
@@ -165,7 +229,12 @@ fn step(
     st.write(run_dir)?;
     let log_path = run_dir.join(format!("{stage}.log"));
     let t0 = Instant::now();
-    let outcome = run_child(&runner.exe, args, runner.threads, &log_path)?;
+    // The state's time stamp is the runner's heartbeat: `sweep status`
+    // on another host tells a live runner from a dead one by it.
+    let mut beat = || {
+        let _ = st.write(run_dir);
+    };
+    let outcome = run_child(&runner.exe, args, runner.threads, &log_path, &mut beat)?;
     *st.seconds.entry(stage.to_string()).or_default() += t0.elapsed().as_secs_f64();
     match &outcome {
         Outcome::Done => {}
@@ -180,9 +249,24 @@ fn step(
     Ok(outcome)
 }
 
+/// How often a runner rewrites its entry's state while a child runs.
+pub const HEARTBEAT: Duration = Duration::from_secs(30);
+
+/// How long a stopped child may take to exit after SIGTERM before SIGKILL.
+const STOP_GRACE: Duration = Duration::from_secs(20);
+
 /// Run `exe args` with RAYON_NUM_THREADS=`threads`, stdout and stderr
-/// appended to `log_path`; kill it when [`CANCEL`] is set.
-pub fn run_child(exe: &Path, args: &[String], threads: usize, log_path: &Path) -> Result<Outcome> {
+/// appended to `log_path`, `heartbeat` called every [`HEARTBEAT`]. The
+/// child is in its own process group and gets SIGTERM when this process
+/// dies (even by SIGKILL); when [`CANCEL`] is set its group gets SIGTERM,
+/// then SIGKILL after a grace period.
+pub fn run_child(
+    exe: &Path,
+    args: &[String],
+    threads: usize,
+    log_path: &Path,
+    heartbeat: &mut dyn FnMut(),
+) -> Result<Outcome> {
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -192,22 +276,30 @@ pub fn run_child(exe: &Path, args: &[String], threads: usize, log_path: &Path) -
     let err_log = log
         .try_clone()
         .with_context(|| format!("cannot open {}", log_path.display()))?;
-    let mut child = Command::new(exe)
-        .args(args)
+    let mut cmd = Command::new(exe);
+    cmd.args(args)
         .env("RAYON_NUM_THREADS", threads.max(1).to_string())
         .stdin(Stdio::null())
         .stdout(log)
-        .stderr(err_log)
+        .stderr(err_log);
+    crate::procs::tie_to_parent(&mut cmd, true);
+    let mut child = cmd
         .spawn()
         .with_context(|| format!("cannot start {}", exe.display()))?;
+    let mut last_beat = Instant::now();
     let status = loop {
         if let Some(s) = child.try_wait()? {
             break s;
         }
         if CANCEL.load(Ordering::SeqCst) {
-            let _ = child.kill();
+            let pid = child.id();
+            crate::procs::terminate_group(pid, STOP_GRACE, || matches!(child.try_wait(), Ok(None)));
             let _ = child.wait();
             return Ok(Outcome::Interrupted);
+        }
+        if last_beat.elapsed() >= HEARTBEAT {
+            heartbeat();
+            last_beat = Instant::now();
         }
         std::thread::sleep(Duration::from_millis(50));
     };

@@ -14,9 +14,7 @@ use super::state::{Status, status};
 
 /// Run every entry of the sweep in `dir` that is not done, `jobs` at a time.
 pub fn run_local(dir: &Path, jobs: usize, runner: &Runner) -> Result<()> {
-    if jobs == 0 {
-        bail!("-j must be >= 1");
-    }
+    check_jobs(jobs)?;
     let m = Manifest::read(dir)?;
     let mut todo: Vec<usize> = (0..m.entries.len())
         .filter(|&i| status(&Manifest::run_dir(dir, &m.entries[i]), &m.entries[i]) != Status::Done)
@@ -110,6 +108,18 @@ pub fn run_local(dir: &Path, jobs: usize, runner: &Runner) -> Result<()> {
     Ok(())
 }
 
+/// The most entries `sweep local` runs at once (each is a thread here
+/// and a process tree).
+pub const MAX_JOBS: usize = 1024;
+
+/// Refuse a `-j` that cannot be meant.
+pub fn check_jobs(jobs: usize) -> Result<()> {
+    if jobs == 0 || jobs > MAX_JOBS {
+        bail!("-j {jobs}: allowed 1..={MAX_JOBS} entries at a time");
+    }
+    Ok(())
+}
+
 /// Put the longest entries first (manifest order among equals): the last
 /// runs to start are then the short ones, so no slot idles long while
 /// another finishes a long run. The order changes no result.
@@ -162,6 +172,7 @@ mod tests {
                 "[env]\nvehicles = {vehicles}\n[train]\nsteps = 100\n[consensus]\nquantize = {quantize}\n"
             ),
             evaluations: Vec::new(),
+            config_hash: None,
         };
         let entries = [
             entry(8, 0),

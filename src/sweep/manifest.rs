@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 
-use super::spec::{EvalRun, PlannedRun, SweepError, valid_name};
+use super::spec::{EvalRun, PlannedRun, SweepError, fnv1a, valid_name};
 use crate::config::Config;
 use crate::io::write_atomic;
 
@@ -27,6 +27,25 @@ pub struct Entry {
     /// The full configuration as TOML (the run's `input.toml`).
     pub config: String,
     pub evaluations: Vec<EvalRun>,
+    /// FNV-1a of `config` and `evaluations` ([`Entry::content_hash`]),
+    /// written at planning: an entry edited afterwards no longer matches
+    /// it and the manifest is refused, so an id never names other settings
+    /// than it was planned with. Absent in manifests planned before it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub config_hash: Option<String>,
+}
+
+impl Entry {
+    /// The hash of what the entry runs: its configuration text and its
+    /// evaluations (16 hex digits of FNV-1a).
+    pub fn content_hash(&self) -> String {
+        let evals = serde_json::to_string(&self.evaluations).unwrap_or_default();
+        let mut bytes = Vec::with_capacity(self.config.len() + evals.len() + 1);
+        bytes.extend_from_slice(self.config.as_bytes());
+        bytes.push(0);
+        bytes.extend_from_slice(evals.as_bytes());
+        format!("{:016x}", fnv1a(&bytes))
+    }
 }
 
 /// A planned sweep.
@@ -43,15 +62,20 @@ impl Manifest {
     pub fn new(runs: &[PlannedRun]) -> Self {
         let entries = runs
             .iter()
-            .map(|r| Entry {
-                id: r.id.clone(),
-                values: r
-                    .values
-                    .iter()
-                    .map(|(k, v)| (k.clone(), serde_json::to_value(v).unwrap_or_default()))
-                    .collect(),
-                config: r.config.to_toml(),
-                evaluations: r.evaluations.clone(),
+            .map(|r| {
+                let mut e = Entry {
+                    id: r.id.clone(),
+                    values: r
+                        .values
+                        .iter()
+                        .map(|(k, v)| (k.clone(), serde_json::to_value(v).unwrap_or_default()))
+                        .collect(),
+                    config: r.config.to_toml(),
+                    evaluations: r.evaluations.clone(),
+                    config_hash: None,
+                };
+                e.config_hash = Some(e.content_hash());
+                e
             })
             .collect();
         Manifest {
@@ -97,6 +121,17 @@ impl Manifest {
             }
             if !ids.insert(e.id.as_str()) {
                 return Err(format!("entry {i}: id {} appears twice", e.id));
+            }
+            if let Some(h) = &e.config_hash
+                && *h != e.content_hash()
+            {
+                return Err(format!(
+                    "entry {i} ({}): its config or evaluations were edited after planning (config_hash {h}, content {}); \
+                     an id must name the settings it was planned with: change the sweep file and plan it again \
+                     (`macacc sweep plan FILE --output DIR --extend` adds the changed runs under new ids)",
+                    e.id,
+                    e.content_hash()
+                ));
             }
             Config::from_toml(&e.config, &format!("of entry {i} ({})", e.id))
                 .map_err(|x| x.to_string())?;

@@ -39,6 +39,10 @@ const ALGORITHMS: [Algorithm; 7] = [
     Algorithm::Macacc,
 ];
 
+/// Runs per seed of the paper's grid: 7 algorithms x 2 scenarios, 3
+/// quantization levels x 2, and 3 algorithms x 2 sizes x 2.
+const RUNS_PER_SEED: u64 = 14 + 6 + 12;
+
 /// The names of `algorithms` as a TOML list.
 fn names(algorithms: &[Algorithm]) -> String {
     quoted(&algorithms.iter().map(|a| a.name()).collect::<Vec<_>>())
@@ -61,6 +65,8 @@ pub struct ReproduceRequest {
     pub plan_only: bool,
     /// The sweep directory.
     pub output: PathBuf,
+    /// The most runs the sweep may expand to.
+    pub max_entries: usize,
 }
 
 fn list(xs: impl IntoIterator<Item = String>) -> String {
@@ -130,15 +136,36 @@ fn report(exe: &Path, dir: &Path) -> Result<()> {
 
 /// `macacc reproduce`.
 pub fn run(a: &ReproduceRequest) -> Result<()> {
+    // Everything checked before anything is written.
     if a.seeds == 0 {
         anyhow::bail!("--seeds must be >= 1");
     }
+    if !a.slurm && !a.plan_only {
+        super::local::check_jobs(a.jobs)?;
+    }
+    if a.slurm {
+        super::slurm::validate(&a.slurm_opts)?;
+    }
+    // 32 runs per seed: refused here, before a sweep file of 10^5 seeds
+    // is even written out.
+    let runs = a.seeds.saturating_mul(RUNS_PER_SEED);
+    if runs > a.max_entries as u64 {
+        return Err(super::spec::SweepError::TooMany {
+            count: u128::from(runs),
+            limit: a.max_entries,
+        }
+        .into());
+    }
     let dir = &a.output;
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let file = dir.join("sweep.toml");
-    write_atomic(&file, paper_sweep(a.seeds, a.steps).as_bytes())?;
-    let n = super::plan(&file, dir)?;
-    eprintln!("planned {n} runs in {}", dir.display());
+    let text = paper_sweep(a.seeds, a.steps);
+    let o = super::PlanOptions {
+        max_entries: a.max_entries,
+        ..super::PlanOptions::default()
+    };
+    let planned = super::plan_text(&text, &file.display().to_string(), dir, &o)?;
+    write_atomic(&file, text.as_bytes())?;
+    eprintln!("{}", planned.describe(dir));
     if a.plan_only {
         return Ok(());
     }

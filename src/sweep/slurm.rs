@@ -106,17 +106,62 @@ pub fn aggregate_script(exe: &Path, dir: &Path, o: &SlurmOptions) -> String {
     s
 }
 
-/// Write both scripts and submit them (unless `dry_run`).
-pub fn submit(dir: &Path, o: &SlurmOptions) -> Result<Option<Jobs>> {
+/// Refuse options that cannot be written into a batch script as meant.
+/// Every value lands on an `#SBATCH` line, which sbatch reads up to the
+/// line's end and bash runs as a comment: a newline would start a shell
+/// line of its own, so only the characters each option needs are allowed.
+pub fn validate(o: &SlurmOptions) -> Result<()> {
     if o.block == 0 || o.cpus_per_task == 0 || o.max_parallel == Some(0) {
         bail!("--block, --cpus-per-task and --max-parallel must be >= 1");
     }
+    let name_chars = |c: char| c.is_ascii_alphanumeric() || "_-.,".contains(c);
+    if let Some(p) = &o.partition
+        && (p.is_empty() || p.len() > 200 || !p.chars().all(name_chars))
+    {
+        bail!(
+            "--partition {p:?}: allowed one or more partition names of letters, digits, '_', '-' and '.', separated by ','"
+        );
+    }
+    if let Some(t) = &o.time
+        && (t.is_empty()
+            || t.len() > 40
+            || !t
+                .chars()
+                .all(|c| c.is_ascii_digit() || c == ':' || c == '-'))
+    {
+        bail!(
+            "--time {t:?}: allowed a Slurm time limit of digits, ':' and '-' (minutes, MM:SS, HH:MM:SS, D-HH, D-HH:MM:SS)"
+        );
+    }
+    for x in &o.extra_sbatch {
+        let printable = x.chars().all(|c| c.is_ascii_graphic() || c == ' ');
+        if !x.starts_with("--") || x.len() < 3 || x.len() > 400 || !printable {
+            bail!(
+                "--extra-sbatch {x:?}: allowed one sbatch long option on one line (`--name` or `--name=value`), \
+                 printable ASCII without newlines or control characters"
+            );
+        }
+        if x.starts_with("--array") || x.starts_with("--dependency") {
+            bail!(
+                "--extra-sbatch {x:?}: `macacc sweep slurm` sets --array and --dependency itself"
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Write both scripts and submit them (unless `dry_run`).
+pub fn submit(dir: &Path, o: &SlurmOptions) -> Result<Option<Jobs>> {
+    validate(o)?;
     let m = Manifest::read(dir)?;
     let dir = abs(dir)?;
     let text = dir.display().to_string();
-    if text.chars().any(|c| c.is_whitespace() || c == '%') {
+    if text
+        .chars()
+        .any(|c| c.is_whitespace() || c.is_control() || c == '%')
+    {
         bail!(
-            "the sweep directory {text} contains whitespace or '%', which #SBATCH lines cannot hold: use another path"
+            "the sweep directory {text:?} contains whitespace, a control character or '%', which #SBATCH lines cannot hold: use another path"
         );
     }
     let exe = std::env::current_exe().context("cannot find the macacc executable")?;

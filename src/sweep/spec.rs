@@ -48,7 +48,17 @@ pub enum SweepError {
     Evaluation { name: String, message: String },
     #[error("invalid manifest {path}: {message}")]
     Manifest { path: String, message: String },
+    #[error(
+        "the sweep expands to {count} runs, more than the limit of {limit}: check the grid \
+         (every combination of its lists is a run), or give --max-entries {count} to plan it anyway"
+    )]
+    TooMany { count: u128, limit: usize },
 }
+
+/// The most runs a sweep may expand to without `--max-entries`: far above
+/// any study here (the paper's grid is 96 runs at 3 seeds), far below what
+/// exhausts a planner's memory (a manifest entry is about 1 kB).
+pub const DEFAULT_MAX_ENTRIES: usize = 10_000;
 
 /// The `macacc evaluate` settings of one evaluation of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -151,8 +161,20 @@ pub struct PlannedRun {
 }
 
 /// Parse a sweep file and expand it into runs (in grid order, then the
-/// explicit entries; a run listed twice is kept once).
+/// explicit entries; a run listed twice is kept once), at most
+/// [`DEFAULT_MAX_ENTRIES`].
 pub fn expand(text: &str, origin: &str) -> Result<Vec<PlannedRun>, SweepError> {
+    expand_with(text, origin, DEFAULT_MAX_ENTRIES, &|_, _| {})
+}
+
+/// [`expand`] with a limit on the runs (checked before any is built) and
+/// `progress(done, total)` called while the runs are validated.
+pub fn expand_with(
+    text: &str,
+    origin: &str,
+    max_entries: usize,
+    progress: &dyn Fn(usize, usize),
+) -> Result<Vec<PlannedRun>, SweepError> {
     let parse_err = |message: String| SweepError::Parse {
         origin: origin.to_string(),
         message,
@@ -204,6 +226,25 @@ pub fn expand(text: &str, origin: &str) -> Result<Vec<PlannedRun>, SweepError> {
     };
     let evals = parse_evaluations(doc.get("evaluation"), &parse_err)?;
 
+    // The number of runs, before any is built: a grid of a million
+    // combinations is refused in microseconds, not after minutes and
+    // gigabytes.
+    let mut count: u128 = entries.len() as u128;
+    for g in &grids {
+        let mut n: u128 = 1;
+        for (_, v) in flatten(g)? {
+            let len = v.as_array().map_or(1, Vec::len) as u128;
+            n = n.saturating_mul(len);
+        }
+        count = count.saturating_add(n);
+    }
+    if count > max_entries as u128 {
+        return Err(SweepError::TooMany {
+            count,
+            limit: max_entries,
+        });
+    }
+
     // Every run: a list of (dotted key, value) assignments over the base.
     let mut assignments: Vec<Vec<(String, Value)>> = Vec::new();
     for g in grids {
@@ -250,7 +291,9 @@ pub fn expand(text: &str, origin: &str) -> Result<Vec<PlannedRun>, SweepError> {
 
     let mut runs = Vec::with_capacity(assignments.len());
     let mut seen = HashSet::new();
-    for a in assignments {
+    let total = assignments.len();
+    for (k, a) in assignments.into_iter().enumerate() {
+        progress(k, total);
         let run = build_run(&base, a, &evals)?;
         if seen.insert(run.id.clone()) {
             runs.push(run);
@@ -439,6 +482,19 @@ fn build_run(
         })
         .map(|(e, _)| e.clone())
         .collect::<Vec<_>>();
+    if config.environment == crate::config::Environment::Atsc
+        && let Some(e) = evaluations.iter().find(|e| e.init_range.is_some())
+    {
+        // Found here, not after hours of training: `evaluate` refuses it.
+        return Err(SweepError::Evaluation {
+            name: e.name.clone(),
+            message: format!(
+                "init_range applies to run {} on the traffic-signal grid (environment = \"atsc\"), which has no initial-condition range: \
+                 allowed only for platoon runs (restrict the evaluation with `when = {{ environment = \"cacc\" }}`)",
+                describe()
+            ),
+        });
+    }
     // Evaluations may share a name when their conditions never both hold
     // (e.g. `unseen` with a range per scenario); a run gets one per name.
     let mut names = HashSet::new();
@@ -528,7 +584,7 @@ fn canonical(t: &Table, out: &mut String) {
 
 /// 64-bit FNV-1a: a fixed, documented hash (std's hasher may change
 /// between Rust releases, and ids must not).
-fn fnv1a(bytes: &[u8]) -> u64 {
+pub(crate) fn fnv1a(bytes: &[u8]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for b in bytes {
         h ^= u64::from(*b);

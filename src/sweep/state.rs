@@ -145,6 +145,9 @@ pub fn status(run_dir: &Path, e: &Entry) -> Status {
         Ok(s) => s,
         Err(x) => return Status::Failed(x.to_string()),
     };
+    if let Some(why) = super::exec::stale(run_dir, e) {
+        return Status::Failed(why);
+    }
     let Some(st) = st else {
         return Status::Pending(String::new());
     };
@@ -157,17 +160,47 @@ pub fn status(run_dir: &Path, e: &Entry) -> Status {
         return Status::Done;
     }
     match st.phase {
-        // A runner on this host whose process is gone was killed outright
-        // (SIGKILL, a crash): the entry resumes on the next run.
-        Phase::Running
-            if st.host == hostname() && !Path::new(&format!("/proc/{}", st.pid)).exists() =>
-        {
-            Status::Pending(format!(
-                "its runner (pid {}) ended in {} without recording it; resumes from its checkpoint",
-                st.pid, st.stage
-            ))
+        Phase::Running if st.host == hostname() => {
+            let holder = lock_holder(run_dir);
+            if runner_alive(st.pid) {
+                Status::Running(format!("{} on {} pid {}", st.stage, st.host, st.pid))
+            } else if let Some(pid) = holder {
+                // The runner is gone but its child still trains (a runner
+                // of an older macacc, killed outright): not resumable yet.
+                Status::Running(format!(
+                    "{}: its runner (pid {}) is gone but pid {pid} still holds the run's lock; wait for it or stop it",
+                    st.stage, st.pid
+                ))
+            } else {
+                // Killed outright (SIGKILL, a crash): resumes on the next run.
+                Status::Pending(format!(
+                    "its runner (pid {}) ended in {} without recording it; resumes from its checkpoint",
+                    st.pid, st.stage
+                ))
+            }
         }
-        Phase::Running => Status::Running(format!("{} on {} pid {}", st.stage, st.host, st.pid)),
+        Phase::Running => {
+            let age = now().saturating_sub(st.updated);
+            if age > STALE_AFTER.as_secs() {
+                Status::Pending(format!(
+                    "its runner ({} pid {}) recorded {} but has written no heartbeat for {} (runners write one every {} s): \
+                     probably dead; a new run resumes it from its checkpoint",
+                    st.host,
+                    st.pid,
+                    st.stage,
+                    duration_words(age),
+                    super::exec::HEARTBEAT.as_secs()
+                ))
+            } else {
+                Status::Running(format!(
+                    "{} on {} pid {} (heartbeat {} ago)",
+                    st.stage,
+                    st.host,
+                    st.pid,
+                    duration_words(age)
+                ))
+            }
+        }
         Phase::Failed => Status::Failed(format!(
             "{}: {}",
             st.stage,
@@ -192,4 +225,51 @@ pub fn status(run_dir: &Path, e: &Entry) -> Status {
             ))
         }
     }
+}
+
+/// A runner on another host with no heartbeat for this long is taken for
+/// dead (ten missed heartbeats).
+pub const STALE_AFTER: std::time::Duration = std::time::Duration::from_secs(300);
+
+fn duration_words(s: u64) -> String {
+    match s {
+        0..120 => format!("{s} s"),
+        120..7200 => format!("{} min", s / 60),
+        _ => format!("{:.1} h", s as f64 / 3600.0),
+    }
+}
+
+/// Whether `pid` on this host is a sweep runner (and not a process that
+/// reused the pid of a dead one): its command line names a sweep command.
+fn runner_alive(pid: u32) -> bool {
+    let Ok(raw) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
+        return false;
+    };
+    raw.split(|&b| b == 0)
+        .any(|a| a == b"sweep" || a == b"reproduce")
+}
+
+/// The pid holding the run directory's lock (`.lock`, flock) on this host,
+/// from /proc/locks, without taking the lock (which would race a starting
+/// writer).
+pub fn lock_holder(run_dir: &Path) -> Option<u32> {
+    use std::os::unix::fs::MetadataExt;
+    let md = std::fs::metadata(run_dir.join(".lock")).ok()?;
+    let want = (
+        u64::from(libc::major(md.dev())),
+        u64::from(libc::minor(md.dev())),
+        md.ino(),
+    );
+    let locks = std::fs::read_to_string("/proc/locks").ok()?;
+    // "1: FLOCK  ADVISORY  WRITE 1234 08:01:5678 0 EOF": device in hex,
+    // inode in decimal.
+    locks.lines().find_map(|l| {
+        let f: Vec<&str> = l.split_whitespace().collect();
+        let (kind, pid, id) = (f.get(1)?, f.get(4)?, f.get(5)?);
+        let mut parts = id.split(':');
+        let maj = u64::from_str_radix(parts.next()?, 16).ok()?;
+        let min = u64::from_str_radix(parts.next()?, 16).ok()?;
+        let ino: u64 = parts.next()?.parse().ok()?;
+        (*kind == "FLOCK" && (maj, min, ino) == want).then(|| pid.parse().ok())?
+    })
 }
