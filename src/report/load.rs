@@ -399,7 +399,9 @@ pub struct Loaded {
 /// Every directory under `root` (itself included) holding a `config.toml`,
 /// sorted, so the report does not depend on directory listing order.
 fn find_run_dirs(root: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-    if root.join("config.toml").is_file() {
+    // Any config.toml, a FIFO or device too: loading it then says why
+    // it is skipped instead of passing over it in silence.
+    if root.join("config.toml").exists() {
         out.push(root.to_path_buf());
     }
     let mut subdirs = Vec::new();
@@ -429,19 +431,57 @@ fn rel(root: &Path, p: &Path) -> String {
         .to_string()
 }
 
+/// Size limits of the files the report reads (far above what a run
+/// writes: a 1M-step curve is about 10 MB): a file beyond its limit, or not
+/// a regular file (a FIFO, a device), is skipped with a note.
+pub const CONFIG_LIMIT: u64 = 1 << 20;
+pub const CURVE_LIMIT: u64 = 512 << 20;
+pub const JSON_LIMIT: u64 = 64 << 20;
+
+/// `dir/file` as text, bounded ([`crate::io::read_bounded`]).
+fn read_text(dir: &Path, file: &str, limit: u64) -> Result<String> {
+    let bytes = crate::io::read_bounded(&dir.join(file), limit)?;
+    String::from_utf8(bytes).with_context(|| format!("{file} is not UTF-8"))
+}
+
+/// Refuse a configuration `train` would refuse (`vehicles = 0`, a
+/// negative learning rate, ...): such a run cannot have been trained, so
+/// its files are not what they claim. Files in a layout the current
+/// configuration does not read (earlier versions) are classified by
+/// [`parse_config`] alone.
+fn validate_as_train(text: &str) -> Result<()> {
+    match crate::config::Config::from_toml(text, "config.toml") {
+        Ok(_) | Err(crate::config::ConfigError::Parse { .. }) => Ok(()),
+        Err(e) => Err(anyhow::Error::new(e)
+            .context("config.toml is not a configuration `macacc train` accepts")),
+    }
+}
+
 /// Read one run directory; `Err` says why it cannot be used.
 fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
-    let text =
-        std::fs::read_to_string(dir.join("config.toml")).context("cannot read config.toml")?;
+    let text = read_text(dir, "config.toml", CONFIG_LIMIT).context("cannot read config.toml")?;
     let config = parse_config(&text)?;
+    validate_as_train(&text)?;
     let mut curve = Vec::new();
     let train = dir.join("train.csv");
-    if train.is_file() {
-        let mut rd = csv::Reader::from_path(&train).context("cannot read train.csv")?;
+    let bytes = if train.exists() {
+        match crate::io::read_bounded(&train, CURVE_LIMIT) {
+            Ok(b) => Some(b),
+            Err(e) => {
+                notes.push(format!("{name}: train.csv unreadable ({e}); no curve"));
+                None
+            }
+        }
+    } else {
+        None
+    };
+    if let Some(bytes) = bytes {
+        let mut rd = csv::Reader::from_reader(bytes.as_slice());
+        let mut non_finite = Vec::new();
         for (i, row) in rd.deserialize::<CurvePoint>().enumerate() {
             match row {
                 Ok(p) if p.reward.is_finite() => curve.push(p),
-                Ok(_) => {}
+                Ok(p) => non_finite.push((i + 2, p.step)),
                 Err(e) => {
                     notes.push(format!(
                         "{name}: train.csv row {} unreadable ({e}); curve cut there",
@@ -450,6 +490,12 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
                     break;
                 }
             }
+        }
+        if let Some(&(row, step)) = non_finite.first() {
+            notes.push(format!(
+                "{name}: train.csv has {} row(s) with a non-finite reward (first: row {row}, step {step}); left out of the curve",
+                non_finite.len()
+            ));
         }
     }
     let mut evals = BTreeMap::new();
@@ -476,9 +522,19 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
         if fname == "eval.json" && evals.contains_key("test") {
             continue;
         }
-        let parsed = std::fs::read_to_string(&f)
-            .map_err(anyhow::Error::from)
-            .and_then(|t| serde_json::from_str::<Eval>(&t).map_err(anyhow::Error::from));
+        let parsed = read_text(dir, fname, JSON_LIMIT)
+            .and_then(|t| serde_json::from_str::<Eval>(&t).map_err(anyhow::Error::from))
+            .and_then(|e| {
+                // A NaN mean would sort and print as a number.
+                if e.summary.reward.is_finite() {
+                    Ok(e)
+                } else {
+                    bail!(
+                        "its summary reward is {}, not a finite number",
+                        e.summary.reward
+                    )
+                }
+            });
         match parsed {
             Ok(e) => {
                 evals.insert(eval_name, e);
@@ -486,18 +542,19 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
             Err(e) => notes.push(format!("{name}: {fname} unreadable ({e}); ignored")),
         }
     }
-    let comm = match std::fs::read_to_string(dir.join("comm.json")) {
-        Ok(t) => match parse_comm(&t) {
+    let comm = if dir.join("comm.json").exists() {
+        match read_text(dir, "comm.json", JSON_LIMIT).and_then(|t| parse_comm(&t)) {
             Ok(c) => Some(c),
             Err(e) => {
                 notes.push(format!("{name}: comm.json unreadable ({e:#}); ignored"));
                 None
             }
-        },
-        Err(_) => None,
+        }
+    } else {
+        None
     };
     let json = |file: &str| {
-        std::fs::read_to_string(dir.join(file))
+        read_text(dir, file, CONFIG_LIMIT)
             .ok()
             .map(|t| serde_json::from_str::<serde_json::Value>(&t))
     };
@@ -534,23 +591,111 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
 /// Load every run under `root`. Runs that cannot be classified are skipped
 /// with a note; `root` itself must be a readable directory.
 pub fn load_runs(root: &Path) -> Result<Loaded> {
-    if !root.is_dir() {
-        bail!(
-            "{} is not a directory (give the directory holding the run directories)",
-            root.display()
-        );
+    load_all(&[root])
+}
+
+/// The content key of a run: its configuration, curve and evaluations
+/// (FNV-1a of their bytes). Two directories with the same key are copies
+/// of one run; None when the run has no curve and no evaluation yet.
+fn content_key(dir: &Path) -> Option<u64> {
+    let mut names = vec!["config.toml".to_string(), "train.csv".to_string()];
+    let mut evals: Vec<String> = std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("eval") && n.ends_with(".json"))
+        .collect();
+    evals.sort();
+    if evals.is_empty() && !dir.join("train.csv").is_file() {
+        return None;
     }
-    let mut dirs = Vec::new();
-    find_run_dirs(root, &mut dirs)?;
+    names.extend(evals);
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for n in names {
+        let bytes = crate::io::read_bounded(&dir.join(&n), CURVE_LIMIT).unwrap_or_default();
+        for b in n.bytes().chain([0]).chain(bytes).chain([0]) {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    Some(h)
+}
+
+/// Load every run under each of `roots`, each run once: a directory
+/// reached twice (the same root given twice, a root inside another, a
+/// symbolic link) and a copy of a run (the same configuration, curve and
+/// evaluations) are counted once, with a note naming both.
+pub fn load_all(roots: &[&Path]) -> Result<Loaded> {
+    let mut found: Vec<(PathBuf, String)> = Vec::new();
+    for root in roots {
+        if !root.is_dir() {
+            bail!(
+                "{} is not a directory (give the directory holding the run directories)",
+                root.display()
+            );
+        }
+        let mut dirs = Vec::new();
+        find_run_dirs(root, &mut dirs)?;
+        let label = |d: &Path| {
+            if roots.len() > 1 {
+                d.display().to_string()
+            } else {
+                rel(root, d)
+            }
+        };
+        found.extend(dirs.into_iter().map(|d| {
+            let n = label(&d);
+            (d, n)
+        }));
+    }
     let mut out = Loaded::default();
-    for d in dirs {
-        let name = rel(root, &d);
+    let mut by_path: BTreeMap<PathBuf, String> = BTreeMap::new();
+    let mut by_content: BTreeMap<u64, String> = BTreeMap::new();
+    let bar = progress_bar(found.len());
+    for (d, name) in found {
+        if let Some(b) = &bar {
+            b.inc(1);
+        }
+        let canon = std::fs::canonicalize(&d).unwrap_or_else(|_| d.clone());
+        if let Some(first) = by_path.get(&canon) {
+            out.notes.push(format!(
+                "{name}: the same directory as {first} ({}); counted once",
+                canon.display()
+            ));
+            continue;
+        }
+        by_path.insert(canon, name.clone());
+        if let Some(key) = content_key(&d) {
+            if let Some(first) = by_content.get(&key) {
+                out.notes.push(format!(
+                    "{name}: a copy of {first} (the same config.toml, train.csv and evaluations); counted once"
+                ));
+                continue;
+            }
+            by_content.insert(key, name.clone());
+        }
         match load_run(&d, &mut out.notes, &name) {
             Ok(r) => out.runs.push(r),
             Err(e) => out.notes.push(format!("{name}: skipped ({e:#})")),
         }
     }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
     Ok(out)
+}
+
+/// A progress bar over the runs read, on a terminal and for many runs.
+fn progress_bar(n: usize) -> Option<indicatif::ProgressBar> {
+    use std::io::IsTerminal;
+    (n >= 50 && std::io::stderr().is_terminal()).then(|| {
+        let b = indicatif::ProgressBar::new(n as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("reading runs {bar:40} {pos}/{len}  eta {eta}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    })
 }
 
 #[cfg(test)]

@@ -623,8 +623,8 @@ fn results_markdown_links_into_the_report_directory() {
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     let body = |s: &str| s.split_once("Made by").unwrap().1.replace("results/", "");
     assert_eq!(body(&md), body(&report));
-    // The run found under both directories counts twice (the caller's
-    // choice), and both sources are named.
+    // The run found under both directories counts once, and both sources
+    // are named.
     assert!(md.contains(&atsc_only.display().to_string()));
 }
 
