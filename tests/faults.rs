@@ -9,7 +9,14 @@
 //! - a full disk (a small tmpfs, when the test runs as root) is an error,
 //!   not a crash, and leaves no partial file under a final name;
 //! - random byte flips in models and checkpoints are all detected;
-//! - bad inputs are refused with a message, never a panic or exit 0.
+//! - bad inputs are refused with a message, never a panic or exit 0;
+//! - sweeps: SIGKILL to `sweep local` takes its `macacc train` children
+//!   with it, and the entry resumes (issue 26);
+//! - traffic-signal runs: SIGTERM leaves no `/tmp/macacc-sumo-*` behind and
+//!   a corrupted cached network is rebuilt (with SUMO installed);
+//! - reports: kill -9 at random moments never leaves a half-written or
+//!   mixed report folder, and FIFOs or devices among a run's files cannot
+//!   hang or flood it.
 
 use macacc::tensorfile::TensorFile;
 use rand::{RngExt, SeedableRng};
@@ -376,4 +383,340 @@ fn bad_inputs_are_refused_with_a_message() {
         "bad inputs: {refused} of {} refused with a message",
         cases.len() + 1
     );
+}
+
+/// Whether process `pid` is gone (or a zombie nobody reaped yet).
+fn gone(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z')),
+    }
+}
+
+fn wait_until(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
+    let t = Instant::now();
+    while !f() {
+        assert!(
+            t.elapsed() < Duration::from_secs(secs),
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn sigkill_to_sweep_local_takes_its_training_children_with_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path().join("sw");
+    let file = tmp.path().join("sweep.toml");
+    std::fs::write(
+        &file,
+        "[base]\n\"env.vehicles\" = 3\n\"train.steps\" = 10000000\n\"train.checkpoint_every\" = 600\n",
+    )
+    .unwrap();
+    let o = run(&[
+        "sweep",
+        "plan",
+        file.to_str().unwrap(),
+        "--output",
+        d.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m = macacc::sweep::manifest::Manifest::read(&d).unwrap();
+    let run_dir = macacc::sweep::manifest::Manifest::run_dir(&d, &m.entries[0]);
+    let mut local = bin()
+        .args(["sweep", "local", "-j", "1", d.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // The child's pid is in the run's lock file once it trains.
+    let lock = run_dir.join(".lock");
+    let mut train_pid = 0u32;
+    wait_until(60, "the training child", || {
+        train_pid = std::fs::read_to_string(&lock)
+            .ok()
+            .and_then(|t| t.trim().parse().ok())
+            .unwrap_or(0);
+        train_pid != 0 && run_dir.join("checkpoint.safetensors").exists()
+    });
+    assert_ne!(train_pid, local.id());
+    local.kill().unwrap();
+    local.wait().unwrap();
+    // The kernel's parent-death signal stops it, not the end of its 10M steps.
+    wait_until(30, "the orphaned `macacc train` to end", || gone(train_pid));
+    let st = run(&["sweep", "status", d.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&st.stdout);
+    assert!(
+        text.contains("0 running") && text.contains("1 pending"),
+        "{text}"
+    );
+    // A rerun resumes it instead of finding the run "in use".
+    let mut again = bin()
+        .args(["sweep", "local", "-j", "1", d.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = run_dir.join("train.log");
+    wait_until(60, "the resumed run", || {
+        std::fs::read_to_string(&log).is_ok_and(|t| t.matches("resum").count() >= 1)
+            || again.try_wait().ok().flatten().is_some()
+    });
+    let alive = again.try_wait().unwrap().is_none();
+    let _ = Command::new("kill")
+        .args(["-TERM", &again.id().to_string()])
+        .status();
+    let out = again.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(alive, "the rerun ended at once: {err}");
+    assert!(!err.contains("in use by"), "{err}");
+}
+
+fn sumo_present(test: &str) -> bool {
+    let on_path = |b: &str| {
+        Command::new("sh")
+            .args(["-c", &format!("command -v {b}")])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if on_path("sumo") && on_path("netconvert") {
+        return true;
+    }
+    assert!(
+        std::env::var("CI").map_or(true, |v| v != "true"),
+        "{test}: sumo/netconvert missing under CI=true (scripts/components/20-sumo.sh installs them)"
+    );
+    eprintln!("{test}: SKIPPED, sumo/netconvert not installed");
+    false
+}
+
+fn sumo_dirs(tmpdir: &Path) -> Vec<String> {
+    std::fs::read_dir(tmpdir)
+        .map(|r| {
+            r.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with("macacc-sumo-"))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+#[test]
+fn sigterm_to_a_traffic_signal_run_removes_its_sumo_temporaries() {
+    if !sumo_present("sigterm_to_a_traffic_signal_run_removes_its_sumo_temporaries") {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    // A private TMPDIR: the run's temporaries are the only ones there.
+    let tmpdir = tmp.path().join("tmp");
+    std::fs::create_dir_all(&tmpdir).unwrap();
+    let cfg = tmp.path().join("atsc.toml");
+    std::fs::write(
+        &cfg,
+        "environment = \"atsc\"\n[atsc]\nepisode_steps = 24\nn_step = 12\n[train]\nalgorithm = \"ia2c\"\nsteps = 100000\ncheckpoint_every = 24\nn_fc = 16\nn_lstm = 16\n",
+    )
+    .unwrap();
+    let out = tmp.path().join("run");
+    let mut child = bin()
+        .args([
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+        ])
+        .env("TMPDIR", &tmpdir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_until(180, "an episode's SUMO directory", || {
+        !sumo_dirs(&tmpdir).is_empty()
+    });
+    let term = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let status = child.wait().unwrap();
+    use std::os::unix::process::ExitStatusExt;
+    assert_eq!(
+        status.signal(),
+        Some(15),
+        "dies of SIGTERM, as a sweep expects"
+    );
+    assert!(sumo_dirs(&tmpdir).is_empty(), "{:?}", sumo_dirs(&tmpdir));
+    // Its SUMO went with it.
+    let ps = Command::new("ps").args(["-eo", "args"]).output().unwrap();
+    let here = tmpdir.display().to_string();
+    let procs = String::from_utf8_lossy(&ps.stdout);
+    assert!(
+        !procs
+            .lines()
+            .any(|l| l.starts_with("sumo") && l.contains(&here)),
+        "{procs}"
+    );
+}
+
+#[test]
+fn a_corrupted_cached_network_is_rebuilt() {
+    if !sumo_present("a_corrupted_cached_network_is_rebuilt") {
+        return;
+    }
+    use macacc::env::atsc::network::{NetworkSettings, build};
+    let tmp = tempfile::tempdir().unwrap();
+    let settings = NetworkSettings {
+        peak_flow1: 1100.0,
+        peak_flow2: 925.0,
+        end_s: 3600,
+    };
+    let first = build(tmp.path(), &settings, "netconvert").unwrap();
+    assert!(first.built);
+    let net = first.dir.join("exp.net.xml");
+    let whole = std::fs::read(&net).unwrap();
+    assert!(!build(tmp.path(), &settings, "netconvert").unwrap().built);
+    // Truncated (a full disk, a crash of another writer): rebuilt.
+    std::fs::write(&net, &whole[..whole.len() / 2]).unwrap();
+    let again = build(tmp.path(), &settings, "netconvert").unwrap();
+    assert!(again.built, "a truncated network was used as it was");
+    assert_eq!(std::fs::read(&net).unwrap(), whole);
+    // One byte changed in another input file: rebuilt as well.
+    let add = first.dir.join("exp.add.xml");
+    let mut bytes = std::fs::read(&add).unwrap();
+    bytes[10] ^= 1;
+    std::fs::write(&add, &bytes).unwrap();
+    assert!(build(tmp.path(), &settings, "netconvert").unwrap().built);
+}
+
+#[test]
+fn a_report_killed_at_random_moments_leaves_the_earlier_report_whole() {
+    let tmp = tempfile::tempdir().unwrap();
+    let runs = tmp.path().join("runs");
+    for seed in 1..=3u64 {
+        let d = runs.join(format!("r{seed}"));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(
+            d.join("config.toml"),
+            format!("[env]\nscenario = \"catchup\"\nvehicles = 3\n[train]\nalgorithm = \"ia2c\"\nseed = {seed}\n"),
+        )
+        .unwrap();
+        std::fs::write(
+            d.join("train.csv"),
+            format!("step,reward\n300,-{seed}0\n600,-{seed}\n"),
+        )
+        .unwrap();
+    }
+    let out = tmp.path().join("out");
+    let o = run(&[
+        "report",
+        runs.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let want = std::fs::read(out.join("report.md")).unwrap();
+    let listing = |d: &Path| {
+        let mut v: Vec<String> = Vec::new();
+        for sub in ["", "tables", "figures"] {
+            for e in std::fs::read_dir(d.join(sub)).unwrap().flatten() {
+                v.push(format!("{sub}/{}", e.file_name().to_string_lossy()));
+            }
+        }
+        v.sort();
+        v
+    };
+    let files = listing(&out);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(26);
+    let mut kills = 0;
+    for _ in 0..8 {
+        let mut child = bin()
+            .args([
+                "report",
+                runs.to_str().unwrap(),
+                "--output",
+                out.to_str().unwrap(),
+            ])
+            .env("MACACC_FAULT_WRITE_DELAY_MS", "20")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(rng.random_range(20..900)));
+        if child.try_wait().unwrap().is_none() {
+            child.kill().unwrap();
+            kills += 1;
+        }
+        child.wait().unwrap();
+        // Either the earlier report or the new one, whole: never a mix.
+        assert_eq!(std::fs::read(out.join("report.md")).unwrap(), want);
+        assert_eq!(listing(&out), files);
+    }
+    assert!(kills >= 3, "the schedule should kill a few times ({kills})");
+    // The next report clears the staging folders of the killed ones.
+    let o = run(&[
+        "report",
+        runs.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success());
+    let staged: Vec<_> = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(".out.new-"))
+        .collect();
+    assert!(staged.is_empty(), "{staged:?}");
+}
+
+#[test]
+fn special_files_in_a_run_cannot_hang_or_flood_the_report() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path().join("runs/r1");
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(
+        d.join("config.toml"),
+        "[env]\nscenario = \"catchup\"\nvehicles = 3\n[train]\nalgorithm = \"ia2c\"\nseed = 1\n",
+    )
+    .unwrap();
+    std::os::unix::fs::symlink("/dev/zero", d.join("comm.json")).unwrap();
+    std::os::unix::fs::symlink("/dev/urandom", d.join("train.csv")).unwrap();
+    let fifo = std::ffi::CString::new(d.join("eval-test.json").to_str().unwrap()).unwrap();
+    // SAFETY: mkfifo on a valid C string.
+    assert_eq!(unsafe { libc::mkfifo(fifo.as_ptr(), 0o644) }, 0);
+    let fifo = std::ffi::CString::new(d.join("timing.json").to_str().unwrap()).unwrap();
+    // SAFETY: as above.
+    assert_eq!(unsafe { libc::mkfifo(fifo.as_ptr(), 0o644) }, 0);
+    let out = tmp.path().join("out");
+    let t0 = Instant::now();
+    let mut child = bin()
+        .args([
+            "report",
+            tmp.path().join("runs").to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    while child.try_wait().unwrap().is_none() {
+        if t0.elapsed() > Duration::from_secs(60) {
+            child.kill().unwrap();
+            panic!("the report hung on a FIFO or device");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    for want in ["comm.json", "train.csv", "eval-test.json", "timing.json"] {
+        assert!(
+            err.lines()
+                .any(|l| l.contains(want) && l.contains("not a regular file")),
+            "{want}: {err}"
+        );
+    }
 }
