@@ -460,10 +460,13 @@ fn sigkill_to_sweep_local_takes_its_training_children_with_it() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let log = run_dir.join("train.log");
+    // Its second attempt trains: a new child holds the run's lock.
     wait_until(60, "the resumed run", || {
-        std::fs::read_to_string(&log).is_ok_and(|t| t.matches("resum").count() >= 1)
-            || again.try_wait().ok().flatten().is_some()
+        let pid: u32 = std::fs::read_to_string(&lock)
+            .ok()
+            .and_then(|t| t.trim().parse().ok())
+            .unwrap_or(0);
+        (pid != 0 && pid != train_pid && !gone(pid)) || again.try_wait().ok().flatten().is_some()
     });
     let alive = again.try_wait().unwrap().is_none();
     let _ = Command::new("kill")
@@ -472,6 +475,7 @@ fn sigkill_to_sweep_local_takes_its_training_children_with_it() {
     let out = again.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(alive, "the rerun ended at once: {err}");
+    assert!(err.contains("resuming train"), "{err}");
     assert!(!err.contains("in use by"), "{err}");
 }
 
