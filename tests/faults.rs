@@ -490,7 +490,7 @@ fn sumo_present(test: &str) -> bool {
         return true;
     }
     assert!(
-        std::env::var("CI").map_or(true, |v| v != "true"),
+        !std::env::var("CI").is_ok_and(|v| v == "true"),
         "{test}: sumo/netconvert missing under CI=true (scripts/components/20-sumo.sh installs them)"
     );
     eprintln!("{test}: SKIPPED, sumo/netconvert not installed");

@@ -220,6 +220,18 @@ fn plans_are_bounded_and_validated_before_anything_is_written() {
     let e = refused(plan_cmd(atsc, &a, &[]));
     assert!(e.contains("init_range") && e.contains("atsc"), "{e}");
     assert!(!a.exists());
+    // Evaluation counts and SUMO seeds as `evaluate` bounds them.
+    let many =
+        "[base]\n\"train.steps\" = 600\n\n[[evaluation]]\nname = \"many\"\nepisodes = 2000000\n";
+    let e = refused(plan_cmd(many, &a, &[]));
+    assert!(e.contains("episodes = 2000000: allowed 1..=1000000"), "{e}");
+    let seeds = "[base]\nenvironment = \"atsc\"\n\"train.steps\" = 720\n\n[[evaluation]]\nname = \"s\"\nseeds = [10000, 3000000000]\n";
+    let e = refused(plan_cmd(seeds, &a, &[]));
+    assert!(
+        e.contains("seed 3000000000") && e.contains("2147483647"),
+        "{e}"
+    );
+    assert!(!a.exists());
 
     // Thread counts: beyond the machine's cores refused before any work.
     let e = refused(

@@ -18,8 +18,7 @@ use crate::io::write_atomic;
 /// record the entry as interrupted.
 pub static CANCEL: AtomicBool = AtomicBool::new(false);
 
-/// The configuration `macacc sweep run` writes for `macacc train --config`.
-pub const INPUT_FILE: &str = "input.toml";
+pub use super::state::{HEARTBEAT, INPUT_FILE, stale};
 
 /// How an entry's run ended.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -157,25 +156,6 @@ pub fn run_entry(dir: &Path, e: &Entry, runner: &Runner, log: &dyn Fn(String)) -
     Ok(Outcome::Done)
 }
 
-/// Why the run directory does not belong to entry `e`: the `input.toml` a
-/// runner wrote when it started the run is not the entry's configuration
-/// (the manifest was edited, or another sweep's run was put there). Such
-/// a run is never reported done nor continued.
-pub fn stale(run_dir: &Path, e: &Entry) -> Option<String> {
-    let input = run_dir.join(INPUT_FILE);
-    let text = std::fs::read_to_string(&input).ok()?;
-    (text != e.config).then(|| {
-        format!(
-            "{} holds a run of another configuration than entry {} of the manifest ({} differs from the entry's config): \
-             remove {} to train the entry as planned, or plan the changed settings as a new entry",
-            run_dir.display(),
-            e.id,
-            input.display(),
-            run_dir.display()
-        )
-    })
-}
-
 /// Remove what a run without a usable checkpoint left (its training
 /// outputs and evaluations), keeping the sweep's state and logs; the names
 /// removed. Refused while another process holds the run's lock.
@@ -248,9 +228,6 @@ fn step(
     }
     Ok(outcome)
 }
-
-/// How often a runner rewrites its entry's state while a child runs.
-pub const HEARTBEAT: Duration = Duration::from_secs(30);
 
 /// How long a stopped child may take to exit after SIGTERM before SIGKILL.
 const STOP_GRACE: Duration = Duration::from_secs(20);

@@ -122,6 +122,8 @@ impl Manifest {
             if !ids.insert(e.id.as_str()) {
                 return Err(format!("entry {i}: id {} appears twice", e.id));
             }
+            Config::from_toml(&e.config, &format!("of entry {i} ({})", e.id))
+                .map_err(|x| x.to_string())?;
             if let Some(h) = &e.config_hash
                 && *h != e.content_hash()
             {
@@ -133,8 +135,6 @@ impl Manifest {
                     e.content_hash()
                 ));
             }
-            Config::from_toml(&e.config, &format!("of entry {i} ({})", e.id))
-                .map_err(|x| x.to_string())?;
             let mut names = HashSet::new();
             for ev in &e.evaluations {
                 ev.validate()

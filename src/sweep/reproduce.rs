@@ -163,7 +163,14 @@ pub fn run(a: &ReproduceRequest) -> Result<()> {
         max_entries: a.max_entries,
         ..super::PlanOptions::default()
     };
-    let planned = super::plan_text(&text, &file.display().to_string(), dir, &o)?;
+    let planned = super::plan_text(&text, &file.display().to_string(), dir, &o).with_context(|| {
+        format!(
+            "macacc reproduce cannot plan into {}: give another --output for other settings (or extend the sweep with \
+             `macacc sweep plan FILE --output {} --extend`)",
+            dir.display(),
+            dir.display()
+        )
+    })?;
     write_atomic(&file, text.as_bytes())?;
     eprintln!("{}", planned.describe(dir));
     if a.plan_only {

@@ -89,11 +89,22 @@ impl EvalRun {
                 "the name is used in a file name: allowed letters, digits, '-', '_' and '.' (not first)".into(),
             ));
         }
-        if self.episodes == Some(0) {
-            return Err(err("episodes = 0: allowed an integer >= 1".into()));
+        use crate::eval::request::MAX_EPISODES;
+        if let Some(n) = self.episodes
+            && !(1..=MAX_EPISODES).contains(&n)
+        {
+            return Err(err(format!("episodes = {n}: allowed 1..={MAX_EPISODES}")));
         }
         if self.seeds.as_ref().is_some_and(|s| s.is_empty()) {
             return Err(err("seeds = []: allowed a non-empty list".into()));
+        }
+        if let Some(s) = &self.seeds
+            && s.len() > MAX_EPISODES
+        {
+            return Err(err(format!(
+                "{} seeds: allowed at most {MAX_EPISODES}",
+                s.len()
+            )));
         }
         if let Some(r) = self.init_range {
             validate_init_range("init_range", r).map_err(|e| err(e.to_string()))?;
@@ -482,6 +493,25 @@ fn build_run(
         })
         .map(|(e, _)| e.clone())
         .collect::<Vec<_>>();
+    if config.environment == crate::config::Environment::Atsc
+        && let Some((e, s)) = evaluations.iter().find_map(|e| {
+            let big = e
+                .seeds
+                .as_ref()?
+                .iter()
+                .find(|&&s| s > crate::request::MAX_SUMO_SEED)?;
+            Some((e, *big))
+        })
+    {
+        return Err(SweepError::Evaluation {
+            name: e.name.clone(),
+            message: format!(
+                "seed {s} applies to traffic-signal run {}: SUMO takes seeds 0..={}",
+                describe(),
+                crate::request::MAX_SUMO_SEED
+            ),
+        });
+    }
     if config.environment == crate::config::Environment::Atsc
         && let Some(e) = evaluations.iter().find(|e| e.init_range.is_some())
     {

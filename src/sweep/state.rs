@@ -15,6 +15,31 @@ pub const STATE_FILE: &str = "sweep-state.json";
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 
+/// The configuration `macacc sweep run` writes for `macacc train --config`.
+pub const INPUT_FILE: &str = "input.toml";
+
+/// How often a runner rewrites its entry's state while a child runs.
+pub const HEARTBEAT: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// Why the run directory does not belong to entry `e`: the `input.toml` a
+/// runner wrote when it started the run is not the entry's configuration
+/// (the manifest was edited, or another sweep's run was put there). Such
+/// a run is never reported done nor continued.
+pub fn stale(run_dir: &Path, e: &Entry) -> Option<String> {
+    let input = run_dir.join(INPUT_FILE);
+    let text = std::fs::read_to_string(&input).ok()?;
+    (text != e.config).then(|| {
+        format!(
+            "{} holds a run of another configuration than entry {} of the manifest ({} differs from the entry's config): \
+             remove {} to train the entry as planned, or plan the changed settings as a new entry",
+            run_dir.display(),
+            e.id,
+            input.display(),
+            run_dir.display()
+        )
+    })
+}
+
 /// What the last `sweep run` of an entry recorded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -145,7 +170,7 @@ pub fn status(run_dir: &Path, e: &Entry) -> Status {
         Ok(s) => s,
         Err(x) => return Status::Failed(x.to_string()),
     };
-    if let Some(why) = super::exec::stale(run_dir, e) {
+    if let Some(why) = stale(run_dir, e) {
         return Status::Failed(why);
     }
     let Some(st) = st else {
@@ -189,7 +214,7 @@ pub fn status(run_dir: &Path, e: &Entry) -> Status {
                     st.pid,
                     st.stage,
                     duration_words(age),
-                    super::exec::HEARTBEAT.as_secs()
+                    HEARTBEAT.as_secs()
                 ))
             } else {
                 Status::Running(format!(
