@@ -586,7 +586,16 @@ fn a_corrupted_cached_network_is_rebuilt() {
     std::fs::write(&net, &whole[..whole.len() / 2]).unwrap();
     let again = build(tmp.path(), &settings, "netconvert").unwrap();
     assert!(again.built, "a truncated network was used as it was");
-    assert_eq!(std::fs::read(&net).unwrap(), whole);
+    // Whole again (netconvert stamps the time in its header, so not
+    // byte-equal to the first build).
+    let rebuilt = std::fs::read_to_string(&net).unwrap();
+    assert!(rebuilt.trim_end().ends_with("</net>"));
+    assert!(
+        rebuilt.len() > whole.len() * 9 / 10,
+        "{} of {}",
+        rebuilt.len(),
+        whole.len()
+    );
     // One byte changed in another input file: rebuilt as well.
     let add = first.dir.join("exp.add.xml");
     let mut bytes = std::fs::read(&add).unwrap();
@@ -723,4 +732,51 @@ fn special_files_in_a_run_cannot_hang_or_flood_the_report() {
             "{want}: {err}"
         );
     }
+}
+
+#[test]
+fn a_killed_sumo_is_reported_with_its_log_tail_not_a_path_to_a_deleted_log() {
+    if !sumo_present("a_killed_sumo_is_reported_with_its_log_tail_not_a_path_to_a_deleted_log") {
+        return;
+    }
+    use macacc::env::atsc::network::{NetworkSettings, build};
+    use macacc::env::atsc::process::{Sumo, SumoOptions};
+    let tmp = tempfile::tempdir().unwrap();
+    let settings = NetworkSettings {
+        peak_flow1: 1100.0,
+        peak_flow2: 925.0,
+        end_s: 3600,
+    };
+    let net = build(&tmp.path().join("cache"), &settings, "netconvert").unwrap();
+    let episode = tmp.path().join("episode");
+    std::fs::create_dir_all(&episode).unwrap();
+    let sumo = Sumo::start(&SumoOptions {
+        binary: "sumo".into(),
+        sumocfg: net.sumocfg(),
+        seed: 1,
+        time_to_teleport: 300,
+        end_s: 3600,
+        tripinfo: None,
+        additional: Vec::new(),
+        log: episode.join("sumo.log"),
+        connect_timeout: Duration::from_secs(30),
+        read_timeout: Duration::from_secs(10),
+        port_attempts: 3,
+    })
+    .unwrap();
+    let pid = sumo.pid().unwrap();
+    // SAFETY: kill(2) of the SUMO this test started.
+    assert_eq!(unsafe { libc::kill(pid as i32, libc::SIGKILL) }, 0);
+    wait_until(10, "SUMO to die", || gone(pid));
+    let e = sumo.close().unwrap_err();
+    // The environment removes the episode's directory with the log in it.
+    std::fs::remove_dir_all(&episode).unwrap();
+    let msg = e.to_string();
+    assert!(
+        msg.contains("removed with the episode's temporary directory"),
+        "{msg}"
+    );
+    assert!(msg.contains("ended with:\n"), "{msg}");
+    let tail = msg.split("ended with:\n").nth(1).unwrap_or("");
+    assert!(!tail.trim().is_empty(), "the tail is in the message: {msg}");
 }
