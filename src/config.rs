@@ -11,6 +11,7 @@ use thiserror::Error;
 
 use crate::algo::Algorithm;
 use crate::check::{RangeError, at_least_one, non_negative, positive, range_err, unit_interval};
+use crate::comm::channel::ChannelConfig;
 use crate::env::atsc::AtscConfig;
 use crate::env::cacc::{CaccConfig, Scenario};
 
@@ -85,6 +86,10 @@ pub struct Config {
     /// written only when one is on.
     #[serde(skip_serializing_if = "ReferenceSwitches::all_off")]
     pub reference: ReferenceSwitches,
+    /// The V2V channel the messages travel through (docs/channel.md);
+    /// the default, perfect, is not written, so files keep their form.
+    #[serde(skip_serializing_if = "ChannelConfig::is_default")]
+    pub channel: ChannelConfig,
 }
 
 /// The reference code's behaviour where it departs from the paper, each off
@@ -490,6 +495,7 @@ impl Config {
             }
         }
         self.consensus.validate()?;
+        self.channel.validate()?;
         let need = self.memory_estimate();
         if let Some(have) = available_memory()
             && need > have

@@ -16,6 +16,7 @@
 //! A cargo-fuzz target for the decoder lives in `src/comm/fuzz/` (its own
 //! workspace; run with `cargo +nightly fuzz run decode --fuzz-dir src/comm/fuzz`).
 
+pub mod channel;
 pub mod link;
 pub mod quant;
 pub mod step;
