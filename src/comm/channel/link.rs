@@ -24,7 +24,7 @@ const DOMAIN: u64 = 0x6368_616e_6e65_6c31; // "channel1"
 /// The seed of link `from -> to` of the channel with clock id `clock`.
 pub(super) fn link_seed(run_seed: u64, clock: u64, from: usize, to: usize) -> u64 {
     let base = mix64(mix64(run_seed ^ DOMAIN) ^ clock);
-    mix64(base ^ ((from as u64) << 32 | to as u64))
+    mix64(base ^ (((from as u64) << 32) | to as u64))
 }
 
 /// A uniform number in [0, 1) from 53 random bits.

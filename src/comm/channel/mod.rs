@@ -12,8 +12,9 @@
 //! `rate_bps * tick_seconds` bits of airtime to all the vehicles within
 //! `range` of each other, and queues or drops what does not fit.
 //!
-//! Time is counted in *ticks* of the channel's [`Clock`]: control steps
-//! for per-step messages (0.1 s on the platoon) or consensus rounds. A
+//! Each message path ([`Flow`]) has its own channel. Time is counted in
+//! *ticks* of the flow's [`Clock`]: control steps for per-step messages
+//! (0.1 s on the platoon) or consensus rounds. A
 //! tick's messages are [`Channel::send`] / [`Channel::broadcast`] first,
 //! then [`Channel::deliver`] closes the tick and returns what arrived.
 //!
@@ -67,12 +68,39 @@ pub enum Clock {
     Rounds,
 }
 
-impl Clock {
-    /// Separates the two clocks' link generators.
+/// What a channel carries: each message path has its own channel, with
+/// its own random streams (two paths never share a draw).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Flow {
+    /// The neighbours' states in each agent's input (per step).
+    States,
+    /// NeurComm's, CommNet's and DIAL's step messages, and the
+    /// fingerprints (per step).
+    StepMessages,
+    /// The gradients sent back along the links in training (per step of
+    /// the batch they belong to).
+    Gradients,
+    /// Consensus parameter messages (per round).
+    Consensus,
+}
+
+impl Flow {
+    /// The flow's clock.
+    pub fn clock(self) -> Clock {
+        match self {
+            Flow::States | Flow::StepMessages | Flow::Gradients => Clock::Steps,
+            Flow::Consensus => Clock::Rounds,
+        }
+    }
+
+    /// Separates the flows' link generators.
     fn stream(self) -> u64 {
         match self {
-            Clock::Steps => 1,
-            Clock::Rounds => 2,
+            Flow::States => 1,
+            Flow::StepMessages => 2,
+            Flow::Gradients => 3,
+            Flow::Consensus => 4,
         }
     }
 }
@@ -162,6 +190,7 @@ struct InFlight {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Channel {
     cfg: ChannelConfig,
+    flow: Flow,
     clock: Clock,
     tick_seconds: f64,
     perfect: bool,
@@ -198,17 +227,19 @@ pub struct Channel {
 }
 
 impl Channel {
-    /// The channel of `cfg` over `graph`'s links, its generators derived
-    /// from `seed` and `clock`; `tick_seconds` is the tick's length (the
-    /// control period, or the time between consensus rounds).
+    /// The channel of `cfg` for `flow` over `graph`'s links, its
+    /// generators derived from the run's `seed`, the flow and each link;
+    /// `tick_seconds` is the length of the flow's tick (the control
+    /// period, or the time between consensus rounds).
     pub fn new(
         cfg: &ChannelConfig,
         graph: &CommGraph,
         seed: u64,
-        clock: Clock,
+        flow: Flow,
         tick_seconds: f64,
     ) -> Result<Self, ChannelError> {
         cfg.validate()?;
+        let clock = flow.clock();
         if !(tick_seconds.is_finite() && tick_seconds > 0.0) {
             return Err(ChannelError::BadTick(tick_seconds));
         }
@@ -247,6 +278,7 @@ impl Channel {
             cfg.loss.is_lossless() && delay == 0 && jitter == 0 && cfg.medium == Medium::Unlimited;
         Ok(Self {
             cfg: cfg.clone(),
+            flow,
             clock,
             tick_seconds,
             perfect,
@@ -258,7 +290,7 @@ impl Channel {
             n_agents,
             rngs: links
                 .iter()
-                .map(|&(f, t)| LinkRng::new(link::link_seed(seed, clock.stream(), f, t)))
+                .map(|&(f, t)| LinkRng::new(link::link_seed(seed, flow.stream(), f, t)))
                 .collect(),
             link_stats: links
                 .iter()
@@ -286,7 +318,7 @@ impl Channel {
             staged: Vec::new(),
             out: Vec::new(),
             span: Span::new(n_agents, cfg.range),
-            order_seed: link::mix64(seed ^ clock.stream().rotate_left(17) ^ 0x6d65_6469_756d),
+            order_seed: link::mix64(seed ^ flow.stream().rotate_left(17) ^ 0x6d65_6469_756d),
         })
     }
 
@@ -301,7 +333,11 @@ impl Channel {
         &self.cfg
     }
 
-    /// The clock.
+    /// The flow and its clock.
+    pub fn flow(&self) -> Flow {
+        self.flow
+    }
+
     pub fn clock(&self) -> Clock {
         self.clock
     }
@@ -396,7 +432,7 @@ impl Channel {
     }
 
     fn transmit(&mut self, tick: u64, id: MessageId, len: usize, links: &[usize]) {
-        self.first_tick.get_or_insert(tick);
+        self.first_tick = Some(self.first_tick.map_or(tick, |f| f.min(tick)));
         let packets = self.packets(len);
         let bytes = self.bytes_on_air(len);
         let a = &mut self.agent_stats[id.from];
@@ -450,7 +486,15 @@ impl Channel {
         self.out.clear();
         if self.perfect {
             self.span.close();
-            std::mem::swap(&mut self.out, &mut self.staged);
+            if self.staged.iter().all(|d| d.sent <= now) {
+                std::mem::swap(&mut self.out, &mut self.staged);
+            } else {
+                // Messages of later ticks wait for their tick.
+                let staged = std::mem::take(&mut self.staged);
+                let (due, later): (Vec<_>, Vec<_>) =
+                    staged.into_iter().partition(|d| d.sent <= now);
+                (self.out, self.staged) = (due, later);
+            }
             if !self.out.is_sorted_by_key(order_key) {
                 self.out.sort_unstable_by_key(order_key);
             }
@@ -459,11 +503,13 @@ impl Channel {
                 let s = &mut self.link_stats[d.link];
                 s.messages_delivered += 1;
                 s.age.record(0);
-                self.held[d.link] = Some(Received {
-                    id: d.id,
-                    sent: d.sent,
-                    age: 0,
-                });
+                if !self.held[d.link].is_some_and(|h| newer(&h, d.sent, d.id.seq)) {
+                    self.held[d.link] = Some(Received {
+                        id: d.id,
+                        sent: d.sent,
+                        age: 0,
+                    });
+                }
             }
         } else {
             let start = self.delivered.map_or(0, |d| d + 1);
@@ -643,7 +689,7 @@ impl Channel {
                     continue;
                 }
             }
-            if self.held[f.link].is_some_and(|h| h.id.seq > f.id.seq) {
+            if self.held[f.link].is_some_and(|h| newer(&h, f.sent, f.id.seq)) {
                 s.messages_obsolete += 1;
                 continue;
             }
@@ -708,6 +754,7 @@ impl Channel {
             })
             .collect();
         ChannelReport {
+            flow: self.flow,
             clock: self.clock,
             tick_seconds: self.tick_seconds,
             ticks,
@@ -741,6 +788,12 @@ impl Channel {
         self.span.reset();
         self.first_tick = None;
     }
+}
+
+/// Whether the held message `h` is newer than one sent in tick `sent`
+/// as message `seq` (later tick first, then later message).
+fn newer(h: &Received, sent: u64, seq: u64) -> bool {
+    (h.sent, h.id.seq) > (sent, seq)
 }
 
 fn order_key(d: &Delivery) -> (usize, usize, u64) {

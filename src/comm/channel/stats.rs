@@ -3,8 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::Clock;
 use super::config::Medium;
+use super::{Clock, Flow};
 
 /// Ages beyond this many ticks share the histogram's last bin.
 pub const AGE_BINS: usize = 32;
@@ -115,6 +115,7 @@ pub struct AgentAirtime {
 /// The channel's statistics, as `comm.json` records them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ChannelReport {
+    pub flow: Flow,
     pub clock: Clock,
     pub tick_seconds: f64,
     /// Ticks from the first message to the last delivery.

@@ -6,7 +6,7 @@ fn cfg() -> ChannelConfig {
 }
 
 fn chain(n: usize, c: &ChannelConfig, seed: u64) -> Channel {
-    Channel::new(c, &CommGraph::chain(n), seed, Clock::Steps, 0.1).unwrap()
+    Channel::new(c, &CommGraph::chain(n), seed, Flow::States, 0.1).unwrap()
 }
 
 fn triples(d: &[Delivery]) -> Vec<(usize, usize, u64, u64)> {
@@ -58,6 +58,29 @@ fn perfect_channel_delivers_everything_in_its_tick() {
 }
 
 #[test]
+fn a_message_of_a_later_tick_waits_for_its_tick() {
+    for c in [
+        cfg(),
+        ChannelConfig {
+            delay_steps: 0,
+            jitter_steps: 0,
+            loss: Loss::Independent { p: 0.0 },
+            medium: Medium::Queue,
+            ..cfg()
+        },
+    ] {
+        let mut ch = chain(2, &c, 0);
+        ch.send(5, 0, 1, 20).unwrap();
+        ch.send(3, 0, 1, 20).unwrap();
+        assert_eq!(triples(ch.deliver(3).unwrap()), vec![(0, 1, 1, 0)], "{c:?}");
+        assert!(ch.deliver(4).unwrap().is_empty());
+        assert_eq!(triples(ch.deliver(6).unwrap()), vec![(0, 1, 0, 1)]);
+        // Ticks 3 to 6.
+        assert_eq!(ch.report().ticks, 4);
+    }
+}
+
+#[test]
 fn packets_and_header_bytes_by_hand() {
     let c = ChannelConfig {
         mtu_bytes: 100,
@@ -103,14 +126,14 @@ fn errors_say_what_is_wrong() {
     );
     assert!(e.to_string().contains("before delivering"), "{e}");
     assert!(ch.deliver(3).is_err());
-    let e = Channel::new(&cfg(), &CommGraph::chain(2), 0, Clock::Steps, 0.0).unwrap_err();
+    let e = Channel::new(&cfg(), &CommGraph::chain(2), 0, Flow::States, 0.0).unwrap_err();
     assert!(e.to_string().contains("> 0"), "{e}");
     let tiny = ChannelConfig {
         rate_bps: 1000.0,
         medium: Medium::Queue,
         ..cfg()
     };
-    let e = Channel::new(&tiny, &CommGraph::chain(2), 0, Clock::Steps, 0.1).unwrap_err();
+    let e = Channel::new(&tiny, &CommGraph::chain(2), 0, Flow::States, 0.1).unwrap_err();
     let text = e.to_string();
     assert!(
         text.contains("100 bits") && text.contains("12000 bits"),
@@ -433,7 +456,7 @@ fn dropping_medium_and_the_range_of_a_sender() {
 fn consensus_round_airtime_at_dsrc_rate() {
     // 8 vehicles broadcast one full-precision consensus message each
     // (33,280 f32 = 133,120 bytes) in a round of 60 steps (6 s).
-    let mut ch = Channel::new(&cfg(), &CommGraph::chain(8), 0, Clock::Rounds, 6.0).unwrap();
+    let mut ch = Channel::new(&cfg(), &CommGraph::chain(8), 0, Flow::Consensus, 6.0).unwrap();
     let len = 133_120;
     // 91 packets of 1452 bytes and one of 988: 92 headers.
     assert_eq!(ch.packets(len), 92);
@@ -448,7 +471,7 @@ fn consensus_round_airtime_at_dsrc_rate() {
     assert!((r.per_agent[3].airtime_seconds - each).abs() < 1e-12);
     assert!((r.per_agent[3].busy_share - 8.0 * each / 6.0).abs() < 1e-12);
     // In 10 Hz steps of 0.6 Mbit the same round needs 14.7 ticks.
-    let mut st = Channel::new(&cfg(), &CommGraph::chain(8), 0, Clock::Steps, 0.1).unwrap();
+    let mut st = Channel::new(&cfg(), &CommGraph::chain(8), 0, Flow::States, 0.1).unwrap();
     for i in 0..8 {
         st.broadcast(0, i, len).unwrap();
     }
@@ -478,19 +501,17 @@ fn busy() -> ChannelConfig {
     }
 }
 
-/// Run `busy()` for `ticks`, senders in the order `order(t)`, delivering
-/// every `every` ticks; returns the report, every delivered message and
-/// the final latest table.
-fn run(
-    seed: u64,
-    ticks: u64,
-    every: u64,
-    order: impl Fn(u64) -> Vec<usize>,
-) -> (
+/// A run's report, every delivered `(from, to, seq)`, the final latest table.
+type Outcome = (
     ChannelReport,
     Vec<(usize, usize, u64)>,
     Vec<Option<Received>>,
-) {
+);
+
+/// Run `busy()` for `ticks`, senders in the order `order(t)`, delivering
+/// every `every` ticks; returns the report, every delivered message and
+/// the final latest table.
+fn run(seed: u64, ticks: u64, every: u64, order: impl Fn(u64) -> Vec<usize>) -> Outcome {
     let mut ch = chain(5, &busy(), seed);
     let mut got = Vec::new();
     for t in 0..ticks {
@@ -543,6 +564,48 @@ fn same_seed_same_deliveries_in_any_processing_order() {
     // Another seed, another outcome.
     let (r4, _, _) = run(10, 300, 1, forward);
     assert_ne!(r4.per_link, r.per_link);
+}
+
+#[test]
+fn flows_draw_from_their_own_streams() {
+    let c = ChannelConfig {
+        loss: Loss::Independent { p: 0.5 },
+        ..cfg()
+    };
+    let g = CommGraph::chain(2);
+    let pattern = |flow: Flow| {
+        let mut ch = Channel::new(&c, &g, 3, flow, 0.1).unwrap();
+        assert_eq!(ch.clock(), flow.clock());
+        (0..64)
+            .map(|t| {
+                ch.send(t, 0, 1, 20).unwrap();
+                ch.deliver(t).unwrap().len()
+            })
+            .collect::<Vec<_>>()
+    };
+    let flows = [
+        Flow::States,
+        Flow::StepMessages,
+        Flow::Gradients,
+        Flow::Consensus,
+    ];
+    for (k, &a) in flows.iter().enumerate() {
+        assert_eq!(pattern(a), pattern(a));
+        for &b in &flows[k + 1..] {
+            assert_ne!(pattern(a), pattern(b), "{a:?} and {b:?}");
+        }
+    }
+    // The two directions of a link draw apart too.
+    let mut ch = Channel::new(&c, &g, 3, Flow::States, 0.1).unwrap();
+    let (mut fwd, mut back) = (Vec::new(), Vec::new());
+    for t in 0..64 {
+        ch.send(t, 0, 1, 20).unwrap();
+        ch.send(t, 1, 0, 20).unwrap();
+        let d = ch.deliver(t).unwrap();
+        fwd.push(d.iter().any(|d| d.to == 1));
+        back.push(d.iter().any(|d| d.to == 0));
+    }
+    assert_ne!(fwd, back);
 }
 
 #[test]
