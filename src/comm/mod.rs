@@ -10,6 +10,9 @@
 //!   an adaptive binary range coder (kind 2) remains only as the
 //!   run-length coder's fallback for extremely sparse tensors (see
 //!   docs/comm.md for the measurement that retired it as a setting).
+//! - [`channel`]: the V2V channel model (docs/channel.md): packet loss,
+//!   latency and a shared medium between sender and receivers; perfect
+//!   by default.
 //! - [`link`]: communication graph, a byte-only [`link::Network`] between
 //!   agents, and [`link::CommStats`] accounting counted from encoded bytes.
 //!
