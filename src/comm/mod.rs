@@ -10,12 +10,16 @@
 //!   an adaptive binary range coder (kind 2) remains only as the
 //!   run-length coder's fallback for extremely sparse tensors (see
 //!   docs/comm.md for the measurement that retired it as a setting).
+//! - [`channel`]: the V2V channel model (docs/channel.md): packet loss,
+//!   latency and a shared medium between sender and receivers; perfect
+//!   by default.
 //! - [`link`]: communication graph, a byte-only [`link::Network`] between
 //!   agents, and [`link::CommStats`] accounting counted from encoded bytes.
 //!
 //! A cargo-fuzz target for the decoder lives in `src/comm/fuzz/` (its own
 //! workspace; run with `cargo +nightly fuzz run decode --fuzz-dir src/comm/fuzz`).
 
+pub mod channel;
 pub mod link;
 pub mod quant;
 pub mod step;
