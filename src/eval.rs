@@ -4,6 +4,7 @@
 //! velocity (all vehicles), over every recorded step (t = 0 included).
 
 pub mod atsc;
+pub mod measures;
 pub mod request;
 
 use serde::Serialize;
@@ -11,6 +12,7 @@ use serde::Serialize;
 use crate::algo::team::{Policy, greedy_episode};
 use crate::env::cacc::CaccEnv;
 use crate::env::{EnvError, MultiAgentEnv};
+use measures::{Constants, Measures, MeasuresSummary, Recorder};
 
 /// The reference's evaluation seeds: 2000, 2010, ..., 50 of them by default.
 pub fn default_seeds(episodes: usize) -> Vec<u64> {
@@ -28,6 +30,8 @@ pub struct EpisodeResult {
     /// Mean headway of vehicles 2..N (None for a single vehicle).
     pub avg_headway: Option<f64>,
     pub avg_velocity: f64,
+    /// String stability, safety and comfort (docs/measures.md).
+    pub measures: Measures,
 }
 
 /// The table row.
@@ -41,6 +45,8 @@ pub struct Summary {
     /// Episodes with a collision.
     pub collisions: usize,
     pub episodes: usize,
+    /// String stability, safety and comfort over collision-free episodes.
+    pub measures: MeasuresSummary,
 }
 
 /// What `eval.json` holds.
@@ -57,13 +63,28 @@ pub fn evaluate(
     seeds: &[u64],
 ) -> Result<Report, EnvError> {
     let n = env.n_agents();
+    let c = env.config();
+    let consts = Constants {
+        dt: c.dt,
+        v_star: c.v_star,
+        h_safe: c.h_c,
+    };
     let mut episodes = Vec::with_capacity(seeds.len());
     for &seed in seeds {
         let (mut h_sum, mut v_sum, mut rows) = (0.0, 0.0, 0usize);
+        let mut rec = Recorder::new(n);
         let out = greedy_episode(env, team, seed, |e: &CaccEnv| {
             h_sum += e.headways()[1..].iter().sum::<f64>();
             v_sum += e.speeds().iter().sum::<f64>();
             rows += 1;
+            let v0 = e.lead_profile()[e.t()];
+            rec.push(
+                e.headways(),
+                e.speeds(),
+                e.accelerations(),
+                v0,
+                e.collided(),
+            );
         })?;
         episodes.push(EpisodeResult {
             seed,
@@ -73,12 +94,35 @@ pub fn evaluate(
             steps: out.steps,
             avg_headway: (n > 1).then(|| h_sum / (rows * (n - 1)) as f64),
             avg_velocity: v_sum / (rows * n) as f64,
+            measures: rec.measures(consts),
         });
     }
     Ok(Report {
         summary: summarise(&episodes),
         episodes,
     })
+}
+
+/// The OVM action: `alpha = beta = 0.5`, the optimal velocity model with
+/// both of its terms (docs/measures.md, "The OVM baseline").
+pub const OVM_ACTION: usize = 3;
+
+/// A policy that takes one action everywhere, always: the classical
+/// controller without learning.
+#[derive(Debug, Clone, Copy)]
+pub struct FixedAction(pub usize);
+
+impl Policy for FixedAction {
+    fn reset(&mut self) {}
+    fn choose(&mut self, _: &dyn MultiAgentEnv, actions: &mut [usize]) {
+        actions.fill(self.0);
+    }
+    fn set_params(&mut self, _: &[&[f32]]) {}
+}
+
+/// The OVM baseline on `seeds`: [`evaluate`] with [`OVM_ACTION`] fixed.
+pub fn evaluate_ovm(env: &mut CaccEnv, seeds: &[u64]) -> Result<Report, EnvError> {
+    evaluate(env, &mut FixedAction(OVM_ACTION), seeds)
 }
 
 /// The summary of a set of episodes.
@@ -91,6 +135,7 @@ pub fn summarise(episodes: &[EpisodeResult]) -> Summary {
         avg_velocity: mean(safe.iter().map(|e| e.avg_velocity).collect()),
         collisions: episodes.len() - safe.len(),
         episodes: episodes.len(),
+        measures: measures::summarise(safe.iter().map(|e| &e.measures)),
     }
 }
 
@@ -107,6 +152,11 @@ mod tests {
             steps: 600,
             avg_headway: Some(h),
             avg_velocity: v,
+            measures: Recorder::new(2).measures(Constants {
+                dt: 0.1,
+                v_star: 15.0,
+                h_safe: 10.0,
+            }),
         }
     }
 
