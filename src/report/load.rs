@@ -265,6 +265,10 @@ pub struct EvalSummary {
     /// Traffic grid: actions sampled (the reference's evaluation).
     #[serde(default)]
     pub sampled: Option<bool>,
+    /// The platoon: string stability, safety and comfort (absent in
+    /// evaluations made before they were measured).
+    #[serde(default)]
+    pub measures: Option<crate::eval::measures::MeasuresSummary>,
 }
 
 /// One evaluation episode.

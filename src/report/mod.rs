@@ -10,6 +10,7 @@
 
 pub mod figures;
 pub mod load;
+pub mod measures;
 pub mod paper;
 pub mod plots;
 pub mod stats;

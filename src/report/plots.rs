@@ -11,6 +11,7 @@
 
 use super::figures::{BarSet, Figure, Kind, Point, Series};
 use super::load::CurvePoint;
+use super::measures;
 use super::paper;
 use super::tables::{Data, Group, comm_mean, eval_reward};
 
@@ -295,8 +296,115 @@ pub fn build(data: &Data) -> Vec<Figure> {
         if let Some(f) = platoon_bars(data, &env, &sc, &stem) {
             figs.push(f);
         }
+        if env == "cacc"
+            && let Some(f) = string_stability(&groups, &sc, v, &stem)
+        {
+            figs.push(f);
+        }
+        if env == "cacc" {
+            figs.extend(example_episodes(&groups, &sc, &stem));
+        }
     }
     figs
+}
+
+/// The evaluation seed every example episode starts from (the first of
+/// the reference's), so that the algorithms' episodes are comparable.
+pub const EXAMPLE_SEED: u64 = 2000;
+
+/// One example episode per algorithm (its lowest seed's run, greedy) and
+/// the OVM baseline's, all from the initial condition of [`EXAMPLE_SEED`].
+/// A run whose model cannot be loaded has no example.
+fn example_episodes(groups: &[&Group], sc: &str, stem: &str) -> Vec<Figure> {
+    use crate::simulate::{fixed_episode, policy_episode, trajectory_figure};
+    let mut figs = Vec::new();
+    let mut cfg = None;
+    for g in groups
+        .iter()
+        .filter(|g| !g.key.label.starts_with("QMACACC("))
+    {
+        let Some(run) = g.runs.first() else { continue };
+        let Ok((traj, c)) = policy_episode(&run.dir, EXAMPLE_SEED) else {
+            continue;
+        };
+        let title = format!(
+            "{}: {sc}, N = {}, seed {EXAMPLE_SEED} (run seed {})",
+            g.key.label, c.vehicles, run.config.seed
+        );
+        let mut f = trajectory_figure(&traj, &c, &title);
+        f.id = format!("episode-{stem}-{}", slug(&g.key.label));
+        f.caption = format!(
+            "Example greedy episode of {} (run seed {}) from the initial condition of evaluation seed \
+             {EXAMPLE_SEED}, the same for every algorithm: headway, speed and acceleration of every \
+             vehicle (dark: the platoon leader, light: the last vehicle), with the targets and the safe \
+             headway dashed. Scenario {sc}.",
+            g.key.label, run.config.seed
+        );
+        figs.push(f);
+        cfg.get_or_insert(c);
+    }
+    if let Some(c) = cfg
+        && let Ok(traj) = fixed_episode(&c, EXAMPLE_SEED, crate::eval::OVM_ACTION)
+    {
+        let title = format!(
+            "{}: {sc}, N = {}, seed {EXAMPLE_SEED}",
+            measures::OVM_LABEL,
+            c.vehicles
+        );
+        let mut f = trajectory_figure(&traj, &c, &title);
+        f.id = format!("episode-{stem}-ovm");
+        f.caption = format!(
+            "As the algorithms' example episodes, for the OVM controller without learning (every \
+             vehicle on alpha = beta = 0.5). Scenario {sc}."
+        );
+        figs.push(f);
+    }
+    figs
+}
+
+/// The L2 amplification ratio against platoon position, one line per
+/// algorithm (mean over seeds, band from the smallest to the largest seed)
+/// and the OVM baseline on the same seeds (docs/measures.md).
+fn string_stability(groups: &[&Group], sc: &str, v: Option<usize>, stem: &str) -> Option<Figure> {
+    let line = |label: &str, a: &measures::Agg| {
+        let points: Vec<(f64, f64, f64, f64)> = a
+            .by_position
+            .iter()
+            .enumerate()
+            .filter_map(|(k, p)| p.map(|(m, lo, hi)| ((k + 2) as f64, m, lo, hi)))
+            .collect();
+        (!points.is_empty()).then(|| Series {
+            label: label.to_string(),
+            points,
+        })
+    };
+    let mut series: Vec<Series> = groups
+        .iter()
+        .filter(|g| !g.key.label.starts_with("QMACACC("))
+        .filter_map(|g| line(&g.key.label, &measures::of_runs(&g.runs, "test")?))
+        .collect();
+    if series.is_empty() {
+        return None;
+    }
+    let runs: Vec<_> = groups.iter().flat_map(|g| g.runs.iter().copied()).collect();
+    if let Some(s) = measures::ovm(&runs, "test").and_then(|(a, ..)| line(measures::OVM_LABEL, &a))
+    {
+        series.push(s);
+    }
+    Some(Figure {
+        id: format!("string-stability-{stem}"),
+        title: format!("String stability: {sc}{}", veh(v)),
+        caption: format!(
+            "L2 amplification ratio ||e_i||_2 / ||e_(i-1)||_2 of the speed deviation from v* against \
+             the follower's position i (collision-free eval-test episodes; mean over seeds, band from the \
+             smallest to the largest seed); below 1 a disturbance shrinks down the platoon. The OVM \
+             baseline is the controller without learning on the same seeds. Scenario {sc}{}.",
+            veh(v)
+        ),
+        x_label: "Vehicle (platoon position)".into(),
+        y_label: "L2 amplification ratio".into(),
+        kind: Kind::Curves { series },
+    })
 }
 
 /// The platoon-size table as bars: one group per size, one colour per

@@ -214,6 +214,7 @@ mod tests {
             avg_trip_delay_s: None,
             arrived: None,
             sampled: None,
+            measures: None,
         };
         let mut evals = BTreeMap::new();
         evals.insert(

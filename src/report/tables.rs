@@ -5,6 +5,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use super::load::{Comm, Run, default_eps_c};
+use super::measures;
 use super::paper;
 
 /// What identifies a group of replicate runs.
@@ -331,7 +332,7 @@ fn main_configs(data: &Data) -> Vec<(String, String, Option<usize>)> {
 
 /// The platoon's (scenario, main size) pairs that have runs: the paper's
 /// CACC tables (the traffic grid has its own, [`atsc_table`]).
-fn platoon_configs(data: &Data) -> Vec<(String, String, Option<usize>)> {
+pub fn platoon_configs(data: &Data) -> Vec<(String, String, Option<usize>)> {
     main_configs(data)
         .into_iter()
         .filter(|(e, ..)| e == "cacc")
@@ -454,6 +455,10 @@ fn metrics_table(
             let n_seeds = g.map_or(0, |g| {
                 g.runs.iter().filter(|r| r.evals.contains_key(eval)).count()
             });
+            // String stability and safety beside the paper's columns
+            // (docs/measures.md); "-" for evaluations made before them.
+            let ms = g.and_then(|g| measures::of_runs(&g.runs, eval));
+            let mc = measures::cells(ms.as_ref());
             rows.push(vec![
                 sc.clone(),
                 opt_usize(veh),
@@ -466,6 +471,10 @@ fn metrics_table(
                 pv,
                 coll,
                 pc,
+                mc[0].clone(),
+                mc[1].clone(),
+                mc[3].clone(),
+                mc[4].clone(),
             ]);
         }
     }
@@ -485,7 +494,68 @@ fn metrics_table(
             "Paper",
             "Collisions",
             "Paper",
+            measures::COLUMNS[0],
+            measures::COLUMNS[1],
+            measures::COLUMNS[3],
+            measures::COLUMNS[4],
         ]),
+        rows,
+    }
+}
+
+/// String stability, safety and comfort of every algorithm on `test`, and
+/// the OVM baseline on the same seeds (docs/measures.md).
+fn measures_table(data: &Data) -> Table {
+    let eval = "test";
+    let mut rows = Vec::new();
+    for (env, sc, veh) in platoon_configs(data) {
+        let mut all_runs: Vec<&Run> = Vec::new();
+        for label in data.labels(&env, &sc, veh) {
+            let Some(g) = data.main_group(&env, &sc, veh, &label) else {
+                continue;
+            };
+            all_runs.extend(g.runs.iter().copied());
+            let Some((_, _, c, n)) = eval_metrics(g, eval) else {
+                continue;
+            };
+            let ms = measures::of_runs(&g.runs, eval);
+            let seeds = ms.as_ref().map_or(0, |m| m.seeds);
+            let mut row = vec![
+                sc.clone(),
+                opt_usize(veh),
+                label.clone(),
+                seeds.to_string(),
+                format!("{c}/{n}"),
+            ];
+            row.extend(measures::cells(ms.as_ref()));
+            rows.push(row);
+        }
+        if let Some((m, c, n)) = measures::ovm(&all_runs, eval) {
+            let mut row = vec![
+                sc.clone(),
+                opt_usize(veh),
+                measures::OVM_LABEL.into(),
+                "-".into(),
+                format!("{c}/{n}"),
+            ];
+            row.extend(measures::cells(Some(&m)));
+            rows.push(row);
+        }
+    }
+    let mut head = vec!["Scenario", "Vehicles", "Algorithm", "Seeds", "Collisions"];
+    head.extend(measures::COLUMNS);
+    Table {
+        id: "measures".into(),
+        title: "String stability, safety and comfort".into(),
+        caption: "Over the collision-free eval-test episodes (docs/measures.md): string-stable episodes \
+                  (every follower's L2 speed-deviation norm at most its predecessor's) out of the \
+                  collision-free ones, summed over seeds; the platoon's largest amplification ratio \
+                  (L2, L-infinity) and the time some headway is below h_c, RMS acceleration and jerk, \
+                  means over episodes and seeds; the smallest headway and time-to-collision over all \
+                  of them. OVM (no learning): every vehicle on action 3 (alpha = beta = 0.5) on the \
+                  same seeds and initial conditions."
+            .into(),
+        header: header(&head),
         rows,
     }
 }
@@ -914,7 +984,9 @@ pub fn build(data: &Data) -> Vec<Table> {
             "Table II: headway, velocity, collisions",
             "Average headway (vehicles 2..N) and velocity over collision-free evaluation episodes, mean \
              over seeds; collisions summed over seeds out of all their episodes. Paper: Table II \
-             (collisions out of 50 episodes).",
+             (collisions out of 50 episodes). String-stable episodes out of the collision-free ones, the \
+             largest L2 amplification ratio, the smallest headway and time-to-collision: see the \
+             string-stability table and docs/measures.md.",
         ),
         reward_table(
             data,
@@ -935,6 +1007,7 @@ pub fn build(data: &Data) -> Vec<Table> {
             "Table IV: headway, velocity, collisions on unseen initial conditions",
             "As Table II, on the unseen ranges (eval-unseen). Paper: Table IV.",
         ),
+        measures_table(data),
         platoon_table(data),
         quant_table(data),
         comm_table(data),
