@@ -11,9 +11,10 @@ use thiserror::Error;
 use crate::config::{Config, Environment};
 use crate::env::MultiAgentEnv;
 use crate::env::atsc::{AtscEnv, default_cache_dir, simulate as grid};
-use crate::env::cacc::{CaccEnv, N_ACTIONS, OBS_DIM, Scenario};
+use crate::env::cacc::{CaccConfig, CaccEnv, N_ACTIONS, OBS_DIM, Scenario};
 use crate::eval::request::MAX_INIT_FACTOR;
 use crate::io::{push_f64, write_atomic};
+use crate::report::figures::{self, Figure, Kind, Panel};
 use crate::request::{MAX_SUMO_SEED, Spelling, check_output};
 use crate::run::{RunDir, load_team};
 
@@ -46,6 +47,9 @@ pub struct SimulateRequest {
     pub seed: Option<u64>,
     /// The CSV file (written atomically).
     pub output: PathBuf,
+    /// The platoon: also draw the trajectory (headway, speed and
+    /// acceleration against time) to this `.png` or `.svg` file.
+    pub plot: Option<PathBuf>,
     pub spelling: Spelling,
 }
 
@@ -64,6 +68,10 @@ pub enum SimulateError {
     InitFactor { arg: String, value: f64 },
     #[error("{arg} {value} is out of range: SUMO takes seeds in 0..={MAX_SUMO_SEED}")]
     SumoSeed { arg: String, value: u64 },
+    #[error("{arg} {path}: allowed a file ending in .png or .svg")]
+    PlotFormat { arg: String, path: String },
+    #[error("{arg} draws the platoon's trajectory; the traffic grid (atsc) has no plot yet")]
+    PlotPlatoonOnly { arg: String },
     #[error(
         "{arg} {value} differs from the run's platoon ({run} vehicles); the policy has one agent per vehicle"
     )]
@@ -89,6 +97,19 @@ impl SimulateRequest {
     /// Check the arguments against the environment before any work.
     pub fn check(&self) -> Result<(), SimulateError> {
         let sp = self.spelling;
+        if let Some(p) = &self.plot {
+            if self.environment == Environment::Atsc {
+                return Err(SimulateError::PlotPlatoonOnly {
+                    arg: sp.arg("plot"),
+                });
+            }
+            if PlotFormat::of(p).is_none() {
+                return Err(SimulateError::PlotFormat {
+                    arg: sp.arg("plot"),
+                    path: p.display().to_string(),
+                });
+            }
+        }
         match self.environment {
             Environment::Atsc => {
                 if let Source::Policy(_) = self.source {
@@ -157,6 +178,9 @@ fn read_actions(path: &Path) -> Result<String> {
 pub fn run(req: &SimulateRequest) -> Result<Simulated> {
     req.check()?;
     check_output(req.spelling.arg("output"), &req.output)?;
+    if let Some(p) = &req.plot {
+        check_output(req.spelling.arg("plot"), p)?;
+    }
     let (csv, steps, agents, unused_lines) = match (&req.source, req.environment) {
         (Source::Actions(path), Environment::Atsc) => {
             let text = read_actions(path)?;
@@ -184,6 +208,10 @@ pub fn run(req: &SimulateRequest) -> Result<Simulated> {
             env.reset_with_factor(req.init_factor.unwrap_or(1.0));
             let traj = run_actions(&mut env, &actions)?;
             let used = traj.len() - 1;
+            if let Some(p) = &req.plot {
+                let title = format!("{} (actions file), N = {}", cfg.env.scenario, traj.n);
+                write_plot(p, &trajectory_figure(&traj, &cfg.env, &title))?;
+            }
             (traj.to_csv(), used, traj.n, actions.len() - used)
         }
         (Source::Policy(dir), Environment::Cacc) => {
@@ -208,6 +236,13 @@ pub fn run(req: &SimulateRequest) -> Result<Simulated> {
                 team.choose(e, acts);
                 Ok(true)
             })?;
+            if let Some(p) = &req.plot {
+                let title = format!(
+                    "{} ({}), N = {}",
+                    cfg.env.scenario, cfg.train.algorithm, traj.n
+                );
+                write_plot(p, &trajectory_figure(&traj, &cfg.env, &title))?;
+            }
             (traj.to_csv(), traj.len() - 1, traj.n, 0)
         }
     };
@@ -218,6 +253,119 @@ pub fn run(req: &SimulateRequest) -> Result<Simulated> {
         agents,
         unused_lines,
     })
+}
+
+/// The greedy episode of the run in `dir` from the initial condition
+/// evaluation seed `seed` draws (the report's example episodes), with the
+/// run's platoon settings.
+pub fn policy_episode(dir: &Path, seed: u64) -> Result<(Trajectory, CaccConfig)> {
+    let run = RunDir::open(dir)?;
+    let cfg = run.config.env.clone();
+    let mut env = CaccEnv::new(&cfg);
+    let mut team = load_team(&run, &env)?;
+    env.set_train_mode(false);
+    env.reset(seed)?;
+    team.reset();
+    let traj = record(&mut env, true, |e, acts| {
+        team.choose(e, acts);
+        Ok(true)
+    })?;
+    Ok((traj, cfg))
+}
+
+/// The OVM controller's episode (every vehicle on `action`) on `cfg` from
+/// the initial condition `seed` draws.
+pub fn fixed_episode(cfg: &CaccConfig, seed: u64, action: usize) -> Result<Trajectory> {
+    let mut env = CaccEnv::new(cfg);
+    env.set_train_mode(false);
+    env.reset(seed)?;
+    record(&mut env, true, |_, acts| {
+        acts.fill(action);
+        Ok(true)
+    })
+}
+
+/// The image formats `--plot` writes, by file extension.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlotFormat {
+    Png,
+    Svg,
+}
+
+impl PlotFormat {
+    /// The format of `path` by its extension (case-insensitive).
+    pub fn of(path: &Path) -> Option<Self> {
+        match path.extension()?.to_str()?.to_ascii_lowercase().as_str() {
+            "png" => Some(Self::Png),
+            "svg" => Some(Self::Svg),
+            _ => None,
+        }
+    }
+}
+
+/// Draw `fig` to `path` (PNG or SVG by its extension), atomically.
+pub fn write_plot(path: &Path, fig: &Figure) -> Result<()> {
+    let bytes = match PlotFormat::of(path) {
+        Some(PlotFormat::Png) => figures::png(fig)?,
+        Some(PlotFormat::Svg) => figures::svg(fig)?.into_bytes(),
+        None => bail!("{}: allowed a file ending in .png or .svg", path.display()),
+    };
+    write_atomic(path, &bytes).with_context(|| format!("cannot write the plot {}", path.display()))
+}
+
+/// The trajectory as three stacked panels against time: headway (with
+/// h* and the safe headway h_c), speed (with v*) and acceleration (with
+/// the limits), one line per vehicle coloured by platoon position.
+pub fn trajectory_figure(traj: &Trajectory, cfg: &CaccConfig, title: &str) -> Figure {
+    let n = traj.n;
+    let line = |get: &dyn Fn(&Row) -> &[f64], i: usize| {
+        let pts = traj
+            .rows
+            .iter()
+            .enumerate()
+            .map(|(t, r)| (t as f64 * cfg.dt, get(r)[i]))
+            .collect();
+        (format!("vehicle {}", i + 1), pts)
+    };
+    // The acceleration at t = 0 is no applied one: its panel starts at t = 1.
+    let accel = |i: usize| {
+        let pts = traj
+            .rows
+            .iter()
+            .enumerate()
+            .skip(1)
+            .map(|(t, r)| (t as f64 * cfg.dt, r.u[i]))
+            .collect();
+        (format!("vehicle {}", i + 1), pts)
+    };
+    let panels = vec![
+        Panel {
+            y_label: "Headway [m]".into(),
+            lines: (0..n).map(|i| line(&|r: &Row| &r.h, i)).collect(),
+            refs: vec![
+                (format!("target h* = {} m", cfg.h_star), cfg.h_star),
+                (format!("safe headway h_c = {} m", cfg.h_c), cfg.h_c),
+            ],
+        },
+        Panel {
+            y_label: "Speed [m/s]".into(),
+            lines: (0..n).map(|i| line(&|r: &Row| &r.v, i)).collect(),
+            refs: vec![(format!("target v* = {} m/s", cfg.v_star), cfg.v_star)],
+        },
+        Panel {
+            y_label: "Acceleration [m/s^2]".into(),
+            lines: (0..n).map(accel).collect(),
+            refs: vec![],
+        },
+    ];
+    Figure {
+        id: "trajectory".into(),
+        title: title.into(),
+        caption: String::new(),
+        x_label: "Time [s]".into(),
+        y_label: String::new(),
+        kind: Kind::Panels { panels },
+    }
 }
 
 /// [`SimulateRequest::check`] refuses a policy on the traffic grid.

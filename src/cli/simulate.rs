@@ -32,6 +32,10 @@ pub struct SimulateArgs {
     /// Output CSV (written atomically).
     #[arg(long, value_name = "OUT.csv")]
     pub output: PathBuf,
+    /// The platoon: also draw headway, speed and acceleration of every
+    /// vehicle against time (PNG or SVG by the extension).
+    #[arg(long, value_name = "OUT.png|OUT.svg")]
+    pub plot: Option<PathBuf>,
 }
 
 pub fn run(a: &SimulateArgs) -> Result<()> {
@@ -54,6 +58,7 @@ pub fn run(a: &SimulateArgs) -> Result<()> {
         init_factor: a.init_factor,
         seed: a.seed,
         output: a.output.clone(),
+        plot: a.plot.clone(),
         spelling: Spelling::Flag,
     };
     let s = simulate::run(&req)?;

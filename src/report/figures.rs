@@ -63,6 +63,29 @@ pub enum Kind {
     },
     /// Points with error bars, one series per group.
     Points { groups: Vec<(String, Vec<Point>)> },
+    /// Panels stacked over one shared x axis (time), each with lines
+    /// coloured along a sequential map by their order (platoon position)
+    /// and dashed horizontal reference lines.
+    Panels { panels: Vec<Panel> },
+    /// A heatmap: one row per name, one column per x value.
+    Heatmap {
+        rows: Vec<String>,
+        x: Vec<f64>,
+        /// `values[row][column]`.
+        values: Vec<Vec<f64>>,
+        /// What the colour means (its legend).
+        value_label: String,
+    },
+}
+
+/// One panel of [`Kind::Panels`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Panel {
+    pub y_label: String,
+    /// `(label, points)`, in order (the first dark, the last light).
+    pub lines: Vec<(String, Vec<(f64, f64)>)>,
+    /// `(label, y)` of horizontal reference lines.
+    pub refs: Vec<(String, f64)>,
 }
 
 /// A figure of the report.
@@ -126,6 +149,13 @@ where
         Kind::Curves { series } => draw_curves(root, f, series)?,
         Kind::Bars { categories, sets } => draw_bars(root, f, categories, sets)?,
         Kind::Points { groups } => draw_points(root, f, groups)?,
+        Kind::Panels { panels } => draw_panels(root, f, panels)?,
+        Kind::Heatmap {
+            rows,
+            x,
+            values,
+            value_label,
+        } => draw_heatmap(root, f, rows, x, values, value_label)?,
     }
     root.present()?;
     Ok(())
@@ -385,6 +415,229 @@ where
     Ok(())
 }
 
+/// A sequential colour map (viridis' end points and middle, linearly
+/// interpolated): `t` in [0, 1] from dark purple over teal to yellow.
+pub fn sequential(t: f64) -> RGBColor {
+    const STOPS: [(f64, f64, f64); 3] = [
+        (68.0, 1.0, 84.0),
+        (33.0, 145.0, 140.0),
+        (253.0, 231.0, 37.0),
+    ];
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let (a, b, u) = if t < 0.5 {
+        (STOPS[0], STOPS[1], t * 2.0)
+    } else {
+        (STOPS[1], STOPS[2], t * 2.0 - 1.0)
+    };
+    let mix = |x: f64, y: f64| (x + (y - x) * u).round() as u8;
+    RGBColor(mix(a.0, b.0), mix(a.1, b.1), mix(a.2, b.2))
+}
+
+/// The position of line `i` of `n` on the sequential map (the last line
+/// stops short of the palest yellow, which is hard to see on white).
+fn line_colour(i: usize, n: usize) -> RGBColor {
+    sequential(if n > 1 {
+        0.85 * i as f64 / (n - 1) as f64
+    } else {
+        0.0
+    })
+}
+
+/// Stacked panels over a shared x axis; the legend (lines by order, then
+/// the reference lines) in the first panel.
+fn draw_panels<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    f: &Figure,
+    panels: &[Panel],
+) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
+    let title_font = (FAMILY, 22).into_font();
+    let label_font = (FAMILY, 14).into_font();
+    let root = root.titled(&f.title, title_font)?;
+    let areas = root.split_evenly((panels.len().max(1), 1));
+    let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
+    for p in panels {
+        for (_, pts) in &p.lines {
+            for &(x, _) in pts {
+                x0 = x0.min(x);
+                x1 = x1.max(x);
+            }
+        }
+    }
+    let (x0, x1) = if x0.is_finite() {
+        (x0, x1.max(x0 + 1e-9))
+    } else {
+        (0.0, 1.0)
+    };
+    for (k, (p, area)) in panels.iter().zip(&areas).enumerate() {
+        let (mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY);
+        for (_, pts) in &p.lines {
+            for &(_, y) in pts {
+                if y.is_finite() {
+                    y0 = y0.min(y);
+                    y1 = y1.max(y);
+                }
+            }
+        }
+        for &(_, y) in &p.refs {
+            y0 = y0.min(y);
+            y1 = y1.max(y);
+        }
+        let (y0, y1) = padded(y0, y1);
+        let last = k + 1 == panels.len();
+        let mut chart = ChartBuilder::on(area)
+            .margin(8)
+            .x_label_area_size(if last { 40 } else { 18 })
+            .y_label_area_size(70)
+            .build_cartesian_2d(x0..x1, y0..y1)?;
+        let mut mesh = chart.configure_mesh();
+        mesh.y_desc(&p.y_label)
+            .label_style(label_font.clone())
+            .max_light_lines(1)
+            .light_line_style(RGBColor(240, 240, 240))
+            .y_label_formatter(&|y| axis_number(*y));
+        if last {
+            mesh.x_desc(&f.x_label);
+        }
+        mesh.draw()?;
+        let n = p.lines.len();
+        for (i, (label, pts)) in p.lines.iter().enumerate() {
+            let c = line_colour(i, n);
+            let s = chart.draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?;
+            if k == 0 {
+                s.label(label).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3))
+                });
+            }
+        }
+        for (label, y) in &p.refs {
+            let grey = RGBColor(120, 120, 120);
+            let s = chart.draw_series(DashedLineSeries::new(
+                [(x0, *y), (x1, *y)],
+                8,
+                5,
+                grey.stroke_width(2),
+            ))?;
+            s.label(label).legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], grey.stroke_width(2))
+            });
+        }
+        if k == 0 || !p.refs.is_empty() {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .label_font(label_font.clone())
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()?;
+        }
+    }
+    Ok(())
+}
+
+/// A heatmap, rows top to bottom in order, with a colour bar on the right.
+fn draw_heatmap<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    f: &Figure,
+    rows: &[String],
+    x: &[f64],
+    values: &[Vec<f64>],
+    value_label: &str,
+) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
+    let title_font = (FAMILY, 22).into_font();
+    let label_font = (FAMILY, 13).into_font();
+    let root = root.titled(&f.title, title_font)?;
+    let (main, bar) = root.split_horizontally(root.dim_in_pixel().0.saturating_sub(110));
+    let hi = values
+        .iter()
+        .flatten()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(0.0f64, f64::max);
+    let hi = if hi > 0.0 { hi } else { 1.0 };
+    let nx = x.len().max(1);
+    let ny = rows.len().max(1);
+    // Column k spans [x_k, x_{k+1}); the last one as wide as the one before.
+    let step = if x.len() > 1 {
+        x[x.len() - 1] - x[x.len() - 2]
+    } else {
+        1.0
+    };
+    let (x0, x1) = match (x.first(), x.last()) {
+        (Some(a), Some(b)) => (*a, *b + step),
+        _ => (0.0, 1.0),
+    };
+    let mut chart = ChartBuilder::on(&main)
+        .margin(8)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0..x1, 0.0..ny as f64)?;
+    let names = rows.to_vec();
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc(&f.x_label)
+        .y_desc(&f.y_label)
+        .label_style(label_font.clone())
+        .y_labels(ny.min(30))
+        .y_label_formatter(&move |y| {
+            // Row r is drawn on [ny-1-r, ny-r): top row first.
+            let r = ny as f64 - 0.5 - *y;
+            let i = r.floor();
+            if (r - i - 0.5).abs() < 0.26 && i >= 0.0 && (i as usize) < names.len() {
+                names[i as usize].clone()
+            } else {
+                String::new()
+            }
+        })
+        .draw()?;
+    for (r, row) in values.iter().enumerate() {
+        let top = (ny - r) as f64;
+        for (k, v) in row.iter().enumerate().take(nx) {
+            let left = x[k];
+            let right = x.get(k + 1).copied().unwrap_or(x1);
+            let c = sequential(if v.is_finite() { v / hi } else { 0.0 });
+            chart.draw_series(std::iter::once(Rectangle::new(
+                [(left, top - 1.0), (right, top)],
+                c.filled(),
+            )))?;
+        }
+    }
+    // The colour bar: 0 at the bottom, the largest value at the top.
+    let mut cb = ChartBuilder::on(&bar)
+        .margin_top(8)
+        .margin_bottom(48)
+        .margin_right(50)
+        .y_label_area_size(0)
+        .right_y_label_area_size(45)
+        .build_cartesian_2d(0.0..1.0, 0.0..hi)?;
+    cb.configure_mesh()
+        .disable_mesh()
+        .disable_x_axis()
+        .y_desc(value_label)
+        .label_style(label_font)
+        .y_label_formatter(&|y| axis_number(*y))
+        .draw()?;
+    let steps = 100;
+    for k in 0..steps {
+        let (a, b) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
+        cb.draw_series(std::iter::once(Rectangle::new(
+            [(0.0, a * hi), (1.0, b * hi)],
+            sequential(a).filled(),
+        )))?;
+    }
+    Ok(())
+}
+
 /// Axis numbers in k / M for training steps.
 fn human(x: f64) -> String {
     let a = x.abs();
@@ -419,12 +672,21 @@ fn axis_number(y: f64) -> String {
     }
 }
 
+/// A figure's size in pixels: stacked panels and heatmaps are taller.
+pub fn size(f: &Figure) -> (u32, u32) {
+    match &f.kind {
+        Kind::Panels { panels } => (WIDTH, (280 * panels.len() as u32 + 60).max(HEIGHT)),
+        Kind::Heatmap { rows, .. } => (WIDTH, (22 * rows.len() as u32 + 140).clamp(HEIGHT, 4000)),
+        _ => (WIDTH, HEIGHT),
+    }
+}
+
 /// The figure as an SVG document.
 pub fn svg(f: &Figure) -> Result<String> {
     register_font()?;
     let mut out = String::new();
     {
-        let root = SVGBackend::with_string(&mut out, (WIDTH, HEIGHT)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut out, size(f)).into_drawing_area();
         draw(&root, f).map_err(draw_err)?;
     }
     Ok(out)
@@ -433,14 +695,15 @@ pub fn svg(f: &Figure) -> Result<String> {
 /// The figure as PNG bytes (RGB, 8 bits).
 pub fn png(f: &Figure) -> Result<Vec<u8>> {
     register_font()?;
-    let mut rgb = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+    let (w, h) = size(f);
+    let mut rgb = vec![0u8; (w * h * 3) as usize];
     {
-        let root = BitMapBackend::with_buffer(&mut rgb, (WIDTH, HEIGHT)).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
         draw(&root, f).map_err(draw_err)?;
     }
     let mut out = Vec::new();
     {
-        let mut enc = png::Encoder::new(&mut out, WIDTH, HEIGHT);
+        let mut enc = png::Encoder::new(&mut out, w, h);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut w = enc.write_header().context("cannot encode PNG")?;
