@@ -641,6 +641,50 @@ mod tests {
     }
 
     #[test]
+    fn the_trajectory_figure_draws_the_csv_numbers() {
+        let cfg = CaccConfig {
+            vehicles: 2,
+            ..CaccConfig::default()
+        };
+        let mut env = CaccEnv::new(&cfg);
+        env.reset_with_factor(2.0);
+        let traj = run_actions(&mut env, &[vec![3, 0], vec![3, 3]]).unwrap();
+        let csv = traj.to_csv();
+        let rows: Vec<Vec<f64>> = csv
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+            .collect();
+        let f = trajectory_figure(&traj, &cfg, "t");
+        let Kind::Panels { panels } = &f.kind else {
+            panic!("not panels: {:?}", f.kind)
+        };
+        // Columns: step, h_1, h_2, v_1, v_2, u_1, u_2.
+        for (p, col) in [(0, 1), (1, 3)] {
+            for i in 0..2 {
+                let want: Vec<(f64, f64)> =
+                    rows.iter().map(|r| (r[0] * 0.1, r[col + i])).collect();
+                assert_eq!(panels[p].lines[i].1, want, "panel {p}, vehicle {}", i + 1);
+            }
+        }
+        // Accelerations from t = 1 (none is applied at t = 0).
+        let want: Vec<(f64, f64)> = rows[1..].iter().map(|r| (r[0] * 0.1, r[6])).collect();
+        assert_eq!(panels[2].lines[1].1, want);
+        assert_eq!(panels[0].refs[0].1, 20.0);
+        assert_eq!(panels[0].refs[1].1, 10.0);
+        assert_eq!(panels[1].refs[0].1, 15.0);
+        assert_eq!(panels[0].lines[1].0, "vehicle 2");
+    }
+
+    #[test]
+    fn plot_formats_by_extension() {
+        assert_eq!(PlotFormat::of(Path::new("a/b.PNG")), Some(PlotFormat::Png));
+        assert_eq!(PlotFormat::of(Path::new("b.svg")), Some(PlotFormat::Svg));
+        assert_eq!(PlotFormat::of(Path::new("b.jpg")), None);
+        assert_eq!(PlotFormat::of(Path::new("png")), None);
+    }
+
+    #[test]
     fn stops_at_episode_end() {
         let cfg = CaccConfig {
             vehicles: 1,

@@ -239,3 +239,57 @@ fn simulate_checks_its_request() {
         "{err}"
     );
 }
+
+#[test]
+fn simulate_plots_the_trajectory_the_same_every_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let act = write(dir.path(), "act.txt", &"3,3,3\n".repeat(50));
+    let run = |plot: &str| {
+        let out = dir.path().join("out.csv");
+        let plot = dir.path().join(plot);
+        let o = macacc(&[
+            "simulate",
+            "--vehicles",
+            "3",
+            "--init-factor",
+            "2",
+            "--actions",
+            &act,
+            "--output",
+            out.to_str().unwrap(),
+            "--plot",
+            plot.to_str().unwrap(),
+        ]);
+        (o, plot)
+    };
+    let (o, a) = run("a.png");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (_, b) = run("b.png");
+    let (pa, pb) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    assert_eq!(pa, pb, "the same trajectory draws the same bytes");
+    let dec = png::Decoder::new(std::io::Cursor::new(pa.as_slice()));
+    let mut r = dec.read_info().unwrap();
+    let mut buf = vec![0; r.output_buffer_size().unwrap()];
+    let info = r.next_frame(&mut buf).unwrap();
+    // Three stacked panels: 900 wide, 3 * 280 + 60 high.
+    assert_eq!((info.width, info.height), (900, 900));
+    let px: Vec<&[u8]> = buf[..info.buffer_size()].chunks(3).collect();
+    let coloured = px
+        .iter()
+        .filter(|p| p[0].abs_diff(p[1]) > 40 || p[1].abs_diff(p[2]) > 40)
+        .count();
+    assert!(coloured > 1000, "{coloured} coloured pixels");
+    let (o, s) = run("t.svg");
+    assert!(o.status.success());
+    let svg = std::fs::read_to_string(s).unwrap();
+    for label in ["Headway [m]", "Speed [m/s]", "Acceleration", "vehicle 3", "h_c"] {
+        assert!(svg.contains(label), "{label} not in the SVG");
+    }
+    // Only PNG and SVG, checked before anything is written.
+    let (o, _) = run("t.jpg");
+    assert_clean_failure(
+        &o,
+        &dir.path().join("t.jpg"),
+        "allowed a file ending in .png or .svg",
+    );
+}

@@ -86,6 +86,28 @@ pub fn run(a: &EvaluateArgs) -> Result<()> {
                 fmt(s.avg_velocity),
                 format!("{}/{}", s.collisions, s.episodes)
             );
+            // docs/measures.md, over the collision-free episodes.
+            let m = &s.measures;
+            println!(
+                "{:<14} {:>12} {:>12} {:>13} {:>13} {:>11} {:>10}",
+                "string_stable",
+                "max_ratio_l2",
+                "min_headway",
+                "min_ttc_s",
+                "below_h_c_s",
+                "rms_accel",
+                "rms_jerk"
+            );
+            println!(
+                "{:<14} {:>12} {:>12} {:>13} {:>13} {:>11} {:>10}",
+                format!("{}/{}", m.string_stable, m.episodes),
+                fmt(m.max_string_l2),
+                fmt(m.min_headway),
+                fmt(m.min_ttc_s),
+                fmt(m.below_safe_headway_s),
+                fmt(m.rms_accel),
+                fmt(m.rms_jerk)
+            );
         }
         Report::Grid(r) => {
             let s = &r.summary;

@@ -201,9 +201,21 @@ fn tables_from_hand_made_runs() {
     assert_eq!(
         m2[3..],
         [
-            "3", "1200", "21.00", "19.91", "15.50", "15.32", "13/30", "0/50"
+            "3", "1200", "21.00", "19.91", "15.50", "15.32", "13/30", "0/50", "-", "-", "-", "-"
         ]
     );
+    // The measures: the fixture's evaluations predate them ("-"), and the
+    // OVM baseline is evaluated on their seed (2000) with the run's
+    // platoon; in catchup the OVM amplifies the leader's disturbance down
+    // the platoon (docs/measures.md), so its episode is not string-stable.
+    let ms = table(&tabs, "measures");
+    assert_eq!(row(ms, "MACACC")[3..6], ["0", "13/30", "-"]);
+    let ovm = ms
+        .rows
+        .iter()
+        .find(|r| r[0] == "catchup" && r[2] == measures::OVM_LABEL)
+        .expect("an OVM row for catchup");
+    assert_eq!(ovm[3..6], ["-", "0/1", "0/1"]);
     // Table III: two seeds: mean -150, std sqrt(2 * 50^2) = 70.71.
     let m3 = row(table(&tabs, "table3-unseen"), "MACACC");
     assert_eq!(
@@ -722,16 +734,16 @@ fn a_report_of_platoon_runs_only_has_no_atsc_table() {
     assert!(!md.contains("Traffic-signal control"), "{md}");
     let html = std::fs::read_to_string(out.path().join("report.html")).unwrap();
     assert!(!html.contains("id=\"atsc\""));
-    // The platoon's seven tables, the list of groups and the two study
-    // tables, nothing more.
-    assert_eq!(w.tables, 10);
+    // The platoon's eight tables (the measures one included), the list of
+    // groups and the two study tables, nothing more.
+    assert_eq!(w.tables, 11);
     let csvs = std::fs::read_dir(out.path().join("tables"))
         .unwrap()
         .count();
-    assert_eq!(csvs, 10);
+    assert_eq!(csvs, 11);
     // One grid run brings the table back.
     write_atsc_run(runs.path(), "atsc/ia2c-1", "ia2c", 1, 0.0);
     let w = write_report(runs.path(), out.path()).unwrap();
-    assert_eq!(w.tables, 11);
+    assert_eq!(w.tables, 12);
     assert!(out.path().join("tables/atsc.csv").is_file());
 }
