@@ -662,8 +662,7 @@ mod tests {
         // Columns: step, h_1, h_2, v_1, v_2, u_1, u_2.
         for (p, col) in [(0, 1), (1, 3)] {
             for i in 0..2 {
-                let want: Vec<(f64, f64)> =
-                    rows.iter().map(|r| (r[0] * 0.1, r[col + i])).collect();
+                let want: Vec<(f64, f64)> = rows.iter().map(|r| (r[0] * 0.1, r[col + i])).collect();
                 assert_eq!(panels[p].lines[i].1, want, "panel {p}, vehicle {}", i + 1);
             }
         }

@@ -282,7 +282,13 @@ fn simulate_plots_the_trajectory_the_same_every_time() {
     let (o, s) = run("t.svg");
     assert!(o.status.success());
     let svg = std::fs::read_to_string(s).unwrap();
-    for label in ["Headway [m]", "Speed [m/s]", "Acceleration", "vehicle 3", "h_c"] {
+    for label in [
+        "Headway [m]",
+        "Speed [m/s]",
+        "Acceleration",
+        "vehicle 3",
+        "h_c",
+    ] {
         assert!(svg.contains(label), "{label} not in the SVG");
     }
     // Only PNG and SVG, checked before anything is written.

@@ -493,15 +493,20 @@ where
         let last = k + 1 == panels.len();
         let mut chart = ChartBuilder::on(area)
             .margin(8)
+            .margin_right(28)
             .x_label_area_size(if last { 40 } else { 18 })
             .y_label_area_size(70)
             .build_cartesian_2d(x0..x1, y0..y1)?;
+        let (xs, ys) = (x1 - x0, y1 - y0);
+        let x_fmt = move |x: &f64| span_number(*x, xs);
+        let y_fmt = move |y: &f64| span_number(*y, ys);
         let mut mesh = chart.configure_mesh();
         mesh.y_desc(&p.y_label)
             .label_style(label_font.clone())
             .max_light_lines(1)
             .light_line_style(RGBColor(240, 240, 240))
-            .y_label_formatter(&|y| axis_number(*y));
+            .x_label_formatter(&x_fmt)
+            .y_label_formatter(&y_fmt);
         if last {
             mesh.x_desc(&f.x_label);
         }
@@ -636,6 +641,21 @@ where
         )))?;
     }
     Ok(())
+}
+
+/// An axis number with as many decimals as an axis spanning `span` needs
+/// to tell its ticks apart (a speed axis of 15.0 to 15.3 is not all "15").
+fn span_number(y: f64, span: f64) -> String {
+    let d = if span >= 20.0 {
+        0
+    } else if span >= 2.0 {
+        1
+    } else if span >= 0.2 {
+        2
+    } else {
+        3
+    };
+    format!("{y:.d$}")
 }
 
 /// Axis numbers in k / M for training steps.

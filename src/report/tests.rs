@@ -747,3 +747,77 @@ fn a_report_of_platoon_runs_only_has_no_atsc_table() {
     assert_eq!(w.tables, 12);
     assert!(out.path().join("tables/atsc.csv").is_file());
 }
+
+#[test]
+fn the_sequential_colour_map_by_hand() {
+    use figures::sequential;
+    let rgb = |c: plotters::style::RGBColor| (c.0, c.1, c.2);
+    assert_eq!(rgb(sequential(0.0)), (68, 1, 84));
+    assert_eq!(rgb(sequential(0.5)), (33, 145, 140));
+    assert_eq!(rgb(sequential(1.0)), (253, 231, 37));
+    // Halfway to the middle: (68 + 33) / 2 = 50.5 rounds to 51.
+    assert_eq!(rgb(sequential(0.25)), (51, 73, 112));
+    // Out of range and NaN are clamped.
+    assert_eq!(rgb(sequential(7.0)), (253, 231, 37));
+    assert_eq!(rgb(sequential(f64::NAN)), (68, 1, 84));
+}
+
+#[test]
+fn panels_and_heatmaps_draw_real_deterministic_images() {
+    let panels = figures::Figure {
+        id: "p".into(),
+        title: "panels".into(),
+        caption: String::new(),
+        x_label: "Time [s]".into(),
+        y_label: String::new(),
+        kind: figures::Kind::Panels {
+            panels: (0..2)
+                .map(|k| figures::Panel {
+                    y_label: format!("panel {k}"),
+                    lines: (0..3)
+                        .map(|i| {
+                            let pts = (0..50)
+                                .map(|t| (t as f64, (t * (i + 1) + k) as f64))
+                                .collect();
+                            (format!("vehicle {}", i + 1), pts)
+                        })
+                        .collect(),
+                    refs: vec![("ref".into(), 10.0)],
+                })
+                .collect(),
+        },
+    };
+    let heat = figures::Figure {
+        id: "h".into(),
+        title: "heatmap".into(),
+        caption: String::new(),
+        x_label: "Time [s]".into(),
+        y_label: "Intersection".into(),
+        kind: figures::Kind::Heatmap {
+            rows: (1..=25).map(|i| format!("nt{i}")).collect(),
+            x: (0..60).map(|t| 5.0 * t as f64).collect(),
+            values: (0..25)
+                .map(|r| (0..60).map(|t| ((r * t) % 7) as f64).collect())
+                .collect(),
+            value_label: "Queue".into(),
+        },
+    };
+    for (f, size) in [(&panels, (900, 620)), (&heat, (900, 690))] {
+        assert_eq!(figures::size(f), size);
+        let png = figures::png(f).unwrap();
+        assert_eq!(png, figures::png(f).unwrap(), "{}", f.id);
+        let dec = png::Decoder::new(std::io::Cursor::new(png.as_slice()));
+        let mut r = dec.read_info().unwrap();
+        let mut buf = vec![0; r.output_buffer_size().unwrap()];
+        let info = r.next_frame(&mut buf).unwrap();
+        assert_eq!((info.width, info.height), size);
+        let px: Vec<&[u8]> = buf[..info.buffer_size()].chunks(3).collect();
+        let coloured = px
+            .iter()
+            .filter(|p| p[0].abs_diff(p[1]) > 40 || p[1].abs_diff(p[2]) > 40)
+            .count();
+        assert!(coloured > px.len() / 50, "{}: {coloured}", f.id);
+        let svg = figures::svg(f).unwrap();
+        assert!(svg.contains(&f.title), "{}", f.id);
+    }
+}
