@@ -201,9 +201,21 @@ fn tables_from_hand_made_runs() {
     assert_eq!(
         m2[3..],
         [
-            "3", "1200", "21.00", "19.91", "15.50", "15.32", "13/30", "0/50"
+            "3", "1200", "21.00", "19.91", "15.50", "15.32", "13/30", "0/50", "-", "-", "-", "-"
         ]
     );
+    // The measures: the fixture's evaluations predate them ("-"), and the
+    // OVM baseline is evaluated on their seed (2000) with the run's
+    // platoon; in catchup the OVM amplifies the leader's disturbance down
+    // the platoon (docs/measures.md), so its episode is not string-stable.
+    let ms = table(&tabs, "measures");
+    assert_eq!(row(ms, "MACACC")[3..6], ["0", "13/30", "-"]);
+    let ovm = ms
+        .rows
+        .iter()
+        .find(|r| r[0] == "catchup" && r[2] == measures::OVM_LABEL)
+        .expect("an OVM row for catchup");
+    assert_eq!(ovm[3..6], ["-", "0/1", "0/1"]);
     // Table III: two seeds: mean -150, std sqrt(2 * 50^2) = 70.71.
     let m3 = row(table(&tabs, "table3-unseen"), "MACACC");
     assert_eq!(
@@ -722,16 +734,90 @@ fn a_report_of_platoon_runs_only_has_no_atsc_table() {
     assert!(!md.contains("Traffic-signal control"), "{md}");
     let html = std::fs::read_to_string(out.path().join("report.html")).unwrap();
     assert!(!html.contains("id=\"atsc\""));
-    // The platoon's seven tables, the list of groups and the two study
-    // tables, nothing more.
-    assert_eq!(w.tables, 10);
+    // The platoon's eight tables (the measures one included), the list of
+    // groups and the two study tables, nothing more.
+    assert_eq!(w.tables, 11);
     let csvs = std::fs::read_dir(out.path().join("tables"))
         .unwrap()
         .count();
-    assert_eq!(csvs, 10);
+    assert_eq!(csvs, 11);
     // One grid run brings the table back.
     write_atsc_run(runs.path(), "atsc/ia2c-1", "ia2c", 1, 0.0);
     let w = write_report(runs.path(), out.path()).unwrap();
-    assert_eq!(w.tables, 11);
+    assert_eq!(w.tables, 12);
     assert!(out.path().join("tables/atsc.csv").is_file());
+}
+
+#[test]
+fn the_sequential_colour_map_by_hand() {
+    use figures::sequential;
+    let rgb = |c: plotters::style::RGBColor| (c.0, c.1, c.2);
+    assert_eq!(rgb(sequential(0.0)), (68, 1, 84));
+    assert_eq!(rgb(sequential(0.5)), (33, 145, 140));
+    assert_eq!(rgb(sequential(1.0)), (253, 231, 37));
+    // Halfway to the middle: (68 + 33) / 2 = 50.5 rounds to 51.
+    assert_eq!(rgb(sequential(0.25)), (51, 73, 112));
+    // Out of range and NaN are clamped.
+    assert_eq!(rgb(sequential(7.0)), (253, 231, 37));
+    assert_eq!(rgb(sequential(f64::NAN)), (68, 1, 84));
+}
+
+#[test]
+fn panels_and_heatmaps_draw_real_deterministic_images() {
+    let panels = figures::Figure {
+        id: "p".into(),
+        title: "panels".into(),
+        caption: String::new(),
+        x_label: "Time [s]".into(),
+        y_label: String::new(),
+        kind: figures::Kind::Panels {
+            panels: (0..2)
+                .map(|k| figures::Panel {
+                    y_label: format!("panel {k}"),
+                    lines: (0..3)
+                        .map(|i| {
+                            let pts = (0..50)
+                                .map(|t| (t as f64, (t * (i + 1) + k) as f64))
+                                .collect();
+                            (format!("vehicle {}", i + 1), pts)
+                        })
+                        .collect(),
+                    refs: vec![("ref".into(), 10.0)],
+                })
+                .collect(),
+        },
+    };
+    let heat = figures::Figure {
+        id: "h".into(),
+        title: "heatmap".into(),
+        caption: String::new(),
+        x_label: "Time [s]".into(),
+        y_label: "Intersection".into(),
+        kind: figures::Kind::Heatmap {
+            rows: (1..=25).map(|i| format!("nt{i}")).collect(),
+            x: (0..60).map(|t| 5.0 * t as f64).collect(),
+            values: (0..25)
+                .map(|r| (0..60).map(|t| ((r * t) % 7) as f64).collect())
+                .collect(),
+            value_label: "Queue".into(),
+        },
+    };
+    for (f, size) in [(&panels, (900, 620)), (&heat, (900, 690))] {
+        assert_eq!(figures::size(f), size);
+        let png = figures::png(f).unwrap();
+        assert_eq!(png, figures::png(f).unwrap(), "{}", f.id);
+        let dec = png::Decoder::new(std::io::Cursor::new(png.as_slice()));
+        let mut r = dec.read_info().unwrap();
+        let mut buf = vec![0; r.output_buffer_size().unwrap()];
+        let info = r.next_frame(&mut buf).unwrap();
+        assert_eq!((info.width, info.height), size);
+        let px: Vec<&[u8]> = buf[..info.buffer_size()].chunks(3).collect();
+        let coloured = px
+            .iter()
+            .filter(|p| p[0].abs_diff(p[1]) > 40 || p[1].abs_diff(p[2]) > 40)
+            .count();
+        assert!(coloured > px.len() / 50, "{}: {coloured}", f.id);
+        let svg = figures::svg(f).unwrap();
+        assert!(svg.contains(&f.title), "{}", f.id);
+    }
 }
