@@ -454,6 +454,80 @@ impl MultiAgentEnv for CaccEnv {
     }
 }
 
+/// Everything of a [`CaccEnv`] that changes during an episode (the lead
+/// vehicle's profile follows from `init_factor`): what a copy of a
+/// mid-episode env needs to continue it bit for bit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CaccState {
+    pub h: Vec<f64>,
+    pub v: Vec<f64>,
+    pub u: Vec<f64>,
+    pub t: usize,
+    pub collided: bool,
+    pub done: bool,
+    pub init_factor: f64,
+}
+
+/// A [`CaccState`] that does not fit the env it is restored into.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("invalid platoon state: {0}")]
+pub struct StateError(String);
+
+impl CaccEnv {
+    /// The current dynamic state (see [`CaccEnv::restore`]).
+    pub fn snapshot(&self) -> CaccState {
+        CaccState {
+            h: self.h.clone(),
+            v: self.v.clone(),
+            u: self.u.clone(),
+            t: self.t,
+            collided: self.collided,
+            done: self.done,
+            init_factor: self.init_factor,
+        }
+    }
+
+    /// Continue from `s` (taken from an env of the same configuration):
+    /// the lead profile is rebuilt from its factor, the rest copied. On an
+    /// error the env is unchanged.
+    pub fn restore(&mut self, s: &CaccState) -> Result<(), StateError> {
+        let n = self.n;
+        for (name, x) in [("h", &s.h), ("v", &s.v), ("u", &s.u)] {
+            if x.len() != n {
+                return Err(StateError(format!(
+                    "`{name}` has {} values: expected {n} (one per vehicle)",
+                    x.len()
+                )));
+            }
+            if let Some(bad) = x.iter().find(|x| !x.is_finite()) {
+                return Err(StateError(format!(
+                    "`{name}` holds {bad}: allowed finite numbers"
+                )));
+            }
+        }
+        if s.t > self.cfg.episode_steps {
+            return Err(StateError(format!(
+                "`t` = {} is out of range: allowed 0..={}",
+                s.t, self.cfg.episode_steps
+            )));
+        }
+        if !(s.init_factor.is_finite() && s.init_factor > 0.0) {
+            return Err(StateError(format!(
+                "`init_factor` = {} is out of range: allowed a finite number > 0",
+                s.init_factor
+            )));
+        }
+        self.reset_with_factor(s.init_factor);
+        self.h.copy_from_slice(&s.h);
+        self.v.copy_from_slice(&s.v);
+        self.u.copy_from_slice(&s.u);
+        self.t = s.t;
+        self.collided = s.collided;
+        self.done = s.done;
+        Ok(())
+    }
+}
+
 impl CaccEnv {
     /// Put the platoon in an arbitrary state (tests only).
     #[cfg(test)]

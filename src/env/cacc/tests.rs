@@ -352,3 +352,59 @@ fn spatial_reward_mixing() {
     assert_close!(out[1], 6.5 / 2.0);
     assert_close!(out[2], 6.61 / 2.0);
 }
+
+#[test]
+fn snapshot_restore_continues_bit_for_bit() {
+    for scenario in [Scenario::Catchup, Scenario::Slowdown] {
+        let c = cfg(scenario, 4);
+        let mut a = CaccEnv::new(&c);
+        a.set_train_mode(false);
+        a.reset(3).unwrap();
+        let mut r = [0.0; 4];
+        for t in 0..37 {
+            a.step(&[t % 4, (t + 1) % 4, 3, 0], &mut r).unwrap();
+        }
+        // A fresh env of the same configuration, moved to a's state.
+        let mut b = CaccEnv::new(&c);
+        b.set_train_mode(false);
+        b.restore(&a.snapshot()).unwrap();
+        assert_eq!(b.snapshot(), a.snapshot());
+        let (mut ra, mut rb) = ([0.0; 4], [0.0; 4]);
+        for t in 0..100 {
+            let act = [(t * 3) % 4, t % 4, (t / 2) % 4, 1];
+            let da = a.step(&act, &mut ra).unwrap();
+            let db = b.step(&act, &mut rb).unwrap();
+            assert_eq!(da, db);
+            assert_eq!(ra.map(f64::to_bits), rb.map(f64::to_bits));
+            for i in 0..4 {
+                assert_eq!(obs(&a, i).map(f64::to_bits), obs(&b, i).map(f64::to_bits));
+            }
+        }
+        assert_eq!(a.t(), 137);
+    }
+}
+
+#[test]
+fn restore_refuses_states_of_another_env() {
+    let mut e = CaccEnv::new(&cfg(Scenario::Catchup, 3));
+    e.reset(0).unwrap();
+    let before = e.snapshot();
+    let mut s = before.clone();
+    s.h.pop();
+    let err = e.restore(&s).unwrap_err().to_string();
+    assert_eq!(
+        err,
+        "invalid platoon state: `h` has 2 values: expected 3 (one per vehicle)"
+    );
+    let mut s = before.clone();
+    s.v[1] = f64::NAN;
+    assert!(e.restore(&s).unwrap_err().to_string().contains("`v` holds NaN"));
+    let mut s = before.clone();
+    s.t = 601;
+    assert!(e.restore(&s).unwrap_err().to_string().contains("`t` = 601 is out of range: allowed 0..=600"));
+    let mut s = before.clone();
+    s.init_factor = 0.0;
+    assert!(e.restore(&s).is_err());
+    // Refused states leave the env as it was.
+    assert_eq!(e.snapshot(), before);
+}
