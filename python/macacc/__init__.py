@@ -22,10 +22,12 @@ import json
 import os
 from typing import Any, Callable, Mapping, Optional, Sequence, Union
 
-from . import _core
+import numpy as np
+
+from . import _args, _core
 from . import atsc_v0, cacc_v0
 
-__all__ = ["atsc_v0", "cacc_v0", "load_policy", "Policy", "train", "evaluate"]
+__all__ = ["atsc_v0", "cacc_v0", "load_policy", "Policy", "train", "evaluate", "evaluate_policy"]
 __version__ = _core.__version__
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -78,6 +80,8 @@ class Policy:
         interfaces that pass it and is not needed: the policy's own state is
         kept in this object.
         """
+        if not isinstance(obs, Mapping):
+            raise ValueError(f"obs is a {type(obs).__name__}: allowed a dict {{agent: observation array}} of every agent")
         if not isinstance(obs, dict):
             obs = dict(obs)
         return self._core.act(obs)
@@ -117,9 +121,15 @@ def train(
     """
     cfg_json = cfg_path = None
     if isinstance(config, Mapping):
-        cfg_json = json.dumps(config)
-    elif config is not None:
+        cfg_json = json.dumps(_args.plain(config, ""))
+    elif isinstance(config, (str, os.PathLike)):
         cfg_path = os.fspath(config)
+    elif config is not None:
+        raise ValueError(f"config is a {type(config).__name__}: allowed None, a dict shaped like config.toml, or a TOML file's path")
+    if steps is not None:
+        steps = _args.check_int("steps", steps, 1, _args.U64_MAX)
+    if progress is not None and not callable(progress):
+        raise ValueError(f"progress is a {type(progress).__name__}: allowed None or a function of one dict")
     out = _core.train(
         os.fspath(output),
         config_json=cfg_json,
@@ -151,6 +161,20 @@ def evaluate(
     """
     import warnings
 
+    if episodes is not None:
+        episodes = _args.check_int("episodes", episodes, 1, 1_000_000)
+    if seeds is not None:
+        if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (Sequence, np.ndarray)):
+            raise ValueError(f"seeds {seeds!r}: allowed None or a list of integers 0..2^64")
+        seeds = [_args.check_int("seeds[]", s, 0, _args.U64_MAX) for s in seeds]
+    if init_range is not None:
+        r = list(init_range) if isinstance(init_range, (Sequence, np.ndarray)) else None
+        if r is None or len(r) != 2 or not all(_args.is_real(x) for x in r):
+            raise ValueError(f"init_range {init_range!r}: allowed None or two numbers (lo, hi) with 0 < lo <= hi")
+        init_range = [float(x) for x in r]
+    if greedy is not None and not isinstance(greedy, (bool, np.bool_)):
+        raise ValueError(f"greedy {greedy!r}: allowed None, True or False")
+
     out = json.loads(
         _core.evaluate(
             os.fspath(run_dir),
@@ -165,3 +189,57 @@ def evaluate(
     if s is not None:
         warnings.warn(f"evaluation seed {s} was also a training seed of this run")
     return out
+
+
+def evaluate_policy(
+    policy: Any,
+    env: Optional[Mapping[str, Any]] = None,
+    episodes: Optional[int] = None,
+    *,
+    seeds: Optional[Sequence[int]] = None,
+    init_range: Optional[Sequence[float]] = None,
+) -> dict:
+    """Evaluate any policy on the platoon exactly as :func:`evaluate`
+    evaluates a macacc run: greedy is up to the policy, test-mode reward,
+    seeds 2000, 2010, ... (``episodes``, default 50) unless ``seeds``, the
+    same per-episode values and summary (``reward``: the mean per-step
+    global reward, a collision's -G steps to the end of its 60-step batch
+    included, as macacc's trainer and evaluation count them).
+
+    ``policy`` is a function ``obs -> actions`` (``{agent: own
+    observation, 5 float64}`` to ``{agent: int action}``) or an object with
+    such an ``act`` method and, optionally, ``reset()`` (called at every
+    episode start). ``env`` holds :func:`macacc.cacc_v0.parallel_env`'s
+    keyword arguments (``scenario``, ``vehicles``, any ``[env]`` key).
+    Returns ``{"summary": ..., "episodes": [...]}``; an exception raised by
+    the policy propagates.
+    """
+    act = getattr(policy, "act", policy)
+    if not callable(act):
+        raise ValueError(f"policy is a {type(policy).__name__}: allowed a function obs -> actions or an object with act(obs)")
+    reset = getattr(policy, "reset", None)
+    if reset is not None and not callable(reset):
+        reset = None
+    kwargs = dict(env or {})
+    scenario = kwargs.pop("scenario", "catchup")
+    vehicles = kwargs.pop("vehicles", 8)
+    for k in ("init_factor", "train_reward", "inputs", "render_mode"):
+        if k in kwargs:
+            raise ValueError(f"env key `{k}` is not an evaluation setting: allowed scenario, vehicles and [env] keys")
+    cfg = cacc_v0._env_config(scenario, vehicles, kwargs.pop("init_range", None), kwargs)
+    if episodes is not None:
+        episodes = _args.check_int("episodes", episodes, 1, 1_000_000)
+    if seeds is not None:
+        if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (Sequence, np.ndarray)):
+            raise ValueError(f"seeds {seeds!r}: allowed None or a list of integers 0..2^64")
+        seeds = [_args.check_int("seeds[]", s, 0, _args.U64_MAX) for s in seeds]
+    if init_range is not None:
+        r = list(init_range) if isinstance(init_range, (Sequence, np.ndarray)) else None
+        if r is None or len(r) != 2 or not all(_args.is_real(x) for x in r):
+            raise ValueError(f"init_range {init_range!r}: allowed None or two numbers (lo, hi) with 0 < lo <= hi")
+        init_range = [float(x) for x in r]
+    return json.loads(
+        _core.evaluate_policy(
+            act, json.dumps(cfg), reset=reset, episodes=episodes, seeds=seeds, init_range=init_range
+        )
+    )

@@ -26,7 +26,8 @@ import numpy as np
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from . import _core
+from . import _args, _core
+from ._render import grid_image
 
 __all__ = ["parallel_env", "env", "AtscParallelEnv", "PHASES"]
 
@@ -67,7 +68,10 @@ class AtscParallelEnv(ParallelEnv):
         cache_dir: where the network built by ``netconvert`` is cached
             (default ``$XDG_CACHE_HOME/macacc/atsc``); it is built once per
             setting.
-        render_mode: ``None`` or ``"ansi"``; :meth:`render` returns text.
+        render_mode: ``None``, ``"ansi"`` (:meth:`render` returns text) or
+            ``"rgb_array"`` (an ``[H, W, 3]`` uint8 image of the grid: each
+            intersection in its phase's colour, a bar of its halting
+            vehicles).
         **config: any other key of ``macacc config --env atsc``'s
             ``[atsc]`` table (``episode_steps``, ``peak_flow1``,
             ``peak_flow2``, ``sumo``, ``netconvert``, ``read_timeout_s``,
@@ -78,9 +82,19 @@ class AtscParallelEnv(ParallelEnv):
     the episode's last step, by :meth:`close`, at the next reset, and when
     the env is garbage-collected. A step is one call into Rust (one TraCI
     round trip), and it releases the GIL while SUMO simulates.
+
+    Infos. Every agent's info holds the same keys at ``reset`` and at
+    every ``step``: ``seed`` (the episode's) and ``t`` (steps taken). The
+    traffic metrics are :attr:`episode_metrics`, not an info key.
+
+    Copies. The env pickles and ``copy.deepcopy``-s: the copy is rebuilt
+    from the settings with a SUMO of its own; a copy made mid-episode starts
+    its SUMO with the episode's seed and replays the episode's actions (and
+    fingerprints), so it continues as the original would (SUMO is
+    deterministic for a seed). Replaying costs about the episode's steps so far.
     """
 
-    metadata = {"name": "atsc_v0", "render_modes": ["ansi"], "is_parallelizable": True}
+    metadata = {"name": "atsc_v0", "render_modes": ["ansi", "rgb_array"], "is_parallelizable": True, "render_fps": 4}
 
     def __init__(
         self,
@@ -90,8 +104,22 @@ class AtscParallelEnv(ParallelEnv):
         render_mode: Optional[str] = None,
         **config: Any,
     ):
-        if render_mode not in (None, "ansi"):
-            raise ValueError(f"unknown render_mode {render_mode!r}: allowed None, 'ansi'")
+        _args.check_choice("render_mode", "None" if render_mode is None else render_mode, ("None", "ansi", "rgb_array"))
+        if not isinstance(inputs, str):
+            raise ValueError(f"inputs {inputs!r}: allowed a string (own, neighbours, fingerprints, or an algorithm name)")
+        config = _args.plain(dict(config), "atsc")
+        #: The constructor's arguments: what a copy is rebuilt from.
+        self._settings = dict(
+            config,
+            inputs=inputs,
+            record_metrics=bool(record_metrics),
+            cache_dir=None if cache_dir is None else os.fspath(cache_dir),
+            render_mode=render_mode,
+        )
+        #: The running episode as a copy replays it: its seed and every
+        #: step's actions and fingerprints, in order (None between episodes).
+        self._episode: Optional[dict] = None
+        self._next_seed = 0
         self._core = _core.AtscCore(
             json.dumps(config),
             inputs,
@@ -131,19 +159,26 @@ class AtscParallelEnv(ParallelEnv):
 
     def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
         # No option is read; PettingZoo's api test passes one.
+        seed = self._next_seed if seed is None else _args.check_seed(seed)
         obs, infos = self._core.reset(seed)
+        # SUMO's seeds are C ints: the sequence wraps as the core's does.
+        self._next_seed = (seed + 1) % 2**31
+        self._episode = {"seed": seed, "events": []}
         self.agents = self.possible_agents[:]
         return obs, infos
 
     def step(self, actions: dict):
-        obs, rewards, terms, truncs, infos = self._step(actions)
+        if not isinstance(actions, dict):
+            raise ValueError(
+                f"actions is a {type(actions).__name__}: allowed a dict {{agent: int action}} of every agent in env.agents"
+            )
+        out = self._step(actions)
         if self._core.over:
             self.agents = []
-            metrics = self.episode_metrics
-            if metrics is not None:
-                for info in infos.values():
-                    info["episode_metrics"] = metrics
-        return obs, rewards, terms, truncs, infos
+            self._episode = None
+        elif self._episode is not None:
+            self._episode["events"].append(("step", [int(actions[a]) for a in self.possible_agents]))
+        return out
 
     @property
     def episode_metrics(self) -> Optional[dict]:
@@ -159,19 +194,50 @@ class AtscParallelEnv(ParallelEnv):
         of 5 values per agent), shown to its neighbours in the next
         observation when ``inputs`` includes fingerprints."""
         self._core.set_fingerprints(probs)
+        if self._episode is not None:
+            copied = {k: np.array(v, dtype=np.float64) for k, v in probs.items()}
+            self._episode["events"].append(("fingerprints", copied))
 
     def state(self) -> np.ndarray:
         """Global state: every intersection's 12 normalised waves, nt1 first."""
         return self._core.state()
 
-    def render(self) -> str:
-        """Each intersection's phase and halting vehicles, as text."""
+    def render(self):
+        """Each intersection's phase and halting vehicles: text
+        (``render_mode="ansi"``), an image (``"rgb_array"``), or, with no
+        render mode, ``None`` after a warning."""
+        if self.render_mode == "rgb_array":
+            return grid_image(self._core.last_actions, self._core.last_halting, int(self.config["grid"]))
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() without a render_mode: give render_mode='ansi' or 'rgb_array'")
+            return None
         return self._core.render()
 
     def close(self) -> None:
         """Stop the episode's SUMO (the env can be reset again)."""
         self._core.close()
         self.agents = []
+        self._episode = None
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in ("_core", "_step")}
+
+    def __setstate__(self, state: dict) -> None:
+        state = dict(state)
+        self.__init__(**state["_settings"])
+        episode = state.pop("_episode")
+        self.__dict__.update(state)
+        if episode is not None:
+            # A SUMO of the copy's own, brought to the original's step.
+            next_seed = self._next_seed
+            self.reset(seed=episode["seed"])
+            for kind, value in episode["events"]:
+                if kind == "step":
+                    self.step(dict(zip(self.possible_agents, value)))
+                else:
+                    self.set_fingerprints(value)
+            self._next_seed = next_seed
+            self.agents = state["agents"]
 
     @property
     def t(self) -> int:

@@ -76,11 +76,6 @@ impl Agents {
         self.names[i].bind(py)
     }
 
-    /// The names, in agent order.
-    pub fn names(&self) -> &[Py<PyString>] {
-        &self.names
-    }
-
     /// The names as a Python list.
     pub fn name_list<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
         PyList::new(py, self.names.iter().map(|n| n.bind(py)))
@@ -97,6 +92,25 @@ impl Agents {
             let u = 1.0 / f.len() as f64;
             f.fill(u);
         }
+    }
+
+    /// Every agent's fingerprint (a copy of a mid-episode env carries them).
+    pub fn fingerprints(&self) -> &[Vec<f64>] {
+        &self.fingerprints
+    }
+
+    /// Replace every agent's fingerprint (`rows` as [`Agents::fingerprints`]
+    /// returned them); on an error nothing changes.
+    pub fn restore_fingerprints(&mut self, rows: Vec<Vec<f64>>) -> PyResult<()> {
+        let fits = rows.len() == self.fingerprints.len()
+            && rows.iter().zip(&self.fingerprints).all(|(r, f)| r.len() == f.len());
+        if !fits {
+            return Err(value_err(
+                "invalid state: `fingerprints` must hold one row of action probabilities per agent",
+            ));
+        }
+        self.fingerprints = rows;
+        Ok(())
     }
 
     /// One dict `name -> new float64 array` of every agent's input.
@@ -136,12 +150,19 @@ impl Agents {
                     "no action for agent `{name}`: give one action per agent of env.agents"
                 )));
             };
-            let a: i64 = a.extract().map_err(|_| {
-                value_err(format!(
-                    "the action of agent `{name}` is {a}: allowed integers 0..={}",
-                    env.n_actions(i) - 1
-                ))
-            })?;
+            // bool is an int to Python; an action is a number, not a flag.
+            let is_bool = a.is_instance_of::<pyo3::types::PyBool>();
+            let a: i64 = match a.extract() {
+                Ok(v) if !is_bool => v,
+                _ => {
+                    let shown = a.repr().map(|r| r.to_string()).unwrap_or_default();
+                    let ty = a.get_type().name().map(|t| t.to_string()).unwrap_or_default();
+                    return Err(value_err(format!(
+                        "the action of agent `{name}` is {shown} ({ty}): allowed integers 0..={}",
+                        env.n_actions(i) - 1
+                    )));
+                }
+            };
             self.actions[i] = usize::try_from(a).map_err(|_| {
                 value_err(format!(
                     "action {a} of agent {i} (`{name}`) is out of range: allowed 0..={}",
@@ -169,29 +190,26 @@ impl Agents {
     /// The PettingZoo step tuple `(obs, rewards, terminations,
     /// truncations, infos)`: each agent's reward from [`Agents::rewards`],
     /// the same termination and truncation flags for every agent, and per
-    /// agent an info dict holding `key: value`.
-    pub fn step_tuple<'py, V: IntoPyObject<'py> + Copy>(
+    /// agent an info dict filled by `info` (the keys [`Agents::reset_infos`]
+    /// gives too: trainers build their info specs from reset's).
+    pub fn step_tuple<'py>(
         &self,
         obs: Bound<'py, PyDict>,
         terminated: bool,
         truncated: bool,
-        key: &Bound<'py, PyString>,
-        value: V,
+        info: impl Fn(&Bound<'py, PyDict>) -> PyResult<()>,
     ) -> PyResult<Bound<'py, PyTuple>> {
         let py = obs.py();
         let rewards = PyDict::new(py);
         let terms = PyDict::new(py);
         let truncs = PyDict::new(py);
-        let infos = PyDict::new(py);
         for (name, &r) in self.names.iter().zip(&self.rewards) {
             let name = name.bind(py);
             rewards.set_item(name, r)?;
             terms.set_item(name, terminated)?;
             truncs.set_item(name, truncated)?;
-            let info = PyDict::new(py);
-            info.set_item(key, value)?;
-            infos.set_item(name, info)?;
         }
+        let infos = self.infos(py, info)?;
         PyTuple::new(
             py,
             [
@@ -202,6 +220,21 @@ impl Agents {
                 infos.into_any(),
             ],
         )
+    }
+
+    /// `{name: info}` with every agent's info dict filled by `info`.
+    pub fn infos<'py>(
+        &self,
+        py: Python<'py>,
+        info: impl Fn(&Bound<'py, PyDict>) -> PyResult<()>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let infos = PyDict::new(py);
+        for name in &self.names {
+            let d = PyDict::new(py);
+            info(&d)?;
+            infos.set_item(name.bind(py), d)?;
+        }
+        Ok(infos)
     }
 
     /// The fingerprints the next observation carries (inputs

@@ -2,8 +2,8 @@
 //! and evaluation API (`macacc::run`, `macacc::algo::team`, the requests of
 //! `macacc::train::request` and `macacc::eval::request`, which check the
 //! arguments as the CLI's do). When that API changes, this file is what
-//! adapts; the rest of the bindings see only [`Greedy`], [`train`] and
-//! [`evaluate`].
+//! adapts; the rest of the bindings see only [`Greedy`], [`train`],
+//! [`evaluate`] and [`evaluate_policy`].
 
 use anyhow::Result;
 use pyo3::prelude::*;
@@ -239,5 +239,125 @@ pub fn evaluate(
             Ok(serde_json::to_string(&ev)?)
         });
         json.map_err(anyhow_err)
+    })
+}
+
+/// A Python function as a team: `act(obs)` gets `{agent: own observation
+/// (5 float64)}` and returns `{agent: action}`; `reset()`, if given, is
+/// called at every episode start. The first error it raises is kept (the
+/// episode runs on with action 0) and raised when the evaluation returns.
+struct CallbackPolicy {
+    act: Py<PyAny>,
+    reset: Option<Py<PyAny>>,
+    names: Vec<Py<pyo3::types::PyString>>,
+    error: Option<PyErr>,
+}
+
+impl CallbackPolicy {
+    fn call(&self, py: Python<'_>, env: &dyn MultiAgentEnv, actions: &mut [usize]) -> PyResult<()> {
+        let obs = pyo3::types::PyDict::new(py);
+        let mut row = vec![0.0; macacc::env::cacc::OBS_DIM];
+        for (i, name) in self.names.iter().enumerate() {
+            env.observe(i, &mut row);
+            obs.set_item(name.bind(py), numpy::PyArray1::from_slice(py, &row))?;
+        }
+        let out = self.act.call1(py, (obs,))?;
+        let out = out.bind(py);
+        for (i, name) in self.names.iter().enumerate() {
+            let name = name.bind(py);
+            let a = out.get_item(name).map_err(|_| {
+                value_err(format!(
+                    "the policy's actions have no action for agent `{name}`: return {{agent: int action}} for every agent"
+                ))
+            })?;
+            let n = env.n_actions(i);
+            actions[i] = a
+                .extract::<i64>()
+                .ok()
+                .filter(|_| !a.is_instance_of::<pyo3::types::PyBool>())
+                .and_then(|x| usize::try_from(x).ok())
+                .filter(|&x| x < n)
+                .ok_or_else(|| {
+                    value_err(format!(
+                        "the policy's action of agent `{name}` is {a}: allowed integers 0..={}",
+                        n - 1
+                    ))
+                })?;
+        }
+        Ok(())
+    }
+}
+
+impl Policy for CallbackPolicy {
+    fn reset(&mut self) {
+        if self.error.is_some() {
+            return;
+        }
+        if let Some(f) = &self.reset {
+            self.error = Python::attach(|py| f.call0(py).err());
+        }
+    }
+
+    fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
+        if self.error.is_some() {
+            actions.fill(0);
+            return;
+        }
+        if let Err(e) = Python::attach(|py| self.call(py, env, actions)) {
+            actions.fill(0);
+            self.error = Some(e);
+        }
+    }
+
+    /// Never called: evaluation does not train.
+    fn set_params(&mut self, _: &[&[f32]]) {}
+}
+
+/// `macacc.evaluate_policy`: a Python policy on the platoon `config_json`
+/// (an `[env]` table), evaluated exactly as `macacc evaluate` evaluates a
+/// run (the same seeds, test reward, the same report).
+#[pyfunction]
+#[pyo3(signature = (act, config_json, reset=None, episodes=None, seeds=None, init_range=None))]
+pub fn evaluate_policy(
+    py: Python<'_>,
+    act: Py<PyAny>,
+    config_json: &str,
+    reset: Option<Py<PyAny>>,
+    episodes: Option<usize>,
+    seeds: Option<Vec<u64>>,
+    init_range: Option<[f64; 2]>,
+) -> PyResult<String> {
+    guard(|| {
+        let mut cfg: macacc::env::cacc::CaccConfig = serde_json::from_str(config_json)
+            .map_err(|e| value_err(format!("invalid environment configuration: {e}")))?;
+        cfg.validate().map_err(value_err)?;
+        let req = EvalRequest {
+            episodes,
+            seeds,
+            actions: None,
+            init_range,
+            output: None,
+            spelling: Spelling::Keyword,
+        };
+        req.check(Environment::Cacc).map_err(value_err)?;
+        let seeds = req.seeds(Environment::Cacc).map_err(value_err)?;
+        if let Some(r) = init_range {
+            cfg.init_range = r;
+        }
+        let mut env = CaccEnv::new(&cfg);
+        let mut policy = CallbackPolicy {
+            act,
+            reset,
+            names: (0..cfg.vehicles)
+                .map(|i| pyo3::types::PyString::intern(py, &vehicle_name(i)).unbind())
+                .collect(),
+            error: None,
+        };
+        let report = macacc::eval::evaluate(&mut env, &mut policy, &seeds)
+            .map_err(|e| anyhow_err(e.into()))?;
+        if let Some(e) = policy.error {
+            return Err(e);
+        }
+        serde_json::to_string(&report).map_err(crate::runtime_err)
     })
 }

@@ -48,6 +48,14 @@ impl AtscCore {
     }
 }
 
+/// One agent's info at reset and at every step: the episode's seed and
+/// the steps taken.
+fn atsc_info(d: &Bound<'_, PyDict>, seed: u64, t: usize) -> PyResult<()> {
+    let py = d.py();
+    d.set_item(pyo3::intern!(py, "seed"), seed)?;
+    d.set_item(pyo3::intern!(py, "t"), t)
+}
+
 #[pymethods]
 impl AtscCore {
     /// `config_json`: an object of `[atsc]` keys (missing keys take docs/model.md
@@ -149,6 +157,19 @@ impl AtscCore {
         self.env.network().dir.clone()
     }
 
+    /// Each intersection's phase chosen at the last step (0 before one).
+    #[getter]
+    fn last_actions(&self) -> Vec<usize> {
+        self.agents.actions.clone()
+    }
+
+    /// Each intersection's halting vehicles after the last step (minus
+    /// its reward).
+    #[getter]
+    fn last_halting(&self) -> Vec<f64> {
+        self.agents.rewards.iter().map(|r| -r).collect()
+    }
+
     /// The resolved environment configuration as JSON.
     fn config_json(&self) -> PyResult<String> {
         serde_json::to_string(self.env.config()).map_err(runtime_err)
@@ -196,12 +217,9 @@ impl AtscCore {
             self.agents.reset_fingerprints();
             self.over = false;
             let obs = self.agents.observations(py, &self.env)?;
-            let infos = PyDict::new(py);
-            for name in self.agents.names() {
-                let info = PyDict::new(py);
-                info.set_item(pyo3::intern!(py, "seed"), seed)?;
-                infos.set_item(name.bind(py), info)?;
-            }
+            // The keys of every step's infos too (trainers build their
+            // info specs from reset's).
+            let infos = self.agents.infos(py, |d| atsc_info(d, seed, 0))?;
             PyTuple::new(py, [obs, infos])
         })
     }
@@ -246,9 +264,9 @@ impl AtscCore {
                 self.metrics = finished.map_err(runtime_err)?;
             }
             let obs = self.agents.observations(py, &self.env)?;
-            let t = self.env.t();
+            let (seed, t) = (self.seed, self.env.t());
             self.agents
-                .step_tuple(obs, false, done, pyo3::intern!(py, "t"), t)
+                .step_tuple(obs, false, done, |d| atsc_info(d, seed, t))
         })
     }
 

@@ -10,14 +10,14 @@ use pyo3::types::{PyDict, PyList, PyTuple};
 use std::fmt::Write;
 
 use macacc::env::cacc::CaccConfig as EnvConfig;
-use macacc::env::cacc::CaccEnv;
+use macacc::env::cacc::{CaccEnv, CaccState};
 use macacc::env::{EnvError, MultiAgentEnv};
 
 use crate::agents::{Agents, parse_inputs};
 use crate::{guard, runtime_err, value_err};
 
 /// `init_factor` check, worded as the CLI's `--init-factor`.
-fn check_factor(f: f64) -> PyResult<f64> {
+pub(crate) fn check_factor(f: f64) -> PyResult<f64> {
     if f.is_finite() && f > 0.0 {
         Ok(f)
     } else {
@@ -39,6 +39,26 @@ pub struct CaccCore {
     next_seed: u64,
     /// The PettingZoo episode is over (collision or time limit), or not started.
     over: bool,
+}
+
+impl CaccCore {
+    /// One agent's info, the same keys at reset and at every step:
+    /// the episode's initial-condition factor and whether it collided.
+    fn info(&self, d: &Bound<'_, PyDict>) -> PyResult<()> {
+        let py = d.py();
+        d.set_item(pyo3::intern!(py, "init_factor"), self.env.init_factor())?;
+        d.set_item(pyo3::intern!(py, "collided"), self.env.collided())
+    }
+}
+
+/// `state[key]`, with an error naming the key.
+fn state_item<'py, T: FromPyObjectOwned<'py>>(state: &Bound<'py, PyDict>, key: &str) -> PyResult<T> {
+    match state.get_item(key)? {
+        None => Err(value_err(format!("invalid state: no `{key}`"))),
+        Some(v) => v
+            .extract()
+            .map_err(|_| value_err(format!("invalid state: `{key}` = {v} has the wrong type"))),
+    }
 }
 
 #[pymethods]
@@ -157,13 +177,7 @@ impl CaccCore {
             self.agents.reset_fingerprints();
             self.over = false;
             let obs = self.agents.observations(py, &self.env)?;
-            let infos = PyDict::new(py);
-            let factor = self.env.init_factor();
-            for name in self.agents.names() {
-                let info = PyDict::new(py);
-                info.set_item(pyo3::intern!(py, "init_factor"), factor)?;
-                infos.set_item(name.bind(py), info)?;
-            }
+            let infos = self.agents.infos(py, |d| self.info(d))?;
             PyTuple::new(py, [obs, infos])
         })
     }
@@ -189,13 +203,53 @@ impl CaccCore {
             let truncated = !collided && self.env.t() >= self.env.episode_steps();
             self.over = collided || truncated;
             let obs = self.agents.observations(py, &self.env)?;
-            self.agents.step_tuple(
-                obs,
-                collided,
-                truncated,
-                pyo3::intern!(py, "collided"),
-                collided,
-            )
+            self.agents
+                .step_tuple(obs, collided, truncated, |d| self.info(d))
+        })
+    }
+
+    /// Everything a copy needs to continue this env bit for bit: the
+    /// platoon's state, the next reset's seed, whether the episode is over
+    /// and the fingerprints. Plain Python values (floats are exact).
+    fn snapshot<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = self.env.snapshot();
+        let d = PyDict::new(py);
+        d.set_item("h", s.h)?;
+        d.set_item("v", s.v)?;
+        d.set_item("u", s.u)?;
+        d.set_item("t", s.t)?;
+        d.set_item("collided", s.collided)?;
+        d.set_item("done", s.done)?;
+        d.set_item("init_factor", s.init_factor)?;
+        d.set_item("next_seed", self.next_seed)?;
+        d.set_item("over", self.over)?;
+        d.set_item("fingerprints", self.agents.fingerprints().to_vec())?;
+        Ok(d)
+    }
+
+    /// Continue from a [`CaccCore::snapshot`] of an env of the same
+    /// settings; on an error nothing changes.
+    fn restore(&mut self, state: &Bound<'_, PyDict>) -> PyResult<()> {
+        guard(|| {
+            let s = CaccState {
+                h: state_item(state, "h")?,
+                v: state_item(state, "v")?,
+                u: state_item(state, "u")?,
+                t: state_item(state, "t")?,
+                collided: state_item(state, "collided")?,
+                done: state_item(state, "done")?,
+                init_factor: state_item(state, "init_factor")?,
+            };
+            let next_seed: u64 = state_item(state, "next_seed")?;
+            let over: bool = state_item(state, "over")?;
+            let fingerprints: Vec<Vec<f64>> = state_item(state, "fingerprints")?;
+            let mut env = self.env.clone();
+            env.restore(&s).map_err(value_err)?;
+            self.agents.restore_fingerprints(fingerprints)?;
+            self.env = env;
+            self.next_seed = next_seed;
+            self.over = over;
+            Ok(())
         })
     }
 

@@ -21,6 +21,7 @@ mod atsc;
 mod env;
 mod mirror;
 mod policy;
+mod vector;
 
 /// A `ValueError` carrying `msg`.
 pub(crate) fn value_err(msg: impl std::fmt::Display) -> PyErr {
@@ -74,8 +75,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<env::CaccCore>()?;
     m.add_class::<atsc::AtscCore>()?;
     m.add_class::<policy::PolicyCore>()?;
+    m.add_class::<vector::CaccVecCore>()?;
     m.add_function(wrap_pyfunction!(api::train, m)?)?;
     m.add_function(wrap_pyfunction!(api::evaluate, m)?)?;
+    m.add_function(wrap_pyfunction!(api::evaluate_policy, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

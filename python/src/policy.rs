@@ -82,6 +82,13 @@ impl PolicyCore {
                 if a.len() < d {
                     return Err(bad());
                 }
+                // A NaN or infinity would pass through the network into an
+                // arbitrary argmax: refuse it rather than act on it.
+                if let Some((j, x)) = a[..d].iter().enumerate().find(|(_, x)| !x.is_finite()) {
+                    return Err(value_err(format!(
+                        "the observation of `{name}` holds {x} at index {j}: allowed finite numbers"
+                    )));
+                }
                 slot.copy_from_slice(&a[..d]);
             }
             self.greedy.choose(&mut self.actions);

@@ -82,7 +82,8 @@ def test_time_limit_is_a_truncation():
         _, _, term, trunc, info = env.step({"vehicle_1": 1, "vehicle_2": 1})
         assert not any(term.values())
         assert all(trunc.values()) == (t == 4)
-        assert info["vehicle_1"] == {"collided": False}
+        # The keys of reset's infos, at every step.
+        assert info["vehicle_1"] == {"init_factor": env.init_factor, "collided": False}
     assert env.agents == []
 
 

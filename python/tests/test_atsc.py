@@ -126,8 +126,9 @@ def test_episode_end_truncates_and_closes_sumo(cache):
         assert not any(terms.values())
         assert all(truncs.values()) == (t == SHORT)
     assert env.agents == [] and env.sumo_pid is None and not alive(pid)
-    m = infos["nt1"]["episode_metrics"]
-    assert m == env.episode_metrics
+    # The metrics are the env's, not an info key (infos keep reset's keys).
+    assert infos["nt1"] == {"seed": 3, "t": SHORT}
+    m = env.episode_metrics
     # Every simulated second is sampled; queues and waits are >= 0.
     assert m["seconds"] == SHORT * 5
     assert m["avg_queue"] >= 0 and m["avg_wait_s"] >= 0 and m["arrived"] >= 0
@@ -242,3 +243,45 @@ def test_load_policy_and_evaluate_equal_the_cli(tmp_path, macacc_bin):
     assert got["summary"] == want["summary"] and got["summary"]["sampled"] is False
     with pytest.raises(ValueError, match=r"init_range is a platoon setting"):
         macacc.evaluate(run, init_range=(2.5, 3.5))
+
+
+def test_info_keys_mid_episode_copies_and_image(cache):
+    import copy
+    import pickle
+
+    from macacc._render import CELL, PHASE_COLOURS
+
+    env = atsc_v0.parallel_env(episode_steps=SHORT, cache_dir=cache, inputs="fingerprints", render_mode="rgb_array")
+    _, infos = env.reset(seed=8)
+    assert all(i == {"seed": 8, "t": 0} for i in infos.values())
+    rng = np.random.default_rng(3)
+    for t in range(1, 5):
+        _, _, _, _, infos = env.step({a: int(rng.integers(5)) for a in env.agents})
+        assert all(i == {"seed": 8, "t": t} for i in infos.values())
+        env.set_fingerprints({a: rng.dirichlet(np.ones(5)) for a in env.agents})
+    # Mid-episode copies: a SUMO each, replayed to step 4.
+    twins = [copy.deepcopy(env), pickle.loads(pickle.dumps(env))]
+    pids = {env.sumo_pid} | {tw.sumo_pid for tw in twins}
+    assert len(pids) == 3 and all(alive(p) for p in pids)
+    assert all(tw.t == 4 and tw.agents == env.agents for tw in twins)
+    while env.agents:
+        actions = {a: int(rng.integers(5)) for a in env.agents}
+        want = env.step(actions)
+        for tw in twins:
+            got = tw.step(actions)
+            for w, g in zip(want, got):
+                assert w.keys() == g.keys()
+                for k in w:
+                    np.testing.assert_array_equal(w[k], g[k])
+    assert all(tw.agents == [] for tw in twins)
+    # The image: intersection nt1 (top left) in its last phase's colour.
+    img = env.render()
+    assert img.shape == (5 * CELL, 5 * CELL, 3) and img.dtype == np.uint8
+    assert tuple(img[CELL // 2, CELL // 2]) == PHASE_COLOURS[actions["nt1"]]
+    # A copy between episodes starts no SUMO until its reset.
+    fresh = pickle.loads(pickle.dumps(env))
+    assert fresh.sumo_pid is None and fresh.agents == []
+    fresh.reset()
+    assert fresh.sumo_pid is not None and fresh.t == 0
+    fresh.close()
+    env.close()
