@@ -26,19 +26,20 @@ from macacc import cacc_v0
 class NumpyVectorPlatoon:
     """K catchup platoons of N vehicles in numpy, test reward, own
     observations, collision = termination, NEXT_STEP auto-reset, seeds
-    drawn as macacc draws them (the factor given per reset here)."""
+    drawn as macacc draws them (``factor_of_seed``)."""
 
     GAINS = np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5], [0.5, 0.5]])
 
-    def __init__(self, k, n, factors):
+    def __init__(self, k, n, factor_of_seed):
         self.k, self.n = k, n
         self.dt, self.T, self.h_min = 0.1, 600, 1.0
         self.h_st, self.h_go, self.v_max = 5.0, 35.0, 30.0
         self.u_min, self.u_max = -2.5, 2.5
         self.h_star, self.v_star = 20.0, 15.0
         self.w_v, self.w_u, self.G = 1.0, 0.1, 1000.0
-        self.factors = factors  # factor of each reset, cycled
-        self.next = 0
+        # Row r's episodes use seeds r, r + K, r + 2K, ... as vector_env's.
+        self.factor_of_seed = factor_of_seed
+        self.next_seed = np.arange(k)
         self.h = np.empty((k, n))
         self.v = np.empty((k, n))
         self.u = np.zeros((k, n))
@@ -46,9 +47,8 @@ class NumpyVectorPlatoon:
         self.needs_reset = np.zeros(k, dtype=bool)
 
     def _reset_rows(self, rows):
-        m = len(rows)
-        f = np.array([self.factors[(self.next + i) % len(self.factors)] for i in range(m)])
-        self.next += m
+        f = np.array([self.factor_of_seed(int(s)) for s in self.next_seed[rows]])
+        self.next_seed[rows] += self.k
         self.h[rows] = self.h_star
         self.h[rows, 0] = self.h_star * f
         self.v[rows] = self.v_star
@@ -102,6 +102,17 @@ class NumpyVectorPlatoon:
         return self.obs(), r, collided, truncated
 
 
+def factor_of_seed(n):
+    """macacc's initial-condition factor for a seed (its draw, asked of a
+    platoon env: a reset is not what is measured)."""
+    env = cacc_v0.parallel_env(vehicles=n)
+
+    def f(seed):
+        return env.reset(seed=seed)[1]["vehicle_1"]["init_factor"]
+
+    return f
+
+
 def rate(step, actions, k, n):
     t0 = time.perf_counter()
     for a in actions:
@@ -123,22 +134,22 @@ def main():
     k = 4
     venv = cacc_v0.vector_env(k, vehicles=n)
     obs, infos = venv.reset(seed=0)
-    port = NumpyVectorPlatoon(k, n, list(infos["init_factor"]))
+    port = NumpyVectorPlatoon(k, n, factor_of_seed(n))
     worst = np.abs(port.reset() - obs).max()
     rng = np.random.default_rng(0)
-    for _ in range(600):
+    for _ in range(1500):  # through collisions, time limits and auto-resets
         a = rng.integers(0, 4, size=(k, n))
         o1 = venv.step(a)[0]
         o2 = port.step(a)[0]
         worst = max(worst, np.abs(o1 - o2).max())
     assert worst < 1e-9, f"the numpy port differs from macacc by {worst}"
-    print(f"numpy port follows macacc over 600 steps of 4 platoons: max |obs diff| = {worst:.1e}")
+    print(f"numpy port follows macacc over 1500 steps of 4 platoons: max |obs diff| = {worst:.1e}")
 
     print(f"vehicles {n}, {args.repeats} repeats of ~{args.seconds} s; agent-steps/s median (min..max)")
     for k in [int(x) for x in args.ks.split(",")]:
         venv = cacc_v0.vector_env(k, vehicles=n, threads=args.threads)
         _, infos = venv.reset(seed=0)
-        port = NumpyVectorPlatoon(k, n, list(infos["init_factor"]))
+        port = NumpyVectorPlatoon(k, n, factor_of_seed(n))
         port.reset()
         # Calibrate the step count on macacc's speed, then use it for both.
         probe = [rng.integers(0, 4, size=(k, n)) for _ in range(50)]
