@@ -103,7 +103,10 @@ impl Agents {
     /// returned them); on an error nothing changes.
     pub fn restore_fingerprints(&mut self, rows: Vec<Vec<f64>>) -> PyResult<()> {
         let fits = rows.len() == self.fingerprints.len()
-            && rows.iter().zip(&self.fingerprints).all(|(r, f)| r.len() == f.len());
+            && rows
+                .iter()
+                .zip(&self.fingerprints)
+                .all(|(r, f)| r.len() == f.len());
         if !fits {
             return Err(value_err(
                 "invalid state: `fingerprints` must hold one row of action probabilities per agent",
@@ -156,7 +159,11 @@ impl Agents {
                 Ok(v) if !is_bool => v,
                 _ => {
                     let shown = a.repr().map(|r| r.to_string()).unwrap_or_default();
-                    let ty = a.get_type().name().map(|t| t.to_string()).unwrap_or_default();
+                    let ty = a
+                        .get_type()
+                        .name()
+                        .map(|t| t.to_string())
+                        .unwrap_or_default();
                     return Err(value_err(format!(
                         "the action of agent `{name}` is {shown} ({ty}): allowed integers 0..={}",
                         env.n_actions(i) - 1

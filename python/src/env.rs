@@ -52,7 +52,10 @@ impl CaccCore {
 }
 
 /// `state[key]`, with an error naming the key.
-fn state_item<'py, T: FromPyObjectOwned<'py>>(state: &Bound<'py, PyDict>, key: &str) -> PyResult<T> {
+fn state_item<'py, T: FromPyObjectOwned<'py>>(
+    state: &Bound<'py, PyDict>,
+    key: &str,
+) -> PyResult<T> {
     match state.get_item(key)? {
         None => Err(value_err(format!("invalid state: no `{key}`"))),
         Some(v) => v

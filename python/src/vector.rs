@@ -325,8 +325,7 @@ impl CaccVecCore {
                         // fail; a failure would show as a frozen platoon.
                         let _ = slot.env.step(a, out.rewards);
                         let collided = slot.env.collided();
-                        let truncated =
-                            !collided && slot.env.t() >= slot.env.episode_steps();
+                        let truncated = !collided && slot.env.t() >= slot.env.episode_steps();
                         *out.term = collided;
                         *out.trunc = truncated;
                         slot.needs_reset = collided || truncated;

@@ -398,10 +398,20 @@ fn restore_refuses_states_of_another_env() {
     );
     let mut s = before.clone();
     s.v[1] = f64::NAN;
-    assert!(e.restore(&s).unwrap_err().to_string().contains("`v` holds NaN"));
+    assert!(
+        e.restore(&s)
+            .unwrap_err()
+            .to_string()
+            .contains("`v` holds NaN")
+    );
     let mut s = before.clone();
     s.t = 601;
-    assert!(e.restore(&s).unwrap_err().to_string().contains("`t` = 601 is out of range: allowed 0..=600"));
+    assert!(
+        e.restore(&s)
+            .unwrap_err()
+            .to_string()
+            .contains("`t` = 601 is out of range: allowed 0..=600")
+    );
     let mut s = before.clone();
     s.init_factor = 0.0;
     assert!(e.restore(&s).is_err());
