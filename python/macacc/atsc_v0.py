@@ -31,6 +31,9 @@ from ._render import grid_image
 
 __all__ = ["parallel_env", "env", "AtscParallelEnv", "PHASES"]
 
+#: SUMO's largest seed (its --seed is a C int).
+MAX_SEED = 2**31 - 1
+
 #: The five phases an agent chooses from: the signal states of its 12
 #: links (north, east, south, west approach; right, straight, left).
 PHASES = (
@@ -159,10 +162,14 @@ class AtscParallelEnv(ParallelEnv):
 
     def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
         # No option is read; PettingZoo's api test passes one.
-        seed = self._next_seed if seed is None else _args.check_seed(seed)
+        if seed is None:
+            seed = self._next_seed
+        elif not _args.is_int(seed) or not 0 <= int(seed) <= MAX_SEED:
+            raise ValueError(f"seed {seed!r} is out of range: SUMO takes seeds in 0..={MAX_SEED}")
+        seed = int(seed)
         obs, infos = self._core.reset(seed)
         # SUMO's seeds are C ints: the sequence wraps as the core's does.
-        self._next_seed = (seed + 1) % 2**31
+        self._next_seed = (seed + 1) % (MAX_SEED + 1)
         self._episode = {"seed": seed, "events": []}
         self.agents = self.possible_agents[:]
         return obs, infos
