@@ -297,6 +297,19 @@ mod tests {
                     steps: 600,
                     avg_headway: Some(s as f64),
                     avg_velocity: 1.0,
+                    measures: crate::eval::measures::Measures {
+                        steps: 600,
+                        string_l2: Vec::new(),
+                        string_linf: Vec::new(),
+                        max_string_l2: None,
+                        max_string_linf: None,
+                        string_stable: None,
+                        min_headway: Some(s as f64),
+                        min_ttc_s: None,
+                        below_safe_headway_s: 0.0,
+                        rms_accel: None,
+                        rms_jerk: None,
+                    },
                 })
                 .collect();
             super::super::Report {
