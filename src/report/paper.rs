@@ -163,7 +163,10 @@ mod tests {
             .chain(ATSC_CURVE_1M.iter().map(|r| r.0))
             .chain(ALGORITHMS);
         for n in names {
-            assert!(ours.iter().any(|o| o == n), "`{n}` is no algorithm's paper name");
+            assert!(
+                ours.iter().any(|o| o == n),
+                "`{n}` is no algorithm's paper name"
+            );
         }
     }
 }

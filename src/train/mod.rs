@@ -43,6 +43,13 @@ pub fn training_seed(run_seed: u64, k: u64) -> u64 {
 
 /// The team settings of a (validated, resolved) configuration in `env`.
 pub fn team_spec(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<TeamSpec> {
+    // The channel model exists (docs/channel.md) but no message path sends
+    // through it yet: a lossy channel must not be silently ignored.
+    if !cfg.channel.is_default() {
+        anyhow::bail!(
+            "`[channel]`: the V2V channel model (docs/channel.md) is not yet connected to training or evaluation, so this lossy, delayed or limited channel would be ignored; remove the `[channel]` table (the perfect channel) until it is"
+        );
+    }
     let t = &cfg.train;
     let c = &cfg.consensus;
     let n = env.n_agents();

@@ -442,3 +442,19 @@ fn timing_counts_every_attempt_up_to_its_checkpoint() {
     let t = Timing::load(&run).unwrap().unwrap();
     assert_eq!((t.step, t.from_step), (4200, 3000));
 }
+
+#[test]
+fn a_channel_that_no_message_path_uses_yet_is_refused_not_ignored() {
+    let mut cfg = small(Algorithm::Macacc, 3, 1000);
+    let env = CaccEnv::new(&cfg.env);
+    assert!(team_spec(&cfg, &env).is_ok());
+    cfg.channel.loss = crate::comm::channel::Loss::Independent { p: 0.1 };
+    let e = match team_spec(&cfg, &env) {
+        Ok(_) => panic!("a lossy channel was accepted and would be ignored"),
+        Err(e) => e.to_string(),
+    };
+    assert!(
+        e.contains("[channel]") && e.contains("not yet connected"),
+        "{e}"
+    );
+}
