@@ -825,13 +825,16 @@ fn reproduce_runs_the_grid_and_reports_every_table() {
         .iter()
         .filter(|p| p.extension().is_some_and(|x| x == "png"))
         .collect();
-    assert_eq!(pngs.len(), 10, "{figures:?}");
+    // The paper's 10, and per scenario a string-stability figure and one
+    // example episode for each of the 7 algorithms and the OVM baseline.
+    let expected = 10 + 2 * (1 + 7 + 1);
+    assert_eq!(pngs.len(), expected, "{figures:?}");
     for p in &pngs {
         let bytes = std::fs::read(p).unwrap();
         assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n"), "{p:?}");
         assert!(p.with_extension("svg").exists(), "{p:?} has no SVG");
     }
     let html = std::fs::read_to_string(d.join("report/report.html")).unwrap();
-    assert_eq!(html.matches("<svg").count(), 10);
+    assert_eq!(html.matches("<svg").count(), expected);
     assert!(!html.contains("<script") && !html.contains("src=\"http"));
 }

@@ -9,7 +9,7 @@
 
 use std::ops::Range;
 
-use super::msgnet::{MessageAlgo, MsgNet, StepInput, relu_block_backward};
+use super::msgnet::{MessageAlgo, MsgNet, StepInput};
 use super::{Describe, RewardFamily};
 use crate::nn::Scalar;
 
@@ -76,17 +76,6 @@ impl MessageAlgo for CommNet {
     /// `s += fc_m(m)`, no activation: the gradient passes unchanged.
     fn encode_backward<T: Scalar>(ds: &[T], em: &[T], dem: &mut [T]) {
         dem.copy_from_slice(&ds[..em.len()]);
-    }
-
-    /// `s = relu(fc_x(x)) + ...`; no fingerprint.
-    fn encode_backward_inputs<T: Scalar>(
-        ds: &[T],
-        ex: &[T],
-        _ep: &[T],
-        dex: &mut [T],
-        _dep: &mut [T],
-    ) {
-        relu_block_backward(ds, 0, ex, dex);
     }
 
     /// `m` is the mean of the neighbours' states.

@@ -76,17 +76,6 @@ impl MessageAlgo for Dial {
         relu_block_backward(ds, 0, em, dem);
     }
 
-    /// `s = relu(fc_x(x)) + ...`; no fingerprint.
-    fn encode_backward_inputs<T: Scalar>(
-        ds: &[T],
-        ex: &[T],
-        _ep: &[T],
-        dex: &mut [T],
-        _dep: &mut [T],
-    ) {
-        relu_block_backward(ds, 0, ex, dex);
-    }
-
     fn grad_for<T>(dm: &[T], k: usize, n_h: usize) -> &[T] {
         &dm[k * n_h..(k + 1) * n_h]
     }

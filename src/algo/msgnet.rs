@@ -71,15 +71,18 @@ pub trait MessageAlgo: Copy + Send + Sync + std::fmt::Debug + 'static {
     fn encode_backward<T: Scalar>(ds: &[T], em: &[T], dem: &mut [T]);
     /// The backward of the other branches at one step: from the full
     /// dL/ds row, write dL/d(pre-activation) of the state encoding `ex`
-    /// into `dex`, and of the fingerprint encoding `ep` into `dep` (both
-    /// empty when the algorithm has none).
+    /// into `dex`, and of the fingerprint encoding `ep` into `dep` (`ep`
+    /// and `dep` empty when the algorithm has none). By default `s` starts
+    /// with `relu(fc_x(x))` and has no fingerprint block.
     fn encode_backward_inputs<T: Scalar>(
         ds: &[T],
         ex: &[T],
-        ep: &[T],
+        _ep: &[T],
         dex: &mut [T],
-        dep: &mut [T],
-    );
+        _dep: &mut [T],
+    ) {
+        relu_block_backward(ds, 0, ex, dex);
+    }
     /// Adjust `dL/dm = W_m^T dL/d(fc_m out)` for how `m` was gathered.
     fn message_grad<T: Scalar>(_dm: &mut [T], _n_nbr: usize) {}
     /// The part of `dL/dm` that is the gradient of neighbour `k`'s hidden
