@@ -78,7 +78,7 @@ def test_bad_runs_and_configs(tmp_path):
         macacc.train({"bogus": {}}, output=tmp_path / "x")
     with pytest.raises(ValueError, match=r"cannot read config file"):
         macacc.train(tmp_path / "missing.toml", output=tmp_path / "x")
-    with pytest.raises(RuntimeError, match=r"no checkpoint to resume from"):
+    with pytest.raises(RuntimeError, match=r"has no checkpoint yet.*cannot be resumed"):
         macacc.train(output=tmp_path / "empty", resume=True)
     macacc.train({"env": {"vehicles": 1}, "train": {"steps": 60}}, output=tmp_path / "run")
     # The same finished run again: done already, nothing retrained.
