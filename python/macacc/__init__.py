@@ -141,6 +141,23 @@ def train(
     return json.loads(out)
 
 
+def _eval_args(episodes, seeds, init_range):
+    """`evaluate`'s and `evaluate_policy`'s shared arguments, checked and
+    converted (each error names the argument and what is allowed)."""
+    if episodes is not None:
+        episodes = _args.check_int("episodes", episodes, 1, 1_000_000)
+    if seeds is not None:
+        if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (Sequence, np.ndarray)):
+            raise ValueError(f"seeds {seeds!r}: allowed None or a list of integers 0..2^64")
+        seeds = [_args.check_int("seeds[]", s, 0, _args.U64_MAX) for s in seeds]
+    if init_range is not None:
+        r = list(init_range) if isinstance(init_range, (Sequence, np.ndarray)) else None
+        if r is None or len(r) != 2 or not all(_args.is_real(x) for x in r):
+            raise ValueError(f"init_range {init_range!r}: allowed None or two numbers (lo, hi) with 0 < lo <= hi")
+        init_range = [float(x) for x in r]
+    return episodes, seeds, init_range
+
+
 def evaluate(
     run_dir: PathLike,
     episodes: Optional[int] = None,
@@ -161,17 +178,7 @@ def evaluate(
     """
     import warnings
 
-    if episodes is not None:
-        episodes = _args.check_int("episodes", episodes, 1, 1_000_000)
-    if seeds is not None:
-        if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (Sequence, np.ndarray)):
-            raise ValueError(f"seeds {seeds!r}: allowed None or a list of integers 0..2^64")
-        seeds = [_args.check_int("seeds[]", s, 0, _args.U64_MAX) for s in seeds]
-    if init_range is not None:
-        r = list(init_range) if isinstance(init_range, (Sequence, np.ndarray)) else None
-        if r is None or len(r) != 2 or not all(_args.is_real(x) for x in r):
-            raise ValueError(f"init_range {init_range!r}: allowed None or two numbers (lo, hi) with 0 < lo <= hi")
-        init_range = [float(x) for x in r]
+    episodes, seeds, init_range = _eval_args(episodes, seeds, init_range)
     if greedy is not None and not isinstance(greedy, (bool, np.bool_)):
         raise ValueError(f"greedy {greedy!r}: allowed None, True or False")
 
@@ -227,17 +234,7 @@ def evaluate_policy(
         if k in kwargs:
             raise ValueError(f"env key `{k}` is not an evaluation setting: allowed scenario, vehicles and [env] keys")
     cfg = cacc_v0._env_config(scenario, vehicles, kwargs.pop("init_range", None), kwargs)
-    if episodes is not None:
-        episodes = _args.check_int("episodes", episodes, 1, 1_000_000)
-    if seeds is not None:
-        if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (Sequence, np.ndarray)):
-            raise ValueError(f"seeds {seeds!r}: allowed None or a list of integers 0..2^64")
-        seeds = [_args.check_int("seeds[]", s, 0, _args.U64_MAX) for s in seeds]
-    if init_range is not None:
-        r = list(init_range) if isinstance(init_range, (Sequence, np.ndarray)) else None
-        if r is None or len(r) != 2 or not all(_args.is_real(x) for x in r):
-            raise ValueError(f"init_range {init_range!r}: allowed None or two numbers (lo, hi) with 0 < lo <= hi")
-        init_range = [float(x) for x in r]
+    episodes, seeds, init_range = _eval_args(episodes, seeds, init_range)
     return json.loads(
         _core.evaluate_policy(
             act, json.dumps(cfg), reset=reset, episodes=episodes, seeds=seeds, init_range=init_range
