@@ -611,6 +611,15 @@ impl Config {
         e.vehicles as u64 * per_agent + 16 * (e.episode_steps as u64 + 1)
     }
 
+    /// The length of a control step in seconds (the platoon's `env.dt`,
+    /// the grid's control interval): the tick of the per-step V2V messages.
+    pub fn control_period(&self) -> f64 {
+        match self.environment {
+            Environment::Cacc => self.env.dt,
+            Environment::Atsc => f64::from(self.atsc_config().control_interval_s),
+        }
+    }
+
     /// The rollout (batch) length of the configured environment.
     pub fn n_step(&self) -> usize {
         match self.environment {

@@ -54,7 +54,16 @@ impl RunDir {
 
 /// The greedy policy of a run, for `env` (whose agents must match the run's).
 pub fn load_team(run: &RunDir, env: &dyn MultiAgentEnv) -> Result<Box<dyn Policy>> {
-    let cfg = &run.config;
+    load_team_with(run, &run.config, env)
+}
+
+/// [`load_team`] with the run's configuration changed where it does not
+/// touch the networks (an evaluation over another V2V channel).
+pub fn load_team_with(
+    run: &RunDir,
+    cfg: &crate::config::Config,
+    env: &dyn MultiAgentEnv,
+) -> Result<Box<dyn Policy>> {
     let path = run.model_path();
     if !path.exists() {
         bail!(

@@ -233,6 +233,7 @@ pub fn evaluate(
             init_range,
             output,
             spelling: Spelling::Keyword,
+            channel: None,
         };
         let json = py.detach(|| -> Result<String> {
             let ev = eval::run(&run, &req)?;
@@ -338,6 +339,7 @@ pub fn evaluate_policy(
             init_range,
             output: None,
             spelling: Spelling::Keyword,
+            channel: None,
         };
         req.check(Environment::Cacc).map_err(value_err)?;
         let seeds = req.seeds(Environment::Cacc).map_err(value_err)?;

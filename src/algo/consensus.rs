@@ -15,6 +15,9 @@ use rayon::prelude::*;
 use std::ops::Range;
 
 use super::net::ConsensusBlock;
+use super::team::ChannelSpec;
+use super::v2v::FlowLink;
+use crate::comm::channel::{ChannelError, Flow, Missing};
 use crate::comm::wire::{
     self, Coding, Frame, FramePayload, Message, Payload, PayloadRef, TensorMsg,
 };
@@ -73,6 +76,8 @@ pub enum ConsensusError {
     },
     #[error("the network between the agents refused a message")]
     Link(#[from] crate::comm::LinkError),
+    #[error("the V2V channel of the consensus messages: {0}")]
+    Channel(ChannelError),
     #[error(
         "agent {agent}: its network has no {block:?} block for the consensus round to move (a shared trunk has SharedLstm; separate trunks have ActorLstm and CriticLstm)"
     )]
@@ -381,12 +386,16 @@ pub trait Member: Send {
 }
 
 /// The consensus stage of a team: settings, the byte-level network between
-/// the agents, and the round counter.
+/// the agents, the round counter, and the V2V channel the messages cross
+/// when it is not perfect.
 #[derive(Debug, Clone)]
 pub struct Consensus<R> {
     pub settings: Settings<R>,
     pub network: Network,
     pub round: u64,
+    /// Which messages arrive, and when: a receiver sums only the messages
+    /// that arrived in this round (docs/channel.md).
+    pub link: Option<FlowLink<u8>>,
 }
 
 impl<R: Rule> Consensus<R> {
@@ -396,7 +405,33 @@ impl<R: Rule> Consensus<R> {
             settings,
             network: Network::new(graph),
             round: 0,
+            link: None,
         }
+    }
+
+    /// A stage over `graph` whose messages cross the channel `spec`.
+    pub fn with_channel(
+        settings: Settings<R>,
+        graph: CommGraph,
+        spec: &ChannelSpec,
+        run_seed: u64,
+    ) -> Result<Self, ChannelError> {
+        let n = graph.n_agents();
+        let senders: Vec<Vec<usize>> = (0..n)
+            .map(|i| graph.neighbours(i).iter().map(|&(j, _)| j).collect())
+            .collect();
+        // Only a message of this round's delivery counts (no hold).
+        let link = FlowLink::new(
+            spec,
+            &senders,
+            &vec![0; n],
+            Flow::Consensus,
+            run_seed,
+            Missing::Zeros,
+        )?;
+        let mut c = Self::new(settings, graph);
+        c.link = Some(link);
+        Ok(c)
     }
 
     /// Every agent encodes its block; the network carries the bytes.
@@ -407,6 +442,18 @@ impl<R: Rule> Consensus<R> {
             .map(|a| a.send(round, &settings))
             .collect::<Result<Vec<()>, _>>()?;
         self.network.clear();
+        if let Some(link) = &mut self.link {
+            // The channel decides who gets which round's message; the
+            // relay keeps each sender's recent messages for late arrivals.
+            link.relay
+                .exchange_sized(1, |j, out| {
+                    out.clear();
+                    if let Some(buf) = agents.get_mut(j).and_then(|a| a.outbox()) {
+                        out.extend_from_slice(buf);
+                    }
+                })
+                .map_err(ConsensusError::Channel)?;
+        }
         // The encoded bytes move into the network (no copy of the ~200 KB
         // full-precision blocks on this sequential path).
         for a in agents.iter_mut() {
@@ -421,7 +468,19 @@ impl<R: Rule> Consensus<R> {
 
     /// Move one agent's block by what it received.
     pub fn absorb<M: Member>(&self, agent: &mut M) -> Result<(), ConsensusError> {
-        let inbox = self.network.inbox(agent.id())?;
+        let id = agent.id();
+        let Some(link) = &self.link else {
+            let inbox = self.network.inbox(id)?;
+            return agent.absorb(self.settings.rule, inbox);
+        };
+        let nbrs = self.network.graph().neighbours(id);
+        let inbox = nbrs.iter().enumerate().filter_map(|(k, &(from, weight))| {
+            link.relay.view(id, k).values.map(|bytes| Delivery {
+                from,
+                weight,
+                bytes,
+            })
+        });
         agent.absorb(self.settings.rule, inbox)
     }
 

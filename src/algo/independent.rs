@@ -11,13 +11,14 @@ use rayon::prelude::*;
 use super::a2c::{AgentCheckpoint, UpdateConfig};
 use super::agent::{Agent, GreedyAgent, clip_scale};
 use super::consensus::{Consensus, ConsensusError, Member, Rule, Settings};
-use super::inputs::{InputKind, JointInputs, input_dim};
+use super::inputs::{InputKind, JointInputs, input_dim_aged};
 use super::net::{AgentNet, NetDesign, NetShape};
 use super::team::{
     Alternate, Policy, ReferenceBehaviour, Team, TeamComm, TeamError, TeamSpec, agent_seed,
     neighbour_actions,
 };
 use super::trace::UpdateTrace;
+use crate::comm::channel::ChannelError;
 use crate::comm::{Delivery, StepTraffic};
 use crate::env::MultiAgentEnv;
 use crate::nn::ParamLayout;
@@ -90,8 +91,9 @@ pub fn agent_net<A: Independent>(
         InputKind::WithFingerprints => nbrs.iter().map(|&j| env.n_actions(j)).sum(),
         InputKind::Own | InputKind::WithNeighbours => 0,
     };
+    let ages = spec.channel.as_ref().is_some_and(|c| c.cfg.age_input);
     let shape = NetShape {
-        n_in: input_dim(env, i, kind),
+        n_in: input_dim_aged(env, i, kind, ages),
         n_fp,
         n_a: env.n_actions(i),
         n_nbr: nbrs.len(),
@@ -132,6 +134,8 @@ pub struct IndependentTeam<A: Independent> {
     tracing: bool,
     trace: Option<UpdateTrace>,
     reference: ReferenceBehaviour,
+    /// A channel failure in a step (reported by the next update).
+    failed: Option<ChannelError>,
 }
 
 impl<A: Independent> IndependentTeam<A> {
@@ -173,10 +177,29 @@ impl<A: Independent> IndependentTeam<A> {
             .iter()
             .map(|l| shared_floats(env, l.from, kind))
             .collect();
-        let consensus = settings.map(|s| Consensus::new(s, spec.consensus.graph.clone()));
+        let graph = spec.consensus.graph.clone();
+        let consensus = match (settings, &spec.channel) {
+            (None, _) => None,
+            (Some(s), None) => Some(Consensus::new(s, graph)),
+            (Some(s), Some(_)) if spec.reference.sequential_consensus => {
+                return Err(format!(
+                    "reference.sequential_consensus with a lossy [channel] is not supported (the in-place loop reads messages the channel has not delivered): use one or the other; {:?}",
+                    s.block
+                ));
+            }
+            (Some(s), Some(ch)) => {
+                Some(Consensus::with_channel(s, graph, ch, spec.seed).map_err(|e| e.to_string())?)
+            }
+        };
+        let inputs = match &spec.channel {
+            Some(ch) => {
+                JointInputs::with_channel(env, kind, ch, spec.seed).map_err(|e| e.to_string())?
+            }
+            None => JointInputs::new(env, kind),
+        };
         Ok(IndependentTeam {
             agents,
-            inputs: JointInputs::new(env, kind),
+            inputs,
             nbr_actions: neighbors.iter().map(|nb| vec![0; nb.len()]).collect(),
             neighbors,
             next_actions: vec![0; n],
@@ -188,7 +211,15 @@ impl<A: Independent> IndependentTeam<A> {
             tracing: false,
             trace: None,
             reference: spec.reference,
+            failed: None,
         })
+    }
+
+    /// This step's inputs (through the channel, when there is one).
+    fn observe(&mut self, env: &dyn MultiAgentEnv) {
+        if let Err(e) = self.inputs.observe_via_channel(env) {
+            self.failed.get_or_insert(e);
+        }
     }
 }
 
@@ -202,12 +233,24 @@ impl<A: Independent> Team for IndependentTeam<A> {
         self.inputs.reset_fingerprints();
     }
 
+    fn seed_episode(&mut self, seed: u64) {
+        let r = self.inputs.seed_episode(seed).and_then(|()| {
+            match self.consensus.as_mut().and_then(|c| c.link.as_mut()) {
+                Some(l) => l.restart(seed),
+                None => Ok(()),
+            }
+        });
+        if let Err(e) = r {
+            self.failed.get_or_insert(e);
+        }
+    }
+
     fn begin_batch(&mut self) {
         self.agents.iter_mut().for_each(Agent::begin_batch);
     }
 
     fn act(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
-        self.inputs.observe(env);
+        self.observe(env);
         // Agents act in parallel: each touches only its own state. The
         // critics run over the whole batch in the update (no step of the
         // rollout reads a value).
@@ -243,7 +286,10 @@ impl<A: Independent> Team for IndependentTeam<A> {
 
     fn bootstrap(&mut self, env: &dyn MultiAgentEnv) {
         // Actions sampled for the next observation here, values in the update.
-        self.inputs.observe(env);
+        self.observe(env);
+        // The next batch's first step reads the same observation: one
+        // message per step on the channel.
+        self.inputs.keep_for_next(env.t());
         let inputs = &self.inputs;
         self.agents
             .par_iter_mut()
@@ -256,6 +302,9 @@ impl<A: Independent> Team for IndependentTeam<A> {
     /// (messages of the post-update blocks). Each agent changes only
     /// itself, so the order (and the thread count) cannot change the result.
     fn update(&mut self, done: bool) -> Result<(), TeamError> {
+        if let Some(e) = self.failed.take() {
+            return Err(e.into());
+        }
         let update = self.update;
         let (actions, neighbors) = (&self.next_actions, &self.neighbors);
         // The reference's clip (a switch): every agent's gradient first,
@@ -407,7 +456,7 @@ impl<A: Independent> Team for IndependentTeam<A> {
             .collect();
         Box::new(IndependentPolicy {
             agents,
-            inputs: self.inputs.clone(),
+            inputs: self.inputs.fresh_copy(),
             order: Alternate::default(),
         })
     }
@@ -415,15 +464,26 @@ impl<A: Independent> Team for IndependentTeam<A> {
     fn comm(&self) -> TeamComm {
         let mut steps = self.traffic.clone();
         steps.finish(self.agents.len());
+        let consensus_link = self.consensus.as_ref().and_then(|c| c.link.as_ref());
         TeamComm {
             params: self.consensus.as_ref().map(|c| c.network.stats().report()),
             steps,
+            channels: self
+                .inputs
+                .channel_report()
+                .into_iter()
+                .chain(consensus_link.map(|l| l.report()))
+                .collect(),
         }
     }
     fn reset_comm(&mut self) {
         self.traffic = self.traffic.cleared();
+        self.inputs.reset_channel_stats();
         if let Some(c) = &mut self.consensus {
             c.network.reset_stats();
+            if let Some(l) = &mut c.link {
+                l.reset_stats();
+            }
         }
     }
     fn consensus_round(&self) -> Option<u64> {
@@ -450,8 +510,19 @@ impl Policy for IndependentPolicy {
         self.inputs.reset_fingerprints();
     }
 
+    fn seed_episode(&mut self, seed: u64) {
+        // A channel that was built once builds again with another seed.
+        let _ = self.inputs.seed_episode(seed);
+    }
+
+    fn channel_reports(&self) -> Vec<crate::comm::channel::ChannelReport> {
+        self.inputs.channel_report().into_iter().collect()
+    }
+
     fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
-        self.inputs.observe(env);
+        // The channel was built and ticks in order: its errors are bugs,
+        // never a user's input (and the perfect channel has none).
+        let _ = self.inputs.observe_via_channel(env);
         for i in self.order.order(self.agents.len()) {
             actions[i] = self.agents[i].act(self.inputs.row(i));
         }

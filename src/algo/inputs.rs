@@ -1,7 +1,15 @@
 //! What each agent of an independent learner observes (docs/model.md section 2),
 //! built from any environment's observations and neighbour graph.
 
+use super::team::ChannelSpec;
+use super::v2v::FlowLink;
+use crate::comm::channel::{ChannelError, ChannelReport, Flow};
 use crate::env::MultiAgentEnv;
+
+/// The age a neighbour's state is read with, as a network input: its age
+/// in control steps over [`AGE_SCALE`], capped at 1 (1 also when nothing
+/// was received).
+pub const AGE_SCALE: f64 = 10.0;
 
 /// The composition of an agent's input vector.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -60,6 +68,38 @@ pub fn write_input<E: MultiAgentEnv + ?Sized>(
     }
 }
 
+/// [`input_dim`] with, when `ages` is set and the input reads neighbours,
+/// one age input per neighbour (after the neighbours' states, before any
+/// fingerprints).
+pub fn input_dim_aged<E: MultiAgentEnv + ?Sized>(
+    env: &E,
+    i: usize,
+    kind: InputKind,
+    ages: bool,
+) -> usize {
+    let extra = match kind {
+        InputKind::Own => 0,
+        InputKind::WithNeighbours | InputKind::WithFingerprints if ages => env.neighbors(i).len(),
+        InputKind::WithNeighbours | InputKind::WithFingerprints => 0,
+    };
+    input_dim(env, i, kind) + extra
+}
+
+/// The neighbours' states (and fingerprints) travelling over a V2V
+/// channel: each agent broadcasts `[state, fingerprint]` every step; a
+/// receiver reads what arrived, holds or zeroes what did not
+/// (docs/channel.md, "What a receiver uses").
+#[derive(Debug, Clone)]
+struct StatesLink {
+    link: FlowLink<f64>,
+    ages: bool,
+    nbrs: Vec<Vec<usize>>,
+    obs_dims: Vec<usize>,
+    /// The environment time of the last exchange, when the next `observe`
+    /// is of the same step (a bootstrap then the next batch's first act).
+    reuse_at: Option<usize>,
+}
+
 /// Every agent's input row at the current step.
 #[derive(Debug, Clone)]
 pub struct JointInputs {
@@ -67,6 +107,7 @@ pub struct JointInputs {
     rows: Vec<Vec<f64>>,
     /// Each agent's action probabilities of the previous step.
     fingerprints: Vec<Vec<f64>>,
+    states: Option<StatesLink>,
 }
 
 impl JointInputs {
@@ -77,9 +118,152 @@ impl JointInputs {
             kind,
             rows: (0..n).map(|i| vec![0.0; input_dim(env, i, kind)]).collect(),
             fingerprints: (0..n).map(|i| vec![0.0; env.n_actions(i)]).collect(),
+            states: None,
         };
         s.reset_fingerprints();
         s
+    }
+
+    /// Buffers for `env`'s agents whose neighbours' states travel over the
+    /// channel `spec` (no channel for inputs of the agent's own state only).
+    pub fn with_channel<E: MultiAgentEnv + ?Sized>(
+        env: &E,
+        kind: InputKind,
+        spec: &ChannelSpec,
+        run_seed: u64,
+    ) -> Result<Self, ChannelError> {
+        let mut s = Self::new(env, kind);
+        if kind == InputKind::Own {
+            return Ok(s);
+        }
+        let n = env.n_agents();
+        let ages = spec.cfg.age_input;
+        let nbrs: Vec<Vec<usize>> = (0..n).map(|i| env.neighbors(i).to_vec()).collect();
+        let obs_dims: Vec<usize> = (0..n).map(|i| env.obs_dim(i)).collect();
+        let widths: Vec<usize> = (0..n)
+            .map(|j| match kind {
+                InputKind::WithFingerprints => obs_dims[j] + env.n_actions(j),
+                InputKind::Own | InputKind::WithNeighbours => obs_dims[j],
+            })
+            .collect();
+        for (i, row) in s.rows.iter_mut().enumerate() {
+            row.resize(input_dim_aged(env, i, kind, ages), 0.0);
+        }
+        s.states = Some(StatesLink {
+            link: FlowLink::new(
+                spec,
+                &nbrs,
+                &widths,
+                Flow::States,
+                run_seed,
+                spec.cfg.missing,
+            )?,
+            ages,
+            nbrs,
+            obs_dims,
+            reuse_at: None,
+        });
+        Ok(s)
+    }
+
+    /// A new episode of the states' channel, seeded `seed`.
+    pub fn seed_episode(&mut self, seed: u64) -> Result<(), ChannelError> {
+        if let Some(st) = &mut self.states {
+            st.link.restart(seed)?;
+            st.reuse_at = None;
+        }
+        Ok(())
+    }
+
+    /// What the states' channel counted (none on the perfect channel).
+    pub fn channel_report(&self) -> Option<ChannelReport> {
+        self.states.as_ref().map(|s| s.link.report())
+    }
+
+    /// Forget what the states' channel counted.
+    pub fn reset_channel_stats(&mut self) {
+        if let Some(s) = &mut self.states {
+            s.link.reset_stats();
+        }
+    }
+
+    /// A copy for a greedy policy (nothing counted).
+    pub fn fresh_copy(&self) -> Self {
+        let mut c = self.clone();
+        c.reset_channel_stats();
+        c
+    }
+
+    /// The next [`JointInputs::observe`] is of the step just observed (a
+    /// bootstrap's observation, then the next batch's first): the rows
+    /// are kept, not exchanged again (one message per step on the channel).
+    pub fn keep_for_next(&mut self, t: usize) {
+        if let Some(s) = &mut self.states {
+            s.reuse_at = Some(t);
+        }
+    }
+
+    /// Build every agent's input from the environment's current step,
+    /// the neighbours' parts from what the channel delivered.
+    pub fn observe_via_channel<E: MultiAgentEnv + ?Sized>(
+        &mut self,
+        env: &E,
+    ) -> Result<(), ChannelError> {
+        let Some(st) = &mut self.states else {
+            self.observe(env);
+            return Ok(());
+        };
+        if st.reuse_at.take() == Some(env.t()) {
+            return Ok(());
+        }
+        let kind = self.kind;
+        let fps = &self.fingerprints;
+        let dims = &st.obs_dims;
+        st.link.relay.exchange(|j, out| {
+            let d = dims[j];
+            env.observe(j, &mut out[..d]);
+            if kind == InputKind::WithFingerprints {
+                out[d..].copy_from_slice(&fps[j]);
+            }
+        })?;
+        for (i, row) in self.rows.iter_mut().enumerate() {
+            let own = dims[i];
+            env.observe(i, &mut row[..own]);
+            let nb = &st.nbrs[i];
+            let states_end = own + nb.iter().map(|&j| dims[j]).sum::<usize>();
+            let (mut at, mut at_age) = (own, states_end);
+            let mut at_fp = states_end + if st.ages { nb.len() } else { 0 };
+            for (k, &j) in nb.iter().enumerate() {
+                let (d, a) = (dims[j], fps[j].len());
+                let v = st.link.relay.view(i, k);
+                match v.values {
+                    Some(vals) => {
+                        row[at..at + d].copy_from_slice(&vals[..d]);
+                        if kind == InputKind::WithFingerprints {
+                            row[at_fp..at_fp + a].copy_from_slice(&vals[d..]);
+                        }
+                    }
+                    None => {
+                        row[at..at + d].fill(0.0);
+                        if kind == InputKind::WithFingerprints {
+                            row[at_fp..at_fp + a].fill(0.0);
+                        }
+                    }
+                }
+                at += d;
+                if kind == InputKind::WithFingerprints {
+                    at_fp += a;
+                }
+                if st.ages {
+                    row[at_age] = v
+                        .age
+                        .filter(|_| v.values.is_some())
+                        .map_or(1.0, |g| (g as f64 / AGE_SCALE).min(1.0));
+                    at_age += 1;
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Episode start: fingerprints are uniform (docs/model.md section 2).

@@ -38,6 +38,7 @@ pub mod neurcomm;
 pub mod returns;
 pub mod team;
 pub mod trace;
+pub mod v2v;
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::fmt;

@@ -643,6 +643,18 @@ impl<A: MessageAlgo> MsgNet<A> {
     }
 }
 
+/// A gradient message of [`joint_backward`]: `dL/dh_to(t-1)` from agent
+/// `from`, which read `to`'s message in its neighbour slot `slot` at step
+/// `t` of the batch, `floats` values long.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sent {
+    pub t: usize,
+    pub from: usize,
+    pub slot: usize,
+    pub to: usize,
+    pub floats: usize,
+}
+
 /// One member of a team in [`joint_backward`]: its network, parameters,
 /// gradient accumulator and recorded batch.
 pub trait JointMember<T, A> {
@@ -661,7 +673,7 @@ pub fn joint_backward<T: Scalar, A: MessageAlgo, M: JointMember<T, A> + Send>(
     nbrs: &[Vec<usize>],
     b: usize,
     inbox: &mut [T],
-    on_message: &mut dyn FnMut(usize, usize, usize),
+    on_message: &mut dyn FnMut(Sent) -> bool,
 ) {
     let Some(first) = members.first_mut() else {
         return;
@@ -685,11 +697,21 @@ pub fn joint_backward<T: Scalar, A: MessageAlgo, M: JointMember<T, A> + Send>(
             let (_, _, _, ws) = m.parts();
             let dm = ws.message_grad();
             for (k, &j) in nbrs[i].iter().enumerate() {
+                // A gradient goes back only along a message the step read
+                // from its sender, and only if it arrives (a lossy channel).
+                if !on_message(Sent {
+                    t,
+                    from: i,
+                    slot: k,
+                    to: j,
+                    floats: hs,
+                }) {
+                    continue;
+                }
                 let part = A::grad_for(dm, k, hs);
                 for (g, &d) in inbox[j * hs..(j + 1) * hs].iter_mut().zip(part) {
                     *g = *g + d;
                 }
-                on_message(i, j, hs);
             }
         }
     }

@@ -20,13 +20,16 @@ use rayon::prelude::*;
 use super::a2c::LossStats;
 use super::a2c::{AgentCheckpoint, Rollout, UpdateConfig};
 use super::msgnet::{
-    JointMember, MessageAlgo, MsgBatch, MsgNet, MsgShape, MsgWs, StepInput, joint_backward,
+    JointMember, MessageAlgo, MsgBatch, MsgNet, MsgShape, MsgWs, Sent, StepInput, joint_backward,
 };
 use super::team::{
-    Alternate, Policy, Team, TeamComm, TeamError, TeamSpec, agent_seed, neighbour_actions,
+    Alternate, ChannelSpec, Policy, Team, TeamComm, TeamError, TeamSpec, agent_seed,
+    neighbour_actions,
 };
 use super::trace::{AgentTrace, UpdateTrace};
+use super::v2v::FlowLink;
 use crate::comm::StepTraffic;
+use crate::comm::channel::{ChannelError, Flow, Missing, Relay};
 use crate::env::MultiAgentEnv;
 use crate::nn::categorical::{argmax, sample};
 use crate::nn::{AlignedParams, ParamLayout, RmsProp, RmsPropConfig, sum_squares};
@@ -106,6 +109,12 @@ struct Body<A> {
     p: Vec<f32>,
     m: Vec<f32>,
     msg: MsgLayout,
+    /// Zeros for a neighbour's hidden state that did not arrive.
+    zeros: Vec<f32>,
+    /// Per recorded step and neighbour slot: whether the step read that
+    /// neighbour's message of the same step (a lossy channel only; a
+    /// gradient flows back only through those).
+    current: Vec<bool>,
 }
 
 impl<A: MessageAlgo> Body<A> {
@@ -128,6 +137,8 @@ impl<A: MessageAlgo> Body<A> {
             p: vec![0.0; net.n_p()],
             m: vec![0.0; net.n_m()],
             msg: MsgLayout::of(&net),
+            zeros: vec![0.0; s.n_h],
+            current: Vec::new(),
             nbrs,
             net,
         }
@@ -143,6 +154,7 @@ impl<A: MessageAlgo> Body<A> {
 
     fn begin_batch(&mut self) {
         self.net.begin(&mut self.ws, &self.h, &self.c);
+        self.current.clear();
     }
 
     /// This step's message: own state, last fingerprint, last hidden state.
@@ -159,32 +171,63 @@ impl<A: MessageAlgo> Body<A> {
 
     /// The step's inputs from the messages that arrived (neighbour order),
     /// and the agent's own previous greedy action if the algorithm reads it.
-    fn gather(&mut self, outboxes: &[Vec<f32>]) -> Option<usize> {
+    /// Over a lossy channel (`relay`), a neighbour's message is what the
+    /// relay holds for this step, zeros when it holds nothing.
+    fn gather(&mut self, outboxes: &[Vec<f32>], relay: Option<&Relay<f32>>) -> Option<usize> {
         let ns = self.msg.n_s;
         self.x[..ns].copy_from_slice(self.msg.state(&outboxes[self.id]));
         let (mut at_x, mut at_p) = (ns, 0);
-        for (&j, l) in self.nbrs.iter().zip(&self.nbr_msg) {
-            let msg = &outboxes[j];
-            self.x[at_x..at_x + l.n_s].copy_from_slice(l.state(msg));
+        let id = self.id;
+        let msg_of = |k: usize, j: usize| -> Option<&[f32]> {
+            match relay {
+                None => Some(&outboxes[j]),
+                Some(r) => r.view(id, k).values,
+            }
+        };
+        for (k, (&j, l)) in self.nbrs.iter().zip(&self.nbr_msg).enumerate() {
+            let msg = msg_of(k, j);
+            let xs = &mut self.x[at_x..at_x + l.n_s];
+            match msg {
+                Some(m) => xs.copy_from_slice(l.state(m)),
+                None => xs.fill(0.0),
+            }
             at_x += l.n_s;
             if l.n_fp > 0 {
-                self.p[at_p..at_p + l.n_fp].copy_from_slice(l.fingerprint(msg));
+                let ps = &mut self.p[at_p..at_p + l.n_fp];
+                match msg {
+                    Some(m) => ps.copy_from_slice(l.fingerprint(m)),
+                    None => ps.fill(0.0),
+                }
                 at_p += l.n_fp;
             }
+            if let Some(r) = relay {
+                self.current.push(r.view(id, k).is_current());
+            }
         }
+        let zeros = &self.zeros;
         let hidden = self
             .nbrs
             .iter()
             .zip(&self.nbr_msg)
-            .map(|(&j, l)| l.hidden(&outboxes[j]));
+            .enumerate()
+            .map(|(k, (&j, l))| msg_of(k, j).map_or(&zeros[..l.n_h], |m| l.hidden(m)));
         A::gather_hidden(&mut self.m, hidden);
         A::READS_PREVIOUS_ACTION.then(|| argmax(&self.probs))
     }
 
     /// A step from the messages that is not recorded (bootstrap): the
     /// probabilities go to `probs`, the fingerprint stays the last step's.
-    fn peek(&mut self, params: &[f32], outboxes: &[Vec<f32>], probs: &mut [f32]) {
-        let a_prev = self.gather(outboxes);
+    fn peek(
+        &mut self,
+        params: &[f32],
+        outboxes: &[Vec<f32>],
+        relay: Option<&Relay<f32>>,
+        probs: &mut [f32],
+    ) {
+        let n = self.current.len();
+        let a_prev = self.gather(outboxes, relay);
+        // Not a recorded step.
+        self.current.truncate(n);
         let inp = StepInput {
             x: &self.x,
             p: &self.p,
@@ -195,8 +238,8 @@ impl<A: MessageAlgo> Body<A> {
     }
 
     /// Recorded step from the messages; the new probabilities in `probs`.
-    fn forward(&mut self, params: &[f32], outboxes: &[Vec<f32>]) {
-        let a_prev = self.gather(outboxes);
+    fn forward(&mut self, params: &[f32], outboxes: &[Vec<f32>], relay: Option<&Relay<f32>>) {
+        let a_prev = self.gather(outboxes, relay);
         let mut probs = std::mem::take(&mut self.probs);
         let inp = StepInput {
             x: &self.x,
@@ -286,6 +329,111 @@ pub struct MessageTeam<A> {
     tracing: bool,
     trace_rows: Vec<AgentTrace>,
     trace: Option<UpdateTrace>,
+    /// The channels of the step messages and of the gradients sent back
+    /// (`None`: the perfect channel).
+    v2v: Option<MsgChannels>,
+    failed: Option<ChannelError>,
+    /// The environment time of the bootstrap's exchange.
+    reuse_at: Option<usize>,
+}
+
+/// A message team's lossy channels: the step messages (read as the
+/// configuration's `missing` says) and the gradients sent back in the
+/// update, whose loss drops a gradient (their delay does not matter: the
+/// update waits for the batch).
+#[derive(Debug, Clone)]
+pub struct MsgChannels {
+    steps: FlowLink<f32>,
+    grads: FlowLink<f32>,
+    /// The batch step whose gradient messages were last delivered, and
+    /// which of them arrived (per sender, per neighbour slot).
+    grad_t: Option<usize>,
+    grad_arrived: Vec<Vec<bool>>,
+}
+
+impl MsgChannels {
+    fn new(
+        spec: &ChannelSpec,
+        nbrs: &[Vec<usize>],
+        widths: &[usize],
+        n_h: usize,
+        seed: u64,
+    ) -> Result<Self, ChannelError> {
+        let mut gspec = spec.clone();
+        gspec.cfg.delay_steps = 0;
+        gspec.cfg.jitter_steps = 0;
+        gspec.cfg.medium = crate::comm::channel::Medium::Unlimited;
+        // Gradients travel against the messages: `to` hears `from` when
+        // `from` read `to`'s message.
+        let n = nbrs.len();
+        let mut back = vec![Vec::new(); n];
+        for (i, nb) in nbrs.iter().enumerate() {
+            for &j in nb {
+                back[j].push(i);
+            }
+        }
+        Ok(MsgChannels {
+            steps: FlowLink::new(
+                spec,
+                nbrs,
+                widths,
+                Flow::StepMessages,
+                seed,
+                spec.cfg.missing,
+            )?,
+            grads: FlowLink::new(
+                &gspec,
+                &back,
+                &vec![n_h; n],
+                Flow::Gradients,
+                seed,
+                Missing::Zeros,
+            )?,
+            grad_t: None,
+            grad_arrived: nbrs.iter().map(|nb| vec![false; nb.len()]).collect(),
+        })
+    }
+
+    fn restart(&mut self, seed: u64) -> Result<(), ChannelError> {
+        self.steps.restart(seed)?;
+        self.grads.restart(seed)
+    }
+
+    /// Whether the gradient message `m` arrives: at a new batch step,
+    /// every gradient message of that step goes out (one per link whose
+    /// forward message was read as sent, `current`), then arrives or not.
+    fn gradient_arrives(
+        &mut self,
+        m: Sent,
+        current: &[&[bool]],
+        nbrs: &[Vec<usize>],
+    ) -> Result<bool, ChannelError> {
+        if self.grad_t != Some(m.t) {
+            self.grad_t = Some(m.t);
+            let relay = &mut self.grads.relay;
+            // Each receiver of a gradient keys it by the slot it has the
+            // sender in; the payload is not needed (the sum is local).
+            relay.exchange(|_, _| {})?;
+            for (i, nb) in nbrs.iter().enumerate() {
+                for (k, &j) in nb.iter().enumerate() {
+                    let read = current[i].get(m.t * nb.len() + k).copied().unwrap_or(false);
+                    let slot = relay_slot(nbrs, j, i);
+                    self.grad_arrived[i][k] =
+                        read && slot.is_some_and(|s| relay.view(j, s).is_current());
+                }
+            }
+        }
+        Ok(self.grad_arrived[m.from][m.slot])
+    }
+}
+
+/// The slot of `from` among the senders of gradients to `to` (the agents
+/// that read `to`'s messages, in agent order).
+fn relay_slot(nbrs: &[Vec<usize>], to: usize, from: usize) -> Option<usize> {
+    nbrs.iter()
+        .enumerate()
+        .filter(|(_, nb)| nb.contains(&to))
+        .position(|(i, _)| i == from)
 }
 
 /// Every agent's body (network, buffers, neighbours' message layouts).
@@ -328,12 +476,25 @@ impl<A: MessageAlgo> MessageTeam<A> {
         };
         let floats = nets.first().map_or(0, |n| MsgLayout::of(n).len());
         let traffic = StepTraffic::new(&nbrs, format!("{what}; then the action"), floats);
+        let widths: Vec<usize> = nets.iter().map(|n| MsgLayout::of(n).len()).collect();
+        let v2v = match &spec.channel {
+            Some(ch) if ch.cfg.age_input => {
+                return Err("channel.age_input is for the algorithms whose input holds the neighbours' states (IA2C, FPrint, MACACC); NeurComm, CommNet and DIAL read their neighbours through their message layers: set channel.age_input = false".into());
+            }
+            Some(ch) => Some(
+                MsgChannels::new(ch, &nbrs, &widths, n_h, spec.seed).map_err(|e| e.to_string())?,
+            ),
+            None => None,
+        };
         let agents = bodies(nets, env, spec.n_step)
             .into_iter()
             .enumerate()
             .map(|(i, body)| MsgAgent::new(body, agent_seed(spec.seed, i), spec.n_step, spec.opt))
             .collect();
         Ok(MessageTeam {
+            v2v,
+            failed: None,
+            reuse_at: None,
             agents,
             outboxes: vec![Vec::new(); n],
             inbox: vec![0.0; n * n_h],
@@ -355,6 +516,19 @@ impl<A: MessageAlgo> MessageTeam<A> {
         for (a, out) in self.agents.iter().zip(self.outboxes.iter_mut()) {
             a.body.write_message(env, &mut self.obs, out);
         }
+        // A batch's first step is the observation its predecessor's
+        // bootstrap already exchanged: one message per step on the channel.
+        let again = self.reuse_at.take() == Some(env.t());
+        if let Some(v) = self.v2v.as_mut().filter(|_| !again) {
+            let outboxes = &self.outboxes;
+            if let Err(e) = v
+                .steps
+                .relay
+                .exchange(|j, out| out.copy_from_slice(&outboxes[j]))
+            {
+                self.failed.get_or_insert(e);
+            }
+        }
         if count {
             for (i, nb) in self.nbrs.iter().enumerate() {
                 for &j in nb {
@@ -372,6 +546,15 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
 
     fn begin_episode(&mut self) {
         self.agents.iter_mut().for_each(|a| a.body.begin_episode());
+    }
+
+    fn seed_episode(&mut self, seed: u64) {
+        self.reuse_at = None;
+        if let Some(v) = &mut self.v2v
+            && let Err(e) = v.restart(seed)
+        {
+            self.failed.get_or_insert(e);
+        }
     }
 
     fn begin_batch(&mut self) {
@@ -412,8 +595,9 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
         }
         // In alternating order (see `Alternate`; one thread runs them in it).
         let outboxes = &self.outboxes;
+        let relay = self.v2v.as_ref().map(|v| &v.steps.relay);
         let work = |(a, act): (&mut MsgAgent<A>, &mut usize)| {
-            a.body.forward(&a.params, outboxes);
+            a.body.forward(&a.params, outboxes, relay);
             let probs = std::mem::take(&mut a.body.probs);
             *act = a.sample(&probs);
             a.body.probs = probs;
@@ -454,10 +638,12 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
     /// non-committing step with freshly sampled actions.
     fn bootstrap(&mut self, env: &dyn MultiAgentEnv) {
         self.post(env, false);
+        self.reuse_at = Some(env.t());
         let outboxes = &self.outboxes;
+        let relay = self.v2v.as_ref().map(|v| &v.steps.relay);
         for (a, act) in self.agents.iter_mut().zip(self.next_actions.iter_mut()) {
             let mut probs = std::mem::take(&mut a.peek_probs);
-            a.body.peek(&a.params, outboxes, &mut probs);
+            a.body.peek(&a.params, outboxes, relay, &mut probs);
             *act = a.sample(&probs);
             a.peek_probs = probs;
         }
@@ -474,6 +660,9 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
     /// agent, loss through the heads, back-propagation through the messages,
     /// one global gradient-norm clip, each agent's RMSprop step.
     fn update(&mut self, episode_over: bool) -> Result<(), TeamError> {
+        if let Some(e) = self.failed.take() {
+            return Err(e.into());
+        }
         if episode_over {
             self.bootstrap.fill(0.0);
         }
@@ -517,13 +706,34 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
             });
         }
         let traffic = &mut self.traffic;
-        joint_backward(
-            &mut self.agents,
-            &self.nbrs,
-            b,
-            &mut self.inbox,
-            &mut |from, to, floats| traffic.gradient(from, to, floats),
-        );
+        match &mut self.v2v {
+            None => joint_backward(&mut self.agents, &self.nbrs, b, &mut self.inbox, &mut |m| {
+                traffic.gradient(m.from, m.to, m.floats);
+                true
+            }),
+            Some(v) => {
+                // Which forward messages each agent read as sent, per step.
+                let current: Vec<Vec<bool>> =
+                    self.agents.iter().map(|a| a.body.current.clone()).collect();
+                let rows: Vec<&[bool]> = current.iter().map(Vec::as_slice).collect();
+                let nbrs = &self.nbrs;
+                let mut failed = None;
+                v.grad_t = None;
+                joint_backward(&mut self.agents, nbrs, b, &mut self.inbox, &mut |m| {
+                    traffic.gradient(m.from, m.to, m.floats);
+                    match v.gradient_arrives(m, &rows, nbrs) {
+                        Ok(ok) => ok,
+                        Err(e) => {
+                            failed.get_or_insert(e);
+                            false
+                        }
+                    }
+                });
+                if let Some(e) = failed {
+                    return Err(e.into());
+                }
+            }
+        }
         // One norm over every agent's gradient (the reference's clip): the
         // agents' sums in parallel, added in agent order.
         let per_agent: Vec<f64> = self
@@ -641,6 +851,7 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
             })
             .collect();
         Box::new(MessagePolicy {
+            v2v: self.v2v.as_ref().map(|v| v.steps.fresh_copy()),
             bodies,
             params: self
                 .agents
@@ -659,10 +870,19 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
         TeamComm {
             params: None,
             steps,
+            channels: self
+                .v2v
+                .iter()
+                .flat_map(|v| [v.steps.report(), v.grads.report()])
+                .collect(),
         }
     }
     fn reset_comm(&mut self) {
         self.traffic = self.traffic.cleared();
+        if let Some(v) = &mut self.v2v {
+            v.steps.reset_stats();
+            v.grads.reset_stats();
+        }
     }
 }
 
@@ -675,9 +895,22 @@ pub struct MessagePolicy<A> {
     outboxes: Vec<Vec<f32>>,
     obs: Vec<f64>,
     order: Alternate,
+    /// The step messages' channel (`None`: perfect).
+    v2v: Option<FlowLink<f32>>,
 }
 
 impl<A: MessageAlgo> Policy for MessagePolicy<A> {
+    fn channel_reports(&self) -> Vec<crate::comm::channel::ChannelReport> {
+        self.v2v.iter().map(FlowLink::report).collect()
+    }
+
+    fn seed_episode(&mut self, seed: u64) {
+        // Built once already with the same settings: cannot fail here.
+        if let Some(v) = &mut self.v2v {
+            let _ = v.restart(seed);
+        }
+    }
+
     fn probs(&self, i: usize) -> Option<&[f32]> {
         self.bodies.get(i).map(|b| b.probs.as_slice())
     }
@@ -698,9 +931,15 @@ impl<A: MessageAlgo> Policy for MessagePolicy<A> {
             b.begin_batch();
             b.write_message(env, &mut self.obs, out);
         }
+        if let Some(v) = &mut self.v2v {
+            let outboxes = &self.outboxes;
+            // The channel was built and ticks in order: no error to expect.
+            let _ = v.relay.exchange(|j, out| out.copy_from_slice(&outboxes[j]));
+        }
+        let relay = self.v2v.as_ref().map(|v| &v.relay);
         for i in self.order.order(self.bodies.len()) {
             let b = &mut self.bodies[i];
-            b.forward(&self.params[i], &self.outboxes);
+            b.forward(&self.params[i], &self.outboxes, relay);
             actions[i] = argmax(&b.probs);
         }
         self.bodies.iter_mut().for_each(Body::commit);

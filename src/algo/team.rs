@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::a2c::{AgentCheckpoint, UpdateConfig};
+use crate::comm::channel::{ChannelConfig, ChannelError, ChannelReport};
 use crate::comm::{Coding, CommGraph, CommReport, Quantizer, StepTraffic};
 use crate::env::{EnvError, MultiAgentEnv};
 use crate::nn::ParamLayout;
@@ -35,6 +36,9 @@ pub enum TeamError {
     /// decode).
     #[error(transparent)]
     Consensus(#[from] super::consensus::ConsensusError),
+    /// A message could not go through the V2V channel.
+    #[error("the V2V channel: {0}")]
+    Channel(#[from] ChannelError),
 }
 
 /// The order of a team's per-agent work in one step, reversed every step.
@@ -69,6 +73,11 @@ pub trait Team: Send {
     fn n_agents(&self) -> usize;
     /// Episode start: zero recurrent states, uniform fingerprints.
     fn begin_episode(&mut self);
+    /// Before [`Team::begin_episode`]: the training episode's seed. A team
+    /// whose messages travel over a lossy channel starts the episode's
+    /// channels afresh from it and the run seed (docs/channel.md), so a run
+    /// resumed at an episode boundary draws what it would have drawn.
+    fn seed_episode(&mut self, _seed: u64) {}
     /// Batch start: the rollout records what the update needs.
     fn begin_batch(&mut self);
     /// Every agent's sampled action for the environment's current step.
@@ -125,12 +134,25 @@ pub struct TeamComm {
     pub params: Option<CommReport>,
     /// Per-step messages of every algorithm.
     pub steps: StepTraffic,
+    /// What each V2V channel carried, lost and delayed (empty on the
+    /// perfect channel, which is not simulated).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub channels: Vec<ChannelReport>,
 }
 
 /// A greedy joint policy: every agent takes its argmax action.
 pub trait Policy: Send + Sync {
     /// Episode start.
     fn reset(&mut self);
+    /// Before [`Policy::reset`]: the episode's seed, from which a policy
+    /// whose messages travel over a lossy channel draws that episode's
+    /// channel (so an evaluation does not depend on episode order).
+    fn seed_episode(&mut self, _seed: u64) {}
+    /// What the policy's V2V channels carried since it was made (empty on
+    /// the perfect channel).
+    fn channel_reports(&self) -> Vec<ChannelReport> {
+        Vec::new()
+    }
     /// Every agent's action for the environment's current step.
     fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]);
     /// Load new parameters of the same shapes (one slice per agent).
@@ -180,6 +202,9 @@ impl SampledPolicy {
 impl Policy for SampledPolicy {
     fn reset(&mut self) {
         self.inner.reset();
+    }
+    fn seed_episode(&mut self, seed: u64) {
+        self.inner.seed_episode(seed);
     }
     fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {
         use rand::RngExt;
@@ -233,6 +258,7 @@ pub fn greedy_episode<E: MultiAgentEnv>(
 ) -> Result<EpisodeOutcome, EnvError> {
     env.set_train_mode(false);
     env.reset(seed)?;
+    policy.seed_episode(seed);
     policy.reset();
     on_step(env);
     let n = env.n_agents();
@@ -274,6 +300,26 @@ pub struct TeamSpec {
     /// optimizer's).
     pub critic_lr: Option<f64>,
     pub reference: ReferenceBehaviour,
+    /// The V2V channel the messages travel through (`None`: the perfect
+    /// channel, which is not simulated and costs nothing).
+    pub channel: Option<ChannelSpec>,
+}
+
+/// A lossy, late or limited V2V channel (docs/channel.md).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelSpec {
+    pub cfg: ChannelConfig,
+    /// The length of a control step and of a consensus round, in seconds.
+    pub step_seconds: f64,
+    pub round_seconds: f64,
+}
+
+impl ChannelSpec {
+    /// The seed of a flow's channel in the episode seeded `episode_seed`
+    /// of a run seeded `run_seed`.
+    pub fn seed(run_seed: u64, episode_seed: u64) -> u64 {
+        crate::comm::channel::mix_seed(run_seed, episode_seed)
+    }
 }
 
 /// Settings of the parameter-consensus algorithms.

@@ -37,6 +37,31 @@ pub struct EvaluateArgs {
     /// Write per-episode results and the summary as JSON (default: DIR/eval.json).
     #[arg(long, value_name = "FILE")]
     pub output: Option<PathBuf>,
+    /// Evaluate over this V2V channel instead of the run's own: a TOML file
+    /// with a `[channel]` table (docs/channel.md).
+    #[arg(long, value_name = "FILE", conflicts_with = "channel_toml")]
+    pub channel: Option<PathBuf>,
+    /// The same as --channel, the `[channel]` table's keys given inline as
+    /// TOML (e.g. 'loss = { model = "independent", p = 0.3 }').
+    #[arg(long, value_name = "TOML")]
+    pub channel_toml: Option<String>,
+}
+
+/// A `[channel]` table from a file's text: the table itself, or its keys
+/// at the top level.
+pub fn parse_channel(text: &str, what: &str) -> Result<macacc::comm::channel::ChannelConfig> {
+    use anyhow::Context;
+    let value: toml::Table =
+        toml::from_str(text).with_context(|| format!("{what} is not valid TOML"))?;
+    let table = match value.get("channel") {
+        Some(toml::Value::Table(t)) if value.len() == 1 => t.clone(),
+        _ => value,
+    };
+    let cfg: macacc::comm::channel::ChannelConfig = table.try_into().with_context(|| {
+        format!("{what}: not a [channel] table (docs/channel.md lists its keys)")
+    })?;
+    cfg.validate()?;
+    Ok(cfg)
 }
 
 impl EvaluateArgs {
@@ -57,6 +82,19 @@ impl EvaluateArgs {
                     .unwrap_or_else(|| self.run.join(DEFAULT_FILE)),
             ),
             spelling: Spelling::Flag,
+            channel: match (&self.channel, &self.channel_toml) {
+                (Some(p), _) => {
+                    let text = macacc::io::read_bounded(p, 1 << 20).map_err(|e| {
+                        anyhow::anyhow!("--channel {}: cannot read it: {e}", p.display())
+                    })?;
+                    let text = String::from_utf8(text).map_err(|_| {
+                        anyhow::anyhow!("--channel {}: not UTF-8 text", p.display())
+                    })?;
+                    Some(parse_channel(&text, &format!("--channel {}", p.display()))?)
+                }
+                (None, Some(t)) => Some(parse_channel(t, "--channel-toml")?),
+                (None, None) => None,
+            },
         })
     }
 }

@@ -9,12 +9,13 @@ use serde::Serialize;
 use std::path::PathBuf;
 use thiserror::Error;
 
+use crate::comm::channel::{ChannelConfig, ChannelReport};
 use crate::config::Environment;
 use crate::env::atsc::AtscEnv;
 use crate::env::cacc::CaccEnv;
 use crate::io::write_atomic;
 use crate::request::{MAX_SUMO_SEED, Spelling, check_output};
-use crate::run::{RunDir, load_team};
+use crate::run::{RunDir, load_team_with};
 use crate::train::atsc_cache_dir;
 
 /// The most evaluation episodes (or seeds) in one request.
@@ -48,6 +49,9 @@ pub struct EvalRequest {
     pub init_range: Option<[f64; 2]>,
     /// Where the report (`eval.json`'s content) is written, if anywhere.
     pub output: Option<PathBuf>,
+    /// The V2V channel to evaluate over instead of the run's own
+    /// (docs/channel.md); `channel.age_input` must be the run's.
+    pub channel: Option<ChannelConfig>,
     /// How errors name the arguments.
     pub spelling: Spelling,
 }
@@ -75,6 +79,10 @@ pub enum EvalError {
         "the evaluation reward is not finite ({reward}): the initial conditions are outside what the platoon model can represent"
     )]
     NotFinite { reward: f64 },
+    #[error(
+        "{arg}: channel.age_input must be the run's ({run}): the age inputs are part of the networks it trained"
+    )]
+    AgeInput { arg: String, run: bool },
 }
 
 /// An evaluation's report, by environment (`eval.json`'s content).
@@ -92,6 +100,12 @@ pub struct Evaluation {
     #[serde(flatten)]
     pub report: Report,
     pub overlapping_training_seed: Option<u64>,
+    /// The channel evaluated over when it is not the perfect one, and what
+    /// it carried, lost and delayed (per flow).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub channel: Option<ChannelConfig>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub channel_stats: Vec<ChannelReport>,
 }
 
 impl EvalRequest {
@@ -177,14 +191,26 @@ pub fn run(run: &RunDir, req: &EvalRequest) -> Result<Evaluation> {
         check_output(req.spelling.arg("output"), out)?;
     }
     let overlap = run.overlapping_training_seed(&seeds);
+    let mut cfg = run.config.clone();
+    if let Some(ch) = &req.channel {
+        ch.validate()?;
+        if ch.age_input != run.config.channel.age_input {
+            return Err(EvalError::AgeInput {
+                arg: req.spelling.arg("channel"),
+                run: run.config.channel.age_input,
+            }
+            .into());
+        }
+        cfg.channel = ch.clone();
+    }
+    let mut stats = Vec::new();
     let report = match env_kind {
         Environment::Cacc => {
-            let mut cfg = run.config.clone();
             if let Some(r) = req.init_range {
                 cfg.env.init_range = r;
             }
             let mut env = CaccEnv::new(&cfg.env);
-            let mut team = load_team(run, &env)?;
+            let mut team = load_team_with(run, &cfg, &env)?;
             let report = evaluate_with_progress(&seeds, |chunk| {
                 super::evaluate(&mut env, &mut *team, chunk)
             })?;
@@ -192,24 +218,34 @@ pub fn run(run: &RunDir, req: &EvalRequest) -> Result<Evaluation> {
             if !reward.is_finite() {
                 return Err(EvalError::NotFinite { reward }.into());
             }
+            stats = team.channel_reports();
             Report::Platoon(report)
         }
         Environment::Atsc => {
-            let cfg = run.config.atsc_config();
-            let mut env = AtscEnv::new(&cfg, &atsc_cache_dir(&run.dir))?;
-            let policy = load_team(run, &env)?;
+            let acfg = cfg.atsc_config();
+            let mut env = AtscEnv::new(&acfg, &atsc_cache_dir(&run.dir))?;
+            let policy = load_team_with(run, &cfg, &env)?;
             let greedy = req.actions == Some(Actions::Greedy);
             Report::Grid(super::atsc::evaluate(&mut env, policy, &seeds, greedy)?)
         }
     };
     if let Some(out) = &req.output {
-        let json = serde_json::to_string_pretty(&report)?;
+        let mut value = serde_json::to_value(&report)?;
+        if let (Some(obj), Some(ch)) = (value.as_object_mut(), &req.channel)
+            && !ch.is_default()
+        {
+            obj.insert("channel".into(), serde_json::to_value(ch)?);
+            obj.insert("channel_stats".into(), serde_json::to_value(&stats)?);
+        }
+        let json = serde_json::to_string_pretty(&value)?;
         write_atomic(out, json.as_bytes())
             .with_context(|| format!("cannot write the evaluation to {}", out.display()))?;
     }
     Ok(Evaluation {
         report,
         overlapping_training_seed: overlap,
+        channel: (!cfg.channel.is_default()).then(|| cfg.channel.clone()),
+        channel_stats: stats,
     })
 }
 

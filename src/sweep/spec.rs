@@ -75,6 +75,10 @@ pub struct EvalRun {
     /// `--init-range LO,HI`; absent: the run's own range.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_range: Option<[f64; 2]>,
+    /// `--channel-toml`: the V2V channel to evaluate over; absent: the
+    /// run's own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub channel: Option<crate::comm::channel::ChannelConfig>,
 }
 
 impl EvalRun {
@@ -109,6 +113,9 @@ impl EvalRun {
         if let Some(r) = self.init_range {
             validate_init_range("init_range", r).map_err(|e| err(e.to_string()))?;
         }
+        if let Some(c) = &self.channel {
+            c.validate().map_err(|e| err(e.to_string()))?;
+        }
         Ok(())
     }
 
@@ -124,6 +131,12 @@ impl EvalRun {
         }
         if let Some([lo, hi]) = self.init_range {
             a.extend(["--init-range".to_string(), format!("{lo},{hi}")]);
+        }
+        if let Some(c) = &self.channel {
+            // ChannelConfig always serialises (plain keys and tables).
+            if let Ok(t) = toml::to_string(c) {
+                a.extend(["--channel-toml".to_string(), t]);
+            }
         }
         a
     }
@@ -150,6 +163,8 @@ struct EvaluationSpec {
     seeds: Option<Vec<u64>>,
     #[serde(default)]
     init_range: Option<[f64; 2]>,
+    #[serde(default)]
+    channel: Option<crate::comm::channel::ChannelConfig>,
     /// Dotted key -> value, or a list of allowed values; all must hold.
     #[serde(default)]
     when: Table,
@@ -340,6 +355,7 @@ fn parse_evaluations(
             episodes: spec.episodes,
             seeds: spec.seeds,
             init_range: spec.init_range,
+            channel: spec.channel.clone(),
         };
         run.validate()?;
         let when = flatten(&spec.when)?;

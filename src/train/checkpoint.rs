@@ -53,6 +53,12 @@ pub fn write(team: &dyn Team, p: &Progress) -> Result<TensorFile> {
         m.insert("round".into(), round.to_string());
     }
     m.insert("steps_comm".into(), serde_json::to_string(&p.comm.steps)?);
+    if !p.comm.channels.is_empty() {
+        m.insert(
+            "channel_comm".into(),
+            serde_json::to_string(&p.comm.channels)?,
+        );
+    }
     Ok(f)
 }
 
@@ -65,6 +71,8 @@ pub struct Restored {
     /// Communication counted before the checkpoint.
     pub comm_params: Option<CommReport>,
     pub comm_steps: Option<StepTraffic>,
+    /// What the V2V channels counted (lossy channels only).
+    pub comm_channels: Vec<crate::comm::channel::ChannelReport>,
 }
 
 /// Check the checkpoint's format and algorithm, restore the team's
@@ -122,11 +130,18 @@ pub fn restore(f: &TensorFile, algorithm: &str, team: &mut dyn Team) -> Result<R
         // Rounds continue where they were (messages carry the round).
         team.set_consensus_round(f.meta("round")?.parse().map_err(|_| bad("round"))?);
     }
+    let comm_channels = match f.metadata.get("channel_comm") {
+        Some(text) => {
+            serde_json::from_str(text).context("corrupt `channel_comm` in the checkpoint")?
+        }
+        None => Vec::new(),
+    };
     Ok(Restored {
         step,
         episode,
         rows,
         comm_params,
         comm_steps,
+        comm_channels,
     })
 }

@@ -17,7 +17,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::a2c::{A2cCoefs, UpdateConfig};
 use crate::algo::build_team;
-use crate::algo::team::{ConsensusSpec, Policy, ReferenceBehaviour, Team, TeamSpec};
+use crate::algo::team::{ChannelSpec, ConsensusSpec, Policy, ReferenceBehaviour, Team, TeamSpec};
+use crate::comm::channel::ChannelReport;
 use crate::comm::{CommGraph, CommReport, CommStats, QuantRule, Quantizer, RangeMode, StepTraffic};
 use crate::config::{Config, GraphKind, LrDecay, Reference};
 use crate::env::MultiAgentEnv;
@@ -43,13 +44,6 @@ pub fn training_seed(run_seed: u64, k: u64) -> u64 {
 
 /// The team settings of a (validated, resolved) configuration in `env`.
 pub fn team_spec(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<TeamSpec> {
-    // The channel model exists (docs/channel.md) but no message path sends
-    // through it yet: a lossy channel must not be silently ignored.
-    if !cfg.channel.is_default() {
-        anyhow::bail!(
-            "`[channel]`: the V2V channel model (docs/channel.md) is not yet connected to training or evaluation, so this lossy, delayed or limited channel would be ignored; remove the `[channel]` table (the perfect channel) until it is"
-        );
-    }
     let t = &cfg.train;
     let c = &cfg.consensus;
     let n = env.n_agents();
@@ -120,7 +114,45 @@ pub fn team_spec(cfg: &Config, env: &dyn MultiAgentEnv) -> Result<TeamSpec> {
             sequential_consensus: sw.sequential_consensus,
             rollout_value: sw.rollout_value,
         },
+        channel: channel_spec(cfg)?,
     })
+}
+
+/// The most ticks a message may stay in flight (delay + jitter + queue):
+/// each sender keeps its messages that long for late arrivals.
+pub const MAX_FLIGHT_STEPS: u64 = 10_000;
+pub const MAX_FLIGHT_ROUNDS: u64 = 64;
+
+/// The V2V channel of a configuration (`None`: the default, perfect
+/// channel, which is not simulated).
+pub fn channel_spec(cfg: &Config) -> Result<Option<ChannelSpec>> {
+    let ch = &cfg.channel;
+    if ch.is_default() {
+        return Ok(None);
+    }
+    ch.validate()?;
+    let queue = match ch.medium {
+        crate::comm::channel::Medium::Queue => u64::from(ch.queue_ticks),
+        _ => 0,
+    };
+    let steps = u64::from(ch.delay_steps) + u64::from(ch.jitter_steps) + queue;
+    let rounds = u64::from(ch.delay_rounds) + u64::from(ch.jitter_rounds) + queue;
+    if steps > MAX_FLIGHT_STEPS {
+        bail!(
+            "channel.delay_steps + jitter_steps (+ queue_ticks with medium = \"queue\") = {steps}: allowed at most {MAX_FLIGHT_STEPS} control steps (each vehicle keeps its messages that long)"
+        );
+    }
+    if rounds > MAX_FLIGHT_ROUNDS {
+        bail!(
+            "channel.delay_rounds + jitter_rounds (+ queue_ticks with medium = \"queue\") = {rounds}: allowed at most {MAX_FLIGHT_ROUNDS} consensus rounds (each vehicle keeps its parameter messages that long)"
+        );
+    }
+    let step_seconds = cfg.control_period();
+    Ok(Some(ChannelSpec {
+        cfg: ch.clone(),
+        step_seconds,
+        round_seconds: step_seconds * cfg.n_step() as f64,
+    }))
 }
 
 /// A freshly initialised team of `cfg`'s algorithm for `env`.
@@ -139,6 +171,12 @@ pub struct CommFile {
     /// All bytes sent (parameter and step messages) per agent per training
     /// environment step.
     pub total_bytes_per_agent_per_step: f64,
+    /// Per V2V channel (one per message flow: states, step messages,
+    /// gradients, consensus): per link packets sent, lost and late, bytes
+    /// and airtime, message ages (docs/channel.md). Absent on the perfect
+    /// channel.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub channels: Vec<ChannelReport>,
 }
 
 /// The trainer of every algorithm: the training environment and team, the
@@ -160,6 +198,7 @@ pub struct Trainer {
     /// Communication counted before the checkpoint this run resumed from.
     comm_base: Option<CommReport>,
     step_base: Option<StepTraffic>,
+    channel_base: Vec<ChannelReport>,
 }
 
 impl Trainer {
@@ -201,6 +240,7 @@ impl Trainer {
             rows: Vec::new(),
             comm_base: None,
             step_base: None,
+            channel_base: Vec::new(),
             cfg,
         })
     }
@@ -223,6 +263,19 @@ impl Trainer {
         }
     }
 
+    /// What every V2V channel counted so far (empty on the perfect one).
+    pub fn channel_reports(&self) -> Vec<ChannelReport> {
+        let now = self.team.comm().channels;
+        if self.channel_base.len() != now.len() {
+            return now;
+        }
+        self.channel_base
+            .iter()
+            .zip(&now)
+            .map(|(b, n)| b.merged(n))
+            .collect()
+    }
+
     /// Everything `comm.json` reports.
     pub fn comm_file(&self) -> CommFile {
         let params = self
@@ -235,6 +288,7 @@ impl Trainer {
             total_bytes_per_agent_per_step: if d > 0.0 { bytes as f64 / d } else { 0.0 },
             params,
             step_messages,
+            channels: self.channel_reports(),
         }
     }
 
@@ -381,6 +435,7 @@ impl Trainer {
             comm: crate::algo::team::TeamComm {
                 params: self.comm_report(),
                 steps: self.step_traffic(),
+                channels: self.channel_reports(),
             },
             round: self.team.consensus_round(),
         };
@@ -400,6 +455,7 @@ impl Trainer {
         self.early.clear();
         self.comm_base = r.comm_params;
         self.step_base = r.comm_steps;
+        self.channel_base = r.comm_channels;
         Ok(())
     }
 }

@@ -73,6 +73,7 @@ impl Rollout {
         env.set_train_mode(true);
         env.reset(seed)
             .with_context(|| format!("cannot start the training episode of seed {seed}"))?;
+        team.seed_episode(seed);
         team.begin_episode();
         let (mut total, mut steps) = (0.0, 0u64);
         let mut first_batch = true;

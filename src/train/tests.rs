@@ -444,17 +444,20 @@ fn timing_counts_every_attempt_up_to_its_checkpoint() {
 }
 
 #[test]
-fn a_channel_that_no_message_path_uses_yet_is_refused_not_ignored() {
+fn the_default_channel_is_not_simulated_and_long_flights_are_refused() {
     let mut cfg = small(Algorithm::Macacc, 3, 1000);
     let env = CaccEnv::new(&cfg.env);
-    assert!(team_spec(&cfg, &env).is_ok());
+    assert_eq!(team_spec(&cfg, &env).unwrap().channel, None);
     cfg.channel.loss = crate::comm::channel::Loss::Independent { p: 0.1 };
-    let e = match team_spec(&cfg, &env) {
-        Ok(_) => panic!("a lossy channel was accepted and would be ignored"),
-        Err(e) => e.to_string(),
-    };
+    let ch = team_spec(&cfg, &env).unwrap().channel.unwrap();
+    // The platoon's tick: dt = 0.1 s; a round is n_step = 60 steps.
+    assert_eq!(ch.step_seconds, 0.1);
+    assert!((ch.round_seconds - 6.0).abs() < 1e-12);
+    cfg.channel.delay_rounds = 60;
+    cfg.channel.jitter_rounds = 5;
+    let e = team_spec(&cfg, &env).unwrap_err().to_string();
     assert!(
-        e.contains("[channel]") && e.contains("not yet connected"),
+        e.contains("channel.delay_rounds") && e.contains("= 65") && e.contains("at most 64"),
         "{e}"
     );
 }

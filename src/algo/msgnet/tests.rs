@@ -221,7 +221,10 @@ fn analytic<A: MessageAlgo>(members: &mut [Member<A>], f: &Fixed) -> Vec<Vec<f64
     }
     let mut inbox = vec![0.0; members.len() * N_H];
     let mut sent = 0;
-    joint_backward(members, &f.nbrs, B, &mut inbox, &mut |_, _, k| sent += k);
+    joint_backward(members, &f.nbrs, B, &mut inbox, &mut |m| {
+        sent += m.floats;
+        true
+    });
     // One gradient message per link per step after the first.
     let links: usize = f.nbrs.iter().map(Vec::len).sum();
     assert_eq!(sent, links * (B - 1) * N_H);

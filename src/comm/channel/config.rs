@@ -139,6 +139,13 @@ pub struct ChannelConfig {
     /// With `medium = "queue"`: a message not fully on air this many ticks
     /// after it was sent is dropped.
     pub queue_ticks: u32,
+    /// What a receiver reads of a neighbour whose per-step message did not
+    /// arrive: the last one it received (`"hold"`) or zeros (`"zeros"`).
+    pub missing: super::relay::Missing,
+    /// Whether each agent's input also holds the age of every neighbour's
+    /// state it reads (a network input per neighbour; changes the network,
+    /// so a run evaluates with the setting it trained with).
+    pub age_input: bool,
 }
 
 impl Default for ChannelConfig {
@@ -157,6 +164,8 @@ impl Default for ChannelConfig {
             range: None,
             medium: Medium::Unlimited,
             queue_ticks: 10,
+            missing: super::relay::Missing::Hold,
+            age_input: false,
         }
     }
 }

@@ -30,11 +30,13 @@ mod bench;
 pub mod config;
 mod link;
 mod medium;
+pub mod relay;
 pub mod stats;
 #[cfg(test)]
 mod tests;
 
 pub use config::{ChannelConfig, Loss, Medium, Stale};
+pub use relay::{Missing, Relay, View};
 pub use stats::{AgeSummary, AgentAirtime, ChannelLinkStats, ChannelReport};
 
 use serde::{Deserialize, Serialize};
@@ -798,4 +800,10 @@ fn newer(h: &Received, sent: u64, seq: u64) -> bool {
 
 fn order_key(d: &Delivery) -> (usize, usize, u64) {
     (d.to, d.from, d.id.seq)
+}
+
+/// One seed from two (a run's and an episode's), for a channel whose
+/// draws start afresh every episode.
+pub fn mix_seed(a: u64, b: u64) -> u64 {
+    link::mix64(link::mix64(a ^ 0x6368_616e_6e65_6c00) ^ b)
 }
