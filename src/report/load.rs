@@ -113,6 +113,15 @@ fn variant(t: &toml::Table) -> Result<String> {
         let rs: Vec<String> = rs.iter().map(|r| r.to_string()).collect();
         tags.push(format!("ranges {}", rs.join(" ")));
     }
+    if let Some(v) = lookup(t, "channel") {
+        let c: crate::comm::channel::ChannelConfig = v
+            .clone()
+            .try_into()
+            .context("`channel` is not a valid [channel] table")?;
+        if !c.is_default() {
+            tags.push(format!("channel {}", super::channel::describe(&c)));
+        }
+    }
     Ok(tags.join(", "))
 }
 
@@ -240,6 +249,9 @@ pub struct Eval {
     pub summary: EvalSummary,
     #[serde(default)]
     pub episodes: Vec<EvalEpisode>,
+    /// The V2V channel the evaluation ran over (absent: the run's own).
+    #[serde(default)]
+    pub channel: Option<crate::comm::channel::ChannelConfig>,
 }
 
 /// The table row of an evaluation (the platoon's or the traffic grid's

@@ -8,6 +8,7 @@
 //! contained), `tables/*.csv` and `figures/*.png` / `*.svg` ([`write`],
 //! [`figures`]); the paper's values sit beside ours ([`paper`]).
 
+pub mod channel;
 pub mod figures;
 pub mod load;
 pub mod measures;
@@ -81,7 +82,9 @@ pub fn write_report_from(dirs: &[&Path], out: &Path, results: Option<&Path>) -> 
     // The paper's tables, then the study's (built on them).
     let mut tabs = tables::build(&data);
     tabs.extend(study::tables(&data));
-    let figs = plots::build(&data);
+    tabs.extend(channel::tables(&data));
+    let mut figs = plots::build(&data);
+    figs.extend(channel::figures(&data));
     let mut notes = loaded.notes.clone();
     if loaded.runs.is_empty() {
         notes.push(format!(
