@@ -1,7 +1,8 @@
 //! `macacc simulate`: run the platoon on a given action sequence or a
 //! trained policy and record its trajectory in the CSV layout of issue 2:
 //! `step, h_1..h_N, v_1..v_N, u_1..u_N, r_1..r_N, o_1_1..o_N_5[, a_1..a_N]`;
-//! or the traffic grid on an action sequence ([`crate::env::atsc::simulate`]).
+//! or the traffic grid on an action sequence or a trained policy
+//! ([`crate::env::atsc::simulate`]), headless or replayed in sumo-gui.
 //! [`run`] carries out a [`SimulateRequest`].
 
 use anyhow::{Context, Result, bail};
@@ -10,6 +11,8 @@ use thiserror::Error;
 
 use crate::config::{Config, Environment};
 use crate::env::MultiAgentEnv;
+use crate::env::atsc::gui::GuiOptions;
+use crate::env::atsc::simulate::{QueueMatrix, Recorded, Replay};
 use crate::env::atsc::{AtscEnv, default_cache_dir, simulate as grid};
 use crate::env::cacc::{CaccConfig, CaccEnv, N_ACTIONS, OBS_DIM, Scenario};
 use crate::eval::request::MAX_INIT_FACTOR;
@@ -17,13 +20,14 @@ use crate::io::{push_f64, write_atomic};
 use crate::report::figures::{self, Figure, Kind, Panel};
 use crate::request::{MAX_SUMO_SEED, Spelling, check_output};
 use crate::run::{RunDir, load_team};
+use crate::train::atsc_cache_dir;
 
 /// What chooses the actions.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Source {
     /// An actions file (see [`parse_actions`]).
     Actions(PathBuf),
-    /// A trained run directory, whose greedy policy chooses (the platoon).
+    /// A trained run directory, whose greedy policy chooses.
     Policy(PathBuf),
 }
 
@@ -47,11 +51,29 @@ pub struct SimulateRequest {
     pub seed: Option<u64>,
     /// The CSV file (written atomically).
     pub output: PathBuf,
-    /// The platoon: also draw the trajectory (headway, speed and
-    /// acceleration against time) to this `.png` or `.svg` file.
+    /// Also draw the episode to this `.png` or `.svg` file: the platoon's
+    /// trajectory (headway, speed and acceleration against time), the
+    /// traffic grid's queue heatmap.
     pub plot: Option<PathBuf>,
+    /// The traffic grid: replay the episode in sumo-gui.
+    pub gui: Option<GuiReplay>,
     pub spelling: Spelling,
 }
+
+/// How to replay the traffic grid in sumo-gui: the same simulation as the
+/// headless run (same network, routes, seed and actions, hence the same
+/// CSV), shown on the display `DISPLAY` names.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct GuiReplay {
+    /// A pause after each 5 s control step, to watch.
+    pub delay_ms: u64,
+    /// A screenshot of the view, taken while the last step is drawn
+    /// (a `.png` file).
+    pub screenshot: Option<PathBuf>,
+}
+
+/// The longest `gui_delay` [ms] (a minute per step).
+pub const MAX_GUI_DELAY_MS: u64 = 60_000;
 
 /// A request that cannot be run.
 #[derive(Debug, Error, PartialEq)]
@@ -70,8 +92,20 @@ pub enum SimulateError {
     SumoSeed { arg: String, value: u64 },
     #[error("{arg} {path}: allowed a file ending in .png or .svg")]
     PlotFormat { arg: String, path: String },
-    #[error("{arg} draws the platoon's trajectory; the traffic grid (atsc) has no plot yet")]
-    PlotPlatoonOnly { arg: String },
+    #[error("{arg} {value} is out of range: allowed 0..={MAX_GUI_DELAY_MS} milliseconds")]
+    GuiDelay { arg: String, value: u64 },
+    #[error("{arg} {path}: sumo-gui's screenshot is written as PNG: allowed a file ending in .png")]
+    ScreenshotFormat { arg: String, path: String },
+    #[error("{arg} is a traffic-grid (atsc) setting: the platoon has no GUI")]
+    GuiGridOnly { arg: String },
+    #[error(
+        "the run {dir} is a run of environment \"{run}\", not \"{asked}\": simulate it with --env {run}"
+    )]
+    RunEnvironment {
+        dir: String,
+        run: Environment,
+        asked: Environment,
+    },
     #[error(
         "{arg} {value} differs from the run's platoon ({run} vehicles); the policy has one agent per vehicle"
     )]
@@ -97,26 +131,31 @@ impl SimulateRequest {
     /// Check the arguments against the environment before any work.
     pub fn check(&self) -> Result<(), SimulateError> {
         let sp = self.spelling;
-        if let Some(p) = &self.plot {
-            if self.environment == Environment::Atsc {
-                return Err(SimulateError::PlotPlatoonOnly {
-                    arg: sp.arg("plot"),
-                });
-            }
-            if PlotFormat::of(p).is_none() {
-                return Err(SimulateError::PlotFormat {
-                    arg: sp.arg("plot"),
-                    path: p.display().to_string(),
-                });
-            }
+        if let Some(p) = &self.plot
+            && PlotFormat::of(p).is_none()
+        {
+            return Err(SimulateError::PlotFormat {
+                arg: sp.arg("plot"),
+                path: p.display().to_string(),
+            });
         }
         match self.environment {
             Environment::Atsc => {
-                if let Source::Policy(_) = self.source {
-                    return Err(SimulateError::PlatoonOnly {
-                        arg: sp.arg("policy"),
-                        what: "replays an actions file",
-                    });
+                if let Some(g) = &self.gui {
+                    if g.delay_ms > MAX_GUI_DELAY_MS {
+                        return Err(SimulateError::GuiDelay {
+                            arg: sp.arg("gui_delay"),
+                            value: g.delay_ms,
+                        });
+                    }
+                    if let Some(p) = &g.screenshot
+                        && PlotFormat::of(p) != Some(PlotFormat::Png)
+                    {
+                        return Err(SimulateError::ScreenshotFormat {
+                            arg: sp.arg("screenshot"),
+                            path: p.display().to_string(),
+                        });
+                    }
                 }
                 let given = [
                     ("init_factor", self.init_factor.is_some()),
@@ -163,6 +202,9 @@ impl SimulateRequest {
                         arg: sp.arg("seed"),
                     });
                 }
+                if self.gui.is_some() {
+                    return Err(SimulateError::GuiGridOnly { arg: sp.arg("gui") });
+                }
             }
         }
         Ok(())
@@ -181,17 +223,43 @@ pub fn run(req: &SimulateRequest) -> Result<Simulated> {
     if let Some(p) = &req.plot {
         check_output(req.spelling.arg("plot"), p)?;
     }
+    if let Some(p) = req.gui.as_ref().and_then(|g| g.screenshot.as_ref()) {
+        check_output(req.spelling.arg("screenshot"), p)?;
+    }
     let (csv, steps, agents, unused_lines) = match (&req.source, req.environment) {
         (Source::Actions(path), Environment::Atsc) => {
             let text = read_actions(path)?;
             let acts =
                 grid::parse_actions(&text).with_context(|| format!("in {}", path.display()))?;
             let mut env = AtscEnv::new(&req.config.atsc_config(), &default_cache_dir())?;
-            let seed = req.seed.unwrap_or_default();
-            let csv = grid::run(&mut env, seed, &acts)?;
-            (csv, acts.len(), env.n_agents(), 0)
+            let (replay, seed) = grid_replay(req, &mut env)?;
+            let rec = grid::run_replay(&mut env, seed, &acts, &replay)?;
+            grid_plot(req, &rec, &env, seed, "actions file")?;
+            (rec.csv, acts.len(), env.n_agents(), 0)
         }
-        (Source::Policy(_), Environment::Atsc) => unreachable_policy()?,
+        (Source::Policy(dir), Environment::Atsc) => {
+            let run = RunDir::open(dir)?;
+            if run.config.environment != Environment::Atsc {
+                return Err(SimulateError::RunEnvironment {
+                    dir: dir.display().to_string(),
+                    run: run.config.environment,
+                    asked: Environment::Atsc,
+                }
+                .into());
+            }
+            let mut env = AtscEnv::new(&run.config.atsc_config(), &atsc_cache_dir(&run.dir))?;
+            let mut policy = load_team(&run, &env)?;
+            let (replay, seed) = grid_replay(req, &mut env)?;
+            policy.reset();
+            let steps = env.episode_steps();
+            let rec = grid::record(&mut env, seed, steps, &replay, |e, _, a| {
+                policy.choose(e, a);
+                Ok(())
+            })?;
+            let what = run.config.train.algorithm.to_string();
+            grid_plot(req, &rec, &env, seed, &what)?;
+            (rec.csv, steps, env.n_agents(), 0)
+        }
         (Source::Actions(path), Environment::Cacc) => {
             let mut cfg = req.config.clone();
             if let Some(s) = req.scenario {
@@ -216,6 +284,14 @@ pub fn run(req: &SimulateRequest) -> Result<Simulated> {
         }
         (Source::Policy(dir), Environment::Cacc) => {
             let run = RunDir::open(dir)?;
+            if run.config.environment != Environment::Cacc {
+                return Err(SimulateError::RunEnvironment {
+                    dir: dir.display().to_string(),
+                    run: run.config.environment,
+                    asked: Environment::Cacc,
+                }
+                .into());
+            }
             let mut cfg = run.config.clone();
             if let Some(s) = req.scenario {
                 cfg.env.scenario = s;
@@ -368,9 +444,64 @@ pub fn trajectory_figure(traj: &Trajectory, cfg: &CaccConfig, title: &str) -> Fi
     }
 }
 
-/// [`SimulateRequest::check`] refuses a policy on the traffic grid.
-fn unreachable_policy() -> Result<(String, usize, usize, usize)> {
-    bail!("a policy simulates the platoon only")
+/// The grid's replay settings (turning the GUI on in `env` if asked for)
+/// and SUMO's seed ([`SimulateRequest::check`] made sure of one).
+fn grid_replay(req: &SimulateRequest, env: &mut AtscEnv) -> Result<(Replay, u64)> {
+    let mut replay = Replay::default();
+    if let Some(g) = &req.gui {
+        env.set_gui(Some(GuiOptions::default()))?;
+        replay.delay = std::time::Duration::from_millis(g.delay_ms);
+        // sumo-gui runs in our working directory, but an absolute path
+        // keeps the file where the user meant whatever it does.
+        replay.screenshot =
+            match &g.screenshot {
+                Some(p) => Some(std::path::absolute(p).with_context(|| {
+                    format!("cannot resolve the screenshot path {}", p.display())
+                })?),
+                None => None,
+            };
+    }
+    Ok((replay, req.seed.unwrap_or_default()))
+}
+
+/// Draw the grid's queue heatmap if `--plot` asks for it.
+fn grid_plot(
+    req: &SimulateRequest,
+    rec: &Recorded,
+    env: &AtscEnv,
+    seed: u64,
+    what: &str,
+) -> Result<()> {
+    if let Some(p) = &req.plot {
+        let m = QueueMatrix::from_rewards(&rec.rewards, f64::from(env.config().control_interval_s));
+        write_plot(p, &queue_figure(&m, &queue_title(seed, what)))?;
+    }
+    Ok(())
+}
+
+/// The queue heatmap's title: the seed and what chose the actions (an
+/// algorithm's name or "actions file").
+pub fn queue_title(seed: u64, what: &str) -> String {
+    format!("Traffic grid, SUMO seed {seed} ({what}): queue per intersection")
+}
+
+/// The traffic grid's queue heatmap: one row per intersection (nt1 at the
+/// top), one column per control step (its end time), colour the halting
+/// vehicles of `m`.
+pub fn queue_figure(m: &QueueMatrix, title: &str) -> Figure {
+    Figure {
+        id: "queue".into(),
+        title: title.into(),
+        caption: String::new(),
+        x_label: "Time [s]".into(),
+        y_label: "Intersection".into(),
+        kind: Kind::Heatmap {
+            rows: (1..=m.queue.len()).map(|i| format!("nt{i}")).collect(),
+            x: m.time_s.clone(),
+            values: m.queue.clone(),
+            value_label: "Halting vehicles (minus the reward)".into(),
+        },
+    }
 }
 
 /// Parse an actions file: one line per step, `n` comma-separated integers in
@@ -673,6 +804,89 @@ mod tests {
         assert_eq!(panels[0].refs[1].1, 10.0);
         assert_eq!(panels[1].refs[0].1, 15.0);
         assert_eq!(panels[0].lines[1].0, "vehicle 2");
+    }
+
+    fn grid_request(gui: Option<GuiReplay>) -> SimulateRequest {
+        SimulateRequest {
+            environment: Environment::Atsc,
+            config: Config::default(),
+            scenario: None,
+            vehicles: None,
+            source: Source::Policy(PathBuf::from("run")),
+            init_factor: None,
+            seed: Some(1),
+            output: PathBuf::from("out.csv"),
+            plot: None,
+            gui,
+            spelling: Spelling::Flag,
+        }
+    }
+
+    #[test]
+    fn gui_settings_are_checked_before_any_work() {
+        let gui = |delay_ms, shot: Option<&str>| {
+            Some(GuiReplay {
+                delay_ms,
+                screenshot: shot.map(PathBuf::from),
+            })
+        };
+        // A policy on the grid, with or without the GUI, and a plot.
+        let mut r = grid_request(gui(0, Some("a/shot.PNG")));
+        r.plot = Some(PathBuf::from("q.svg"));
+        assert_eq!(r.check(), Ok(()));
+        assert_eq!(grid_request(gui(60_000, None)).check(), Ok(()));
+        assert_eq!(
+            grid_request(gui(60_001, None))
+                .check()
+                .unwrap_err()
+                .to_string(),
+            "--gui-delay 60001 is out of range: allowed 0..=60000 milliseconds"
+        );
+        let e = grid_request(gui(0, Some("shot.jpg"))).check().unwrap_err();
+        assert!(
+            e.to_string().starts_with("--screenshot shot.jpg:") && e.to_string().contains(".png"),
+            "{e}"
+        );
+        // The platoon has no GUI.
+        let mut r = grid_request(gui(0, None));
+        r.environment = Environment::Cacc;
+        r.seed = None;
+        r.init_factor = Some(1.0);
+        assert_eq!(
+            r.check(),
+            Err(SimulateError::GuiGridOnly {
+                arg: "--gui".into()
+            })
+        );
+    }
+
+    #[test]
+    fn the_queue_figure_is_a_heatmap_of_the_matrix() {
+        let mut r = [0.0; 25];
+        r[1] = -4.0;
+        let m = QueueMatrix::from_rewards(&[r, [0.0; 25]], 5.0);
+        let f = queue_figure(&m, "t");
+        let Kind::Heatmap {
+            rows,
+            x,
+            values,
+            value_label,
+        } = &f.kind
+        else {
+            panic!("not a heatmap: {:?}", f.kind)
+        };
+        assert_eq!(rows.len(), 25);
+        assert_eq!((rows[0].as_str(), rows[1].as_str()), ("nt1", "nt2"));
+        assert_eq!(x, &vec![5.0, 10.0]);
+        assert_eq!(values[1], vec![4.0, 0.0]);
+        assert_eq!(values[0], vec![0.0, 0.0]);
+        assert!(value_label.contains("Halting"));
+        assert_eq!(
+            (f.x_label.as_str(), f.y_label.as_str()),
+            ("Time [s]", "Intersection")
+        );
+        // 25 rows: 22 px each plus 140.
+        assert_eq!(figures::size(&f), (900, 690));
     }
 
     #[test]

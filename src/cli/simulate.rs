@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use super::args::{EnvArg, EnvArgs};
 use macacc::request::Spelling;
-use macacc::simulate::{self, SimulateRequest, Source};
+use macacc::simulate::{self, GuiReplay, SimulateRequest, Source};
 
 #[derive(Args)]
 pub struct SimulateArgs {
@@ -26,16 +26,28 @@ pub struct SimulateArgs {
     /// (atsc: 25 phases in 0..=4 per 5 s step).
     #[arg(long, value_name = "FILE", required_unless_present = "policy")]
     pub actions: Option<PathBuf>,
-    /// A trained run directory whose greedy policy chooses the actions.
+    /// A trained run directory whose greedy policy chooses the actions
+    /// (the platoon's or the traffic grid's, as the run was trained).
     #[arg(long, value_name = "DIR", conflicts_with = "actions")]
     pub policy: Option<PathBuf>,
     /// Output CSV (written atomically).
     #[arg(long, value_name = "OUT.csv")]
     pub output: PathBuf,
-    /// The platoon: also draw headway, speed and acceleration of every
-    /// vehicle against time (PNG or SVG by the extension).
+    /// Also draw the episode (PNG or SVG by the extension): the platoon's
+    /// headway, speed and acceleration of every vehicle against time; the
+    /// grid's queue of every intersection over time as a heatmap.
     #[arg(long, value_name = "OUT.png|OUT.svg")]
     pub plot: Option<PathBuf>,
+    /// The traffic grid: replay the episode in sumo-gui (needs an X
+    /// display: DISPLAY, or `xvfb-run -a`); the CSV is the headless run's.
+    #[arg(long)]
+    pub gui: bool,
+    /// With --gui: pause this long after each 5 s control step, 0..=60000.
+    #[arg(long, value_name = "MS", requires = "gui", default_value_t = 200)]
+    pub gui_delay: u64,
+    /// With --gui: save sumo-gui's view as PNG while the last step is drawn.
+    #[arg(long, value_name = "PATH.png", requires = "gui")]
+    pub screenshot: Option<PathBuf>,
 }
 
 pub fn run(a: &SimulateArgs) -> Result<()> {
@@ -59,6 +71,10 @@ pub fn run(a: &SimulateArgs) -> Result<()> {
         seed: a.seed,
         output: a.output.clone(),
         plot: a.plot.clone(),
+        gui: a.gui.then(|| GuiReplay {
+            delay_ms: a.gui_delay,
+            screenshot: a.screenshot.clone(),
+        }),
         spelling: Spelling::Flag,
     };
     let s = simulate::run(&req)?;

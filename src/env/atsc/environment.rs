@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use super::AtscError;
 use super::config::AtscConfig;
+use super::gui::{self, GuiOptions};
 use super::metrics::{EpisodeMetrics, Recorder, parse_tripinfo};
 use super::network::{self, BuiltNetwork, NetworkSettings};
 use super::process::{Sumo, SumoOptions};
@@ -65,6 +66,8 @@ pub struct AtscEnv {
     expect: Vec<i32>,
     recorder: Option<Recorder>,
     record: bool,
+    /// Run episodes in sumo-gui instead of sumo.
+    gui: Option<GuiOptions>,
     prev: Vec<usize>,
     obs: Vec<f64>,
     t: usize,
@@ -121,6 +124,7 @@ impl AtscEnv {
             expect: vec![0; N_AGENTS],
             recorder: None,
             record: false,
+            gui: None,
             prev: vec![0; N_AGENTS],
             obs: vec![0.0; N_AGENTS * OBS_DIM],
             t: 0,
@@ -142,6 +146,39 @@ impl AtscEnv {
     /// (steps then run second by second: 5 round trips instead of 1).
     pub fn set_record_metrics(&mut self, on: bool) {
         self.record = on;
+    }
+
+    /// Run the next episodes in sumo-gui (`Some`) or in sumo (`None`, the
+    /// default). Checks that a display is named in `DISPLAY` and that
+    /// the GUI binary exists.
+    pub fn set_gui(&mut self, gui: Option<GuiOptions>) -> Result<(), AtscError> {
+        if let Some(g) = &gui {
+            g.check(std::env::var_os("DISPLAY").as_deref())?;
+        }
+        self.gui = gui;
+        Ok(())
+    }
+
+    /// Ask sumo-gui to save its view to `path` (PNG by the extension) once
+    /// it has drawn the next simulation step; the file appears during the
+    /// next [`MultiAgentEnv::step`] or at the latest when the GUI closes
+    /// (see [`gui::wait_for_png`]).
+    pub fn screenshot(&mut self, path: &Path) -> Result<(), EnvError> {
+        if self.gui.is_none() {
+            return Err(AtscError::Tool("a screenshot needs the GUI (sumo-gui)".into()).into());
+        }
+        let Some(sumo) = self.sumo.as_mut() else {
+            return Err(EnvError::EpisodeOver);
+        };
+        let file = path.to_str().ok_or_else(|| {
+            AtscError::Tool(format!(
+                "the screenshot path {} is not UTF-8, which TraCI's strings need",
+                path.display()
+            ))
+        })?;
+        sumo.client
+            .screenshot(gui::VIEW, file)
+            .map_err(|e| sumo.traci_error(e).into())
     }
 
     /// The running SUMO's process id.
@@ -204,7 +241,10 @@ impl AtscEnv {
         std::fs::write(&programs, &self.programs)
             .map_err(|e| AtscError::Tool(format!("cannot write {}: {e}", programs.display())))?;
         let opts = SumoOptions {
-            binary: self.cfg.sumo.clone(),
+            binary: match &self.gui {
+                Some(g) => g.binary.clone(),
+                None => self.cfg.sumo.clone(),
+            },
             sumocfg: self.net.sumocfg(),
             seed,
             time_to_teleport: self.cfg.time_to_teleport_s,
@@ -218,7 +258,8 @@ impl AtscEnv {
             read_timeout: Duration::from_secs_f64(self.cfg.read_timeout_s),
             port_attempts: self.cfg.port_attempts,
         };
-        let mut sumo = Sumo::start(&opts)?;
+        let extra = self.gui.as_ref().map(GuiOptions::args).unwrap_or_default();
+        let mut sumo = Sumo::start_with(&opts, &extra)?;
         self.dir = Some(dir);
         let r = self.connect(&mut sumo);
         let r = r.map_err(|e| sumo.traci_error(e));

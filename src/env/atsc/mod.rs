@@ -3,7 +3,7 @@
 //!
 //! [`network`] writes and builds the SUMO network (cached), [`process`]
 //! runs SUMO, [`traci`] talks to it, [`simulate`] is
-//! `macacc simulate --env atsc`; `config` holds the settings, `programs`
+//! `macacc simulate --env atsc`, [`gui`] its replay in sumo-gui; `config` holds the settings, `programs`
 //! the phases and signal programs, `metrics` the evaluation measures.
 //! [`AtscEnv`] (in `environment`) is the [`crate::env::MultiAgentEnv`]:
 //! agent `i` is intersection `nt{i+1}`, 5 actions (the phases of
@@ -24,6 +24,7 @@
 mod config;
 mod environment;
 pub mod episodes;
+pub mod gui;
 mod metrics;
 pub mod network;
 pub mod process;
@@ -52,6 +53,17 @@ pub enum AtscError {
          (on Debian/Ubuntu: `apt-get install sumo`, which provides sumo and netconvert)"
     )]
     Missing(String),
+    #[error(
+        "`{0}` was not found on PATH: --gui replays the episode in SUMO's GUI \
+         (on Debian/Ubuntu: `apt-get install sumo`, which provides sumo-gui)"
+    )]
+    MissingGui(String),
+    #[error(
+        "--gui needs an X display, but DISPLAY is not set: set it to your display \
+         (e.g. DISPLAY=:0), or run on a virtual one with `xvfb-run -a macacc simulate ... --gui` \
+         (on Debian/Ubuntu: `apt-get install xvfb xauth`)"
+    )]
+    NoDisplay,
     #[error("{0}")]
     Tool(String),
     #[error("SUMO's seed {0} is out of range: allowed 0..=2147483647 (SUMO takes a 32-bit int)")]

@@ -104,11 +104,17 @@ fn kill(child: &mut Child) {
 impl Sumo {
     /// Start SUMO and connect; checks the TraCI API version.
     pub fn start(o: &SumoOptions) -> Result<Self, AtscError> {
+        Self::start_with(o, &[])
+    }
+
+    /// [`Sumo::start`] with `extra` arguments after the simulation's own
+    /// (sumo-gui's `--start`, `--quit-on-end`, ...).
+    pub fn start_with(o: &SumoOptions, extra: &[String]) -> Result<Self, AtscError> {
         let seed = i32::try_from(o.seed).map_err(|_| AtscError::Seed(o.seed))?;
         let attempts = o.port_attempts.max(1);
         let mut last_err = None;
         for _ in 0..attempts {
-            match Self::try_start(o, seed) {
+            match Self::try_start(o, seed, extra) {
                 Ok(s) => return Ok(s),
                 Err((e, port_taken)) => {
                     if !port_taken {
@@ -122,7 +128,7 @@ impl Sumo {
     }
 
     /// One attempt; the flag says whether the port was taken (retry).
-    fn try_start(o: &SumoOptions, seed: i32) -> Result<Self, (AtscError, bool)> {
+    fn try_start(o: &SumoOptions, seed: i32, extra: &[String]) -> Result<Self, (AtscError, bool)> {
         let port = free_port().map_err(|e| (e, false))?;
         let log = File::create(&o.log).map_err(|e| {
             (
@@ -153,6 +159,7 @@ impl Sumo {
             cmd.arg("--additional-files")
                 .arg(additional_files(&o.additional));
         }
+        cmd.args(extra);
         // Debian's SUMO keeps its XML schemas in /usr/share/sumo; without
         // SUMO_HOME it warns and skips the local validation.
         if std::env::var_os("SUMO_HOME").is_none() && Path::new("/usr/share/sumo").is_dir() {

@@ -6,8 +6,10 @@
 
 use anyhow::{Context, Result, bail};
 use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::time::Duration;
 
-use super::{AtscEnv, N_ACTIONS, N_AGENTS, OBS_DIM};
+use super::{AtscEnv, N_ACTIONS, N_AGENTS, OBS_DIM, gui};
 use crate::env::MultiAgentEnv;
 use crate::io::push_f64;
 
@@ -67,16 +69,34 @@ fn push_row(s: &mut String, t: usize, r: &[f64], env: &AtscEnv, o: &mut [f64]) {
     s.push('\n');
 }
 
-/// Run `actions` from a reset with `seed`; the CSV text. Stops early at the
-/// episode's end if the file is longer (an error names the line).
-pub fn run(env: &mut AtscEnv, seed: u64, actions: &[[usize; N_AGENTS]]) -> Result<String> {
-    if actions.len() > env.episode_steps() {
-        bail!(
-            "the actions file has {} lines but an episode has {} steps",
-            actions.len(),
-            env.episode_steps()
-        );
+/// What happens around the steps of a recorded episode (the GUI replay).
+#[derive(Debug, Clone, Default)]
+pub struct Replay {
+    /// A pause after every step but the last, to watch the GUI.
+    pub delay: Duration,
+    /// Ask sumo-gui for a screenshot to this file, taken while the last
+    /// step is drawn (needs [`AtscEnv::set_gui`]).
+    pub screenshot: Option<PathBuf>,
+}
+
+/// A recorded episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recorded {
+    /// The CSV text (see the module documentation).
+    pub csv: String,
+    /// Per step 1..=T, the rewards of the 25 intersections (the CSV's
+    /// `r_i` columns of rows 1..=T).
+    pub rewards: Vec<[f64; N_AGENTS]>,
+}
+
+impl Recorded {
+    /// Steps simulated.
+    pub fn steps(&self) -> usize {
+        self.rewards.len()
     }
+}
+
+fn header() -> String {
     let mut s = String::from("step");
     for i in 1..=N_AGENTS {
         let _ = write!(s, ",r_{i}");
@@ -87,17 +107,106 @@ pub fn run(env: &mut AtscEnv, seed: u64, actions: &[[usize; N_AGENTS]]) -> Resul
         }
     }
     s.push('\n');
+    s
+}
+
+/// Run `steps` steps from a reset with `seed`, `choose` filling each
+/// step's 25 phases (it sees the environment after the previous step and
+/// the step's 0-based index); the CSV and the rewards. `replay` adds the
+/// GUI's pauses and screenshot.
+pub fn record(
+    env: &mut AtscEnv,
+    seed: u64,
+    steps: usize,
+    replay: &Replay,
+    mut choose: impl FnMut(&AtscEnv, usize, &mut [usize]) -> Result<()>,
+) -> Result<Recorded> {
+    if steps > env.episode_steps() {
+        bail!(
+            "{steps} steps were asked for, but an episode has {} steps",
+            env.episode_steps()
+        );
+    }
+    let mut s = header();
     env.reset(seed)?;
     let mut r = [0.0; N_AGENTS];
     let mut o = [0.0; OBS_DIM];
+    let mut a = [0; N_AGENTS];
+    let mut rewards = Vec::with_capacity(steps);
     push_row(&mut s, 0, &r, env, &mut o);
-    for (t, a) in actions.iter().enumerate() {
-        env.step(a, &mut r)
+    for t in 0..steps {
+        choose(env, t, &mut a)?;
+        if t + 1 == steps
+            && let Some(p) = &replay.screenshot
+        {
+            env.screenshot(p).with_context(|| {
+                format!("cannot ask sumo-gui for the screenshot {}", p.display())
+            })?;
+        }
+        env.step(&a, &mut r)
             .with_context(|| format!("at step {} (actions line {})", t + 1, t + 1))?;
         push_row(&mut s, t + 1, &r, env, &mut o);
+        rewards.push(r);
+        if t + 1 < steps && !replay.delay.is_zero() {
+            std::thread::sleep(replay.delay);
+        }
     }
     env.finish_episode()?;
-    Ok(s)
+    if let Some(p) = &replay.screenshot {
+        // The GUI has closed: whatever it was going to write is written
+        // or about to be (its drawing thread may lag its TraCI answers).
+        gui::wait_for_png(p, 100)?;
+    }
+    Ok(Recorded { csv: s, rewards })
+}
+
+/// Run `actions` from a reset with `seed`; the CSV text. An actions file
+/// longer than an episode is an error.
+pub fn run(env: &mut AtscEnv, seed: u64, actions: &[[usize; N_AGENTS]]) -> Result<String> {
+    run_replay(env, seed, actions, &Replay::default()).map(|r| r.csv)
+}
+
+/// [`run`] with the GUI's pauses and screenshot; the whole record.
+pub fn run_replay(
+    env: &mut AtscEnv,
+    seed: u64,
+    actions: &[[usize; N_AGENTS]],
+    replay: &Replay,
+) -> Result<Recorded> {
+    if actions.len() > env.episode_steps() {
+        bail!(
+            "the actions file has {} lines but an episode has {} steps",
+            actions.len(),
+            env.episode_steps()
+        );
+    }
+    record(env, seed, actions.len(), replay, |_, t, a| {
+        a.copy_from_slice(&actions[t]);
+        Ok(())
+    })
+}
+
+/// The queue heatmap's numbers: `queue[i][t - 1]` is intersection
+/// `nt{i+1}`'s halting vehicles at the end of step `t` (minus its reward:
+/// the halting count summed over its 12 signal links' lanes), `time_s[t - 1]`
+/// the step's end time `t * interval_s`. Row 0 of the CSV (the reset,
+/// rewards 0 by convention) is no measurement and is left out.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QueueMatrix {
+    pub time_s: Vec<f64>,
+    pub queue: Vec<Vec<f64>>,
+}
+
+impl QueueMatrix {
+    /// From the rewards of steps 1..=T, steps `interval_s` seconds long.
+    pub fn from_rewards(rewards: &[[f64; N_AGENTS]], interval_s: f64) -> Self {
+        let time_s = (1..=rewards.len()).map(|t| t as f64 * interval_s).collect();
+        // 0 - r, not -r: an empty queue is 0, not -0.
+        let queue = (0..N_AGENTS)
+            .map(|i| rewards.iter().map(|r| 0.0 - r[i]).collect())
+            .collect();
+        Self { time_s, queue }
+    }
 }
 
 #[cfg(test)]
@@ -125,5 +234,22 @@ mod tests {
             "{e}"
         );
         assert!(parse_actions("\n\n").is_err());
+    }
+
+    #[test]
+    fn the_queue_matrix_is_minus_the_rewards_by_intersection_and_time() {
+        let mut r1 = [0.0; N_AGENTS];
+        let mut r2 = [0.0; N_AGENTS];
+        r1[0] = -3.0;
+        r2[0] = -1.0;
+        r2[24] = -7.0;
+        let m = QueueMatrix::from_rewards(&[r1, r2], 5.0);
+        assert_eq!(m.time_s, vec![5.0, 10.0]);
+        assert_eq!(m.queue.len(), 25);
+        assert_eq!(m.queue[0], vec![3.0, 1.0]);
+        assert_eq!(m.queue[24], vec![0.0, 7.0]);
+        assert_eq!(m.queue[12], vec![0.0, 0.0]);
+        // No negative zeros: an empty queue is drawn (and compared) as 0.
+        assert!(m.queue[12][0].is_sign_positive());
     }
 }

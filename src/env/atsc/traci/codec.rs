@@ -26,6 +26,7 @@ mod id {
     pub(super) const GET_LANE: u8 = 0xa3;
     pub(super) const GET_LANEAREA: u8 = 0xad;
     pub(super) const SET_TL: u8 = 0xc2;
+    pub(super) const SET_GUI: u8 = 0xcc;
     pub(super) const SUBSCRIBE_TL: u8 = 0xd2;
     pub(super) const SUBSCRIBE_LANE: u8 = 0xd3;
     pub(super) const SUBSCRIBE_LANEAREA: u8 = 0xdd;
@@ -41,6 +42,7 @@ mod ty {
     pub(super) const DOUBLE: u8 = 0x0b;
     pub(super) const STRING: u8 = 0x0c;
     pub(super) const STRINGLIST: u8 = 0x0e;
+    pub(super) const COMPOUND: u8 = 0x0f;
 }
 
 /// Status result bytes.
@@ -147,6 +149,8 @@ pub enum TlSet {
 const TL_STATE: u8 = 0x20;
 const TL_PHASE_INDEX: u8 = 0x22;
 const TL_PHASE_DURATION: u8 = 0x24;
+/// `gui.screenshot`'s variable (Change GUI State, 0xcc).
+const GUI_SCREENSHOT: u8 = 0xa5;
 
 /// A command the client sends.
 #[derive(Debug, Clone, PartialEq)]
@@ -170,6 +174,15 @@ pub enum Command {
         end: f64,
         object: String,
         vars: Vec<Var>,
+    },
+    /// `gui.screenshot(view, file, width, height)` (sumo-gui only): the
+    /// view is saved to `file` once the next simulation step is drawn;
+    /// -1 for a size keeps the view's own.
+    Screenshot {
+        view: String,
+        file: String,
+        width: i32,
+        height: i32,
     },
     /// `close`: SUMO ends the simulation.
     Close,
@@ -465,6 +478,7 @@ impl Command {
             Command::SetTl { .. } => id::SET_TL,
             Command::Get { domain, .. } => domain.get_id(),
             Command::Subscribe { domain, .. } => domain.subscribe_id(),
+            Command::Screenshot { .. } => id::SET_GUI,
             Command::Close => id::CLOSE,
         }
     }
@@ -517,6 +531,21 @@ impl Command {
                 p.push(n);
                 p.extend(vars.iter().map(|v| v.byte()));
             }
+            Command::Screenshot {
+                view,
+                file,
+                width,
+                height,
+            } => {
+                // SUMO 1.15 takes a compound of three: file, width, height.
+                p.push(GUI_SCREENSHOT);
+                push_str(&mut p, view);
+                p.push(ty::COMPOUND);
+                p.extend_from_slice(&3i32.to_be_bytes());
+                push_value(&mut p, &Value::String(file.clone()));
+                push_value(&mut p, &Value::Int(*width));
+                push_value(&mut p, &Value::Int(*height));
+            }
         }
         push_command(out, self.id(), &p);
         Ok(())
@@ -546,6 +575,30 @@ impl Command {
                     }
                 };
                 Command::SetTl { tls, set }
+            }
+            id::SET_GUI => {
+                let var = b.u8()?;
+                let view = b.str()?.to_owned();
+                if var != GUI_SCREENSHOT || b.u8()? != ty::COMPOUND || b.i32()? != 3 {
+                    return Err(TraciError::Malformed(format!(
+                        "GUI set of variable 0x{var:02x}: only a screenshot (0xa5, a compound of file, width, height) is known"
+                    )));
+                }
+                match (b.value()?, b.value()?, b.value()?) {
+                    (Value::String(file), Value::Int(width), Value::Int(height)) => {
+                        Command::Screenshot {
+                            view,
+                            file,
+                            width,
+                            height,
+                        }
+                    }
+                    other => {
+                        return Err(TraciError::Malformed(format!(
+                            "a screenshot takes a file, a width and a height, got {other:?}"
+                        )));
+                    }
+                }
             }
             c => {
                 if let Some(domain) = Domain::from_get(c) {
@@ -706,7 +759,9 @@ impl Response {
             return Ok(Response::Status(status));
         }
         Ok(match command {
-            Command::SetTl { .. } | Command::Close => Response::Status(status),
+            Command::SetTl { .. } | Command::Screenshot { .. } | Command::Close => {
+                Response::Status(status)
+            }
             Command::GetVersion => {
                 let (rid, mut body) = r.command()?;
                 if rid != id::GET_VERSION {

@@ -383,6 +383,19 @@ impl<S: Read + Write> Session<S> {
         });
     }
 
+    /// `gui.screenshot(view, file, -1, -1)` (sumo-gui only), sent at once
+    /// with any queued commands: sumo-gui saves the view, at its window's
+    /// size, to `file` once it has drawn the next simulation step.
+    pub fn screenshot(&mut self, view: &str, file: &str) -> Result<(), TraciError> {
+        self.request(Command::Screenshot {
+            view: view.to_owned(),
+            file: file.to_owned(),
+            width: -1,
+            height: -1,
+        })
+        .map(|_| ())
+    }
+
     /// Send the queued commands and `simulationStep(target)` (simulate up
     /// to `target` seconds) in one message; refreshes the subscriptions
     /// from the answer.

@@ -151,6 +151,50 @@ fn subscribe_bytes() {
 }
 
 #[test]
+fn screenshot_bytes() {
+    // gui.screenshot("View #0", "a.png", -1, -1): [len][0xcc][0xa5]
+    // ["View #0"][compound 0x0f][int 3][string "a.png"][int -1][int -1];
+    // payload 1 + 11 + 1 + 4 + 10 + 5 + 5 = 37, length byte 39.
+    let want: Vec<u8> = [
+        &[39u8, 0xcc, 0xa5][..],
+        &be32(7),
+        b"View #0",
+        &[0x0f],
+        &be32(3),
+        &[0x0c],
+        &be32(5),
+        b"a.png",
+        &[0x09],
+        &be32(-1),
+        &[0x09],
+        &be32(-1),
+    ]
+    .concat();
+    let c = Command::Screenshot {
+        view: "View #0".into(),
+        file: "a.png".into(),
+        width: -1,
+        height: -1,
+    };
+    assert_eq!(enc(&c), want);
+    assert_eq!(Command::decode(&want).unwrap(), (c.clone(), want.len()));
+    // Its answer is the status alone.
+    let ok = status(0xcc, 0x00, "");
+    assert_eq!(
+        Response::decode(&ok, &c).unwrap().0,
+        Response::Status(Status {
+            command: 0xcc,
+            kind: StatusKind::Ok,
+            description: String::new()
+        })
+    );
+    // Another GUI variable (zoom, 0xa0) is not one the codec knows.
+    let mut zoom = want.clone();
+    zoom[2] = 0xa0;
+    assert!(Command::decode(&zoom).is_err());
+}
+
+#[test]
 fn long_commands_use_the_zero_length_form() {
     // A 300-byte signal state: payload 1 + 7 + 1 + 4 + 300 = 313 bytes, so
     // the command is [0][u32 319][0xc2][payload].
@@ -530,6 +574,14 @@ fn command() -> impl Strategy<Value = Command> {
                 object,
                 vars
             }),
+        (text(), text(), any::<i32>(), any::<i32>()).prop_map(|(view, file, width, height)| {
+            Command::Screenshot {
+                view,
+                file,
+                width,
+                height,
+            }
+        }),
     ]
 }
 
@@ -584,7 +636,7 @@ fn exchange() -> impl Strategy<Value = (Command, Response)> {
             Command::GetVersion => (any::<i32>(), text())
                 .prop_map(|(api, sumo)| Response::Version { api, sumo })
                 .boxed(),
-            Command::SetTl { .. } | Command::Close => text()
+            Command::SetTl { .. } | Command::Screenshot { .. } | Command::Close => text()
                 .prop_map(move |description| {
                     Response::Status(Status {
                         command: id,
