@@ -295,6 +295,7 @@ fn the_gui_replay_equals_the_headless_run_and_its_screenshot_shows_the_grid() {
         dir.join("shot.png"),
     );
     simulate(&headless, &[], None);
+    std::fs::create_dir_all(root().join("home")).unwrap();
     let x = Xvfb::start();
     let shot_arg = shot.to_str().unwrap();
     simulate(

@@ -8,7 +8,7 @@
 //! (a sleep between control steps), which leaves the simulation alone.
 
 use std::ffi::OsStr;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use super::AtscError;
 use super::network::tool_command;
@@ -66,6 +66,56 @@ impl GuiOptions {
             "--window-size".into(),
             format!("{},{}", self.window.0, self.window.1),
         ]
+    }
+}
+
+/// Where sumo-gui writes the screenshot `path` before it is whole: a
+/// directory of ours beside the target (so the rename stays on one file
+/// system; removed on drop, and on a terminating signal), the file inside
+/// it named as the target, so it ends in `.png`, which is how sumo-gui
+/// picks the format.
+pub struct TemporaryShot {
+    dir: PathBuf,
+    pub file: PathBuf,
+    _registration: crate::procs::TempRegistration,
+}
+
+impl TemporaryShot {
+    pub fn new(path: &Path) -> Result<Self, AtscError> {
+        let name = path.file_name().unwrap_or_default();
+        let mut dir_name = std::ffi::OsString::from(".");
+        dir_name.push(name);
+        dir_name.push(format!(".{}.tmp", std::process::id()));
+        let dir = path.with_file_name(dir_name);
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).map_err(|e| {
+            AtscError::Tool(format!(
+                "cannot create {} for the screenshot: {e}",
+                dir.display()
+            ))
+        })?;
+        Ok(Self {
+            file: dir.join(name),
+            _registration: crate::procs::TempRegistration::new(dir.clone()),
+            dir,
+        })
+    }
+
+    /// Wait for the whole file (see [`wait_for_png`]) and move it to `path`.
+    pub fn finish(self, path: &Path) -> Result<(), AtscError> {
+        wait_for_png(&self.file, 100)?;
+        std::fs::rename(&self.file, path).map_err(|e| {
+            AtscError::Tool(format!(
+                "cannot move the screenshot to {}: {e}",
+                path.display()
+            ))
+        })
+    }
+}
+
+impl Drop for TemporaryShot {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
 
@@ -133,6 +183,23 @@ mod tests {
         let at = |f: &str| a.iter().position(|x| x == f).map(|i| a[i + 1].as_str());
         assert_eq!(at("--window-size"), Some("800,600"));
         assert_eq!(at("--delay"), Some("0"));
+    }
+
+    #[test]
+    fn the_temporary_screenshot_sits_beside_the_target_as_a_png() {
+        let d = std::env::temp_dir().join(format!("macacc-gui-test-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let target = d.join("shot.png");
+        let t = TemporaryShot::new(&target).unwrap();
+        assert_eq!(t.file.file_name(), target.file_name());
+        let dir = t.file.parent().unwrap().to_path_buf();
+        assert_eq!(dir.parent(), Some(d.as_path()));
+        let png = [&b"\x89PNG\r\n\x1a\n"[..], b"\0\0\0\0IEND\xae\x42\x60\x82"].concat();
+        std::fs::write(&t.file, &png).unwrap();
+        t.finish(&target).unwrap();
+        assert_eq!(std::fs::read(&target).unwrap(), png);
+        assert!(!dir.exists(), "the temporary directory is left");
+        std::fs::remove_dir_all(&d).unwrap();
     }
 
     #[test]

@@ -127,6 +127,13 @@ pub fn record(
             env.episode_steps()
         );
     }
+    // sumo-gui writes the screenshot itself, in place: into a temporary
+    // directory, moved to the target once whole, so the target is never
+    // half a file (nor an earlier run's taken for this one's).
+    let shot = match &replay.screenshot {
+        Some(p) => Some(gui::TemporaryShot::new(p)?),
+        None => None,
+    };
     let mut s = header();
     env.reset(seed)?;
     let mut r = [0.0; N_AGENTS];
@@ -137,7 +144,7 @@ pub fn record(
     for t in 0..steps {
         choose(env, t, &mut a)?;
         if t + 1 == steps
-            && let Some(p) = &replay.screenshot
+            && let Some(p) = shot.as_ref().map(|s| &s.file)
         {
             env.screenshot(p).with_context(|| {
                 format!("cannot ask sumo-gui for the screenshot {}", p.display())
@@ -152,10 +159,10 @@ pub fn record(
         }
     }
     env.finish_episode()?;
-    if let Some(p) = &replay.screenshot {
+    if let (Some(t), Some(p)) = (shot, &replay.screenshot) {
         // The GUI has closed: whatever it was going to write is written
         // or about to be (its drawing thread may lag its TraCI answers).
-        gui::wait_for_png(p, 100)?;
+        t.finish(p)?;
     }
     Ok(Recorded { csv: s, rewards })
 }
