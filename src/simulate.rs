@@ -99,9 +99,10 @@ pub enum SimulateError {
     #[error("{arg} is a traffic-grid (atsc) setting: the platoon has no GUI")]
     GuiGridOnly { arg: String },
     #[error(
-        "the run {dir} is a run of environment \"{run}\", not \"{asked}\": simulate it with --env {run}"
+        "the run {dir} is a run of environment \"{run}\", not \"{asked}\": simulate it with {arg} {run}"
     )]
     RunEnvironment {
+        arg: String,
         dir: String,
         run: Environment,
         asked: Environment,
@@ -241,6 +242,7 @@ pub fn run(req: &SimulateRequest) -> Result<Simulated> {
             let run = RunDir::open(dir)?;
             if run.config.environment != Environment::Atsc {
                 return Err(SimulateError::RunEnvironment {
+                    arg: req.spelling.arg("env"),
                     dir: dir.display().to_string(),
                     run: run.config.environment,
                     asked: Environment::Atsc,
@@ -286,6 +288,7 @@ pub fn run(req: &SimulateRequest) -> Result<Simulated> {
             let run = RunDir::open(dir)?;
             if run.config.environment != Environment::Cacc {
                 return Err(SimulateError::RunEnvironment {
+                    arg: req.spelling.arg("env"),
                     dir: dir.display().to_string(),
                     run: run.config.environment,
                     asked: Environment::Cacc,

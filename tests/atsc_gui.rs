@@ -461,3 +461,26 @@ fn the_queue_heatmap_draws_the_csv_numbers() {
     let svg = std::fs::read_to_string(&svg_path).unwrap();
     assert_eq!(svg, figures::svg(&fig).unwrap());
 }
+
+#[test]
+fn a_grid_run_asked_for_as_a_platoon_names_the_flag() {
+    let test = "a_grid_run_asked_for_as_a_platoon_names_the_flag";
+    if !sumo_present(test) {
+        return;
+    }
+    let out = root().join("as-platoon.csv");
+    let o = Command::new(env!("CARGO_BIN_EXE_macacc"))
+        .args(["simulate", "--init-factor", "1", "--policy"])
+        .arg(tiny_run())
+        .arg("--output")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("environment \"atsc\", not \"cacc\"") && e.contains("--env atsc"),
+        "{e}"
+    );
+    assert!(!out.exists());
+}
