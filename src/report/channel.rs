@@ -100,11 +100,7 @@ pub fn describe(c: &ChannelConfig) -> String {
         ));
     }
     if c.medium != crate::comm::channel::Medium::Unlimited {
-        parts.push(format!(
-            "{} Mbit/s {:?}",
-            c.rate_bps / 1e6,
-            c.medium
-        ).to_lowercase());
+        parts.push(format!("{} Mbit/s {:?}", c.rate_bps / 1e6, c.medium).to_lowercase());
     }
     if parts.is_empty() {
         "lossless".into()
@@ -162,7 +158,13 @@ pub fn tables(data: &Data) -> Vec<Table> {
         c.extend(cols.iter().map(|(n, _)| collision_cell(&evals(g, n))));
         coll_rows.push(c);
     }
-    let first = ["Scenario", "Algorithm", "Trained on", "Seeds", "test: perfect"];
+    let first = [
+        "Scenario",
+        "Algorithm",
+        "Trained on",
+        "Seeds",
+        "test: perfect",
+    ];
     vec![
         Table {
             id: "channel-reward".into(),
@@ -199,7 +201,10 @@ pub fn figures(data: &Data) -> Vec<Figure> {
     let mut scenarios: Vec<String> = gs.iter().map(|g| g.key.scenario.clone()).collect();
     scenarios.dedup();
     for sc in scenarios {
-        for (model, what) in [(0u8, "independent"), (1, "bursty (Gilbert, mean burst 5 packets)")] {
+        for (model, what) in [
+            (0u8, "independent"),
+            (1, "bursty (Gilbert, mean burst 5 packets)"),
+        ] {
             let xs: Vec<(f64, &str)> = cols
                 .iter()
                 .filter(|(_, c)| {
@@ -208,7 +213,7 @@ pub fn figures(data: &Data) -> Vec<Figure> {
                         && c.delay_rounds == 0
                         && c.medium == crate::comm::channel::Medium::Unlimited
                 })
-                .map(|(n, c)| (c.loss.stationary_loss(), n.as_str()))
+                .map(|(n, c)| (100.0 * c.loss.stationary_loss(), n.as_str()))
                 .collect();
             if xs.is_empty() {
                 continue;
@@ -253,20 +258,21 @@ pub fn figures(data: &Data) -> Vec<Figure> {
                 id: format!("channel-{sc}-{tag}-reward"),
                 title: format!("{sc}: evaluation reward against {what} packet loss"),
                 caption: "Mean evaluation reward over seeds (line) and the seeds' range (band) on the 50 \
-                          reference seeds, against the channel's average packet loss rate (0: the perfect \
+                          reference seeds, against the channel's average packet loss (0: the perfect \
                           channel)."
                     .into(),
-                x_label: "Average packet loss rate".into(),
+                x_label: "Average packet loss [%]".into(),
                 y_label: "Evaluation reward".into(),
                 kind: Kind::Curves { series: reward },
             });
             figs.push(Figure {
                 id: format!("channel-{sc}-{tag}-collisions"),
                 title: format!("{sc}: episodes with a collision against {what} packet loss"),
-                caption: "Share of evaluation episodes with a collision, mean over seeds (line) and the \
+                caption:
+                    "Share of evaluation episodes with a collision, mean over seeds (line) and the \
                           seeds' range (band)."
-                    .into(),
-                x_label: "Average packet loss rate".into(),
+                        .into(),
+                x_label: "Average packet loss [%]".into(),
                 y_label: "Episodes with a collision".into(),
                 kind: Kind::Curves { series: coll },
             });

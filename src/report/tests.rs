@@ -821,3 +821,71 @@ fn panels_and_heatmaps_draw_real_deterministic_images() {
         assert!(svg.contains(&f.title), "{}", f.id);
     }
 }
+
+/// An evaluation over a channel: the evaluate command's file with the
+/// channel it ran over.
+fn channel_eval_json(reward: f64, collisions: usize, p: f64) -> String {
+    format!(
+        r#"{{"summary": {{"reward": {reward}, "avg_headway": 20.0, "avg_velocity": 15.0, "collisions": {collisions}, "episodes": 10}},
+           "episodes": [], "channel": {{"loss": {{"model": "independent", "p": {p}}}}}}}"#
+    )
+}
+
+#[test]
+fn the_channel_tables_hold_each_groups_mean_and_its_change_from_the_perfect_channel() {
+    let dir = tempfile::tempdir().unwrap();
+    // MACACC seeds 1, 2: test -10, -20; 30 % loss -16, -30 (2 and 3 of 10
+    // episodes collide); 50 % loss only seed 1: -40.
+    for (d, seed, test, lossy, coll, half) in [
+        ("m/s1", 1, -10.0, -16.0, 2, Some(-40.0)),
+        ("m/s2", 2, -20.0, -30.0, 3, None),
+    ] {
+        write_run(dir.path(), &spec(d, "macacc", seed, 0, test));
+        let run = dir.path().join(d);
+        std::fs::write(
+            run.join("eval-iid30.json"),
+            channel_eval_json(lossy, coll, 0.3),
+        )
+        .unwrap();
+        if let Some(h) = half {
+            std::fs::write(run.join("eval-iid50.json"), channel_eval_json(h, 10, 0.5)).unwrap();
+        }
+    }
+    // A run without channel evaluations has no row.
+    write_run(dir.path(), &spec("i/s1", "ia2c", 1, 0, -7.0));
+    let loaded = load::load_all(&[dir.path()]).unwrap();
+    let data = tables::Data::new(&loaded.runs);
+    let tabs = channel::tables(&data);
+    let t = table(&tabs, "channel-reward");
+    assert_eq!(
+        t.header[4..],
+        ["test: perfect", "iid30: 30% loss", "iid50: 50% loss"]
+    );
+    assert_eq!(t.rows.len(), 1);
+    let r = row(t, "MACACC");
+    // Means: test (-10 - 20) / 2 = -15; 30 %: (-16 - 30) / 2 = -23, a
+    // change of -8; 50 %: -40 from one seed, -25 from the perfect mean.
+    assert_eq!(r[3], "2");
+    assert_eq!(r[4], "-15.00");
+    assert_eq!(r[5], "-23.00 (-8.00)");
+    assert_eq!(r[6], "-40.00 (-25.00)");
+    let c = row(table(&tabs, "channel-collisions"), "MACACC");
+    assert_eq!(c[4..], ["0/20", "5/20", "10/10"]);
+    // One figure pair per scenario and loss model; x in percent.
+    let figs = channel::figures(&data);
+    let ids: Vec<&str> = figs.iter().map(|f| f.id.as_str()).collect();
+    assert_eq!(
+        ids,
+        [
+            "channel-catchup-iid-reward",
+            "channel-catchup-iid-collisions"
+        ]
+    );
+    let figures::Kind::Curves { series } = &figs[0].kind else {
+        panic!("not curves")
+    };
+    let xs: Vec<f64> = series[0].points.iter().map(|p| p.0).collect();
+    assert_eq!(xs, [0.0, 30.0, 50.0]);
+    // The band is the seeds' range: -30..-16 at 30 %.
+    assert_eq!(series[0].points[1], (30.0, -23.0, -30.0, -16.0));
+}
