@@ -15,8 +15,7 @@ use rayon::prelude::*;
 use std::ops::Range;
 
 use super::net::ConsensusBlock;
-use super::team::ChannelSpec;
-use super::v2v::FlowLink;
+use super::v2v::{ChannelSpec, FlowLink};
 use crate::comm::channel::{ChannelError, Flow, Missing};
 use crate::comm::wire::{
     self, Coding, Frame, FramePayload, Message, Payload, PayloadRef, TensorMsg,

@@ -1,8 +1,7 @@
 //! What each agent of an independent learner observes (docs/model.md section 2),
 //! built from any environment's observations and neighbour graph.
 
-use super::team::ChannelSpec;
-use super::v2v::FlowLink;
+use super::v2v::{ChannelSpec, FlowLink};
 use crate::comm::channel::{ChannelError, ChannelReport, Flow};
 use crate::env::MultiAgentEnv;
 
@@ -266,8 +265,14 @@ impl JointInputs {
         Ok(())
     }
 
-    /// Episode start: fingerprints are uniform (docs/model.md section 2).
+    /// Episode start: fingerprints are uniform (docs/model.md section 2),
+    /// and nothing of the last episode is held from the channel (a no-op
+    /// right after [`JointInputs::seed_episode`]).
     pub fn reset_fingerprints(&mut self) {
+        if let Some(st) = &mut self.states {
+            st.link.relay.begin_episode();
+            st.reuse_at = None;
+        }
         for f in &mut self.fingerprints {
             let uniform = 1.0 / f.len() as f64;
             f.fill(uniform);

@@ -546,6 +546,10 @@ impl<A: MessageAlgo> Team for MessageTeam<A> {
 
     fn begin_episode(&mut self) {
         self.agents.iter_mut().for_each(|a| a.body.begin_episode());
+        self.reuse_at = None;
+        if let Some(v) = &mut self.v2v {
+            v.steps.relay.begin_episode();
+        }
     }
 
     fn seed_episode(&mut self, seed: u64) {
@@ -924,6 +928,10 @@ impl<A: MessageAlgo> Policy for MessagePolicy<A> {
 
     fn reset(&mut self) {
         self.bodies.iter_mut().for_each(Body::begin_episode);
+        // Nothing of the last episode is held (a no-op after seed_episode).
+        if let Some(v) = &mut self.v2v {
+            v.relay.begin_episode();
+        }
     }
 
     fn choose(&mut self, env: &dyn MultiAgentEnv, actions: &mut [usize]) {

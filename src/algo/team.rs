@@ -20,7 +20,8 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::a2c::{AgentCheckpoint, UpdateConfig};
-use crate::comm::channel::{ChannelConfig, ChannelError, ChannelReport};
+pub use super::v2v::ChannelSpec;
+use crate::comm::channel::{ChannelError, ChannelReport};
 use crate::comm::{Coding, CommGraph, CommReport, Quantizer, StepTraffic};
 use crate::env::{EnvError, MultiAgentEnv};
 use crate::nn::ParamLayout;
@@ -303,23 +304,6 @@ pub struct TeamSpec {
     /// The V2V channel the messages travel through (`None`: the perfect
     /// channel, which is not simulated and costs nothing).
     pub channel: Option<ChannelSpec>,
-}
-
-/// A lossy, late or limited V2V channel (docs/channel.md).
-#[derive(Debug, Clone, PartialEq)]
-pub struct ChannelSpec {
-    pub cfg: ChannelConfig,
-    /// The length of a control step and of a consensus round, in seconds.
-    pub step_seconds: f64,
-    pub round_seconds: f64,
-}
-
-impl ChannelSpec {
-    /// The seed of a flow's channel in the episode seeded `episode_seed`
-    /// of a run seeded `run_seed`.
-    pub fn seed(run_seed: u64, episode_seed: u64) -> u64 {
-        crate::comm::channel::mix_seed(run_seed, episode_seed)
-    }
 }
 
 /// Settings of the parameter-consensus algorithms.

@@ -8,9 +8,26 @@
 //! episode ends are dropped with it.
 
 use crate::comm::CommGraph;
-use crate::comm::channel::{Channel, ChannelError, ChannelReport, Flow, Missing, Relay};
+use crate::comm::channel::{
+    Channel, ChannelConfig, ChannelError, ChannelReport, Flow, Missing, Relay,
+};
 
-use super::team::ChannelSpec;
+/// A lossy, late or limited V2V channel (docs/channel.md).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelSpec {
+    pub cfg: ChannelConfig,
+    /// The length of a control step and of a consensus round, in seconds.
+    pub step_seconds: f64,
+    pub round_seconds: f64,
+}
+
+impl ChannelSpec {
+    /// The seed of a flow's channel in the episode seeded `episode_seed`
+    /// of a run seeded `run_seed`.
+    pub fn seed(run_seed: u64, episode_seed: u64) -> u64 {
+        crate::comm::channel::mix_seed(run_seed, episode_seed)
+    }
+}
 
 /// One flow's channel with its payloads.
 #[derive(Debug, Clone)]

@@ -82,38 +82,11 @@ fn collision_cell(es: &[&Eval]) -> String {
     format!("{c}/{n}")
 }
 
-/// The channel's short description (a column's header).
-pub fn describe(c: &ChannelConfig) -> String {
-    let mut parts = Vec::new();
-    match c.loss {
-        Loss::None => {}
-        Loss::Independent { p } => parts.push(format!("{:.0}% loss", 100.0 * p)),
-        Loss::GilbertElliott { .. } => parts.push(format!(
-            "{:.0}% burst loss",
-            100.0 * c.loss.stationary_loss()
-        )),
-    }
-    if c.delay_steps > 0 || c.delay_rounds > 0 {
-        parts.push(format!(
-            "delay {} steps / {} rounds",
-            c.delay_steps, c.delay_rounds
-        ));
-    }
-    if c.medium != crate::comm::channel::Medium::Unlimited {
-        parts.push(format!("{} Mbit/s {:?}", c.rate_bps / 1e6, c.medium).to_lowercase());
-    }
-    if parts.is_empty() {
-        "lossless".into()
-    } else {
-        parts.join(", ")
-    }
-}
-
 fn header(first: &[&str], cols: &[(String, ChannelConfig)]) -> Vec<String> {
     first
         .iter()
         .map(|s| s.to_string())
-        .chain(cols.iter().map(|(n, c)| format!("{n}: {}", describe(c))))
+        .chain(cols.iter().map(|(n, c)| format!("{n}: {}", c.describe())))
         .collect()
 }
 

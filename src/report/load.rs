@@ -119,7 +119,7 @@ fn variant(t: &toml::Table) -> Result<String> {
             .try_into()
             .context("`channel` is not a valid [channel] table")?;
         if !c.is_default() {
-            tags.push(format!("channel {}", super::channel::describe(&c)));
+            tags.push(format!("channel {}", c.describe()));
         }
     }
     Ok(tags.join(", "))

@@ -171,6 +171,34 @@ impl Default for ChannelConfig {
 }
 
 impl ChannelConfig {
+    /// The channel's short description (a column's header).
+    pub fn describe(&self) -> String {
+        let c = self;
+        let mut parts = Vec::new();
+        match c.loss {
+            Loss::None => {}
+            Loss::Independent { p } => parts.push(format!("{:.0}% loss", 100.0 * p)),
+            Loss::GilbertElliott { .. } => parts.push(format!(
+                "{:.0}% burst loss",
+                100.0 * c.loss.stationary_loss()
+            )),
+        }
+        if c.delay_steps > 0 || c.delay_rounds > 0 {
+            parts.push(format!(
+                "delay {} steps / {} rounds",
+                c.delay_steps, c.delay_rounds
+            ));
+        }
+        if c.medium != Medium::Unlimited {
+            parts.push(format!("{} Mbit/s {:?}", c.rate_bps / 1e6, c.medium).to_lowercase());
+        }
+        if parts.is_empty() {
+            "lossless".into()
+        } else {
+            parts.join(", ")
+        }
+    }
+
     /// Whether this is the default configuration (not written to a run's
     /// `config.toml`, so files keep their form).
     pub fn is_default(&self) -> bool {
