@@ -5,6 +5,7 @@
 
 pub mod atsc;
 pub mod measures;
+pub mod progress;
 pub mod request;
 
 use serde::Serialize;

@@ -53,7 +53,8 @@ pub struct Report {
 }
 
 /// Run one episode per seed with `policy` (sampled unless `greedy`; the
-/// sampling RNG is seeded with the episode seed).
+/// sampling RNG is seeded with the episode seed), with progress on stderr
+/// when it takes long ([`super::progress`]).
 pub fn evaluate(
     env: &mut AtscEnv,
     policy: Box<dyn Policy>,
@@ -62,34 +63,47 @@ pub fn evaluate(
 ) -> Result<Report, EnvError> {
     env.set_record_metrics(true);
     let mut sampled = SampledPolicy::new(policy);
-    let mut episodes = Vec::with_capacity(seeds.len());
-    for &seed in seeds {
-        sampled.seed(seed);
-        let out = if greedy {
-            greedy_episode(env, sampled.inner_mut(), seed, |_| {})
-        } else {
-            greedy_episode(env, &mut sampled, seed, |_| {})
-        };
-        let out = match out {
-            Ok(o) => o,
-            Err(e) => {
-                let _ = env.finish_episode();
-                return Err(e);
-            }
-        };
-        let metrics = env
-            .finish_episode()?
-            .ok_or_else(|| EnvError::Simulator("the episode recorded no traffic metrics".into()))?;
-        episodes.push(EpisodeResult {
-            seed,
-            reward: out.reward,
-            steps: out.steps,
-            metrics,
-        });
-    }
+    let episodes = super::progress::on_stderr(seeds, |chunk| {
+        chunk
+            .iter()
+            .map(|&seed| episode(env, &mut sampled, seed, greedy))
+            .collect::<Result<Vec<_>, _>>()
+    })?;
     Ok(Report {
         summary: summarise(&episodes, !greedy),
         episodes,
+    })
+}
+
+/// One evaluation episode on `seed`; the episode is finished (SUMO's
+/// files read and removed) whether it succeeds or not.
+fn episode(
+    env: &mut AtscEnv,
+    sampled: &mut SampledPolicy,
+    seed: u64,
+    greedy: bool,
+) -> Result<EpisodeResult, EnvError> {
+    sampled.seed(seed);
+    let out = if greedy {
+        greedy_episode(env, sampled.inner_mut(), seed, |_| {})
+    } else {
+        greedy_episode(env, sampled, seed, |_| {})
+    };
+    let out = match out {
+        Ok(o) => o,
+        Err(e) => {
+            let _ = env.finish_episode();
+            return Err(e);
+        }
+    };
+    let metrics = env
+        .finish_episode()?
+        .ok_or_else(|| EnvError::Simulator("the episode recorded no traffic metrics".into()))?;
+    Ok(EpisodeResult {
+        seed,
+        reward: out.reward,
+        steps: out.steps,
+        metrics,
     })
 }
 

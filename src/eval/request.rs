@@ -249,66 +249,17 @@ pub fn run(run: &RunDir, req: &EvalRequest) -> Result<Evaluation> {
     })
 }
 
-/// Evaluate `seeds` in chunks through `eval` (episodes are independent,
-/// so the report equals one call's) and, when the whole would take more
-/// than [`QUIET_FOR`], say on stderr how long it will take after the first
-/// episode and how far it is about every [`QUIET_FOR`].
+/// Evaluate `seeds` through `eval` with progress on stderr for long work
+/// ([`super::progress`]); the report equals one call's.
 fn evaluate_with_progress(
     seeds: &[u64],
     mut eval: impl FnMut(&[u64]) -> Result<super::Report, crate::env::EnvError>,
 ) -> Result<super::Report> {
-    let n = seeds.len();
-    let t0 = std::time::Instant::now();
-    let mut episodes = Vec::with_capacity(n);
-    let mut last = t0;
-    let mut announced = false;
-    let mut done = 0;
-    while done < n {
-        // One episode first (for the estimate), then chunks of about 1 s.
-        let per = if done == 0 {
-            None
-        } else {
-            Some(t0.elapsed().as_secs_f64() / done as f64)
-        };
-        let chunk = per.map_or(1, |p| ((1.0 / p.max(1e-6)) as usize).clamp(1, 10_000));
-        let end = (done + chunk).min(n);
-        episodes.extend(eval(&seeds[done..end])?.episodes);
-        done = end;
-        let per = t0.elapsed().as_secs_f64() / done as f64;
-        let left = per * (n - done) as f64;
-        if !announced && done < n && per * n as f64 > QUIET_FOR.as_secs_f64() {
-            eprintln!(
-                "evaluating {n} episodes: about {:.3} s each, {} in all",
-                per,
-                words(per * n as f64)
-            );
-            announced = true;
-            last = std::time::Instant::now();
-        } else if announced && done < n && last.elapsed() >= QUIET_FOR {
-            eprintln!(
-                "evaluated {done} of {n} episodes; about {} left",
-                words(left)
-            );
-            last = std::time::Instant::now();
-        }
-    }
+    let episodes = super::progress::on_stderr(seeds, |chunk| eval(chunk).map(|r| r.episodes))?;
     Ok(super::Report {
         summary: super::summarise(&episodes),
         episodes,
     })
-}
-
-/// Work shorter than this prints nothing; longer work reports this often.
-const QUIET_FOR: std::time::Duration = std::time::Duration::from_secs(10);
-
-fn words(s: f64) -> String {
-    if s < 120.0 {
-        format!("{s:.0} s")
-    } else if s < 7200.0 {
-        format!("{:.0} min", s / 60.0)
-    } else {
-        format!("{:.1} h", s / 3600.0)
-    }
 }
 
 #[cfg(test)]
