@@ -59,6 +59,14 @@ pub enum BoundedReadError {
     NotAFile { path: String, kind: &'static str },
     #[error("{path} is larger than the {limit} bytes allowed ({size} bytes)")]
     TooLarge { path: String, size: u64, limit: u64 },
+    #[error(
+        "reading {path} stalled: no data for {seconds} s (a slow or hung filesystem?); given up after {read} bytes"
+    )]
+    Stalled {
+        path: String,
+        seconds: f64,
+        read: usize,
+    },
     #[error("cannot read {path}: {source}")]
     Io {
         path: String,
@@ -83,23 +91,40 @@ fn file_kind(t: std::fs::FileType) -> &'static str {
     }
 }
 
+/// How long [`read_bounded`] waits for the next chunk of a file.
+const READ_STALL: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// Test-only fault injection: `MACACC_FAULT_STALL_READ=NAME` makes every
+/// read of a file named NAME hang (as on a hung network filesystem), and
+/// `MACACC_FAULT_READ_STALL_MS` shortens the wait for it.
+fn stall_fault(path: &Path) -> bool {
+    std::env::var_os("MACACC_FAULT_STALL_READ")
+        .is_some_and(|n| path.file_name() == Some(n.as_os_str()))
+}
+
+fn read_stall() -> std::time::Duration {
+    std::env::var("MACACC_FAULT_READ_STALL_MS")
+        .ok()
+        .and_then(|v| v.parse::<u64>().ok())
+        .map_or(READ_STALL, std::time::Duration::from_millis)
+}
+
 /// Read `path` whole if it is a regular file of at most `limit` bytes.
-/// Opened non-blocking and checked again once open, so a FIFO or device
-/// put in its place meanwhile cannot hang or flood the reader.
+///
+/// The file is opened non-blocking (a FIFO opens at once instead of
+/// waiting for a writer; a terminal does not become ours) and checked on
+/// the open handle, so nothing swapped in under the name between a check
+/// and the open can be read. Only the bytes it held when opened are read
+/// (a file appended to meanwhile ends there), in a helper thread: a read
+/// that gives no data for 30 s is given up (the thread is left to finish
+/// or hang on its own) rather than hanging the caller.
 pub fn read_bounded(path: &Path, limit: u64) -> Result<Vec<u8>, BoundedReadError> {
     use std::os::unix::fs::OpenOptionsExt;
     let p = || path.display().to_string();
     let io = |source| BoundedReadError::Io { path: p(), source };
-    let md = std::fs::metadata(path).map_err(io)?;
-    if !md.is_file() {
-        return Err(BoundedReadError::NotAFile {
-            path: p(),
-            kind: file_kind(md.file_type()),
-        });
-    }
     let f = OpenOptions::new()
         .read(true)
-        .custom_flags(libc::O_NONBLOCK)
+        .custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY)
         .open(path)
         .map_err(io)?;
     let md = f.metadata().map_err(io)?;
@@ -116,16 +141,60 @@ pub fn read_bounded(path: &Path, limit: u64) -> Result<Vec<u8>, BoundedReadError
             limit,
         });
     }
-    let mut bytes = Vec::with_capacity(md.len() as usize);
-    f.take(limit + 1).read_to_end(&mut bytes).map_err(io)?;
-    if bytes.len() as u64 > limit {
-        return Err(BoundedReadError::TooLarge {
-            path: p(),
-            size: bytes.len() as u64,
-            limit,
-        });
+    let size = md.len() as usize;
+    let stall = stall_fault(path);
+    let (tx, rx) = std::sync::mpsc::channel::<std::io::Result<Vec<u8>>>();
+    std::thread::spawn(move || {
+        if stall {
+            loop {
+                std::thread::sleep(std::time::Duration::from_secs(3600));
+            }
+        }
+        let mut f = f.take(size as u64);
+        let mut left = size;
+        while left > 0 {
+            let mut chunk = vec![0; left.min(1 << 20)];
+            match f.read(&mut chunk) {
+                // Shorter than at the open: truncated meanwhile.
+                Ok(0) => break,
+                Ok(k) => {
+                    chunk.truncate(k);
+                    left -= k;
+                    if tx.send(Ok(chunk)).is_err() {
+                        return;
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => {
+                    let _ = tx.send(Err(e));
+                    return;
+                }
+            }
+        }
+        // An empty chunk says the end (every chunk sent before has bytes).
+        let _ = tx.send(Ok(Vec::new()));
+    });
+    let wait = read_stall();
+    let mut bytes = Vec::with_capacity(size);
+    loop {
+        match rx.recv_timeout(wait) {
+            Ok(Ok(chunk)) if chunk.is_empty() => return Ok(bytes),
+            Ok(Ok(chunk)) => bytes.extend_from_slice(&chunk),
+            Ok(Err(e)) => return Err(io(e)),
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                return Err(io(std::io::Error::other(
+                    "the reading thread ended before the end of the file",
+                )));
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                return Err(BoundedReadError::Stalled {
+                    path: p(),
+                    seconds: wait.as_secs_f64(),
+                    read: bytes.len(),
+                });
+            }
+        }
     }
-    Ok(bytes)
 }
 
 /// Remove the temporary files that writers killed mid-write left in `dir`
@@ -271,6 +340,122 @@ mod tests {
             .collect();
         left.sort();
         assert_eq!(left, [".x.tmp", "a.csv", "keep.tmp"]);
+    }
+
+    fn mkfifo(p: &Path) {
+        let c = std::ffi::CString::new(p.to_str().unwrap()).unwrap();
+        // SAFETY: mkfifo on a valid C string.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0);
+    }
+
+    #[test]
+    fn bounded_reads_take_regular_files_and_refuse_the_rest() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        std::fs::write(d.join("a.json"), b"{}\n").unwrap();
+        assert_eq!(read_bounded(&d.join("a.json"), 3).unwrap(), b"{}\n");
+        let kind = |p: &Path| match read_bounded(p, 1 << 20) {
+            Err(BoundedReadError::NotAFile { kind, .. }) => kind,
+            other => panic!("{}: {other:?}", p.display()),
+        };
+        // Nobody writes this FIFO: a blocking open would never return.
+        mkfifo(&d.join("fifo"));
+        assert_eq!(kind(&d.join("fifo")), "FIFO");
+        std::os::unix::fs::symlink("/dev/zero", d.join("zero")).unwrap();
+        assert_eq!(kind(&d.join("zero")), "character device");
+        assert_eq!(kind(d), "directory");
+        // One byte over the limit, sparse (no disk), refused unread.
+        let f = File::create(d.join("big")).unwrap();
+        f.set_len(4097).unwrap();
+        match read_bounded(&d.join("big"), 4096) {
+            Err(BoundedReadError::TooLarge { size, limit, .. }) => {
+                assert_eq!((size, limit), (4097, 4096))
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(
+            read_bounded(&d.join("missing"), 10),
+            Err(BoundedReadError::Io { .. })
+        ));
+    }
+
+    #[test]
+    fn a_fifo_swapped_in_under_the_name_is_refused_never_waited_on() {
+        // Another thread keeps swapping a FIFO and a regular file under one
+        // name (rename is atomic, so the name always exists); every read
+        // gets the file's bytes or a refusal, and none hangs.
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().to_path_buf();
+        let name = d.join("comm.json");
+        std::fs::write(&name, b"regular").unwrap();
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let swapper = {
+            let (d, stop) = (d.clone(), stop.clone());
+            std::thread::spawn(move || {
+                let mut k = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    let tmp = d.join(format!("next{k}"));
+                    if k % 2 == 0 {
+                        mkfifo(&tmp);
+                    } else {
+                        std::fs::write(&tmp, b"regular").unwrap();
+                    }
+                    std::fs::rename(&tmp, d.join("comm.json")).unwrap();
+                    k += 1;
+                }
+                k
+            })
+        };
+        let (mut files, mut fifos) = (0, 0);
+        for _ in 0..2000 {
+            match read_bounded(&name, 1 << 20) {
+                Ok(b) => {
+                    assert_eq!(b, b"regular");
+                    files += 1;
+                }
+                Err(BoundedReadError::NotAFile { kind: "FIFO", .. }) => fifos += 1,
+                Err(e) => panic!("{e}"),
+            }
+        }
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let swaps = swapper.join().unwrap();
+        assert_eq!(files + fifos, 2000);
+        assert!(swaps > 0);
+    }
+
+    #[test]
+    fn a_file_appended_to_is_read_as_it_was_when_opened() {
+        // A writer keeps appending; each read ends (at the size the
+        // file had when it was opened) and is a prefix of what was written.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("train.csv");
+        let line = b"300,1,7,-400\n";
+        std::fs::write(&p, line.repeat(100)).unwrap();
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let writer = {
+            let (p, stop) = (p.clone(), stop.clone());
+            std::thread::spawn(move || {
+                let mut f = OpenOptions::new().append(true).open(&p).unwrap();
+                // At most about 4 MB, far below the limit.
+                for _ in 0..300_000 {
+                    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        break;
+                    }
+                    f.write_all(line).unwrap();
+                }
+            })
+        };
+        let mut reads = Vec::new();
+        for _ in 0..50 {
+            reads.push(read_bounded(&p, 64 << 20).unwrap());
+        }
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        writer.join().unwrap();
+        let whole = std::fs::read(&p).unwrap();
+        for r in reads {
+            assert!(r.len() >= 100 * line.len(), "{}", r.len());
+            assert_eq!(r[..], whole[..r.len()]);
+        }
     }
 
     #[test]

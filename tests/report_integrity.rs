@@ -15,7 +15,13 @@ fn bin() -> Command {
 /// `macacc report ARGS`, killed if it takes longer than `secs` (a hang is
 /// a failure, not a stuck test).
 fn report(args: &[&Path], out: &Path, secs: u64) -> Output {
+    report_with(args, out, secs, &[])
+}
+
+/// [`report`] with environment variables (the test-only fault hooks).
+fn report_with(args: &[&Path], out: &Path, secs: u64, envs: &[(&str, &str)]) -> Output {
     let mut c = bin();
+    c.envs(envs.iter().copied());
     c.arg("report");
     for a in args {
         c.arg(a);
@@ -175,6 +181,63 @@ fn reads_are_bounded_and_special_files_never_hang_the_report() {
         .find(|l| l.contains("fifo-config: skipped"))
         .unwrap_or_else(|| panic!("{s}"));
     assert!(line.contains("FIFO"), "{line}");
+}
+
+#[test]
+fn fifos_under_every_name_read_oversized_curves_and_stalled_reads_are_noted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let runs = tmp.path().join("runs");
+    let names = [
+        "fifo-curve",
+        "fifo-timing",
+        "fifo-state",
+        "huge-curve",
+        "stalled",
+    ];
+    for (k, n) in names.iter().enumerate() {
+        write_run(&runs.join(n), 10 + k as u64, 3);
+    }
+    let mk = |p: &Path| {
+        let _ = std::fs::remove_file(p);
+        let c = std::ffi::CString::new(p.to_str().unwrap()).unwrap();
+        // SAFETY: mkfifo on a valid C string.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0);
+    };
+    mk(&runs.join("fifo-curve/train.csv"));
+    mk(&runs.join("fifo-timing/timing.json"));
+    mk(&runs.join("fifo-state/sweep-state.json"));
+    // One byte over the curve's 512 MiB bound, sparse (no disk).
+    std::fs::File::create(runs.join("huge-curve/train.csv"))
+        .unwrap()
+        .set_len((512 << 20) + 1)
+        .unwrap();
+    // A comm.json whose read hangs (the test-only hook stands in for a
+    // hung network filesystem), given up after 300 ms instead of 30 s.
+    std::fs::write(runs.join("stalled/comm.json"), b"{}").unwrap();
+    let out = tmp.path().join("out");
+    let o = ok(report_with(
+        &[&runs],
+        &out,
+        120,
+        &[
+            ("MACACC_FAULT_STALL_READ", "comm.json"),
+            ("MACACC_FAULT_READ_STALL_MS", "300"),
+        ],
+    ));
+    // Every run is still a run: only the unreadable file is left out.
+    assert_eq!(runs_of(&o), names.len(), "{o}");
+    let s = skipped(&out);
+    let line = |start: &str| {
+        s.lines()
+            .find(|l| l.contains(start))
+            .unwrap_or_else(|| panic!("no note {start:?} in {s}"))
+            .to_string()
+    };
+    assert!(line("fifo-curve: train.csv unreadable").contains("FIFO"));
+    assert!(line("fifo-timing: ").contains("timing.json is not a regular file (a FIFO)"));
+    assert!(line("fifo-state: sweep-state.json unreadable").contains("FIFO"));
+    assert!(line("huge-curve: train.csv unreadable").contains("larger than the 536870912 bytes"));
+    assert!(line("stalled: comm.json unreadable").contains("stalled: no data for 0.3 s"));
 }
 
 #[test]

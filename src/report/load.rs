@@ -573,10 +573,21 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
     } else {
         None
     };
-    let json = |file: &str| {
-        read_text(dir, file, CONFIG_LIMIT)
-            .ok()
-            .map(|t| serde_json::from_str::<serde_json::Value>(&t))
+    // A sweep's state, when there is one; unreadable is worth a note.
+    let state = if dir.join("sweep-state.json").exists() {
+        match read_text(dir, "sweep-state.json", CONFIG_LIMIT).and_then(|t| {
+            serde_json::from_str::<serde_json::Value>(&t).map_err(anyhow::Error::from)
+        }) {
+            Ok(v) => Some(v),
+            Err(e) => {
+                notes.push(format!(
+                    "{name}: sweep-state.json unreadable ({e:#}); its training time ignored"
+                ));
+                None
+            }
+        }
+    } else {
+        None
     };
     // The training's own file, read and checked by its owner.
     let timing = match crate::train::rundir::Timing::load(dir) {
@@ -587,8 +598,8 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
         }
     };
     let swept = || {
-        json("sweep-state.json")
-            .and_then(Result::ok)
+        state
+            .as_ref()
             .and_then(|v| v.get("seconds")?.get("train")?.as_f64())
     };
     let (train_seconds, train_from_step) = match timing {
