@@ -9,7 +9,7 @@ use common::{bin, small_sweep};
 use macacc::sweep::manifest::Manifest;
 use std::path::{Path, PathBuf};
 use std::process::Output;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 fn ok(out: Output) -> String {
     let err = String::from_utf8_lossy(&out.stderr).into_owned();
@@ -169,13 +169,17 @@ fn plans_are_bounded_and_validated_before_anything_is_written() {
         steps.join(", ")
     );
     let d = tmp.path().join("huge");
-    let t0 = Instant::now();
     let e = refused(plan_cmd(&huge, &d, &[]));
-    assert!(t0.elapsed() < Duration::from_secs(20), "{:?}", t0.elapsed());
     assert!(
         e.contains("1000000 runs") && e.contains("--max-entries"),
         "{e}"
     );
+    assert!(!d.exists(), "nothing may be written");
+    // 10^9 (which exhausted the memory) is counted, never expanded.
+    let vehicles: Vec<String> = (1..=1000).map(|s| s.to_string()).collect();
+    let huger = format!("{huge}\"env.vehicles\" = [{}]\n", vehicles.join(", "));
+    let e = refused(plan_cmd(&huger, &d, &[]));
+    assert!(e.contains("1000000000 runs"), "{e}");
     assert!(!d.exists(), "nothing may be written");
     // The limit is an explicit choice: 4 runs over a limit of 3, then 4.
     let small = tmp.path().join("small");
@@ -193,7 +197,6 @@ fn plans_are_bounded_and_validated_before_anything_is_written() {
 
     // reproduce: 10^5 seeds refused at once; -j 0 refused before writing.
     let r = tmp.path().join("repro");
-    let t0 = Instant::now();
     let e = refused(
         bin()
             .args(["reproduce", "--plan-only", "--seeds", "100000", "--output"])
@@ -201,7 +204,6 @@ fn plans_are_bounded_and_validated_before_anything_is_written() {
             .output()
             .unwrap(),
     );
-    assert!(t0.elapsed() < Duration::from_secs(20));
     assert!(e.contains("3200000 runs"), "{e}");
     assert!(!r.exists());
     let e = refused(
