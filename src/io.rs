@@ -395,7 +395,7 @@ mod tests {
                 let mut k = 0u64;
                 while !stop.load(std::sync::atomic::Ordering::Relaxed) {
                     let tmp = d.join(format!("next{k}"));
-                    if k % 2 == 0 {
+                    if k.is_multiple_of(2) {
                         mkfifo(&tmp);
                     } else {
                         std::fs::write(&tmp, b"regular").unwrap();
