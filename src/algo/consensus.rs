@@ -18,6 +18,7 @@ use super::net::ConsensusBlock;
 use super::team::ChannelSpec;
 use super::v2v::FlowLink;
 use crate::comm::channel::{ChannelError, Flow, Missing};
+use crate::comm::quant::ValueSink;
 use crate::comm::wire::{
     self, Coding, Frame, FramePayload, Message, Payload, PayloadRef, TensorMsg,
 };
@@ -284,10 +285,34 @@ impl Port {
                     add_into(acc, own, x, values, w, rule, step);
                 }
                 FramePayload::Quantized(q) => {
-                    // As `QuantizedTensor::dequantize_into`.
-                    let (qr, qn) = (f64::from(q.r), f64::from(q.n));
-                    let values = q.levels.iter().map(|&l| (qr * f64::from(l) / qn) as f32);
-                    add_into(acc, own, x, values, w, rule, step);
+                    // The values as `QuantizedTensor::dequantize_into` has them.
+                    struct Add<'a, R> {
+                        acc: &'a mut [f32],
+                        own: &'a [f32],
+                        x: &'a mut [f32],
+                        w: f32,
+                        rule: R,
+                        step: Step,
+                    }
+                    impl<R: Rule> ValueSink for Add<'_, R> {
+                        #[inline(always)]
+                        fn take(self, values: impl Iterator<Item = f32>) {
+                            add_into(
+                                self.acc, self.own, self.x, values, self.w, self.rule, self.step,
+                            );
+                        }
+                    }
+                    let sink = Add {
+                        acc,
+                        own,
+                        x,
+                        w,
+                        rule,
+                        step,
+                    };
+                    // AVX2 where the CPU has it: the same IEEE operations
+                    // (no fused multiply-adds), eight lanes at a time.
+                    crate::nn::simd::dispatch(|| q.with_values(sink));
                 }
             }
         }

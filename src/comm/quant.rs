@@ -77,6 +77,14 @@ pub enum QuantRule {
     Reference,
 }
 
+/// A consumer of a tensor's dequantized values (see
+/// [`QuantizedTensor::with_values`]): one monomorphic loop per way of
+/// computing them, so that each vectorises.
+pub trait ValueSink {
+    /// Consume the values, in index order.
+    fn take(self, values: impl Iterator<Item = f32>);
+}
+
 /// A quantized tensor: `value_i = r * levels_i / n` exactly as sent on the
 /// wire (levels in `-n..=n`, `r` finite and >= 0).
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
@@ -175,8 +183,12 @@ impl Quantizer {
         };
         out.n = self.n;
         out.r = r;
-        out.levels.clear();
-        out.levels.resize(x.len(), 0);
+        // Every level is written below: no need to clear a buffer that
+        // already has the length (the common case, a round after another).
+        if out.levels.len() != x.len() {
+            out.levels.clear();
+            out.levels.resize(x.len(), 0);
+        }
         match self.rule {
             QuantRule::Paper => quantize_levels(x, self.n, r, rng, &mut out.levels),
             QuantRule::Reference => reference_levels(x, self.n, r, rng, &mut out.levels),
@@ -256,12 +268,32 @@ fn levels_of_chunk(xs: &[f32], us: &[u64], n: u32, r: f32, ls: &mut [i32]) {
         levels_of_chunk_portable(&xs[whole..], &us[whole..], n, r, &mut ls[whole..]);
         return;
     }
-    levels_of_chunk_portable(xs, us, n, r, ls);
+    if n == 1 {
+        crate::nn::simd::dispatch(|| levels_of_chunk_one(xs, us, r, ls));
+    } else {
+        crate::nn::simd::dispatch(|| levels_of_chunk_portable(xs, us, n, r, ls));
+    }
+}
+
+/// [`levels_of_chunk_portable`] at `n = 1`, where it reduces to one
+/// compare: with `t = |x| / r`, `t < 1` gives `m = 0`, `f = t` and level
+/// `u < t`; `t >= 1` (which `|x| >= r` implies) gives level 1, and so
+/// does `u < t`, as `u < 1`.
+#[inline(always)]
+fn levels_of_chunk_one(xs: &[f32], us: &[u64], r: f32, ls: &mut [i32]) {
+    const SCALE: f64 = 1.0 / (1u64 << 53) as f64;
+    let rf = f64::from(r);
+    for ((l, &v), &w) in ls.iter_mut().zip(xs).zip(us) {
+        let u = (w >> 11) as f64 * SCALE;
+        let mag = i32::from(u < f64::from(v.abs()) / rf);
+        *l = if v < 0.0 { -mag } else { mag };
+    }
 }
 
 /// Eq. 10 for one chunk with `r > 0`, branch-free. For `|x| = 0`, `t = 0`
 /// and the level is 0 (no draw is below 0); for `|x| >= r` the level is
 /// `n` whatever `t` is.
+#[inline(always)]
 fn levels_of_chunk_portable(xs: &[f32], us: &[u64], n: u32, r: f32, ls: &mut [i32]) {
     const SCALE: f64 = 1.0 / (1u64 << 53) as f64;
     let nf = f64::from(n);
@@ -427,11 +459,38 @@ impl QuantizedTensor {
     /// Write `Q(x)` into `out` (must have the tensor's length).
     pub fn dequantize_into(&self, out: &mut [f32]) -> Result<(), QuantError> {
         self.check_len(out.len())?;
-        let (r, n) = (f64::from(self.r), f64::from(self.n));
-        for (o, &l) in out.iter_mut().zip(&self.levels) {
-            *o = (r * f64::from(l) / n) as f32;
+        struct Store<'a>(&'a mut [f32]);
+        impl ValueSink for Store<'_> {
+            #[inline(always)]
+            fn take(self, values: impl Iterator<Item = f32>) {
+                self.0.iter_mut().zip(values).for_each(|(o, v)| *o = v);
+            }
         }
+        self.with_values(Store(out));
         Ok(())
+    }
+
+    /// Hand `sink` the dequantized values `r * level / n` in order, as
+    /// [`QuantizedTensor::dequantize_level`] computes them bit for bit, but
+    /// without its f64 division where `n` allows (the consensus sums spend
+    /// most of their time here): for `n = 1` the values are `+-r` and `+0`,
+    /// which an f32 multiply gives exactly; for a power of two, dividing
+    /// by `n` is multiplying by `1 / n` (both exact in f64: `r * level`
+    /// has at most 24 + 17 significant bits). The levels must lie in
+    /// `-n..=n` (as [`QuantizedTensor::validate`] checks).
+    #[inline(always)]
+    pub fn with_values<S: ValueSink>(&self, sink: S) {
+        let ls = self.levels.iter();
+        let r = self.r;
+        let (rf, nf) = (f64::from(r), f64::from(self.n));
+        if self.n == 1 {
+            sink.take(ls.map(|&l| l as f32 * r));
+        } else if self.n.is_power_of_two() {
+            let inv = 1.0 / nf;
+            sink.take(ls.map(|&l| (rf * f64::from(l) * inv) as f32));
+        } else {
+            sink.take(ls.map(|&l| (rf * f64::from(l) / nf) as f32));
+        }
     }
 
     /// Allocating wrapper of [`QuantizedTensor::dequantize_into`].
@@ -706,6 +765,11 @@ mod tests {
                 let mut c = vec![9i32; x.len()];
                 levels_of_chunk_portable(&x, &draws, n, r, &mut c);
                 prop_assert_eq!(&c, &b);
+                if n == 1 {
+                    let mut d = vec![9i32; x.len()];
+                    levels_of_chunk_one(&x, &draws, r, &mut d);
+                    prop_assert_eq!(&d, &b);
+                }
             }
         }
 
@@ -739,6 +803,38 @@ mod tests {
                     prop_assert_eq!(got, Some(first));
                 }
                 _ => prop_assert_eq!(inf_norm(&x).unwrap().to_bits(), want.to_bits()),
+            }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn dequantized_values_are_r_level_over_n_bit_for_bit(
+            n in prop_oneof![Just(1u32), Just(2), Just(3), Just(4), Just(64), Just(MAX_LEVELS), 1u32..=MAX_LEVELS],
+            r in prop_oneof![
+                Just(0.0f32),
+                Just(f32::MIN_POSITIVE),
+                Just(1e-45f32),
+                Just(f32::MAX),
+                0.0f32..4.0,
+                1e-38f32..1e-30,
+            ],
+            raw in prop::collection::vec(any::<u32>(), 0..300),
+        ) {
+            // Levels anywhere in -n..=n, the ends always among them.
+            let span = 2 * u64::from(n) + 1;
+            let mut levels: Vec<i32> = raw
+                .iter()
+                .map(|&v| (u64::from(v) % span) as i32 - n as i32)
+                .collect();
+            levels.extend([n as i32, -(n as i32), 0]);
+            let q = QuantizedTensor { n, r, levels };
+            let mut out = vec![f32::NAN; q.len()];
+            q.dequantize_into(&mut out).unwrap();
+            for (&l, &v) in q.levels.iter().zip(&out) {
+                // Eq. 9's value, computed the direct way in f64.
+                let want = (f64::from(r) * f64::from(l) / f64::from(n)) as f32;
+                prop_assert_eq!(v.to_bits(), want.to_bits(), "n={} r={} l={}", n, r, l);
             }
         }
     }
