@@ -270,8 +270,33 @@ fn levels_of_chunk(xs: &[f32], us: &[u64], n: u32, r: f32, ls: &mut [i32]) {
     }
     if n == 1 {
         crate::nn::simd::dispatch(|| levels_of_chunk_one(xs, us, r, ls));
+    } else if crate::nn::simd::available() {
+        crate::nn::simd::dispatch(|| levels_of_chunk_floor(xs, us, n, r, ls));
     } else {
-        crate::nn::simd::dispatch(|| levels_of_chunk_portable(xs, us, n, r, ls));
+        levels_of_chunk_portable(xs, us, n, r, ls);
+    }
+}
+
+/// [`levels_of_chunk_portable`] in f64 throughout, as the AVX-512 kernel
+/// has it, so that it vectorises with AVX2 (which has a vector floor but
+/// no f64-to-u32 conversion): `floor(t)` is `t as u32` for `0 <= t <
+/// 2^32`, `m + 1 <= n + 1` is exact, and a clipped coordinate (`|x| >= r`,
+/// where `t` may be large) takes `n` whatever `m` is. Without SSE4.1 the
+/// floor is a library call, hence only under [`crate::nn::simd::dispatch`].
+#[inline(always)]
+fn levels_of_chunk_floor(xs: &[f32], us: &[u64], n: u32, r: f32, ls: &mut [i32]) {
+    const SCALE: f64 = 1.0 / (1u64 << 53) as f64;
+    let nf = f64::from(n);
+    let rf = f64::from(r);
+    for ((l, &v), &w) in ls.iter_mut().zip(xs).zip(us) {
+        let u = (w >> 11) as f64 * SCALE;
+        let a = f64::from(v.abs());
+        let t = a * nf / rf;
+        let m = t.floor();
+        let f = t - m;
+        let inner = (m + if u < f { 1.0 } else { 0.0 }).min(nf);
+        let mag = if a >= rf { nf } else { inner } as i32;
+        *l = if v < 0.0 { -mag } else { mag };
     }
 }
 
@@ -765,6 +790,9 @@ mod tests {
                 let mut c = vec![9i32; x.len()];
                 levels_of_chunk_portable(&x, &draws, n, r, &mut c);
                 prop_assert_eq!(&c, &b);
+                let mut d = vec![9i32; x.len()];
+                levels_of_chunk_floor(&x, &draws, n, r, &mut d);
+                prop_assert_eq!(&d, &b);
                 if n == 1 {
                     let mut d = vec![9i32; x.len()];
                     levels_of_chunk_one(&x, &draws, r, &mut d);
