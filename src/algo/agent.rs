@@ -8,11 +8,10 @@ use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::a2c::{AgentCheckpoint, LossStats, Rollout, UpdateConfig};
-use super::consensus::{ConsensusError, Port, Rule, Settings};
+use super::consensus::{ConsensusError, Incoming, Port, Rule, Settings};
 use super::net::{AgentNet, Batch, ConsensusBlock, RecState, Workspace};
 use super::team::TeamError;
 use super::trace::{AgentTrace, quantizer_draws};
-use crate::comm::Delivery;
 use crate::nn::categorical::{argmax, sample};
 use crate::nn::{AlignedParams, RmsProp, RmsPropConfig, clip_grad_norm};
 
@@ -186,7 +185,7 @@ impl Agent {
     pub fn absorb_consensus<'a, R: Rule>(
         &mut self,
         rule: R,
-        inbox: impl Iterator<Item = Delivery<'a>>,
+        inbox: impl Iterator<Item = Incoming<'a>>,
     ) -> Result<(), ConsensusError> {
         let port = port(&mut self.port, &self.block, self.id, &self.net)?;
         let block = port.block();

@@ -93,6 +93,26 @@ pub enum ConsensusError {
     },
 }
 
+/// One message for [`Port::absorb`]: the delivery, and the frame it
+/// decodes to when the stage has already decoded it (a message goes to
+/// every neighbour of its sender, and decoding it once for all of them
+/// gives the same frame each receiver would decode from the bytes).
+#[derive(Debug, Clone, Copy)]
+pub struct Incoming<'a> {
+    pub delivery: Delivery<'a>,
+    /// `delivery.bytes` decoded (`None`: the receiver decodes them).
+    pub frame: Option<&'a Frame>,
+}
+
+impl<'a> From<Delivery<'a>> for Incoming<'a> {
+    fn from(delivery: Delivery<'a>) -> Self {
+        Incoming {
+            delivery,
+            frame: None,
+        }
+    }
+}
+
 /// One agent's side of the consensus: its message buffers.
 #[derive(Debug, Clone)]
 pub struct Port {
@@ -231,48 +251,35 @@ impl Port {
         &mut self.out
     }
 
-    /// Decode one delivery and check it fits the block (nothing is
-    /// changed on error).
-    fn receive(&mut self, d: &Delivery<'_>) -> Result<(), ConsensusError> {
+    /// Decode one delivery (unless it comes decoded) and check it fits
+    /// the block (nothing is changed on error).
+    fn receive(&mut self, m: &Incoming<'_>) -> Result<(), ConsensusError> {
+        let d = &m.delivery;
         let (agent, from) = (self.agent, d.from);
-        let mismatch = |why| ConsensusError::Mismatch { agent, from, why };
-        wire::decode_frame_into(d.bytes, &mut self.in_frame).map_err(|source| {
-            ConsensusError::Decode {
-                agent,
-                from,
-                source,
-            }
-        })?;
-        let tensors = self.in_frame.tensors();
-        if tensors.len() != self.tensors.len() {
-            return Err(mismatch("wrong number of tensors"));
-        }
-        for ((r, shape), t) in self.tensors.iter().zip(tensors) {
-            if &t.shape != shape {
-                return Err(mismatch("tensor shape differs"));
-            }
-            let ok = match &t.payload {
-                FramePayload::Full(bytes) => {
-                    d.bytes.get(bytes.clone()).map(<[u8]>::len) == Some(4 * r.len())
+        if m.frame.is_none() {
+            wire::decode_frame_into(d.bytes, &mut self.in_frame).map_err(|source| {
+                ConsensusError::Decode {
+                    agent,
+                    from,
+                    source,
                 }
-                FramePayload::Quantized(q) => q.levels.len() == r.len(),
-            };
-            if !ok {
-                return Err(mismatch(match t.payload {
-                    FramePayload::Full(_) => "invalid full-precision payload",
-                    FramePayload::Quantized(_) => "invalid quantized payload",
-                }));
-            }
+            })?;
         }
-        Ok(())
+        let frame = m.frame.unwrap_or(&self.in_frame);
+        check_fits(&self.tensors, frame, d.bytes).map_err(|why| ConsensusError::Mismatch {
+            agent,
+            from,
+            why,
+        })
     }
 
-    /// Add the message [`Port::receive`] decoded from `bytes` into the
-    /// correction, element by element as its values decode (the rule's
-    /// term). The last message of the round also moves `x` (the block) in
-    /// the same pass.
-    fn accumulate<R: Rule>(&mut self, bytes: &[u8], w: f32, rule: R, step: Step, x: &mut [f32]) {
-        for ((r, _), t) in self.tensors.iter().zip(self.in_frame.tensors()) {
+    /// Add the message [`Port::receive`] checked into the correction,
+    /// element by element as its values decode (the rule's term). The last
+    /// message of the round also moves `x` (the block) in the same pass.
+    fn accumulate<R: Rule>(&mut self, m: &Incoming<'_>, rule: R, step: Step, x: &mut [f32]) {
+        let (bytes, w) = (m.delivery.bytes, m.delivery.weight);
+        let frame = m.frame.unwrap_or(&self.in_frame);
+        for ((r, _), t) in self.tensors.iter().zip(frame.tensors()) {
             let (acc, own) = (&mut self.acc[r.clone()], &self.own[r.clone()]);
             // The caller passes the block (`x.len() == self.block.len()`).
             let Some(x) = x.get_mut(r.clone()) else {
@@ -323,7 +330,7 @@ impl Port {
         &mut self,
         x: &mut [f32],
         rule: R,
-        inbox: impl Iterator<Item = Delivery<'a>>,
+        inbox: impl Iterator<Item = Incoming<'a>>,
     ) -> Result<(), ConsensusError> {
         // The result is that of summing into a zeroed `acc` and then
         // applying it (e.g. x += eps_c * acc, or x = (own + acc) / (k + 1));
@@ -343,7 +350,7 @@ impl Port {
             } else {
                 Step::Sum { first }
             };
-            self.accumulate(d.bytes, d.weight, rule, step, x);
+            self.accumulate(&d, rule, step, x);
         }
         if count == 0 {
             // Nothing arrived: apply a zero correction.
@@ -355,6 +362,37 @@ impl Port {
         }
         Ok(())
     }
+}
+
+/// Whether a decoded message fits the block's tensors (`bytes`: the
+/// message, where full-precision payloads stay).
+fn check_fits(
+    tensors: &[(Range<usize>, Vec<u32>)],
+    frame: &Frame,
+    bytes: &[u8],
+) -> Result<(), &'static str> {
+    let got = frame.tensors();
+    if got.len() != tensors.len() {
+        return Err("wrong number of tensors");
+    }
+    for ((r, shape), t) in tensors.iter().zip(got) {
+        if &t.shape != shape {
+            return Err("tensor shape differs");
+        }
+        match &t.payload {
+            FramePayload::Full(b) => {
+                if bytes.get(b.clone()).map(<[u8]>::len) != Some(4 * r.len()) {
+                    return Err("invalid full-precision payload");
+                }
+            }
+            FramePayload::Quantized(q) => {
+                if q.levels.len() != r.len() {
+                    return Err("invalid quantized payload");
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Where a message stands in the round's sum (see [`Port::absorb`]).
@@ -406,7 +444,7 @@ pub trait Member: Send {
     fn absorb<'a, R: Rule>(
         &mut self,
         rule: R,
-        inbox: impl Iterator<Item = Delivery<'a>>,
+        inbox: impl Iterator<Item = Incoming<'a>>,
     ) -> Result<(), ConsensusError>;
 }
 
@@ -421,6 +459,31 @@ pub struct Consensus<R> {
     /// Which messages arrive, and when: a receiver sums only the messages
     /// that arrived in this round (docs/channel.md).
     pub link: Option<FlowLink<u8>>,
+    /// Each agent's quantized message of this round decoded once for all
+    /// its receivers (perfect channel only; see [`Consensus::exchange`]).
+    frames: Frames,
+}
+
+/// The round's decoded messages, by sender.
+#[derive(Debug, Clone, Default)]
+struct Frames {
+    frames: Vec<Frame>,
+    /// `valid[j]`: `frames[j]` holds agent j's current message.
+    valid: Vec<bool>,
+}
+
+impl Frames {
+    fn get(&self, j: usize) -> Option<&Frame> {
+        self.frames
+            .get(j)
+            .filter(|_| self.valid.get(j) == Some(&true))
+    }
+
+    fn invalidate(&mut self, j: usize) {
+        if let Some(v) = self.valid.get_mut(j) {
+            *v = false;
+        }
+    }
 }
 
 impl<R: Rule> Consensus<R> {
@@ -431,6 +494,7 @@ impl<R: Rule> Consensus<R> {
             network: Network::new(graph),
             round: 0,
             link: None,
+            frames: Frames::default(),
         }
     }
 
@@ -466,6 +530,7 @@ impl<R: Rule> Consensus<R> {
             .par_iter_mut()
             .map(|a| a.send(round, &settings))
             .collect::<Result<Vec<()>, _>>()?;
+        self.decode_once(agents);
         self.network.clear();
         if let Some(link) = &mut self.link {
             // The channel decides who gets which round's message; the
@@ -491,19 +556,51 @@ impl<R: Rule> Consensus<R> {
         Ok(())
     }
 
+    /// Decode each agent's quantized message once, in parallel, for all
+    /// its receivers: on a perfect channel every neighbour gets exactly
+    /// these bytes, and decoding the run-length levels is most of a
+    /// receiver's work (full-precision messages decode to their headers
+    /// and are left to the receivers). A message that does not decode is
+    /// left to its receivers too, which then report the error.
+    fn decode_once<M: Member>(&mut self, agents: &mut [M]) {
+        let f = &mut self.frames;
+        let by_id = agents.iter().enumerate().all(|(k, a)| a.id() == k);
+        if self.link.is_some() || self.settings.quantizer.is_none() || !by_id {
+            f.valid.clear();
+            return;
+        }
+        f.frames.resize_with(agents.len(), Frame::default);
+        f.valid.resize(agents.len(), false);
+        agents
+            .par_iter_mut()
+            .zip(f.frames.par_iter_mut())
+            .zip(f.valid.par_iter_mut())
+            .for_each(|((a, frame), ok)| {
+                *ok = a
+                    .outbox()
+                    .is_some_and(|bytes| wire::decode_frame_into(bytes, frame).is_ok());
+            });
+    }
+
     /// Move one agent's block by what it received.
     pub fn absorb<M: Member>(&self, agent: &mut M) -> Result<(), ConsensusError> {
         let id = agent.id();
         let Some(link) = &self.link else {
-            let inbox = self.network.inbox(id)?;
+            let frames = &self.frames;
+            let inbox = self.network.inbox(id)?.map(|d| Incoming {
+                frame: frames.get(d.from),
+                delivery: d,
+            });
             return agent.absorb(self.settings.rule, inbox);
         };
         let nbrs = self.network.graph().neighbours(id);
         let inbox = nbrs.iter().enumerate().filter_map(|(k, &(from, weight))| {
-            link.relay.view(id, k).values.map(|bytes| Delivery {
-                from,
-                weight,
-                bytes,
+            link.relay.view(id, k).values.map(|bytes| {
+                Incoming::from(Delivery {
+                    from,
+                    weight,
+                    bytes,
+                })
             })
         });
         agent.absorb(self.settings.rule, inbox)
@@ -517,6 +614,8 @@ impl<R: Rule> Consensus<R> {
         let round = self.round.saturating_sub(1);
         agent.send(round, &self.settings)?;
         let id = agent.id();
+        // Its receivers decode the new message themselves.
+        self.frames.invalidate(id);
         if let Some(buf) = agent.outbox() {
             self.network.broadcast_take(id, buf)?;
         }
@@ -529,7 +628,7 @@ mod tests {
     use super::*;
     use crate::algo::consenet::Mean;
     use crate::algo::macacc::Eq8;
-    use crate::comm::Network;
+    use crate::comm::{CommGraph, Network};
     use rand::SeedableRng;
     use rand_xoshiro::Xoshiro256PlusPlus;
 
@@ -550,8 +649,8 @@ mod tests {
             net.broadcast(i, &bytes).unwrap();
         }
         for (i, p) in ports.iter_mut().enumerate() {
-            p.absorb(&mut blocks[i], s.rule, net.inbox(i).unwrap())
-                .unwrap();
+            let inbox = net.inbox(i).unwrap().map(Incoming::from);
+            p.absorb(&mut blocks[i], s.rule, inbox).unwrap();
         }
     }
 
@@ -669,14 +768,18 @@ mod tests {
         let mut x = vec![1.0f32; 3];
         let good = ps[0].encode(&x, 0, &s, &mut rngs()[0]).unwrap().to_vec();
         // Truncated bytes.
-        let e = ps[1].absorb(&mut x, s.rule, std::iter::once(d(&good[..good.len() - 1])));
+        let e = ps[1].absorb(
+            &mut x,
+            s.rule,
+            std::iter::once(d(&good[..good.len() - 1]).into()),
+        );
         assert!(matches!(e, Err(ConsensusError::Decode { .. })));
         // A block of another shape.
         let mut other = ParamLayout::new();
         other.add("y.weight_ih", &[3]);
         let mut p = Port::new(0, &other, 0..3);
         let wrong = p.encode(&x, 0, &s, &mut rngs()[0]).unwrap().to_vec();
-        let e = ps[1].absorb(&mut x, s.rule, std::iter::once(d(&wrong)));
+        let e = ps[1].absorb(&mut x, s.rule, std::iter::once(d(&wrong).into()));
         assert!(matches!(e, Err(ConsensusError::Mismatch { .. })));
     }
 
@@ -702,6 +805,99 @@ mod tests {
         assert_eq!(x, vec![3.0, -2.0, 0.25]);
         let (x, sent) = nothing(&mut ps, Mean);
         assert_eq!(x, sent);
+    }
+
+    /// A stand-in agent: a port, its block and its RNG.
+    struct Member3 {
+        id: usize,
+        port: Port,
+        x: Vec<f32>,
+        rng: Xoshiro256PlusPlus,
+    }
+
+    impl Member for Member3 {
+        fn id(&self) -> usize {
+            self.id
+        }
+        fn send<R: Rule>(&mut self, round: u64, s: &Settings<R>) -> Result<(), ConsensusError> {
+            self.port
+                .encode(&self.x, round, s, &mut self.rng)
+                .map(|_| ())
+        }
+        fn outbox(&mut self) -> Option<&mut Vec<u8>> {
+            Some(self.port.outbox())
+        }
+        fn absorb<'a, R: Rule>(
+            &mut self,
+            rule: R,
+            inbox: impl Iterator<Item = Incoming<'a>>,
+        ) -> Result<(), ConsensusError> {
+            self.port.absorb(&mut self.x, rule, inbox)
+        }
+    }
+
+    fn members(blocks: Vec<Vec<f32>>) -> Vec<Member3> {
+        let (_, ports) = ports();
+        ports
+            .into_iter()
+            .zip(blocks)
+            .zip(rngs())
+            .enumerate()
+            .map(|(id, ((port, x), rng))| Member3 { id, port, x, rng })
+            .collect()
+    }
+
+    fn quantized(n: u32) -> Settings<Eq8> {
+        Settings {
+            rule: Eq8 { eps_c: 0.5 },
+            block: ConsensusBlock::SharedLstm,
+            quantizer: Some(Quantizer::new(n).unwrap()),
+            ranges: None,
+            coding: Coding::default(),
+        }
+    }
+
+    #[test]
+    fn messages_decoded_once_give_what_each_receiver_decodes() {
+        for n in [1, 2, 4] {
+            let s = quantized(n);
+            let mut want = blocks();
+            round(&mut want, &s, &mut rngs());
+            let mut c = Consensus::new(s, CommGraph::chain(3));
+            let mut ms = members(blocks());
+            c.exchange(&mut ms).unwrap();
+            // The stage decoded every message (the path under test).
+            assert_eq!(c.frames.valid, vec![true; 3]);
+            for m in &mut ms {
+                c.absorb(m).unwrap();
+            }
+            for (m, w) in ms.iter().zip(&want) {
+                let (got, w): (Vec<u32>, Vec<u32>) = (
+                    m.x.iter().map(|v| v.to_bits()).collect(),
+                    w.iter().map(|v| v.to_bits()).collect(),
+                );
+                assert_eq!(got, w, "n = {n}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_resent_message_replaces_the_decoded_one() {
+        // Blocks whose entries all have one magnitude quantize to
+        // themselves (level +-n with certainty), so the sums are exact.
+        let s = quantized(1);
+        let mut c = Consensus::new(s, CommGraph::chain(3));
+        let mut ms = members(vec![vec![1.0; 3], vec![3.0; 3], vec![5.0; 3]]);
+        c.exchange(&mut ms).unwrap();
+        // Agent 0: 1 + 0.5 * (3 - 1) = 2, sent again.
+        c.absorb(&mut ms[0]).unwrap();
+        assert_eq!(ms[0].x, vec![2.0; 3]);
+        c.resend(&mut ms[0]).unwrap();
+        assert!(c.frames.get(0).is_none());
+        // Agent 1 sums the new message: 3 + 0.5 * ((2 - 3) + (5 - 3)) =
+        // 3.5 (the first one would give 3).
+        c.absorb(&mut ms[1]).unwrap();
+        assert_eq!(ms[1].x, vec![3.5; 3]);
     }
 
     fn d(bytes: &[u8]) -> Delivery<'_> {

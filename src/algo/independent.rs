@@ -10,7 +10,7 @@ use rayon::prelude::*;
 
 use super::a2c::{AgentCheckpoint, UpdateConfig};
 use super::agent::{Agent, GreedyAgent, clip_scale};
-use super::consensus::{Consensus, ConsensusError, Member, Rule, Settings};
+use super::consensus::{Consensus, ConsensusError, Incoming, Member, Rule, Settings};
 use super::inputs::{InputKind, JointInputs, input_dim_aged};
 use super::net::{AgentNet, NetDesign, NetShape};
 use super::team::{
@@ -18,8 +18,8 @@ use super::team::{
     neighbour_actions,
 };
 use super::trace::UpdateTrace;
+use crate::comm::StepTraffic;
 use crate::comm::channel::ChannelError;
-use crate::comm::{Delivery, StepTraffic};
 use crate::env::MultiAgentEnv;
 use crate::nn::ParamLayout;
 
@@ -72,7 +72,7 @@ impl Member for Agent {
     fn absorb<'a, R: Rule>(
         &mut self,
         rule: R,
-        inbox: impl Iterator<Item = Delivery<'a>>,
+        inbox: impl Iterator<Item = Incoming<'a>>,
     ) -> Result<(), ConsensusError> {
         self.absorb_consensus(rule, inbox)
     }
