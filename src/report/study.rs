@@ -222,6 +222,7 @@ mod tests {
             Eval {
                 summary: summary(reward),
                 episodes: vec![],
+                channel: None,
             },
         );
         evals.insert(
@@ -229,6 +230,7 @@ mod tests {
             Eval {
                 summary: summary(reward + 1.0),
                 episodes: vec![],
+                channel: None,
             },
         );
         Run {
