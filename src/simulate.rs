@@ -212,6 +212,22 @@ impl SimulateRequest {
     }
 }
 
+/// The run in `dir`, refused (naming the `--env` to use) when it is a run
+/// of another environment than `asked`.
+fn open_run_of(req: &SimulateRequest, dir: &Path, asked: Environment) -> Result<RunDir> {
+    let run = RunDir::open(dir)?;
+    if run.config.environment != asked {
+        return Err(SimulateError::RunEnvironment {
+            arg: req.spelling.arg("env"),
+            dir: dir.display().to_string(),
+            run: run.config.environment,
+            asked,
+        }
+        .into());
+    }
+    Ok(run)
+}
+
 fn read_actions(path: &Path) -> Result<String> {
     std::fs::read_to_string(path)
         .with_context(|| format!("cannot read actions file {}", path.display()))
@@ -239,16 +255,7 @@ pub fn run(req: &SimulateRequest) -> Result<Simulated> {
             (rec.csv, acts.len(), env.n_agents(), 0)
         }
         (Source::Policy(dir), Environment::Atsc) => {
-            let run = RunDir::open(dir)?;
-            if run.config.environment != Environment::Atsc {
-                return Err(SimulateError::RunEnvironment {
-                    arg: req.spelling.arg("env"),
-                    dir: dir.display().to_string(),
-                    run: run.config.environment,
-                    asked: Environment::Atsc,
-                }
-                .into());
-            }
+            let run = open_run_of(req, dir, Environment::Atsc)?;
             let mut env = AtscEnv::new(&run.config.atsc_config(), &atsc_cache_dir(&run.dir))?;
             let mut policy = load_team(&run, &env)?;
             let (replay, seed) = grid_replay(req, &mut env)?;
@@ -285,16 +292,7 @@ pub fn run(req: &SimulateRequest) -> Result<Simulated> {
             (traj.to_csv(), used, traj.n, actions.len() - used)
         }
         (Source::Policy(dir), Environment::Cacc) => {
-            let run = RunDir::open(dir)?;
-            if run.config.environment != Environment::Cacc {
-                return Err(SimulateError::RunEnvironment {
-                    arg: req.spelling.arg("env"),
-                    dir: dir.display().to_string(),
-                    run: run.config.environment,
-                    asked: Environment::Cacc,
-                }
-                .into());
-            }
+            let run = open_run_of(req, dir, Environment::Cacc)?;
             let mut cfg = run.config.clone();
             if let Some(s) = req.scenario {
                 cfg.env.scenario = s;
