@@ -37,6 +37,8 @@ enum Command {
     Reproduce(cli::sweep::ReproduceArgs),
     /// Tables and figures (Markdown, HTML, CSV, PNG, SVG) from run directories.
     Report(cli::sweep::ReportArgs),
+    /// Copy what a report reads of every finished run (no checkpoints or models) into a folder small enough to commit.
+    Archive(cli::sweep::ArchiveArgs),
 }
 
 #[derive(clap::Args)]
@@ -61,6 +63,7 @@ fn main() {
         Command::Sweep(a) => cli::sweep::sweep(a),
         Command::Reproduce(a) => cli::sweep::reproduce(a),
         Command::Report(a) => cli::sweep::report(a),
+        Command::Archive(a) => cli::sweep::archive(a),
         Command::Config(a) => cli::args::print_config(&a.env, &a.algo),
     };
     if let Err(e) = result {

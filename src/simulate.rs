@@ -350,6 +350,24 @@ pub fn policy_episode(dir: &Path, seed: u64) -> Result<(Trajectory, CaccConfig)>
     Ok((traj, cfg))
 }
 
+/// [`policy_episode`] of an archived run (`macacc archive`), which has no
+/// model but the greedy actions of that episode in `actions`: the same
+/// initial condition and actions replay the same episode, bit for bit.
+pub fn replay_episode(dir: &Path, actions: &Path, seed: u64) -> Result<(Trajectory, CaccConfig)> {
+    let text = crate::io::read_bounded(&dir.join("config.toml"), 1 << 20)
+        .with_context(|| format!("cannot read {}/config.toml", dir.display()))?;
+    let text = String::from_utf8(text).context("config.toml is not UTF-8")?;
+    let config = Config::from_toml(&text, "config.toml")?;
+    let cfg = config.env.clone();
+    let actions = read_actions(actions)?;
+    let actions = parse_actions(&actions, cfg.vehicles)?;
+    let mut env = CaccEnv::new(&cfg);
+    env.set_train_mode(false);
+    env.reset(seed)?;
+    let traj = run_actions(&mut env, &actions)?;
+    Ok((traj, cfg))
+}
+
 /// The OVM controller's episode (every vehicle on `action`) on `cfg` from
 /// the initial condition `seed` draws.
 pub fn fixed_episode(cfg: &CaccConfig, seed: u64, action: usize) -> Result<Trajectory> {
@@ -602,6 +620,21 @@ impl Trajectory {
     /// Training-mode reward vector of row `t` (zeros at t = 0).
     pub fn rewards(&self, t: usize) -> &[f64] {
         &self.rows[t].r
+    }
+
+    /// The actions of every step as an actions file ([`parse_actions`]'s
+    /// form); `None` when they were not recorded.
+    pub fn actions_text(&self) -> Option<String> {
+        use std::fmt::Write;
+        let mut s = String::new();
+        for row in self.rows.iter().skip(1) {
+            let a = row.a.as_ref()?;
+            for (i, x) in a.iter().enumerate() {
+                let _ = write!(s, "{}{x}", if i == 0 { "" } else { "," });
+            }
+            s.push('\n');
+        }
+        (!s.is_empty()).then_some(s)
     }
 
     /// The trajectory as CSV text, numbers in shortest round-trip form.

@@ -10,6 +10,18 @@ use macacc::sweep::kubernetes::{self, KubernetesOptions};
 use macacc::sweep::reproduce::ReproduceRequest;
 use macacc::sweep::slurm::{self, SlurmOptions};
 
+#[derive(clap::Args)]
+pub struct ArchiveArgs {
+    /// Directories holding run directories (each searched recursively),
+    /// e.g. runs/reproduce.
+    #[arg(value_name = "DIR", required = true, num_args = 1..)]
+    pub dirs: Vec<PathBuf>,
+    /// The archive: each DIR's runs go to OUT/<DIR's name>/..., an earlier
+    /// copy of a run replaced whole.
+    #[arg(long, value_name = "OUT")]
+    pub output: PathBuf,
+}
+
 /// `macacc sweep ...`.
 #[derive(Args, Debug)]
 pub struct SweepArgs {
@@ -300,4 +312,21 @@ pub fn report(a: &ReportArgs) -> Result<()> {
         output: a.output.clone(),
         results: a.results.clone(),
     })
+}
+
+/// `macacc archive`.
+pub fn archive(a: &ArchiveArgs) -> Result<()> {
+    let dirs: Vec<&std::path::Path> = a.dirs.iter().map(PathBuf::as_path).collect();
+    let done = macacc::report::archive::archive(&dirs, &a.output)?;
+    for s in &done.skipped {
+        eprintln!("note: not archived: {s}");
+    }
+    println!(
+        "archived {} run(s) into {} ({:.1} MB); {} left out",
+        done.runs.len(),
+        a.output.display(),
+        done.bytes as f64 / 1e6,
+        done.skipped.len()
+    );
+    Ok(())
 }

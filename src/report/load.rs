@@ -407,6 +407,8 @@ pub struct Run {
     /// covers only the steps from here (a lower bound: the larger of it and
     /// the sweep's state is taken).
     pub train_from_step: u64,
+    /// Read from a run archive (`macacc archive`), not a live run directory.
+    pub archived: bool,
 }
 
 /// What loading found: the runs, and notes on what was skipped.
@@ -418,7 +420,7 @@ pub struct Loaded {
 
 /// Every directory under `root` (itself included) holding a `config.toml`,
 /// sorted, so the report does not depend on directory listing order.
-fn find_run_dirs(root: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+pub(super) fn find_run_dirs(root: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
     // Any config.toml, a FIFO or device too: loading it then says why
     // it is skipped instead of passing over it in silence.
     if root.join("config.toml").exists() {
@@ -478,7 +480,9 @@ fn validate_as_train(text: &str) -> Result<()> {
 }
 
 /// Read one run directory; `Err` says why it cannot be used.
-fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
+pub(super) fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
+    // An archived run is used only as it was archived.
+    let archived = super::archive::verify(dir)?;
     let text = read_text(dir, "config.toml", CONFIG_LIMIT).context("cannot read config.toml")?;
     let config = parse_config(&text)?;
     validate_as_train(&text)?;
@@ -616,6 +620,7 @@ fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
         comm,
         train_seconds,
         train_from_step,
+        archived,
     })
 }
 
@@ -652,6 +657,17 @@ fn content_key(dir: &Path) -> Option<u64> {
     Some(h)
 }
 
+/// FNV-1a of a run's config.toml: the same file is the same run.
+fn config_key(dir: &Path) -> Option<u64> {
+    let bytes = crate::io::read_bounded(&dir.join("config.toml"), CONFIG_LIMIT).ok()?;
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    Some(h)
+}
+
 /// Load every run under each of `roots`, each run once: a directory
 /// reached twice (the same root given twice, a root inside another, a
 /// symbolic link) and a copy of a run (the same configuration, curve and
@@ -682,6 +698,7 @@ pub fn load_all(roots: &[&Path]) -> Result<Loaded> {
     let mut out = Loaded::default();
     let mut by_path: BTreeMap<PathBuf, String> = BTreeMap::new();
     let mut by_content: BTreeMap<u64, String> = BTreeMap::new();
+    let mut by_config: BTreeMap<u64, usize> = BTreeMap::new();
     let bar = progress_bar(found.len());
     for (d, name) in found {
         if let Some(b) = &bar {
@@ -706,7 +723,33 @@ pub fn load_all(roots: &[&Path]) -> Result<Loaded> {
             by_content.insert(key, name.clone());
         }
         match load_run(&d, &mut out.notes, &name) {
-            Ok(r) => out.runs.push(r),
+            Ok(r) => {
+                // An archived copy of a run that is also here live (the same
+                // config.toml, so the same run) gives way to the live one,
+                // which may have gone on since (more evaluations).
+                let key = config_key(&d);
+                match key.and_then(|k| by_config.get(&k).copied()) {
+                    Some(i) if out.runs[i].archived != r.archived => {
+                        let (live, old) = if r.archived {
+                            (out.runs[i].dir.display().to_string(), name.clone())
+                        } else {
+                            (name.clone(), out.runs[i].dir.display().to_string())
+                        };
+                        out.notes.push(format!(
+                            "{old}: an archived copy of {live} (the same config.toml); the live run is counted"
+                        ));
+                        if !r.archived {
+                            out.runs[i] = r;
+                        }
+                    }
+                    _ => {
+                        if let Some(k) = key {
+                            by_config.entry(k).or_insert(out.runs.len());
+                        }
+                        out.runs.push(r);
+                    }
+                }
+            }
             Err(e) => out.notes.push(format!("{name}: skipped ({e:#})")),
         }
     }

@@ -8,6 +8,7 @@
 //! contained), `tables/*.csv` and `figures/*.png` / `*.svg` ([`write`],
 //! [`figures`]); the paper's values sit beside ours ([`paper`]).
 
+pub mod archive;
 pub mod channel;
 pub mod figures;
 pub mod load;
@@ -304,7 +305,7 @@ impl Staging {
 
 /// Swap two paths atomically (Linux `renameat2(RENAME_EXCHANGE)`).
 #[cfg(target_os = "linux")]
-fn exchange(a: &Path, b: &Path) -> std::io::Result<()> {
+pub(crate) fn exchange(a: &Path, b: &Path) -> std::io::Result<()> {
     use std::os::unix::ffi::OsStrExt;
     let c = |p: &Path| {
         std::ffi::CString::new(p.as_os_str().as_bytes())
@@ -329,7 +330,7 @@ fn exchange(a: &Path, b: &Path) -> std::io::Result<()> {
 }
 
 #[cfg(not(target_os = "linux"))]
-fn exchange(_: &Path, _: &Path) -> std::io::Result<()> {
+pub(crate) fn exchange(_: &Path, _: &Path) -> std::io::Result<()> {
     Err(std::io::Error::from(std::io::ErrorKind::Unsupported))
 }
 

@@ -316,7 +316,7 @@ pub const EXAMPLE_SEED: u64 = 2000;
 /// the OVM baseline's, all from the initial condition of [`EXAMPLE_SEED`].
 /// A run whose model cannot be loaded has no example.
 fn example_episodes(groups: &[&Group], sc: &str, stem: &str) -> Vec<Figure> {
-    use crate::simulate::{fixed_episode, policy_episode, trajectory_figure};
+    use crate::simulate::{fixed_episode, policy_episode, replay_episode, trajectory_figure};
     let mut figs = Vec::new();
     let mut cfg = None;
     for g in groups
@@ -324,7 +324,15 @@ fn example_episodes(groups: &[&Group], sc: &str, stem: &str) -> Vec<Figure> {
         .filter(|g| !g.key.label.starts_with("QMACACC("))
     {
         let Some(run) = g.runs.first() else { continue };
-        let Ok((traj, c)) = policy_episode(&run.dir, EXAMPLE_SEED) else {
+        let archived = run
+            .dir
+            .join(super::archive::example_actions_name(EXAMPLE_SEED));
+        let episode = if run.archived {
+            replay_episode(&run.dir, &archived, EXAMPLE_SEED)
+        } else {
+            policy_episode(&run.dir, EXAMPLE_SEED)
+        };
+        let Ok((traj, c)) = episode else {
             continue;
         };
         let title = format!(

@@ -244,6 +244,7 @@ mod tests {
             comm: None,
             train_seconds: None,
             train_from_step: 0,
+            archived: false,
         }
     }
 
