@@ -158,6 +158,89 @@ fn planning_into_a_planned_sweep_refuses_unless_extending_and_says_what_it_kept(
 }
 
 #[test]
+fn extending_a_finished_sweep_with_an_evaluation_makes_only_that_evaluation() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path().join("sw");
+    let base = small_sweep(600, 600);
+    ok(plan_cmd(&base, &d, &[]));
+    ok(bin()
+        .args(["sweep", "local", "-j", "2"])
+        .arg(&d)
+        .output()
+        .unwrap());
+    let old = Manifest::read(&d).unwrap();
+    let models: Vec<Vec<u8>> = old
+        .entries
+        .iter()
+        .map(|e| std::fs::read(Manifest::run_dir(&d, e).join("model.safetensors")).unwrap())
+        .collect();
+    let first = Manifest::run_dir(&d, &old.entries[0]);
+    let eval_before = std::fs::read(first.join("eval-reference.json")).unwrap();
+
+    // One more evaluation for every entry, and a changed one (refused as a
+    // change: the old settings stay).
+    let more = format!("{base}\n[[evaluation]]\nname = \"more\"\nseeds = [2000, 2010]\n");
+    let out = ok(plan_cmd(&more, &d, &["--extend"]));
+    assert!(
+        out.contains("added 4 evaluations to 4 kept entries") && out.contains("added 0"),
+        "{out}"
+    );
+    let m = Manifest::read(&d).unwrap();
+    assert_eq!(m.entries.len(), 4);
+    for (a, b) in old.entries.iter().zip(&m.entries) {
+        assert_eq!((&a.id, &a.config), (&b.id, &b.config));
+        assert_eq!(b.evaluations.len(), a.evaluations.len() + 1);
+        assert_eq!(&b.evaluations[..a.evaluations.len()], &a.evaluations[..]);
+    }
+    let changed = more.replace("episodes = 3", "episodes = 4");
+    let out = ok(plan_cmd(&changed, &d, &["--extend"]));
+    assert!(
+        out.contains("kept the planned settings of 4 entries"),
+        "{out}"
+    );
+    assert_eq!(Manifest::read(&d).unwrap(), m);
+
+    // The next run evaluates only: no training, the models and the earlier
+    // evaluations untouched, the new one made from the trained model.
+    let run = bin()
+        .args(["sweep", "local", "-j", "2"])
+        .arg(&d)
+        .output()
+        .unwrap();
+    let log = format!(
+        "{}{}",
+        String::from_utf8_lossy(&run.stdout),
+        String::from_utf8_lossy(&run.stderr)
+    );
+    ok(run);
+    assert!(!log.contains(": train"), "{log}");
+    assert_eq!(log.matches("evaluate more").count(), 4, "{log}");
+    for (e, model) in m.entries.iter().zip(&models) {
+        let r = Manifest::run_dir(&d, e);
+        assert_eq!(&std::fs::read(r.join("model.safetensors")).unwrap(), model);
+        assert!(r.join("eval-more.json").is_file());
+    }
+    assert_eq!(
+        std::fs::read(first.join("eval-reference.json")).unwrap(),
+        eval_before
+    );
+    // Its numbers are the trained model's on those seeds, as `evaluate` gives them.
+    let direct = tmp.path().join("direct.json");
+    ok(bin()
+        .args(["evaluate", "--run"])
+        .arg(&first)
+        .args(["--seeds", "2000,2010", "--output"])
+        .arg(&direct)
+        .output()
+        .unwrap());
+    let summary = |p: &Path| {
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+        v["summary"].clone()
+    };
+    assert_eq!(summary(&first.join("eval-more.json")), summary(&direct));
+}
+
+#[test]
 fn plans_are_bounded_and_validated_before_anything_is_written() {
     let tmp = tempfile::tempdir().unwrap();
     // 10^6 combinations: refused at once, not after minutes and gigabytes.

@@ -71,6 +71,10 @@ pub struct Planned {
     /// Kept ids the new plan lists with other settings (with `extend`): the
     /// old settings stay, as the id's runs were made with them.
     pub kept_changed: Vec<String>,
+    /// Kept ids (same configuration) to which the new plan added
+    /// evaluations of new names (with `extend`), with how many: the next
+    /// run makes only those, on the trained model.
+    pub evaluations_added: Vec<(String, usize)>,
     /// The directory already held exactly this plan: nothing was written.
     pub unchanged: bool,
 }
@@ -110,6 +114,19 @@ impl Planned {
                 "\nkept {} entries the new plan does not list: {}",
                 self.kept_not_in_plan.len(),
                 few(&self.kept_not_in_plan)
+            );
+        }
+        if !self.evaluations_added.is_empty() {
+            let ids: Vec<String> = self
+                .evaluations_added
+                .iter()
+                .map(|(i, _)| i.clone())
+                .collect();
+            let n: usize = self.evaluations_added.iter().map(|(_, k)| k).sum();
+            s += &format!(
+                "\nadded {n} evaluations to {} kept entries of the same configuration (made on their trained models): {}",
+                ids.len(),
+                few(&ids)
             );
         }
         if !self.kept_changed.is_empty() {
@@ -201,16 +218,42 @@ pub fn plan_text(text: &str, origin: &str, dir: &Path, o: &PlanOptions) -> Resul
         .filter(|e| !new_ids.contains(e.id.as_str()))
         .map(|e| e.id.clone())
         .collect();
-    let changed: Vec<String> = new
+    // A kept entry of the same configuration may gain evaluations of new
+    // names: they do not change what its id trained, so they are added
+    // (with `extend`). Any other difference keeps the old settings.
+    let mut merged_evals: Vec<(usize, Vec<spec::EvalRun>)> = Vec::new();
+    let mut changed: Vec<String> = Vec::new();
+    let old_pos: std::collections::HashMap<&str, usize> = old
         .entries
         .iter()
-        .filter(|e| {
-            old_ids
-                .get(e.id.as_str())
-                .is_some_and(|o| o.config != e.config || o.evaluations != e.evaluations)
-        })
-        .map(|e| e.id.clone())
+        .enumerate()
+        .map(|(i, e)| (e.id.as_str(), i))
         .collect();
+    for e in &new.entries {
+        let Some(&i) = old_pos.get(e.id.as_str()) else {
+            continue;
+        };
+        let o = &old.entries[i];
+        if o.config == e.config && o.evaluations == e.evaluations {
+            continue;
+        }
+        let extra: Vec<spec::EvalRun> = e
+            .evaluations
+            .iter()
+            .filter(|v| !o.evaluations.iter().any(|w| w.name == v.name))
+            .cloned()
+            .collect();
+        let same_shared = e
+            .evaluations
+            .iter()
+            .filter(|v| o.evaluations.iter().any(|w| w.name == v.name))
+            .all(|v| o.evaluations.iter().any(|w| w == v));
+        if o.config == e.config && same_shared && !extra.is_empty() {
+            merged_evals.push((i, extra));
+        } else if !(o.config == e.config && same_shared) {
+            changed.push(e.id.clone());
+        }
+    }
     if !o.extend {
         anyhow::bail!(
             "{} already holds a planned sweep of {} entries and this plan differs ({} new, {} of the planned not in it, {} with other settings): \
@@ -224,6 +267,15 @@ pub fn plan_text(text: &str, origin: &str, dir: &Path, o: &PlanOptions) -> Resul
         );
     }
     let mut merged = old.clone();
+    let mut evaluations_added = Vec::new();
+    for (i, extra) in merged_evals {
+        let e = &mut merged.entries[i];
+        evaluations_added.push((e.id.clone(), extra.len()));
+        e.evaluations.extend(extra);
+        if e.config_hash.is_some() {
+            e.config_hash = Some(e.content_hash());
+        }
+    }
     merged.entries.extend(added.iter().map(|e| (*e).clone()));
     merged.write(dir)?;
     Ok(Planned {
@@ -232,6 +284,7 @@ pub fn plan_text(text: &str, origin: &str, dir: &Path, o: &PlanOptions) -> Resul
         kept: old.entries.iter().map(|e| e.id.clone()).collect(),
         kept_not_in_plan: not_in_plan,
         kept_changed: changed,
+        evaluations_added,
         unchanged: false,
     })
 }
