@@ -180,6 +180,11 @@ impl Agent {
         self.port.as_mut().map(Port::outbox)
     }
 
+    /// The agent's consensus buffers (`None` before its first message).
+    pub fn consensus_port(&self) -> Option<&Port> {
+        self.port.as_ref()
+    }
+
     /// Move the agent's consensus block by the messages that arrived
     /// (after its local update; it has sent its own message this round).
     pub fn absorb_consensus<'a, R: Rule>(

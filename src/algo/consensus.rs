@@ -243,6 +243,16 @@ impl Port {
         &self.own
     }
 
+    /// The message of the last [`Port::encode`] when it was quantized
+    /// (`None` at full precision, which is coded straight from the block).
+    pub fn sent_message(&self) -> Option<&Message> {
+        self.out_msg
+            .tensors
+            .iter()
+            .all(|t| matches!(t.payload, Payload::Quantized(_)))
+            .then_some(&self.out_msg)
+    }
+
     /// The bytes of the last [`Port::encode`], to be handed to the
     /// network ([`crate::comm::Network::broadcast_take`]), which leaves
     /// the buffer empty.
@@ -439,6 +449,11 @@ pub trait Member: Send {
     fn send<R: Rule>(&mut self, round: u64, s: &Settings<R>) -> Result<(), ConsensusError>;
     /// The encoded bytes of the last [`Member::send`], for the network to take.
     fn outbox(&mut self) -> Option<&mut Vec<u8>>;
+    /// The quantized message the last [`Member::send`] coded, if it keeps
+    /// it ([`Port::sent_message`]); `None` makes its receivers decode the bytes.
+    fn sent_message(&self) -> Option<&Message> {
+        None
+    }
     /// Move the agent's block by what arrived (see [`Port::absorb`]).
     fn absorb<'a, R: Rule>(
         &mut self,
@@ -555,12 +570,15 @@ impl<R: Rule> Consensus<R> {
         Ok(())
     }
 
-    /// Decode each agent's quantized message once, in parallel, for all
-    /// its receivers: on a perfect channel every neighbour gets exactly
-    /// these bytes, and decoding the run-length levels is most of a
-    /// receiver's work (full-precision messages decode to their headers
-    /// and are left to the receivers). A message that does not decode is
-    /// left to its receivers too, which then report the error.
+    /// Each agent's quantized message as its receivers decode it, once,
+    /// in parallel, for all of them: on a perfect channel every neighbour
+    /// gets exactly these bytes. Where the sender keeps the message it
+    /// coded, that is the frame (the codec round-trips it exactly, so the
+    /// run-length decoding, most of a receiver's work, is skipped; the
+    /// bytes are still coded and counted); else the bytes are decoded.
+    /// Full-precision messages decode to their headers and are left to the
+    /// receivers, as is a message that does not decode (they then report
+    /// the error).
     fn decode_once<M: Member>(&mut self, agents: &mut [M]) {
         let f = &mut self.frames;
         let by_id = agents.iter().enumerate().all(|(k, a)| a.id() == k);
@@ -575,7 +593,10 @@ impl<R: Rule> Consensus<R> {
             .zip(f.frames.par_iter_mut())
             .zip(f.valid.par_iter_mut())
             .for_each(|((a, frame), ok)| {
-                *ok = a
+                *ok = match a.sent_message() {
+                    Some(m) => wire::frame_from_quantized(m, frame),
+                    None => false,
+                } || a
                     .outbox()
                     .is_some_and(|bytes| wire::decode_frame_into(bytes, frame).is_ok());
             });

@@ -69,6 +69,10 @@ impl Member for Agent {
     fn outbox(&mut self) -> Option<&mut Vec<u8>> {
         Agent::outbox(self)
     }
+    fn sent_message(&self) -> Option<&crate::comm::wire::Message> {
+        self.consensus_port()
+            .and_then(crate::algo::consensus::Port::sent_message)
+    }
     fn absorb<'a, R: Rule>(
         &mut self,
         rule: R,

@@ -265,6 +265,51 @@ impl Frame {
     }
 }
 
+/// Fill `frame` with what [`decode_frame_into`] gives for the encoding of
+/// `m`, a message whose tensors are all quantized and valid (as a
+/// quantizer makes them), without coding and decoding it: the codec
+/// round-trips such messages exactly (`decode(encode(m)) == m`, the wire
+/// tests and fuzz targets), so a sender's own message is its receivers'
+/// frame on a perfect channel. Returns false, with no tensors in the
+/// frame, when a tensor is at full precision (its values stay in bytes).
+pub fn frame_from_quantized(m: &super::Message, frame: &mut Frame) -> bool {
+    frame.count = 0;
+    if m.tensors
+        .iter()
+        .any(|t| !matches!(t.payload, super::Payload::Quantized(_)))
+    {
+        return false;
+    }
+    frame.sender = m.sender;
+    frame.round = m.round;
+    for (ti, t) in m.tensors.iter().enumerate() {
+        let super::Payload::Quantized(src) = &t.payload else {
+            return false;
+        };
+        if ti == frame.tensors.len() {
+            frame.tensors.push(FrameTensor {
+                shape: Vec::new(),
+                payload: FramePayload::Quantized(QuantizedTensor::default()),
+            });
+        }
+        let ft = &mut frame.tensors[ti];
+        ft.shape.clear();
+        ft.shape.extend_from_slice(&t.shape);
+        if !matches!(ft.payload, FramePayload::Quantized(_)) {
+            ft.payload = FramePayload::Quantized(QuantizedTensor::default());
+        }
+        if let FramePayload::Quantized(q) = &mut ft.payload {
+            // Field by field: the levels buffer is reused, not reallocated.
+            q.n = src.n;
+            q.r = src.r;
+            q.levels.clear();
+            q.levels.extend_from_slice(&src.levels);
+        }
+    }
+    frame.count = m.tensors.len();
+    true
+}
+
 /// [`decode_into`] into a [`Frame`], reusing its buffers: the same checks
 /// and errors, but full-precision payloads are left in `bytes` (read them
 /// with [`f32_values`]). On error the frame holds no tensors.

@@ -71,7 +71,7 @@ mod runs;
 
 pub use decode::{
     Frame, FramePayload, FrameTensor, decode, decode_frame_into, decode_into, decode_with_limits,
-    peek,
+    frame_from_quantized, peek,
 };
 pub use encode::{Coding, encode, encode_into, encode_parts_into};
 pub use envelope::{

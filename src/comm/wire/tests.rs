@@ -1119,3 +1119,76 @@ proptest! {
         }
     }
 }
+
+/// The frame a receiver decodes equals [`frame_from_quantized`] of the
+/// sent message (the consensus uses the latter on a perfect channel), for
+/// every coding, level count and sparsity, a frame reused across
+/// messages of other sizes included; a full-precision tensor is refused.
+#[test]
+fn frame_from_a_quantized_message_equals_the_decoded_frame() {
+    let mut made = Frame::default();
+    let mut decoded = Frame::default();
+    for (k, n) in [1u32, 2, 4, 7, 255].into_iter().enumerate() {
+        for zero in [0.0, 0.5, 0.97, 1.0] {
+            for len in [1usize, 37, 4096] {
+                let seed = 1000 * k as u64 + len as u64 + (zero * 100.0) as u64;
+                let tensors = vec![
+                    TensorMsg::quantized(
+                        vec![len as u32],
+                        QuantizedTensor {
+                            n,
+                            r: 0.25,
+                            levels: shaped_levels(seed, len, n, zero, Mags::Geometric(0.5)),
+                        },
+                    ),
+                    TensorMsg::quantized(
+                        vec![3, 2],
+                        QuantizedTensor {
+                            n,
+                            r: 1.5,
+                            levels: random_levels(seed + 1, 6, n, zero),
+                        },
+                    ),
+                ];
+                let m = Message {
+                    sender: 3,
+                    round: seed,
+                    tensors,
+                };
+                for c in CODINGS {
+                    let bytes = encode(&m, c).unwrap();
+                    decode_frame_into(&bytes, &mut decoded).unwrap();
+                    assert!(frame_from_quantized(&m, &mut made));
+                    assert_eq!((made.sender, made.round), (decoded.sender, decoded.round));
+                    assert_eq!(made.tensors().len(), decoded.tensors().len());
+                    for (a, b) in made.tensors().iter().zip(decoded.tensors()) {
+                        assert_eq!(a.shape, b.shape);
+                        match (&a.payload, &b.payload) {
+                            (FramePayload::Quantized(x), FramePayload::Quantized(y)) => {
+                                assert_eq!(x, y, "n {n}, zero {zero}, len {len}, {c:?}")
+                            }
+                            _ => panic!("both frames hold quantized tensors"),
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let mixed = Message {
+        sender: 0,
+        round: 0,
+        tensors: vec![
+            TensorMsg::quantized(
+                vec![1],
+                QuantizedTensor {
+                    n: 1,
+                    r: 1.0,
+                    levels: vec![1],
+                },
+            ),
+            TensorMsg::full(vec![1], vec![0.5]),
+        ],
+    };
+    assert!(!frame_from_quantized(&mixed, &mut made));
+    assert!(made.tensors().is_empty());
+}
