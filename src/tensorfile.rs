@@ -85,8 +85,15 @@ impl TensorFile {
             for &d in &t.shape {
                 h.update(&(d as u64).to_le_bytes());
             }
-            for x in &t.data {
-                h.update(&x.to_le_bytes());
+            // The values' little-endian bytes, a block at a time: one
+            // hasher call per 4 KiB instead of one per value (the same
+            // bytes, so the same checksum).
+            let mut buf = [0u8; 4096];
+            for chunk in t.data.chunks(buf.len() / 4) {
+                for (b, x) in buf.chunks_exact_mut(4).zip(chunk) {
+                    b.copy_from_slice(&x.to_le_bytes());
+                }
+                h.update(&buf[..chunk.len() * 4]);
             }
         }
         h.finalize()
@@ -325,6 +332,34 @@ mod tests {
             .unwrap()
             .replace("\"checksum\"", "\"zzzzzzzz\"");
         bytes[8..8 + n].copy_from_slice(header.as_bytes());
+    }
+
+    /// The checksum's definition written out by hand: CRC-32 of each
+    /// metadata pair and tensor as (length, bytes) fields, the values
+    /// little-endian, here over 2500 values (past the hasher's 1024-value
+    /// blocks, with a partial last one).
+    #[test]
+    fn the_checksum_is_the_crc_of_the_documented_byte_stream() {
+        let mut f = TensorFile::default();
+        f.metadata.insert("algorithm".into(), "macacc".into());
+        let data: Vec<f32> = (0..2500).map(|i| i as f32 * 0.37 - 100.0).collect();
+        f.insert("w", &[50, 50], &data);
+        let mut stream = Vec::new();
+        for (k, v) in [("algorithm", "macacc")] {
+            stream.extend_from_slice(&(k.len() as u64).to_le_bytes());
+            stream.extend_from_slice(k.as_bytes());
+            stream.extend_from_slice(&(v.len() as u64).to_le_bytes());
+            stream.extend_from_slice(v.as_bytes());
+        }
+        stream.extend_from_slice(&1u64.to_le_bytes());
+        stream.extend_from_slice(b"w");
+        stream.extend_from_slice(&2u64.to_le_bytes());
+        stream.extend_from_slice(&50u64.to_le_bytes());
+        stream.extend_from_slice(&50u64.to_le_bytes());
+        for x in &data {
+            stream.extend_from_slice(&x.to_le_bytes());
+        }
+        assert_eq!(f.content_checksum(), crc32fast::hash(&stream));
     }
 
     #[test]
