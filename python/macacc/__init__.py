@@ -166,6 +166,7 @@ def evaluate(
     init_range: Optional[Sequence[float]] = None,
     output: Optional[PathLike] = None,
     greedy: Optional[bool] = None,
+    channel: Optional[Mapping[str, Any]] = None,
 ) -> dict:
     """Evaluate a run as ``macacc evaluate`` does. The platoon: greedy,
     test-mode reward, ``episodes`` (default 50) seeds 2000, 2010, ...
@@ -173,14 +174,28 @@ def evaluate(
     traffic grid: actions sampled as the reference evaluates
     (``greedy=True`` for argmax actions), ``episodes`` (default 10) seeds
     10000, 20000, ..., with SUMO's traffic metrics. Writes the report to
-    ``output`` if given. Returns ``{"summary": ..., "episodes": [...],
-    "overlapping_training_seed": ...}``. The GIL is released meanwhile.
+    ``output`` if given. ``channel`` evaluates over another V2V channel
+    than the run trained on: the keys of a ``[channel]`` table
+    (docs/channel.md), e.g. ``{"loss": {"model": "independent", "p":
+    0.3}}``, as ``macacc evaluate --channel-toml`` takes them; the report
+    then has ``channel`` and ``channel_stats``. Returns ``{"summary": ...,
+    "episodes": [...], "overlapping_training_seed": ...}``. The GIL is
+    released meanwhile.
     """
     import warnings
 
     episodes, seeds, init_range = _eval_args(episodes, seeds, init_range)
     if greedy is not None and not isinstance(greedy, (bool, np.bool_)):
         raise ValueError(f"greedy {greedy!r}: allowed None, True or False")
+    if channel is not None and not isinstance(channel, Mapping):
+        raise ValueError(
+            f"channel {channel!r}: allowed None or a mapping of [channel] keys "
+            "(docs/channel.md), e.g. {'loss': {'model': 'independent', 'p': 0.3}}"
+        )
+    try:
+        channel_json = None if channel is None else json.dumps(dict(channel))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"channel: {e} (values must be numbers, strings, booleans or tables)") from None
 
     out = json.loads(
         _core.evaluate(
@@ -190,6 +205,7 @@ def evaluate(
             init_range=None if init_range is None else list(init_range),
             output=None if output is None else os.fspath(output),
             greedy=greedy,
+            channel_json=channel_json,
         )
     )
     s = out.get("overlapping_training_seed")

@@ -214,7 +214,8 @@ pub fn train(
 /// the first evaluation seed the run also trained on
 /// (`overlapping_training_seed`, the CLI's warning).
 #[pyfunction]
-#[pyo3(signature = (run_dir, episodes=None, seeds=None, init_range=None, output=None, greedy=None))]
+#[pyo3(signature = (run_dir, episodes=None, seeds=None, init_range=None, output=None, greedy=None, channel_json=None))]
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     py: Python<'_>,
     run_dir: PathBuf,
@@ -223,8 +224,25 @@ pub fn evaluate(
     init_range: Option<[f64; 2]>,
     output: Option<PathBuf>,
     greedy: Option<bool>,
+    channel_json: Option<&str>,
 ) -> PyResult<String> {
     guard(|| {
+        // The `[channel]` table's keys (docs/channel.md), as the CLI's
+        // --channel-toml takes them, checked the same way.
+        let channel = match channel_json {
+            None => None,
+            Some(t) => {
+                let c: macacc::comm::channel::ChannelConfig =
+                    serde_json::from_str(t).map_err(|e| {
+                        value_err(format!(
+                            "channel: not a [channel] table ({e}); docs/channel.md lists its keys"
+                        ))
+                    })?;
+                c.validate()
+                    .map_err(|e| value_err(format!("channel: {e:#}")))?;
+                Some(c)
+            }
+        };
         let run = open_run(&run_dir)?;
         let req = EvalRequest {
             episodes,
@@ -233,7 +251,7 @@ pub fn evaluate(
             init_range,
             output,
             spelling: Spelling::Keyword,
-            channel: None,
+            channel,
         };
         let json = py.detach(|| -> Result<String> {
             let ev = eval::run(&run, &req)?;

@@ -124,6 +124,34 @@ def test_an_exception_in_progress_stops_a_run_that_resumes(tmp_path):
     assert (tmp_path / "e" / "model.safetensors").is_file()
 
 
+def test_evaluate_over_a_channel_equals_the_cli(tmp_path, macacc_bin, runs):
+    """``channel=`` is ``--channel-toml``: the same report, byte for byte;
+    total loss sends every state and loses every one of them."""
+    cli = tmp_path / "cli.json"
+    run_cli(
+        macacc_bin, "evaluate", "--run", str(runs["macacc"]), "--episodes", "2",
+        "--channel-toml", 'loss = { model = "independent", p = 0.3 }', "--output", str(cli),
+    )
+    out = tmp_path / "py.json"
+    report = macacc.evaluate(
+        runs["macacc"], episodes=2, output=out, channel={"loss": {"model": "independent", "p": 0.3}}
+    )
+    assert out.read_bytes() == cli.read_bytes()
+    assert report["channel"]["loss"]["p"] == 0.3
+    lost = macacc.evaluate(runs["macacc"], episodes=1, channel={"loss": {"model": "independent", "p": 1.0}})
+    links = [k for flow in lost["channel_stats"] for k in flow["per_link"]]
+    assert links and all(k["messages_sent"] > 0 for k in links)
+    assert all(k["messages_delivered"] == 0 and k["packets_lost"] == k["packets_sent"] for k in links)
+    perfect = macacc.evaluate(runs["macacc"], episodes=1)
+    assert "channel" not in perfect and "channel_stats" not in perfect
+    with pytest.raises(ValueError, match="channel"):
+        macacc.evaluate(runs["macacc"], episodes=1, channel={"loss": {"model": "independent", "p": 1.5}})
+    with pytest.raises(ValueError, match="channel"):
+        macacc.evaluate(runs["macacc"], episodes=1, channel={"lossy": True})
+    with pytest.raises(ValueError, match="mapping"):
+        macacc.evaluate(runs["macacc"], episodes=1, channel="loss=0.3")
+
+
 def test_evaluate_equals_the_cli(tmp_path, macacc_bin, runs):
     cli = tmp_path / "cli.json"
     run_cli(macacc_bin, "evaluate", "--run", str(runs["macacc"]), "--episodes", "3", "--output", str(cli))
