@@ -345,12 +345,11 @@ mod tests {
         let data: Vec<f32> = (0..2500).map(|i| i as f32 * 0.37 - 100.0).collect();
         f.insert("w", &[50, 50], &data);
         let mut stream = Vec::new();
-        for (k, v) in [("algorithm", "macacc")] {
-            stream.extend_from_slice(&(k.len() as u64).to_le_bytes());
-            stream.extend_from_slice(k.as_bytes());
-            stream.extend_from_slice(&(v.len() as u64).to_le_bytes());
-            stream.extend_from_slice(v.as_bytes());
-        }
+        let (k, v) = ("algorithm", "macacc");
+        stream.extend_from_slice(&(k.len() as u64).to_le_bytes());
+        stream.extend_from_slice(k.as_bytes());
+        stream.extend_from_slice(&(v.len() as u64).to_le_bytes());
+        stream.extend_from_slice(v.as_bytes());
         stream.extend_from_slice(&1u64.to_le_bytes());
         stream.extend_from_slice(b"w");
         stream.extend_from_slice(&2u64.to_le_bytes());

@@ -234,6 +234,11 @@ pub struct ReportArgs {
     /// figure and table links pointing into OUT.
     #[arg(long, value_name = "FILE")]
     pub results: Option<PathBuf>,
+    /// Findings for the "Why our numbers differ from the paper's" table
+    /// (the project's docs/paper-gaps.toml; the rows are chosen by the
+    /// numbers, the file says why)
+    #[arg(long, value_name = "FILE")]
+    pub explanations: Option<PathBuf>,
 }
 
 /// `macacc sweep ...`.
@@ -311,6 +316,7 @@ pub fn report(a: &ReportArgs) -> Result<()> {
         dirs: a.dirs.clone(),
         output: a.output.clone(),
         results: a.results.clone(),
+        explanations: a.explanations.clone(),
     })
 }
 

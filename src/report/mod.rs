@@ -11,6 +11,7 @@
 pub mod archive;
 pub mod channel;
 pub mod figures;
+pub mod gaps;
 pub mod load;
 pub mod measures;
 pub mod paper;
@@ -40,6 +41,9 @@ pub struct ReportRequest {
     /// Also write the report as FILE (the project's RESULTS.md), its
     /// figure and table links pointing into OUT.
     pub results: Option<PathBuf>,
+    /// The findings behind the "Why our numbers differ" table
+    /// (docs/paper-gaps.toml; [`gaps`]).
+    pub explanations: Option<PathBuf>,
 }
 
 /// What [`write_report`] wrote.
@@ -71,6 +75,17 @@ fn link_path(from_dir: &Path, target: &Path) -> String {
 /// Read the runs under every directory of `dirs` and write the report into
 /// `out`; with `results`, also the Markdown as that file (links into `out`).
 pub fn write_report_from(dirs: &[&Path], out: &Path, results: Option<&Path>) -> Result<Written> {
+    write_report_with(dirs, out, results, None)
+}
+
+/// [`write_report_from`] with the findings of an explanations file
+/// ([`gaps::Explanations`]) in its "Why our numbers differ" table.
+pub fn write_report_with(
+    dirs: &[&Path],
+    out: &Path,
+    results: Option<&Path>,
+    explanations: Option<&gaps::Explanations>,
+) -> Result<Written> {
     check_output(dirs, out)?;
     let loaded = load::load_all(dirs)?;
     let dir = dirs
@@ -83,10 +98,13 @@ pub fn write_report_from(dirs: &[&Path], out: &Path, results: Option<&Path>) -> 
     // The paper's tables, then the study's (built on them).
     let mut tabs = tables::build(&data);
     tabs.extend(study::tables(&data));
+    let (gap_tables, gap_notes) = gaps::tables(&data, explanations);
+    tabs.extend(gap_tables);
     tabs.extend(channel::tables(&data));
     let mut figs = plots::build(&data);
     figs.extend(channel::figures(&data));
     let mut notes = loaded.notes.clone();
+    notes.extend(gap_notes);
     if loaded.runs.is_empty() {
         notes.push(format!(
             "no run directory (a directory with config.toml) found under {}",
@@ -345,7 +363,13 @@ impl Drop for Staging {
 /// The `macacc report` command.
 pub fn run(args: &ReportRequest) -> Result<()> {
     let dirs: Vec<&Path> = args.dirs.iter().map(PathBuf::as_path).collect();
-    let w = write_report_from(&dirs, &args.output, args.results.as_deref())?;
+    // Checked before any run is read: a bad file stops the report at once.
+    let ex = args
+        .explanations
+        .as_deref()
+        .map(gaps::Explanations::load)
+        .transpose()?;
+    let w = write_report_with(&dirs, &args.output, args.results.as_deref(), ex.as_ref())?;
     for n in &w.notes {
         eprintln!("note: {n}");
     }
