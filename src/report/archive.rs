@@ -252,30 +252,33 @@ fn archive_run(src: &Path, dest: &Path) -> Result<Option<u64>> {
 }
 
 /// The columns of `train.csv` the report reads (`step`, `reward`: the test
-/// reward after each training episode), each field as written; the other
-/// columns (episode seeds, training rewards) are most of the file's bytes.
+/// reward after each training episode, and `test_collided` where the
+/// file has it), each field as written; the other columns (episode
+/// seeds, training rewards) are most of the file's bytes.
 fn curve_columns(csv_bytes: &[u8]) -> Result<Vec<u8>> {
     let mut rd = csv::Reader::from_reader(csv_bytes);
     let header = rd.headers()?.clone();
-    let col = |name: &str| {
-        header
-            .iter()
-            .position(|h| h == name)
-            .with_context(|| format!("no {name} column"))
-    };
-    let (step, reward) = (col("step")?, col("reward")?);
-    let mut out = String::from("step,reward\n");
+    let find = |name: &str| header.iter().position(|h| h == name);
+    let col = |name: &str| find(name).with_context(|| format!("no {name} column"));
+    let mut cols = vec![col("step")?, col("reward")?];
+    let mut out = String::from("step,reward");
+    if let Some(c) = find("test_collided") {
+        cols.push(c);
+        out.push_str(",test_collided");
+    }
+    out.push('\n');
     for (i, row) in rd.records().enumerate() {
         let row = row.with_context(|| format!("row {}", i + 2))?;
-        match (row.get(step), row.get(reward)) {
-            (Some(a), Some(b)) => {
-                out.push_str(a);
+        for (k, &c) in cols.iter().enumerate() {
+            let field = row
+                .get(c)
+                .with_context(|| format!("row {} lacks the column {}", i + 2, k + 1))?;
+            if k > 0 {
                 out.push(',');
-                out.push_str(b);
-                out.push('\n');
             }
-            _ => bail!("row {} lacks step or reward", i + 2),
+            out.push_str(field);
         }
+        out.push('\n');
     }
     Ok(out.into_bytes())
 }

@@ -241,6 +241,10 @@ pub fn parse_config(text: &str) -> Result<RunConfig> {
 pub struct CurvePoint {
     pub step: u64,
     pub reward: f64,
+    /// Whether that test episode collided (1) or not (0); absent in
+    /// curves written without the column.
+    #[serde(default)]
+    pub test_collided: Option<u8>,
 }
 
 /// Summary and episodes of an `eval*.json` file.

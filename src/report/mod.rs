@@ -19,6 +19,7 @@ pub mod plots;
 pub mod stats;
 pub mod study;
 pub mod tables;
+pub mod windows;
 pub mod write;
 
 #[cfg(test)]
@@ -98,6 +99,7 @@ pub fn write_report_with(
     // The paper's tables, then the study's (built on them).
     let mut tabs = tables::build(&data);
     tabs.extend(study::tables(&data));
+    tabs.extend(windows::tables(&data));
     let (gap_tables, gap_notes) = gaps::tables(&data, explanations);
     tabs.extend(gap_tables);
     tabs.extend(channel::tables(&data));

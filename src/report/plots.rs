@@ -487,20 +487,24 @@ mod tests {
             CurvePoint {
                 step: 0,
                 reward: 0.0,
+                test_collided: None,
             },
             CurvePoint {
                 step: 10,
                 reward: 10.0,
+                test_collided: None,
             },
         ];
         let b = [
             CurvePoint {
                 step: 0,
                 reward: 2.0,
+                test_collided: None,
             },
             CurvePoint {
                 step: 10,
                 reward: 12.0,
+                test_collided: None,
             },
         ];
         // Window 1 = no smoothing; 3 grid points at 0, 5, 10.

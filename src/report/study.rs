@@ -239,6 +239,7 @@ mod tests {
             curve: vec![CurvePoint {
                 step: 1_000_000,
                 reward,
+                test_collided: None,
             }],
             evals,
             comm: None,

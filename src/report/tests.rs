@@ -406,6 +406,7 @@ fn html_is_self_contained_with_tables_and_figures() {
     let data = tables::Data::new(&loaded);
     let mut tabs = tables::build(&data);
     tabs.extend(study::tables(&data));
+    tabs.extend(super::windows::tables(&data));
     tabs.extend(super::gaps::tables(&data, None).0);
     let with_rows = tabs.iter().filter(|t| !t.rows.is_empty()).count();
     assert_eq!(doc.select(&sel("table")).count(), with_rows);
@@ -736,16 +737,17 @@ fn a_report_of_platoon_runs_only_has_no_atsc_table() {
     let html = std::fs::read_to_string(out.path().join("report.html")).unwrap();
     assert!(!html.contains("id=\"atsc\""));
     // The platoon's eight tables (the measures one included), the list of
-    // groups, the two study tables and the paper-gaps table, nothing more.
-    assert_eq!(w.tables, 12);
+    // groups, the two study tables, the learning windows and the
+    // paper-gaps table, nothing more.
+    assert_eq!(w.tables, 13);
     let csvs = std::fs::read_dir(out.path().join("tables"))
         .unwrap()
         .count();
-    assert_eq!(csvs, 12);
+    assert_eq!(csvs, 13);
     // One grid run brings the table back.
     write_atsc_run(runs.path(), "atsc/ia2c-1", "ia2c", 1, 0.0);
     let w = write_report(runs.path(), out.path()).unwrap();
-    assert_eq!(w.tables, 13);
+    assert_eq!(w.tables, 14);
     assert!(out.path().join("tables/atsc.csv").is_file());
 }
 
