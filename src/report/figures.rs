@@ -100,6 +100,51 @@ pub struct Figure {
     pub kind: Kind,
 }
 
+/// The corner of a curves plot whose box (the outer 40% of each axis)
+/// holds the fewest of the curves' points (means and band ends), so the
+/// legend hides as little as possible; ties keep the first of lower
+/// right, upper left, upper right, lower left.
+fn legend_corner(
+    series: &[Series],
+    (x0, x1): (f64, f64),
+    (y0, y1): (f64, f64),
+) -> SeriesLabelPosition {
+    let (w, h) = (
+        (x1 - x0).max(f64::MIN_POSITIVE),
+        (y1 - y0).max(f64::MIN_POSITIVE),
+    );
+    // (position, on the right, at the top)
+    let corners = [
+        (SeriesLabelPosition::LowerRight, true, false),
+        (SeriesLabelPosition::UpperLeft, false, true),
+        (SeriesLabelPosition::UpperRight, true, true),
+        (SeriesLabelPosition::LowerLeft, false, false),
+    ];
+    let count = |right: bool, upper: bool| {
+        let mut n = 0usize;
+        for s in series {
+            for &(x, m, lo, hi) in &s.points {
+                let fx = (x - x0) / w;
+                let in_x = if right { fx >= 0.6 } else { fx <= 0.4 };
+                for y in [m, lo, hi] {
+                    let fy = (y - y0) / h;
+                    let in_y = if upper { fy >= 0.6 } else { fy <= 0.4 };
+                    n += usize::from(in_x && in_y);
+                }
+            }
+        }
+        n
+    };
+    let mut best = (usize::MAX, SeriesLabelPosition::LowerRight);
+    for (pos, right, upper) in corners {
+        let n = count(right, upper);
+        if n < best.0 {
+            best = (n, pos);
+        }
+    }
+    best.1
+}
+
 /// Colours of the series, in order (colour-blind-safe Okabe-Ito without its
 /// pale yellow; the seventh, MACACC in the paper's order, is black).
 const PALETTE: [RGBColor; 8] = [
@@ -225,7 +270,7 @@ where
     }
     chart
         .configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
+        .position(legend_corner(series, (x0, x1), (y0, y1)))
         .label_font(label_font)
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
@@ -731,4 +776,41 @@ pub fn png(f: &Figure) -> Result<Vec<u8>> {
         w.finish().context("cannot encode PNG")?;
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn line(points: &[(f64, f64)]) -> Series {
+        Series {
+            label: "s".into(),
+            points: points.iter().map(|&(x, y)| (x, y, y, y)).collect(),
+        }
+    }
+
+    #[test]
+    fn the_legend_goes_to_the_emptiest_corner() {
+        // A rising curve fills lower left and upper right: lower right is
+        // empty, the default.
+        let rising = [line(&[(0.0, 0.0), (5.0, 5.0), (10.0, 10.0)])];
+        let p = legend_corner(&rising, (0.0, 10.0), (0.0, 10.0));
+        assert!(matches!(p, SeriesLabelPosition::LowerRight));
+        // Ratios near 1 from x = 2 to 8 on a 0..3.5 axis (the
+        // string-stability plot): the right half's lower box is full, the
+        // upper left box is empty.
+        let flat = [
+            line(&[(2.0, 1.0), (5.0, 1.1), (8.0, 1.0)]),
+            line(&[(6.0, 0.9), (8.0, 0.8)]),
+        ];
+        let p = legend_corner(&flat, (0.0, 8.0), (0.0, 3.5));
+        assert!(matches!(p, SeriesLabelPosition::UpperLeft));
+        // A falling curve fills upper left and lower right: upper right.
+        let falling = [
+            line(&[(0.0, 10.0), (5.0, 5.0), (10.0, 0.0)]),
+            line(&[(0.0, 0.0)]),
+        ];
+        let p = legend_corner(&falling, (0.0, 10.0), (0.0, 10.0));
+        assert!(matches!(p, SeriesLabelPosition::UpperRight));
+    }
 }
