@@ -12,12 +12,14 @@ pub const WINDOW: u64 = 100_000;
 
 /// `(mean test reward, share of test episodes that collided)` of the
 /// points of each window `k` (steps in `[k * WINDOW, (k + 1) * WINDOW)`),
-/// for `k < windows`; None where a window has no point. The share is None
-/// when the curve has no collision column.
+/// for `k < windows`, the last window also taking every later step (a run
+/// of 1M steps ends a few hundred steps past it, at an episode's end);
+/// None where a window has no point. The share is None when the curve has
+/// no collision column.
 pub fn window_means(curve: &[CurvePoint], windows: usize) -> Vec<Option<(f64, Option<f64>)>> {
     let mut sum = vec![(0.0f64, 0usize, 0usize, 0usize); windows];
     for p in curve {
-        let k = (p.step / WINDOW) as usize;
+        let k = ((p.step / WINDOW) as usize).min(windows.saturating_sub(1));
         if let Some(w) = sum.get_mut(k) {
             w.0 += p.reward;
             w.1 += 1;
@@ -60,7 +62,8 @@ pub fn tables(data: &Data) -> Vec<Table> {
     let Some(last) = last else {
         return Vec::new();
     };
-    let windows = (last / WINDOW + 1) as usize;
+    // Whole windows, to the nearest: 1,000,560 steps are ten.
+    let windows = ((last + WINDOW / 2) / WINDOW).max(1) as usize;
     let mut header: Vec<String> = ["Scenario", "Vehicles", "Algorithm", "Seed", "Steps"]
         .iter()
         .map(|s| s.to_string())
@@ -93,7 +96,8 @@ pub fn tables(data: &Data) -> Vec<Table> {
         title: "Learning over time, per seed".into(),
         caption: format!(
             "The greedy test episode after every training episode (train.csv), by {}K-step window of \
-             training: mean reward, and in brackets the share of those episodes with a collision. \
+             training (the last window also holds the few steps past its end): mean reward, and in \
+             brackets the share of those episodes with a collision. \
              Every seed of each algorithm at the main platoon size, its scenario's default eps_c. A \
              late collapse or an oscillation shows as a worse last window; the final evaluation (the \
              50 reference seeds, last column) is of the final model only, as in the paper.",
@@ -120,16 +124,23 @@ mod tests {
     fn points_fall_in_their_window_and_are_averaged() {
         // Window 0: steps 240 and 99_999 (-10, -20 -> -15; 1 of 2 collided);
         // window 1: step 100_000 (-40, none collided); window 2 empty;
-        // step 300_000 is past the three windows asked for.
+        // window 3, the last: steps 300_000 and 400_560, past its end
+        // (-1, -3 -> -2, both collided).
         let c = [
             p(240, -10.0, Some(1)),
             p(99_999, -20.0, Some(0)),
             p(100_000, -40.0, Some(0)),
             p(300_000, -1.0, Some(1)),
+            p(400_560, -3.0, Some(1)),
         ];
         assert_eq!(
-            window_means(&c, 3),
-            vec![Some((-15.0, Some(0.5))), Some((-40.0, Some(0.0))), None]
+            window_means(&c, 4),
+            vec![
+                Some((-15.0, Some(0.5))),
+                Some((-40.0, Some(0.0))),
+                None,
+                Some((-2.0, Some(1.0)))
+            ]
         );
         // Without the collision column: the reward alone.
         let c = [p(5, -3.0, None), p(7, -5.0, None)];
