@@ -457,12 +457,7 @@ fn rel(root: &Path, p: &Path) -> String {
         .to_string()
 }
 
-/// Size limits of the files the report reads (far above what a run
-/// writes: a 1M-step curve is about 10 MB): a file beyond its limit, or not
-/// a regular file (a FIFO, a device), is skipped with a note.
-pub const CONFIG_LIMIT: u64 = 1 << 20;
-pub const CURVE_LIMIT: u64 = 512 << 20;
-pub const JSON_LIMIT: u64 = 64 << 20;
+pub use super::files::{CONFIG_LIMIT, CURVE_LIMIT, JSON_LIMIT};
 
 /// `dir/file` as text, bounded ([`crate::io::read_bounded`]).
 fn read_text(dir: &Path, file: &str, limit: u64) -> Result<String> {
@@ -486,7 +481,7 @@ fn validate_as_train(text: &str) -> Result<()> {
 /// Read one run directory; `Err` says why it cannot be used.
 pub(super) fn load_run(dir: &Path, notes: &mut Vec<String>, name: &str) -> Result<Run> {
     // An archived run is used only as it was archived.
-    let archived = super::archive::verify(dir)?;
+    let archived = super::files::verify(dir)?;
     let text = read_text(dir, "config.toml", CONFIG_LIMIT).context("cannot read config.toml")?;
     let config = parse_config(&text)?;
     validate_as_train(&text)?;

@@ -11,6 +11,7 @@
 pub mod archive;
 pub mod channel;
 pub mod figures;
+pub mod files;
 pub mod gaps;
 pub mod load;
 pub mod measures;

@@ -326,7 +326,7 @@ fn example_episodes(groups: &[&Group], sc: &str, stem: &str) -> Vec<Figure> {
         let Some(run) = g.runs.first() else { continue };
         let archived = run
             .dir
-            .join(super::archive::example_actions_name(EXAMPLE_SEED));
+            .join(super::files::example_actions_name(EXAMPLE_SEED));
         let episode = if run.archived {
             replay_episode(&run.dir, &archived, EXAMPLE_SEED)
         } else {
