@@ -16,6 +16,7 @@ use serde::Deserialize;
 
 use super::paper;
 use super::stats::{Interval, mean, mean_interval};
+use super::study::seed_of;
 use super::tables::{Data, Group, Table, f2};
 
 /// The paper's tables a finding can be about.
@@ -136,16 +137,6 @@ impl Explanations {
             .find(|g| g.table == table && g.scenario == scenario && g.algorithm == algorithm)
             .map(|g| g.finding.as_str())
     }
-}
-
-/// A stable seed for a row's bootstrap (FNV-1a), as the study tables do.
-fn seed_of(key: &str) -> u64 {
-    let mut h = 0xcbf2_9ce4_8422_2325u64;
-    for b in key.bytes() {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    h
 }
 
 /// Each seed's evaluation reward.
@@ -347,8 +338,7 @@ pub fn tables(data: &Data, ex: Option<&Explanations>) -> (Vec<Table>, Vec<String
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::report::load::{CurvePoint, Eval, EvalSummary, Run, parse_config};
-    use std::collections::BTreeMap;
+    use crate::report::load::{Run, fixtures};
 
     /// A finished 8-vehicle run of `algorithm` with its test reward and
     /// collisions out of 50.
@@ -356,42 +346,8 @@ mod tests {
         let text = format!(
             "[env]\nscenario = \"{scenario}\"\nvehicles = 8\n[train]\nalgorithm = \"{algorithm}\"\nseed = {seed}\n"
         );
-        let summary = EvalSummary {
-            reward,
-            episodes: 50,
-            avg_headway: None,
-            avg_velocity: None,
-            collisions,
-            avg_queue: None,
-            avg_wait_s: None,
-            avg_trip_delay_s: None,
-            arrived: None,
-            sampled: None,
-            measures: None,
-        };
-        let mut evals = BTreeMap::new();
-        evals.insert(
-            "test".to_string(),
-            Eval {
-                summary,
-                episodes: vec![],
-                channel: None,
-            },
-        );
-        Run {
-            dir: format!("/runs/{scenario}{algorithm}{seed}").into(),
-            config: parse_config(&text).unwrap(),
-            curve: vec![CurvePoint {
-                step: 1_000_000,
-                reward,
-                test_collided: None,
-            }],
-            evals,
-            comm: None,
-            train_seconds: None,
-            train_from_step: 0,
-            archived: false,
-        }
+        let dir = format!("/runs/{scenario}{algorithm}{seed}");
+        fixtures::run(&dir, &text, reward, collisions, None)
     }
 
     #[test]

@@ -864,3 +864,64 @@ mod tests {
         assert!(c.sends_parameters);
     }
 }
+
+/// Hand-made runs for the report's unit tests.
+#[cfg(test)]
+pub(crate) mod fixtures {
+    use super::{CurvePoint, Eval, EvalSummary, Run, parse_config};
+    use std::collections::BTreeMap;
+
+    /// An evaluation summary of 50 episodes.
+    fn summary(reward: f64, collisions: usize) -> EvalSummary {
+        EvalSummary {
+            reward,
+            episodes: 50,
+            avg_headway: None,
+            avg_velocity: None,
+            collisions,
+            avg_queue: None,
+            avg_wait_s: None,
+            avg_trip_delay_s: None,
+            arrived: None,
+            sampled: None,
+            measures: None,
+        }
+    }
+
+    /// A finished 1M-step run of `config` (TOML) in `dir`: a one-point
+    /// curve at `reward`, a `test` evaluation of `reward` with `collisions`
+    /// of 50 episodes and, if given, a `validation` one of 50 episodes
+    /// without collisions.
+    pub(crate) fn run(
+        dir: &str,
+        config: &str,
+        reward: f64,
+        collisions: usize,
+        validation: Option<f64>,
+    ) -> Run {
+        let mut evals = BTreeMap::new();
+        let eval = |summary| Eval {
+            summary,
+            episodes: vec![],
+            channel: None,
+        };
+        evals.insert("test".to_string(), eval(summary(reward, collisions)));
+        if let Some(v) = validation {
+            evals.insert("validation".to_string(), eval(summary(v, collisions)));
+        }
+        Run {
+            dir: dir.into(),
+            config: parse_config(config).unwrap(),
+            curve: vec![CurvePoint {
+                step: 1_000_000,
+                reward,
+                test_collided: None,
+            }],
+            evals,
+            comm: None,
+            train_seconds: None,
+            train_from_step: 0,
+            archived: false,
+        }
+    }
+}

@@ -10,7 +10,7 @@ use super::tables::{Data, Group, Table, f2};
 
 /// A stable seed for a row's bootstrap (FNV-1a of its key), so that a
 /// report is the same bytes every time and rows do not share resamples.
-fn seed_of(key: &str) -> u64 {
+pub(super) fn seed_of(key: &str) -> u64 {
     let mut h = 0xcbf2_9ce4_8422_2325u64;
     for b in key.bytes() {
         h ^= u64::from(b);
@@ -194,59 +194,21 @@ pub fn tables(data: &Data) -> Vec<Table> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::report::load::{CurvePoint, Eval, EvalSummary, Run, parse_config};
-    use std::collections::BTreeMap;
+    use crate::report::load::{Run, fixtures};
 
-    /// A run of MACACC (catchup, 8 vehicles) with `extra` config lines and
-    /// a test reward.
+    /// A run of MACACC (catchup, 8 vehicles) with `extra` config lines, a
+    /// test reward and a validation reward one better.
     fn run(seed: u64, extra: &str, reward: f64, collisions: usize) -> Run {
         let text = format!(
             "[env]\nscenario = \"catchup\"\nvehicles = 8\n[train]\nalgorithm = \"macacc\"\nseed = {seed}\n{extra}"
         );
-        let summary = |reward| EvalSummary {
+        fixtures::run(
+            &format!("/runs/{seed}{extra}"),
+            &text,
             reward,
-            episodes: 50,
-            avg_headway: None,
-            avg_velocity: None,
             collisions,
-            avg_queue: None,
-            avg_wait_s: None,
-            avg_trip_delay_s: None,
-            arrived: None,
-            sampled: None,
-            measures: None,
-        };
-        let mut evals = BTreeMap::new();
-        evals.insert(
-            "test".to_string(),
-            Eval {
-                summary: summary(reward),
-                episodes: vec![],
-                channel: None,
-            },
-        );
-        evals.insert(
-            "validation".to_string(),
-            Eval {
-                summary: summary(reward + 1.0),
-                episodes: vec![],
-                channel: None,
-            },
-        );
-        Run {
-            dir: format!("/runs/{seed}{extra}").into(),
-            config: parse_config(&text).unwrap(),
-            curve: vec![CurvePoint {
-                step: 1_000_000,
-                reward,
-                test_collided: None,
-            }],
-            evals,
-            comm: None,
-            train_seconds: None,
-            train_from_step: 0,
-            archived: false,
-        }
+            Some(reward + 1.0),
+        )
     }
 
     #[test]
