@@ -8,22 +8,22 @@ mod common;
 use common::{bin, ok_stdout, plan_sweep, small_sweep};
 use std::path::Path;
 
-fn report(dirs: &[&Path], out: &Path) -> String {
+/// `macacc COMMAND DIR... --output OUT`, which must succeed; its stdout.
+fn dirs_to_output(command: &str, dirs: &[&Path], out: &Path) -> String {
     let mut c = bin();
-    c.arg("report");
+    c.arg(command);
     for d in dirs {
         c.arg(d);
     }
-    ok_stdout("report", c.arg("--output").arg(out).output())
+    ok_stdout(command, c.arg("--output").arg(out).output())
+}
+
+fn report(dirs: &[&Path], out: &Path) -> String {
+    dirs_to_output("report", dirs, out)
 }
 
 fn archive(dirs: &[&Path], out: &Path) -> String {
-    let mut c = bin();
-    c.arg("archive");
-    for d in dirs {
-        c.arg(d);
-    }
-    ok_stdout("archive", c.arg("--output").arg(out).output())
+    dirs_to_output("archive", dirs, out)
 }
 
 /// Every file under `dir` (relative path, bytes), sorted.
