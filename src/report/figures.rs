@@ -51,6 +51,18 @@ pub struct Point {
     pub err: Option<f64>,
 }
 
+/// One row of an interval plot: a group's seeds, their mean and the
+/// mean's interval.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IntervalRow {
+    pub label: String,
+    pub mean: f64,
+    pub lo: f64,
+    pub hi: f64,
+    /// Each seed's value, drawn as small open circles.
+    pub seeds: Vec<f64>,
+}
+
 /// What a figure shows.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Kind {
@@ -75,6 +87,12 @@ pub enum Kind {
         values: Vec<Vec<f64>>,
         /// What the colour means (its legend).
         value_label: String,
+    },
+    /// Horizontal intervals, one row per group (top first), with dashed
+    /// vertical reference lines `(label, x)` (the paper's values).
+    Intervals {
+        rows: Vec<IntervalRow>,
+        refs: Vec<(String, f64)>,
     },
 }
 
@@ -201,6 +219,7 @@ where
             values,
             value_label,
         } => draw_heatmap(root, f, rows, x, values, value_label)?,
+        Kind::Intervals { rows, refs } => draw_intervals(root, f, rows, refs)?,
     }
     root.present()?;
     Ok(())
@@ -688,6 +707,140 @@ where
     Ok(())
 }
 
+/// The x range an interval plot needs: every seed, interval end and
+/// reference line, padded.
+fn interval_range(rows: &[IntervalRow], refs: &[(String, f64)]) -> (f64, f64) {
+    let xs = rows
+        .iter()
+        .flat_map(|r| {
+            [r.lo, r.hi, r.mean]
+                .into_iter()
+                .chain(r.seeds.iter().copied())
+        })
+        .chain(refs.iter().map(|r| r.1))
+        .filter(|x| x.is_finite());
+    let (lo, hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+        (a.min(x), b.max(x))
+    });
+    padded(lo, hi)
+}
+
+/// Left margin for row labels of `n` characters (about 8 px each at the
+/// label font's size).
+fn label_width(rows: &[IntervalRow]) -> u32 {
+    let n = rows
+        .iter()
+        .map(|r| r.label.chars().count())
+        .max()
+        .unwrap_or(0) as u32;
+    (8 * n + 24).clamp(90, 420)
+}
+
+/// One row per group: the seeds as open circles, the mean as a filled
+/// one, its interval as a capped horizontal bar; reference values as
+/// dashed vertical lines named in the legend.
+fn draw_intervals<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    f: &Figure,
+    rows: &[IntervalRow],
+    refs: &[(String, f64)],
+) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
+    let title_font = (FAMILY, 22).into_font();
+    let label_font = (FAMILY, 15).into_font();
+    let (x0, x1) = interval_range(rows, refs);
+    let ny = rows.len().max(1);
+    let mut chart = ChartBuilder::on(root)
+        .caption(&f.title, title_font)
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(label_width(rows))
+        .build_cartesian_2d(x0..x1, 0.0..ny as f64)?;
+    let names: Vec<String> = rows.iter().map(|r| r.label.clone()).collect();
+    chart
+        .configure_mesh()
+        .disable_y_mesh()
+        .x_desc(&f.x_label)
+        .y_desc(&f.y_label)
+        .label_style(label_font.clone())
+        .max_light_lines(1)
+        .light_line_style(RGBColor(240, 240, 240))
+        .x_label_formatter(&|x| axis_number(*x))
+        .y_labels(2 * ny + 1)
+        .y_label_formatter(&move |y| {
+            // Row r is centred at ny - r - 0.5: top row first.
+            let r = ny as f64 - 0.5 - *y;
+            let i = r.round();
+            if (r - i).abs() < 0.2 && i >= 0.0 && (i as usize) < names.len() {
+                names[i as usize].clone()
+            } else {
+                String::new()
+            }
+        })
+        .draw()?;
+    for (i, (name, x)) in refs.iter().enumerate() {
+        let c = colour(i + 5);
+        let dashes = (0..ny * 6).map(|k| {
+            let y = k as f64 / 6.0;
+            PathElement::new(vec![(*x, y), (*x, y + 1.0 / 12.0)], c.stroke_width(2))
+        });
+        chart
+            .draw_series(dashes)?
+            .label(name)
+            .legend(move |(px, py)| {
+                PathElement::new(vec![(px, py), (px + 18, py)], c.stroke_width(2))
+            });
+    }
+    for (r, row) in rows.iter().enumerate() {
+        let y = ny as f64 - r as f64 - 0.5;
+        chart.draw_series(std::iter::once(ErrorBar::new_horizontal(
+            y,
+            row.lo,
+            row.mean,
+            row.hi,
+            BLACK.stroke_width(2),
+            10,
+        )))?;
+        chart.draw_series(
+            row.seeds
+                .iter()
+                .map(|&s| Circle::new((s, y - 0.25), 4, RGBColor(120, 120, 120).stroke_width(1))),
+        )?;
+        chart.draw_series(std::iter::once(Circle::new(
+            (row.mean, y),
+            6,
+            BLACK.filled(),
+        )))?;
+    }
+    if !refs.is_empty() {
+        // The legend goes where the fewest rows' marks are.
+        let marks = [Series {
+            label: String::new(),
+            points: rows
+                .iter()
+                .enumerate()
+                .flat_map(|(r, row)| {
+                    let y = ny as f64 - r as f64 - 0.5;
+                    [row.lo, row.mean, row.hi]
+                        .into_iter()
+                        .chain(row.seeds.iter().copied())
+                        .map(move |x| (x, y, y, y))
+                })
+                .collect(),
+        }];
+        chart
+            .configure_series_labels()
+            .position(legend_corner(&marks, (x0, x1), (0.0, ny as f64)))
+            .label_font(label_font)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()?;
+    }
+    Ok(())
+}
+
 /// An axis number with as many decimals as an axis spanning `span` needs
 /// to tell its ticks apart (a speed axis of 15.0 to 15.3 is not all "15").
 fn span_number(y: f64, span: f64) -> String {
@@ -742,6 +895,7 @@ pub fn size(f: &Figure) -> (u32, u32) {
     match &f.kind {
         Kind::Panels { panels } => (WIDTH, (280 * panels.len() as u32 + 60).max(HEIGHT)),
         Kind::Heatmap { rows, .. } => (WIDTH, (22 * rows.len() as u32 + 140).clamp(HEIGHT, 4000)),
+        Kind::Intervals { rows, .. } => (WIDTH, (44 * rows.len() as u32 + 150).clamp(300, 4000)),
         _ => (WIDTH, HEIGHT),
     }
 }

@@ -181,6 +181,104 @@ struct Row {
     paper: f64,
     /// Collisions are shown as episodes out of 50.
     per_50: bool,
+    /// `(k, n)` of [`subsets_reaching`] for 3-seed means.
+    draws: (usize, usize),
+    /// The same quantity with the reference trainer's switches on (see
+    /// [`with_switches`]).
+    switched: String,
+}
+
+/// How often a mean of `k` of our seeds is at least as far towards the
+/// paper's value `p` as `p` itself: `(subsets that reach it, subsets)`,
+/// over every `k`-subset of `x` (the paper's values are means of `k`
+/// seeds). Many subsets reaching it: the paper's value is an ordinary
+/// draw of `k` of our seeds; none: not a matter of which seeds.
+pub fn subsets_reaching(x: &[f64], k: usize, p: f64) -> (usize, usize) {
+    if k == 0 || x.len() < k {
+        return (0, 0);
+    }
+    let better = p >= mean(x);
+    let (mut hit, mut all) = (0, 0);
+    // Indices of the current subset, in increasing order.
+    let mut idx: Vec<usize> = (0..k).collect();
+    loop {
+        let m = idx.iter().map(|&i| x[i]).sum::<f64>() / k as f64;
+        all += 1;
+        hit += usize::from(if better { m >= p } else { m <= p });
+        // The next subset in lexicographic order.
+        let mut i = k;
+        while i > 0 && idx[i - 1] == x.len() - k + i - 1 {
+            i -= 1;
+        }
+        if i == 0 {
+            return (hit, all);
+        }
+        idx[i - 1] += 1;
+        for j in i..k {
+            idx[j] = idx[j - 1] + 1;
+        }
+    }
+}
+
+/// Whether a group label names a cell with reference switches on
+/// (`MACACC [clip, seq, rollout]`, `QMACACC(1) [ref]`).
+fn is_switched(label: &str) -> bool {
+    label
+        .split_once(" [")
+        .and_then(|(_, v)| v.strip_suffix(']'))
+        .is_some_and(|v| {
+            v.split(", ")
+                .any(|t| matches!(t, "ref" | "clip" | "seq" | "rollout" | "refquant"))
+        })
+}
+
+/// Every cell of `label` (for MACACC also QMACACC(1), the path the
+/// reference code runs for MACACC) with reference switches on, at the
+/// row's scenario and 8 vehicles: its mean and 95% interval of the same
+/// quantity, and whether the paper's value lies inside; "-" for none.
+fn with_switches(
+    data: &Data,
+    scenario: &str,
+    label: &str,
+    values: impl Fn(&Group) -> Vec<f64>,
+    paper: f64,
+    scale: f64,
+) -> String {
+    let mut out = Vec::new();
+    for g in data.groups.iter().filter(|g| {
+        g.key.environment == "cacc"
+            && g.key.scenario == scenario
+            && g.key.vehicles == Some(8)
+            && is_switched(&g.key.label)
+    }) {
+        let base = g.key.label.split(" [").next().unwrap_or_default();
+        if base != label && !(label == "MACACC" && base == "QMACACC(1)") {
+            continue;
+        }
+        let x = values(g);
+        if x.len() < 2 {
+            continue;
+        }
+        let ci = mean_interval(&x, seed_of(&format!("gap switched {:?}", g.key)));
+        let inside = if paper >= ci.lo && paper <= ci.hi {
+            "paper inside"
+        } else {
+            "paper outside"
+        };
+        out.push(format!(
+            "{} ({} seeds): {} [{}, {}], {inside}",
+            g.key.label,
+            x.len(),
+            f2(Some(mean(&x) * scale)),
+            f2(Some(ci.lo * scale)),
+            f2(Some(ci.hi * scale)),
+        ));
+    }
+    if out.is_empty() {
+        "-".into()
+    } else {
+        out.join("; ")
+    }
 }
 
 /// Every comparable row (ours: two seeds or more) and whether it is a gap.
@@ -205,11 +303,14 @@ fn compare(data: &Data) -> (Vec<Row>, usize) {
         let Some(g) = data.main_group("cacc", scenario, Some(8), label) else {
             continue;
         };
-        let x = if collisions {
-            collision_shares(g, eval)
-        } else {
-            rewards(g, eval)
+        let of = |g: &Group| {
+            if collisions {
+                collision_shares(g, eval)
+            } else {
+                rewards(g, eval)
+            }
         };
+        let x = of(g);
         if x.len() < 2 {
             continue;
         }
@@ -232,6 +333,8 @@ fn compare(data: &Data) -> (Vec<Row>, usize) {
             },
             paper: p * scale,
             per_50: collisions,
+            draws: subsets_reaching(&x, paper::SEEDS, p),
+            switched: with_switches(data, scenario, label, of, p, scale),
         });
     }
     (gaps, compared)
@@ -263,6 +366,8 @@ pub fn tables(data: &Data, ex: Option<&Explanations>) -> (Vec<Table>, Vec<String
             format!("[{}, {}]", f2(Some(r.ci.lo)), f2(Some(r.ci.hi))),
             f2(Some(r.paper)),
             f2(Some(r.ours - r.paper)),
+            format!("{}/{}", r.draws.0, r.draws.1),
+            r.switched.clone(),
             finding.to_string(),
         ]);
     }
@@ -290,7 +395,13 @@ pub fn tables(data: &Data, ex: Option<&Explanations>) -> (Vec<Table>, Vec<String
              episodes, times 50): {} of the {} rows we can compare (two seeds or more). With 3 seeds \
              the interval is the range of the seeds' values; the paper's own value is a mean of its \
              seeds, whose spread it does not give. Ours minus paper: positive is a better reward or \
-             more collisions. The findings are written from measurements (docs/paper-gaps.toml, \
+             more collisions. 3-seed means reaching the paper: of every mean of 3 of our seeds (the \
+             paper's values are means of 3), how many are at least as far towards the paper's value as \
+             it is: many say the paper's value is an ordinary draw of 3 of our seeds, none that no \
+             choice of seeds gives it. With the reference switches: the same quantity for each cell of the \
+             algorithm trained with the reference trainer's switches on (for MACACC also the \
+             reference's own QMACACC(1) path), and whether the paper's value is inside its interval. \
+             The findings are written from measurements (docs/paper-gaps.toml, \
              passed as `--explanations`); the rows are chosen by the numbers.",
             gaps.len(),
             compared
@@ -306,6 +417,8 @@ pub fn tables(data: &Data, ex: Option<&Explanations>) -> (Vec<Table>, Vec<String
             "95% CI",
             "Paper",
             "Ours - paper",
+            "3-seed means reaching the paper",
+            "With the reference switches",
             "Finding",
         ]
         .iter()
@@ -350,6 +463,18 @@ mod tests {
         fixtures::run(&dir, &text, reward, collisions, None)
     }
 
+    /// [`run`] with the reference switches of `extra` (a `[reference]`
+    /// table's lines).
+    fn switched(scenario: &str, algorithm: &str, extra: &str, seed: u64, reward: f64) -> Run {
+        let text = format!(
+            "[env]\nscenario = \"{scenario}\"\nvehicles = 8\n[train]\nalgorithm = \"{algorithm}\"\nseed = {seed}\n\
+             [consensus]\nquantize = {}\n[reference]\n{extra}",
+            u32::from(extra.contains("quantizer"))
+        );
+        let dir = format!("/runs/{scenario}{algorithm}{extra}{seed}");
+        fixtures::run(&dir, &text, reward, 0, None)
+    }
+
     #[test]
     fn a_row_is_a_gap_exactly_when_the_papers_value_is_outside_our_seeds_interval() {
         // Three seeds: every resample mean lies in [min, max], and each
@@ -373,6 +498,23 @@ mod tests {
         for s in 1..=3 {
             runs.push(run("slowdown", "commnet", s, -2570.0 - s as f64 * 10.0, 50));
         }
+        // MACACC catchup with one switch: -51..-49, the paper inside; the
+        // reference's QMACACC(1) path: -40..-30, the paper outside; one
+        // seed of a third cell is not compared.
+        for (s, r) in [(1, -49.0), (2, -50.0), (3, -51.0)] {
+            runs.push(switched("catchup", "macacc", "global_clip = true\n", s, r));
+        }
+        let all = "global_clip = true\nrollout_value = true\nquantizer = true\nsequential_consensus = true\n";
+        for (s, r) in [(1, -30.0), (2, -35.0), (3, -40.0)] {
+            runs.push(switched("catchup", "macacc", all, s, r));
+        }
+        runs.push(switched(
+            "catchup",
+            "macacc",
+            "rollout_value = true\n",
+            1,
+            -10.0,
+        ));
         let data = Data::new(&runs);
         let ex = Explanations::parse(
             "[[gap]]\ntable = \"I\"\nscenario = \"catchup\"\nalgorithm = \"MACACC\"\nfinding = \"seed luck\"\n\
@@ -385,7 +527,7 @@ mod tests {
         let got: Vec<(&str, &str, &str, &str, &str, &str, &str)> = t
             .rows
             .iter()
-            .map(|r| (&*r[0], &*r[2], &*r[3], &*r[6], &*r[7], &*r[9], &*r[10]))
+            .map(|r| (&*r[0], &*r[2], &*r[3], &*r[6], &*r[7], &*r[9], &*r[12]))
             .collect();
         assert_eq!(
             got,
@@ -410,11 +552,43 @@ mod tests {
                 ),
             ]
         );
+        // Three seeds: one 3-seed mean, the gap's own.
+        assert_eq!(
+            (t.rows[0][10].as_str(), t.rows[1][10].as_str()),
+            ("0/1", "0/1")
+        );
+        assert_eq!(
+            t.rows[0][11],
+            "MACACC [clip] (3 seeds): -50.00 [-51.00, -49.00], paper inside; \
+             QMACACC(1) [ref] (3 seeds): -35.00 [-40.00, -30.00], paper outside"
+        );
+        assert_eq!(t.rows[1][11], "-");
         // Compared: I for MACACC, ConseNet, IA2C, CommNet; II for the same
         // four (DIAL has one seed; nothing has an unseen evaluation).
         assert!(t.caption.contains("2 of the 8 rows"), "{}", t.caption);
         assert_eq!(notes.len(), 1);
         assert!(notes[0].contains("Table I catchup ConseNet"), "{notes:?}");
+    }
+
+    #[test]
+    fn three_seed_means_are_counted_over_every_subset() {
+        // Seeds 0, 1, 2, 3: the 4 subsets of 3 have means 1, 4/3, 5/3, 2.
+        let x = [0.0, 1.0, 2.0, 3.0];
+        assert_eq!(subsets_reaching(&x, 3, 1.5), (2, 4)); // 5/3 and 2
+        assert_eq!(subsets_reaching(&x, 3, 2.0), (1, 4)); // equal counts
+        assert_eq!(subsets_reaching(&x, 3, 2.5), (0, 4));
+        // Below our mean (1.5): the subsets at or below it.
+        assert_eq!(subsets_reaching(&x, 3, 1.2), (1, 4)); // 1
+        assert_eq!(subsets_reaching(&x, 3, -1.0), (0, 4));
+        // C(8, 3) = 56 subsets; a value beyond every seed is reached by none.
+        let y: Vec<f64> = (0..8).map(f64::from).collect();
+        assert_eq!(subsets_reaching(&y, 3, 100.0), (0, 56));
+        // Three distinct of 0..7 with a sum of at least 18: only {5, 6, 7}.
+        assert_eq!(subsets_reaching(&y, 3, 6.0), (1, 56));
+        // A sum of at least 15: {a, 6, 7} for a = 2..5, {3, 5, 7}, {4, 5, 7}
+        // and {4, 5, 6}.
+        assert_eq!(subsets_reaching(&y, 3, 5.0), (7, 56));
+        assert_eq!(subsets_reaching(&[1.0, 2.0], 3, 0.0), (0, 0));
     }
 
     #[test]

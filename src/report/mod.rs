@@ -105,6 +105,7 @@ pub fn write_report_with(
     tabs.extend(gap_tables);
     tabs.extend(channel::tables(&data));
     let mut figs = plots::build(&data);
+    figs.extend(study::figures(&data));
     figs.extend(channel::figures(&data));
     let mut notes = loaded.notes.clone();
     notes.extend(gap_notes);

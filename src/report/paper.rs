@@ -51,6 +51,10 @@ pub const TABLE_II: &[MetricRow] = &[
 /// collisions out of these).
 pub const EVAL_EPISODES: u32 = 50;
 
+/// Training seeds behind each of the paper's values (its values are their
+/// means; it gives no spread).
+pub const SEEDS: usize = 3;
+
 /// Reward on unseen initial conditions, paper Table III (`tab:iii`;
 /// catchup a in [2.5, 3.5], slowdown b in [0.5, 1.5]). The paper's
 /// "MACACC (1)" is QMACACC(1).

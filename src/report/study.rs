@@ -3,6 +3,10 @@
 //! intervals), and each study cell against its default configuration
 //! (difference of means with its interval, probability of improvement).
 
+use super::figures::{Figure, IntervalRow, Kind};
+use super::load::default_eps_c;
+use super::paper;
+use super::plots::slug;
 use super::stats::{
     difference_interval, iqm, iqm_interval, mean, mean_interval, probability_of_improvement,
 };
@@ -191,6 +195,113 @@ pub fn tables(data: &Data) -> Vec<Table> {
     vec![uncertainty_table(data), comparison_table(data)]
 }
 
+/// The algorithm a group's figure belongs to: QMACACC(n) is MACACC's.
+fn family(label: &str) -> &str {
+    let base = base_label(label);
+    if base.starts_with("QMACACC(") {
+        "MACACC"
+    } else {
+        base
+    }
+}
+
+/// Whether a group is a study cell: a variant, or another eps_c than its
+/// scenario's default.
+fn is_cell(g: &Group) -> bool {
+    g.key.label.contains(" [")
+        || matches!((g.key.eps_c(), default_eps_c(&g.key.scenario)), (Some(e), Some(d)) if e != d)
+}
+
+/// A figure's row name: the group, its eps_c when not the scenario's
+/// default, and its seed count.
+fn row_label(g: &Group, seeds: usize) -> String {
+    let eps = match (g.key.eps_c(), default_eps_c(&g.key.scenario)) {
+        (Some(e), Some(d)) if e != d => format!(", eps_c {e:e}"),
+        _ => String::new(),
+    };
+    format!("{}{eps} ({seeds} seeds)", g.key.label)
+}
+
+/// The study's rewards as interval plots (rliable's style): for each
+/// scenario, size and algorithm with a study cell, one row per group of
+/// that algorithm (its default, QMACACC(n) with MACACC, every cell), each
+/// with its seeds, their mean and the mean's 95% bootstrap interval (the
+/// uncertainty table's numbers), and at 8 vehicles the paper's Table I
+/// value of each algorithm shown as a dashed line.
+pub fn figures(data: &Data) -> Vec<Figure> {
+    let groups: Vec<&Group> = study_groups(data).collect();
+    let mut figs = Vec::new();
+    let mut done: Vec<(String, Option<usize>, String)> = Vec::new();
+    for g in &groups {
+        let fam = family(&g.key.label).to_string();
+        let key = (g.key.scenario.clone(), g.key.vehicles, fam.clone());
+        if done.contains(&key) {
+            continue;
+        }
+        done.push(key);
+        let members: Vec<&&Group> = groups
+            .iter()
+            .filter(|h| {
+                h.key.scenario == g.key.scenario
+                    && h.key.vehicles == g.key.vehicles
+                    && family(&h.key.label) == fam
+            })
+            .collect();
+        if members.len() < 2 || !members.iter().any(|h| is_cell(h)) {
+            continue;
+        }
+        let sc = &g.key.scenario;
+        let rows: Vec<IntervalRow> = members
+            .iter()
+            .map(|h| {
+                let t = values(h, "test");
+                let ci = mean_interval(&t, seed_of(&format!("{:?}", h.key)));
+                IntervalRow {
+                    label: row_label(h, t.len()),
+                    mean: mean(&t),
+                    lo: ci.lo,
+                    hi: ci.hi,
+                    seeds: t,
+                }
+            })
+            .collect();
+        let mut refs: Vec<(String, f64)> = Vec::new();
+        if g.key.vehicles == Some(8) {
+            for h in &members {
+                let base = base_label(&h.key.label);
+                if let Some(p) = paper::find(paper::TABLE_I, sc, base) {
+                    let name = format!("paper: {base} ({p:.2})");
+                    if !refs.iter().any(|r| r.0 == name) {
+                        refs.push((name, p));
+                    }
+                }
+            }
+        }
+        let n = g
+            .key
+            .vehicles
+            .map_or(String::new(), |v| format!(", N = {v}"));
+        figs.push(Figure {
+            id: slug(&format!(
+                "study-{sc}-{}-{fam}",
+                g.key.vehicles.map_or("any".into(), |v| format!("n{v}"))
+            )),
+            title: format!("Study: {fam}, {sc}{n}"),
+            caption: format!(
+                "Evaluation reward on the 50 reference seeds of every {fam} group with two or more seeds \
+                 (scenario {sc}{n}): each seed (open circles), the mean over seeds (filled) and its 95% \
+                 percentile bootstrap interval (bar), as in the uncertainty table; dashed lines: the \
+                 paper's Table I values (8 vehicles, 3-seed means without a spread). Training steps and \
+                 collisions per group are in the uncertainty table."
+            ),
+            x_label: "Evaluation reward".into(),
+            y_label: String::new(),
+            kind: Kind::Intervals { rows, refs },
+        });
+    }
+    figs
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -249,5 +360,44 @@ mod tests {
             ci[0] <= 50.0 && 50.0 <= ci[1] && ci[0] >= 47.0 && ci[1] <= 53.0,
             "{ci:?}"
         );
+    }
+
+    #[test]
+    fn a_variant_gets_an_interval_figure_beside_its_default_and_the_paper() {
+        let clip = "[reference]\nglobal_clip = true\n";
+        let defaults: Vec<Run> = (1..=4).map(|s| run(s, "", -100.0 - s as f64, 0)).collect();
+        // Defaults alone are no study: no figure.
+        assert!(figures(&Data::new(&defaults)).is_empty());
+        let runs: Vec<Run> = defaults
+            .into_iter()
+            .chain((1..=4).map(|s| run(s, clip, -50.0 - s as f64, 0)))
+            .collect();
+        let figs = figures(&Data::new(&runs));
+        assert_eq!(figs.len(), 1);
+        let f = &figs[0];
+        assert_eq!(f.id, "study-catchup-n8-macacc");
+        let Kind::Intervals { rows, refs } = &f.kind else {
+            panic!("not an interval plot: {:?}", f.kind);
+        };
+        let labels: Vec<&str> = rows.iter().map(|r| r.label.as_str()).collect();
+        assert_eq!(labels, ["MACACC (4 seeds)", "MACACC [clip] (4 seeds)"]);
+        // Means by hand; each interval inside its seeds' range and
+        // around its mean.
+        for (row, mean, lo, hi) in [
+            (&rows[0], -102.5, -104.0, -101.0),
+            (&rows[1], -52.5, -54.0, -51.0),
+        ] {
+            assert_eq!(row.mean, mean);
+            assert_eq!(row.seeds.len(), 4);
+            assert!(
+                lo <= row.lo && row.lo <= mean && mean <= row.hi && row.hi <= hi,
+                "{row:?}"
+            );
+        }
+        // The paper's catchup MACACC (Table I), once.
+        assert_eq!(refs, &[("paper: MACACC (-50.44)".to_string(), -50.44)]);
+        // It renders, with its row names.
+        let svg = crate::report::figures::svg(f).unwrap();
+        assert!(svg.contains("MACACC [clip] (4 seeds)"));
     }
 }
