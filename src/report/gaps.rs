@@ -14,9 +14,10 @@ use std::path::Path;
 use anyhow::{Context, Result, bail};
 use serde::Deserialize;
 
+use super::load::{ALL_SWITCHES_TAG, SWITCH_TAGS};
 use super::paper;
 use super::stats::{Interval, mean, mean_interval};
-use super::study::seed_of;
+use super::study::{base_label, seed_of};
 use super::tables::{Data, Group, Table, f2};
 
 /// The paper's tables a finding can be about.
@@ -228,7 +229,7 @@ fn is_switched(label: &str) -> bool {
         .and_then(|(_, v)| v.strip_suffix(']'))
         .is_some_and(|v| {
             v.split(", ")
-                .any(|t| matches!(t, "ref" | "clip" | "seq" | "rollout" | "refquant"))
+                .any(|t| t == ALL_SWITCHES_TAG || SWITCH_TAGS.iter().any(|s| s.1 == t))
         })
 }
 
@@ -251,7 +252,7 @@ fn with_switches(
             && g.key.vehicles == Some(8)
             && is_switched(&g.key.label)
     }) {
-        let base = g.key.label.split(" [").next().unwrap_or_default();
+        let base = base_label(&g.key.label);
         if base != label && !(label == "MACACC" && base == "QMACACC(1)") {
             continue;
         }

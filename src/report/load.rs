@@ -57,6 +57,18 @@ impl RunConfig {
     }
 }
 
+/// The reference switches (`reference.<key>`) and their tags in a study
+/// variant; all four on are tagged [`ALL_SWITCHES_TAG`].
+pub const SWITCH_TAGS: [(&str, &str); 4] = [
+    ("global_clip", "clip"),
+    ("sequential_consensus", "seq"),
+    ("rollout_value", "rollout"),
+    ("quantizer", "refquant"),
+];
+
+/// The variant tag of a run with every reference switch on.
+pub const ALL_SWITCHES_TAG: &str = "ref";
+
 /// The tag of the settings that make a run a study variant (see
 /// [`RunConfig::variant`]).
 fn variant(t: &toml::Table) -> Result<String> {
@@ -69,12 +81,7 @@ fn variant(t: &toml::Table) -> Result<String> {
             None => Ok(false),
         }
     };
-    let names = [
-        ("global_clip", "clip"),
-        ("sequential_consensus", "seq"),
-        ("rollout_value", "rollout"),
-        ("quantizer", "refquant"),
-    ];
+    let names = SWITCH_TAGS;
     let on: Vec<&str> = names
         .iter()
         .map(|(k, tag)| switch(k).map(|b| b.then_some(*tag)))
@@ -83,7 +90,7 @@ fn variant(t: &toml::Table) -> Result<String> {
         .flatten()
         .collect();
     if on.len() == names.len() {
-        tags.push("ref".to_string());
+        tags.push(ALL_SWITCHES_TAG.to_string());
     } else {
         tags.extend(on.iter().map(|s| s.to_string()));
     }

@@ -56,7 +56,7 @@ fn eps(g: &Group) -> String {
 }
 
 /// The label without its study variant (`MACACC [ref]` -> `MACACC`).
-fn base_label(label: &str) -> &str {
+pub(super) fn base_label(label: &str) -> &str {
     label.split(" [").next().unwrap_or(label)
 }
 
