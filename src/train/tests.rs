@@ -331,7 +331,9 @@ fn an_observer_stops_a_run_that_then_resumes_to_the_same_bits() {
         resume,
         steps: None,
     };
-    let cfg = small(Algorithm::Macacc, 3, 2400);
+    // Ten episodes: the stop waits for two test rows, which come from a
+    // pool and may lag the training by several episodes under load.
+    let cfg = small(Algorithm::Macacc, 3, 6000);
     train_cacc(Some(cfg.clone()), &opts("whole", false), &mut ()).unwrap();
     let mut obs = StopAfter { after: 2, seen: 0 };
     let err = train_cacc(Some(cfg), &opts("stopped", false), &mut obs)
@@ -339,9 +341,9 @@ fn an_observer_stops_a_run_that_then_resumes_to_the_same_bits() {
         .expect("the observer stops the run");
     let stopped = err.downcast_ref::<Stopped>().expect("a Stopped error");
     // Episodes of the small platoon are 600 steps: stopped at an episode
-    // boundary once two rows were seen (test rows may lag a batch).
+    // boundary once two rows were seen (later when test rows lag).
     assert!(
-        (1200..2400).contains(&stopped.step) && stopped.step.is_multiple_of(600),
+        (1200..6000).contains(&stopped.step) && stopped.step.is_multiple_of(600),
         "stopped at {}",
         stopped.step
     );
@@ -370,10 +372,13 @@ fn timing_counts_every_attempt_up_to_its_checkpoint() {
     };
     let cfg = small(Algorithm::Ia2c, 3, 2400);
     let t0 = std::time::Instant::now();
+    // Stopped at the first check, after one episode: the test rows arrive
+    // from a pool and may lag, so a stop that waits for rows could land
+    // after the last of these four episodes (it did, under load).
     let err = train_cacc(
         Some(cfg),
         &opts(false),
-        &mut StopAfter { after: 2, seen: 0 },
+        &mut StopAfter { after: 0, seen: 0 },
     )
     .err();
     let first = t0.elapsed().as_secs_f64();
