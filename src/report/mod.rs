@@ -108,6 +108,7 @@ pub fn write_report_with(
     figs.extend(study::figures(&data));
     figs.extend(channel::figures(&data));
     let mut notes = loaded.notes.clone();
+    notes.extend(data.notes.iter().cloned());
     notes.extend(gap_notes);
     if loaded.runs.is_empty() {
         notes.push(format!(

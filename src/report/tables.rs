@@ -73,9 +73,52 @@ pub fn stat(values: Vec<(u64, f64)>) -> Option<Stat> {
     Some(Stat { mean, std, values })
 }
 
+/// One run per seed of a group (`runs` sorted by seed): two runs of one
+/// configuration and seed are the same replicate (training is
+/// deterministic), and counting both would shrink every interval. This
+/// happens when two sweeps (or a sweep and the paper's grid) both ran a
+/// seed under configuration files that differ only in spelling. The run
+/// with the most evaluations is kept (the first by directory on ties),
+/// with a note naming the other and whether its test reward differs.
+fn one_per_seed<'a>(key: &GroupKey, runs: Vec<&'a Run>, notes: &mut Vec<String>) -> Vec<&'a Run> {
+    let mut out: Vec<&'a Run> = Vec::with_capacity(runs.len());
+    for r in runs {
+        let Some(last) = out.last_mut().filter(|l| l.config.seed == r.config.seed) else {
+            out.push(r);
+            continue;
+        };
+        let (kept, dropped) = if r.evals.len() > last.evals.len() {
+            (r, *last)
+        } else {
+            (*last, r)
+        };
+        let test = |x: &Run| x.evals.get("test").map(|e| e.summary.reward);
+        let same = match (test(kept), test(dropped)) {
+            (Some(a), Some(b)) if a.to_bits() == b.to_bits() => "the same test reward".to_string(),
+            (Some(a), Some(b)) => {
+                format!("a different test reward ({b} against {a}: check the builds)")
+            }
+            _ => "no test reward to compare".to_string(),
+        };
+        let size = key.vehicles.map_or(String::new(), |v| format!(", N = {v}"));
+        notes.push(format!(
+            "{}: the same group and seed as {} ({} {}{size}, seed {}; {same}); counted once, as the latter",
+            dropped.dir.display(),
+            kept.dir.display(),
+            key.scenario,
+            key.label,
+            r.config.seed,
+        ));
+        *last = kept;
+    }
+    out
+}
+
 /// Runs grouped, plus what the paper-shaped tables select from them.
 pub struct Data<'a> {
     pub groups: Vec<Group<'a>>,
+    /// Runs left out because their group already has a run of that seed.
+    pub notes: Vec<String>,
 }
 
 impl<'a> Data<'a> {
@@ -95,14 +138,16 @@ impl<'a> Data<'a> {
             };
             map.entry(key).or_default().push(r);
         }
+        let mut notes = Vec::new();
         let groups = map
             .into_iter()
             .map(|(key, mut runs)| {
                 runs.sort_by(|a, b| a.config.seed.cmp(&b.config.seed).then(a.dir.cmp(&b.dir)));
+                let runs = one_per_seed(&key, runs, &mut notes);
                 Group { key, runs }
             })
             .collect();
-        Data { groups }
+        Data { groups, notes }
     }
 
     /// `(environment, scenario)` pairs present, sorted.

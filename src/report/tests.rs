@@ -302,6 +302,56 @@ fn hand_made_eval_json_counts_as_test_and_layouts_group_together() {
     );
 }
 
+#[test]
+fn a_seed_run_twice_under_differently_spelled_configs_counts_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    // Seed 1 in the [env] layout (test only), seed 2 likewise.
+    write_run(root, &spec("a/s1", "ia2c", 1, 0, -7.0));
+    write_run(root, &spec("a/s2", "ia2c", 2, 0, -9.0));
+    // Seed 1 again in the per-environment layout, with one more
+    // evaluation: the same group and seed, so it replaces a/s1.
+    let cfg = "environment = \"cacc\"\n[cacc]\nscenario = \"catchup\"\nvehicles = 8\n[train]\nalgorithm = \"ia2c\"\nseed = 1\n";
+    for (d, reward) in [("b/s1", -7.0), ("c/s1", -11.0)] {
+        std::fs::create_dir_all(root.join(d)).unwrap();
+        std::fs::write(root.join(d).join("config.toml"), cfg).unwrap();
+        std::fs::write(
+            root.join(d).join("eval-test.json"),
+            eval_json(reward, None, None, 0),
+        )
+        .unwrap();
+    }
+    std::fs::write(
+        root.join("b/s1/eval-unseen.json"),
+        eval_json(-70.0, None, None, 0),
+    )
+    .unwrap();
+    let loaded = load::load_runs(root).unwrap();
+    assert_eq!(loaded.runs.len(), 4);
+    let data = tables::Data::new(&loaded.runs);
+    let g = &data.groups[0];
+    assert_eq!(data.groups.len(), 1);
+    let dirs: Vec<_> = g
+        .runs
+        .iter()
+        .map(|r| r.dir.strip_prefix(root).unwrap())
+        .collect();
+    assert_eq!(dirs, [Path::new("b/s1"), Path::new("a/s2")]);
+    // Two seeds: mean of -7 and -9; not three or four rows.
+    let tabs = tables::build(&data);
+    assert_eq!(row(table(&tabs, "table1-reward"), "IA2C")[3], "2");
+    assert_eq!(row(table(&tabs, "table1-reward"), "IA2C")[5], "-8.00");
+    // One note per run left out; the copy whose reward differs says so.
+    assert_eq!(data.notes.len(), 2, "{:?}", data.notes);
+    let a = data.notes.iter().find(|n| n.contains("a/s1")).unwrap();
+    assert!(
+        a.contains("the same test reward") && a.contains("b/s1"),
+        "{a}"
+    );
+    let c = data.notes.iter().find(|n| n.contains("c/s1")).unwrap();
+    assert!(c.contains("a different test reward (-11 against -7"), "{c}");
+}
+
 fn read_all(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut out = Vec::new();
     for sub in ["", "tables", "figures"] {
