@@ -268,6 +268,19 @@ fn tables_from_hand_made_runs() {
     assert_eq!(table(&tabs, "groups").rows.len(), 3);
 }
 
+/// A catchup IA2C run in the per-environment layout (`[cacc]`), with a
+/// test evaluation and nothing else (no curve, no comm.json).
+fn write_bare_ia2c(root: &Path, dir: &str, seed: u64, reward: f64) {
+    let d = root.join(dir);
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(
+        d.join("config.toml"),
+        format!("environment = \"cacc\"\n[cacc]\nscenario = \"catchup\"\nvehicles = 8\n[train]\nalgorithm = \"ia2c\"\nseed = {seed}\n"),
+    )
+    .unwrap();
+    std::fs::write(d.join("eval-test.json"), eval_json(reward, None, None, 0)).unwrap();
+}
+
 #[test]
 fn hand_made_eval_json_counts_as_test_and_layouts_group_together() {
     let dir = tempfile::tempdir().unwrap();
@@ -281,17 +294,7 @@ fn hand_made_eval_json_counts_as_test_and_layouts_group_together() {
     );
     std::fs::write(root.join("a/eval.json"), eval_json(-7.0, None, None, 0)).unwrap();
     // The per-environment layout, same configuration, another seed.
-    std::fs::create_dir_all(root.join("b")).unwrap();
-    std::fs::write(
-        root.join("b/config.toml"),
-        "environment = \"cacc\"\n[cacc]\nscenario = \"catchup\"\nvehicles = 8\n[train]\nalgorithm = \"ia2c\"\nseed = 2\n",
-    )
-    .unwrap();
-    std::fs::write(
-        root.join("b/eval-test.json"),
-        eval_json(-9.0, None, None, 0),
-    )
-    .unwrap();
+    write_bare_ia2c(root, "b", 2, -9.0);
     let loaded = load::load_runs(root).unwrap();
     let data = tables::Data::new(&loaded.runs);
     let tabs = tables::build(&data);
@@ -311,16 +314,8 @@ fn a_seed_run_twice_under_differently_spelled_configs_counts_once() {
     write_run(root, &spec("a/s2", "ia2c", 2, 0, -9.0));
     // Seed 1 again in the per-environment layout, with one more
     // evaluation: the same group and seed, so it replaces a/s1.
-    let cfg = "environment = \"cacc\"\n[cacc]\nscenario = \"catchup\"\nvehicles = 8\n[train]\nalgorithm = \"ia2c\"\nseed = 1\n";
-    for (d, reward) in [("b/s1", -7.0), ("c/s1", -11.0)] {
-        std::fs::create_dir_all(root.join(d)).unwrap();
-        std::fs::write(root.join(d).join("config.toml"), cfg).unwrap();
-        std::fs::write(
-            root.join(d).join("eval-test.json"),
-            eval_json(reward, None, None, 0),
-        )
-        .unwrap();
-    }
+    write_bare_ia2c(root, "b/s1", 1, -7.0);
+    write_bare_ia2c(root, "c/s1", 1, -11.0);
     std::fs::write(
         root.join("b/s1/eval-unseen.json"),
         eval_json(-70.0, None, None, 0),
